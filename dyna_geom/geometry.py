@@ -211,7 +211,9 @@ def backproject(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     return (_rays(K, H, W) * depth.reshape(B, 1, H * W)).view(B, 3, H, W)
 
 
-def _divide(p: torch.Tensor, height: int, width: int, eps: float) -> tuple[torch.Tensor, torch.Tensor]:
+def _divide(
+    p: torch.Tensor, height: int, width: int, eps: float
+) -> tuple[torch.Tensor, torch.Tensor]:
     """``p`` ``(B, 3, N)`` homogeneous pixels -> ``uv`` ``(B, 2, N)``, ``valid`` ``(B, 1, N)``."""
     z = p[:, 2:3]
     uv = p[:, :2] / z.clamp(min=eps)
@@ -286,7 +288,9 @@ def transform_points(a_T_b: torch.Tensor, points_b: torch.Tensor) -> torch.Tenso
         return out.view(B, 3, H, W)
     if points_b.dim() == 3 and points_b.shape[-1] == 3:
         return _kornia_transform_points(a_T_b, points_b)
-    raise ValueError(f"points_b must have shape (B, 3, H, W) or (B, N, 3), got {tuple(points_b.shape)}")
+    raise ValueError(
+        f"points_b must have shape (B, 3, H, W) or (B, N, 3), got {tuple(points_b.shape)}"
+    )
 
 
 def _compose(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
