@@ -172,16 +172,25 @@ def sample_at_uv(
     )
 
 
+_UV1_CACHE: dict[tuple[int, int, str, torch.dtype], torch.Tensor] = {}
+
+
+def _homogeneous_pixels(height: int, width: int, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
+    """``[u, v, 1]`` of every pixel as ``(1, H*W, 3)``, cached per size/device/dtype (read-only)."""
+    key = (height, width, str(device), dtype)
+    cached = None if torch.compiler.is_compiling() else _UV1_CACHE.get(key)
+    if cached is None:
+        uv = pixel_grid(height, width, device, dtype).flatten(2).transpose(1, 2)
+        cached = torch.cat((uv, torch.ones_like(uv[..., :1])), -1).contiguous()
+        if not torch.compiler.is_compiling() and len(_UV1_CACHE) < 64:
+            _UV1_CACHE[key] = cached
+    return cached
+
+
 def _rays(K: torch.Tensor, height: int, width: int) -> torch.Tensor:
     """``K^-1 [u v 1]^T`` for every pixel: ``(B, 3, H*W)``."""
-    uv1 = torch.cat(
-        (
-            pixel_grid(height, width, K.device, K.dtype).flatten(2),
-            torch.ones(1, 1, height * width, device=K.device, dtype=K.dtype),
-        ),
-        1,
-    )
-    return torch.matmul(torch.linalg.inv(K), uv1)
+    uv1 = _homogeneous_pixels(height, width, K.device, K.dtype)
+    return torch.matmul(uv1, torch.linalg.inv(K).transpose(1, 2)).transpose(1, 2)
 
 
 def backproject(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:

@@ -15,6 +15,7 @@ Convention:
 from __future__ import annotations
 
 import torch
+import torch.nn.functional as F
 
 from dyna_geom._checks import (
     check_bchw,
@@ -24,9 +25,46 @@ from dyna_geom._checks import (
     check_same_batch,
     check_same_hw,
 )
-from dyna_geom.geometry import _divide, _rays, sample_at_uv
+from dyna_geom.geometry import _GRID_LIMIT, ALIGN_CORNERS, _divide, _homogeneous_pixels
 
 __all__ = ["reproject", "warp"]
+
+_EPS = 1e-3  # the default eps of reproject/project: smallest z in front of the camera
+
+
+def _source_pixels(
+    depth_tgt: torch.Tensor,
+    src_T_tgt: torch.Tensor,
+    K: torch.Tensor,
+    motion: torch.Tensor | None,
+    N: torch.Tensor | None = None,
+) -> torch.Tensor:
+    """Validate, then ``P (R X_t + t + T_res)`` as ``(B, H*W, 3)`` with ``P = N K``.
+
+    One fused product per pixel: ``(P R K^-1) [p 1] D_t(p) + P t + P T_res(p)``. ``N``
+    (default identity) is an extra 3x3 applied after ``K``: the pixel -> grid normalisation
+    folds ``uv_to_grid`` into the same product (what :func:`warp` does).
+    """
+    check_bchw(depth_tgt, "depth_tgt", channels=1)
+    B, _, H, W = depth_tgt.shape
+    check_pose(src_T_tgt, "src_T_tgt", batch=B)
+    check_intrinsics(K, "K", batch=B)
+    check_finite(depth_tgt, "depth_tgt")
+    K = K.to(depth_tgt.dtype)
+    src_T_tgt = src_T_tgt.to(depth_tgt.dtype)
+    P = K if N is None else torch.matmul(N, K)
+    M = torch.matmul(torch.matmul(P, src_T_tgt[:, :3, :3]), torch.linalg.inv(K))
+    uv1 = _homogeneous_pixels(H, W, depth_tgt.device, depth_tgt.dtype)
+    p = torch.matmul(uv1, M.transpose(1, 2)) * depth_tgt.reshape(B, H * W, 1)
+    p = p + torch.matmul(P, src_T_tgt[:, :3, 3:]).transpose(1, 2)
+    if motion is not None:
+        check_bchw(motion, "motion", channels=3)
+        check_same_batch([("depth_tgt", depth_tgt), ("motion", motion)])
+        check_same_hw([("depth_tgt", depth_tgt), ("motion", motion)])
+        check_finite(motion, "motion")
+        m = motion.reshape(B, 3, H * W).to(p.dtype).transpose(1, 2)
+        p = p + torch.matmul(m, P.transpose(1, 2))
+    return p
 
 
 def reproject(
@@ -67,24 +105,10 @@ def reproject(
         >>> valid[0, 0, 0]
         tensor([ True,  True,  True, False])
     """
-    check_bchw(depth_tgt, "depth_tgt", channels=1)
+    p = _source_pixels(depth_tgt, src_T_tgt, K, motion)
     B, _, H, W = depth_tgt.shape
-    check_pose(src_T_tgt, "src_T_tgt", batch=B)
-    check_intrinsics(K, "K", batch=B)
-    check_finite(depth_tgt, "depth_tgt")
-    K = K.to(depth_tgt.dtype)
-    src_T_tgt = src_T_tgt.to(depth_tgt.dtype)
-    M = torch.matmul(K, src_T_tgt[:, :3, :3])
-    p = torch.matmul(M, _rays(K, H, W)) * depth_tgt.reshape(B, 1, H * W)
-    p = p + torch.matmul(K, src_T_tgt[:, :3, 3:])
-    if motion is not None:
-        check_bchw(motion, "motion", channels=3)
-        check_same_batch([("depth_tgt", depth_tgt), ("motion", motion)])
-        check_same_hw([("depth_tgt", depth_tgt), ("motion", motion)])
-        check_finite(motion, "motion")
-        p = p + torch.matmul(K, motion.reshape(B, 3, H * W).to(p.dtype))
-    uv, valid = _divide(p, H, W, eps)
-    return uv.view(B, 2, H, W), valid.view(B, 1, H, W)
+    uv, valid = _divide(p.transpose(1, 2), H, W, eps)
+    return uv.reshape(B, 2, H, W), valid.reshape(B, 1, H, W)
 
 
 def warp(
@@ -130,5 +154,21 @@ def warp(
     check_bchw(image_src, "image_src")
     check_same_batch([("image_src", image_src), ("depth_tgt", depth_tgt)])
     check_same_hw([("image_src", image_src), ("depth_tgt", depth_tgt)])
-    uv_src, valid = reproject(depth_tgt, src_T_tgt, K, motion)
-    return sample_at_uv(image_src, uv_src.to(image_src.dtype), padding_mode=padding_mode), valid
+    if padding_mode not in ("border", "zeros"):
+        raise ValueError(f"padding_mode must be 'border' or 'zeros', got {padding_mode!r}")
+    B, _, H, W = depth_tgt.shape
+    # pixel -> grid normalisation (align_corners=False), folded into the projection
+    N = torch.tensor(
+        [[2.0 / W, 0.0, 1.0 / W - 1.0], [0.0, 2.0 / H, 1.0 / H - 1.0], [0.0, 0.0, 1.0]],
+        device=depth_tgt.device,
+        dtype=depth_tgt.dtype,
+    )
+    p = _source_pixels(depth_tgt, src_T_tgt, K, motion, N=N)
+    z = p[..., 2:]
+    grid = p[..., :2] / z.clamp(min=_EPS)
+    valid = (z[..., 0] > _EPS) & (grid.abs() <= 1.0).all(-1)
+    grid = grid.clamp(-_GRID_LIMIT, _GRID_LIMIT).view(B, H, W, 2).to(image_src.dtype)
+    out = F.grid_sample(
+        image_src, grid, mode="bilinear", padding_mode=padding_mode, align_corners=ALIGN_CORNERS
+    )
+    return out, valid.view(B, 1, H, W)

@@ -1,0 +1,104 @@
+"""Side-by-side timing helpers shared by every benchmark (median of repeats, with spread).
+
+Timings on a shared CPU are noisy, so every benchmark measures ours and the reference
+interleaved in one process and reports the ratio; nothing here is a pass/fail threshold.
+"""
+
+from __future__ import annotations
+
+import platform
+import statistics
+import time
+from collections.abc import Callable
+from typing import Any
+
+import torch
+
+
+def time_fn(fn: Callable[[], Any], repeats: int = 10, warmup: int = 2) -> tuple[float, float]:
+    """Median and inter-quartile spread of ``fn()`` wall time in milliseconds."""
+    for _ in range(warmup):
+        fn()
+    samples = []
+    for _ in range(repeats):
+        if torch.cuda.is_available():
+            torch.cuda.synchronize()
+        t0 = time.perf_counter()
+        fn()
+        if torch.cuda.is_available():
+            torch.cuda.synchronize()
+        samples.append((time.perf_counter() - t0) * 1e3)
+    q = statistics.quantiles(samples, n=4) if len(samples) >= 2 else [samples[0]] * 3
+    return statistics.median(samples), q[2] - q[0]
+
+
+def compare(
+    name: str,
+    ours: Callable[[], Any],
+    refs: dict[str, Callable[[], Any]],
+    repeats: int = 10,
+    warmup: int = 2,
+) -> list[dict[str, Any]]:
+    """Time ``ours`` and each reference interleaved (round-robin), one row per reference.
+
+    Each row: ``name, reference, ours_ms, ours_spread_ms, ref_ms, ref_spread_ms, speedup``
+    with ``speedup = ref_ms / ours_ms`` (> 1: ours is faster).
+    """
+    fns = {"ours": ours, **refs}
+    for fn in fns.values():
+        for _ in range(warmup):
+            fn()
+    samples: dict[str, list[float]] = {k: [] for k in fns}
+    for _ in range(repeats):
+        for k, fn in fns.items():
+            t0 = time.perf_counter()
+            fn()
+            if torch.cuda.is_available():
+                torch.cuda.synchronize()
+            samples[k].append((time.perf_counter() - t0) * 1e3)
+
+    def stats(xs: list[float]) -> tuple[float, float]:
+        q = statistics.quantiles(xs, n=4) if len(xs) >= 2 else [xs[0]] * 3
+        return statistics.median(xs), q[2] - q[0]
+
+    o_med, o_spr = stats(samples["ours"])
+    rows = []
+    for k in refs:
+        r_med, r_spr = stats(samples[k])
+        rows.append(
+            {
+                "name": name,
+                "reference": k,
+                "ours_ms": o_med,
+                "ours_spread_ms": o_spr,
+                "ref_ms": r_med,
+                "ref_spread_ms": r_spr,
+                "speedup": r_med / o_med,
+            }
+        )
+    return rows
+
+
+def machine_info() -> dict[str, str]:
+    """The machine, threads and library versions a figure was measured with."""
+    import kornia
+
+    return {
+        "machine": f"{platform.machine()} {platform.processor() or ''}".strip(),
+        "python": platform.python_version(),
+        "torch": torch.__version__,
+        "kornia": kornia.__version__,
+        "threads": str(torch.get_num_threads()),
+        "cuda": torch.cuda.get_device_name(0) if torch.cuda.is_available() else "none",
+    }
+
+
+def format_rows(rows: list[dict[str, Any]]) -> str:
+    """A markdown table of :func:`compare` rows."""
+    out = ["| layer | reference | ours (ms) | reference (ms) | speed-up (ref / ours) |", "|---|---|---|---|---|"]
+    for r in rows:
+        out.append(
+            f"| {r['name']} | {r['reference']} | {r['ours_ms']:.2f} ± {r['ours_spread_ms']:.2f} "
+            f"| {r['ref_ms']:.2f} ± {r['ref_spread_ms']:.2f} | {r['speedup']:.2f}x |"
+        )
+    return "\n".join(out)
