@@ -1,0 +1,48 @@
+"""The self-supervised objective: photometric error, minimum reprojection with auto-masking
+and warp validity, edge-aware smoothness and motion-field sparsity.
+
+The paper's total loss is ``1 * L_p + 0.01 * L_st + 0.001 * L_sd + 0.01 * L_sp``:
+
+- ``L_p``: :func:`photometric_error` per source, then :func:`min_reprojection` (auto-mask and
+  validity), reduced with :func:`masked_mean`;
+- ``L_st``: :func:`motion_smoothness` of the residual motion field;
+- ``L_sd``: :func:`edge_aware_smoothness` of the disparity;
+- ``L_sp``: :func:`group_sparsity` of the residual motion field.
+"""
+
+from dyna_geom.losses.photometric import (
+    DSSIM,
+    SSIM_C1,
+    SSIM_C2,
+    PhotometricError,
+    dssim,
+    photometric_error,
+)
+from dyna_geom.losses.reprojection import MinReprojection, automask, masked_mean, min_reprojection
+from dyna_geom.losses.smoothness import (
+    EdgeAwareSmoothness,
+    MotionSmoothness,
+    edge_aware_smoothness,
+    motion_smoothness,
+)
+from dyna_geom.losses.sparsity import GroupSparsity, group_sparsity, normalize_motion
+
+__all__ = [
+    "dssim",
+    "photometric_error",
+    "min_reprojection",
+    "automask",
+    "masked_mean",
+    "edge_aware_smoothness",
+    "motion_smoothness",
+    "group_sparsity",
+    "normalize_motion",
+    "DSSIM",
+    "PhotometricError",
+    "MinReprojection",
+    "EdgeAwareSmoothness",
+    "MotionSmoothness",
+    "GroupSparsity",
+    "SSIM_C1",
+    "SSIM_C2",
+]

@@ -1,0 +1,317 @@
+"""Photometric error: DSSIM (3x3 box window, monodepth2 constants) and the SSIM + L1 mix.
+
+Convention (for every function here):
+    - Images are ``(B, C, H, W)`` float tensors with values in [0, 1] (the SSIM constants
+      ``C1 = 0.01**2`` and ``C2 = 0.03**2`` assume a dynamic range of 1).
+    - The SSIM statistics use a 3x3 box window over the image after reflection padding by one
+      pixel, so the output has the input's ``(H, W)``; ``H`` and ``W`` must be at least 2.
+    - Outputs keep the input dtype and device; no reduction over pixels is done here (the
+      per-pixel maps feed :func:`dyna_geom.losses.min_reprojection`).
+"""
+
+from __future__ import annotations
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from dyna_geom._checks import check_bchw
+
+__all__ = ["dssim", "photometric_error", "DSSIM", "PhotometricError", "SSIM_C1", "SSIM_C2"]
+
+SSIM_C1 = 0.01**2
+SSIM_C2 = 0.03**2
+
+
+def _check_pair(x: torch.Tensor, y: torch.Tensor, nx: str, ny: str) -> None:
+    check_bchw(x, nx)
+    check_bchw(y, ny)
+    if x.shape != y.shape:
+        raise ValueError(
+            f"{nx} and {ny} must have the same shape, got {tuple(x.shape)} and {tuple(y.shape)}"
+        )
+    if x.dtype != y.dtype or x.device != y.device:
+        raise ValueError(
+            f"{nx} and {ny} must share dtype and device, got {x.dtype}/{x.device} and "
+            f"{y.dtype}/{y.device}"
+        )
+    if x.shape[-2] < 2 or x.shape[-1] < 2:
+        raise ValueError(
+            f"{nx} must be at least 2x2 for the reflection-padded 3x3 window, got {tuple(x.shape)}"
+        )
+
+
+def _box3x3_sum(a: torch.Tensor) -> torch.Tensor:
+    """Sum over every 3x3 window of ``a`` (no padding): ``(..., H+2, W+2) -> (..., H, W)``.
+
+    Separable (three shifted views per axis, two allocations, four additions). On CPU (one
+    thread, ``(4, 15, 194, 642)`` float32) this took ~23 ms against ~68 ms for
+    ``F.avg_pool2d(a, 3, 1)``, ~31 ms for a depthwise ``conv2d`` and ~120 ms for
+    ``kornia.filters.box_blur``.
+    """
+    h = torch.add(a[..., :, :-2], a[..., :, 1:-1])
+    h.add_(a[..., :, 2:])
+    v = torch.add(h[..., :-2, :], h[..., 1:-1, :])
+    return v.add_(h[..., 2:, :])
+
+
+def _box3x3_adjoint(g: torch.Tensor) -> torch.Tensor:
+    """Adjoint of :func:`_box3x3_sum`: ``(..., H, W) -> (..., H+2, W+2)`` (zero-padded box sum)."""
+    return _box3x3_sum(F.pad(g, (2, 2, 2, 2)))
+
+
+# SSIM in terms of 3x3 window *sums* (the 1/9 of the means folded into the constants):
+#   A = 2 mx my + 81 C1,  Cd = mx^2 + my^2 + 81 C1                      (both = 81 x the mean form)
+#   Bn = 2 sxy - (2/9) mx my + 9 C2,  D = sxx + syy - (mx^2 + my^2)/9 + 9 C2   (both = 9 x)
+#   SSIM = A Bn / (Cd D)
+_K1 = 81.0 * SSIM_C1
+_K2 = 9.0 * SSIM_C2
+
+
+def _padded_moments(x: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Reflection-pad x, y once and box-sum the stacked moments [x, y, x^2, y^2, xy].
+
+    Returns ``(xy_pad (2, B, C, H+2, W+2), sums (5, B, C, H, W))``. Reflection padding commutes
+    with pointwise products, so the products are formed on the padded images.
+    """
+    b, c, h, w = x.shape
+    stack = x.new_empty((5, b, c, h + 2, w + 2))
+    torch._C._nn.reflection_pad2d(x, [1, 1, 1, 1], out=stack[0])
+    torch._C._nn.reflection_pad2d(y, [1, 1, 1, 1], out=stack[1])
+    torch.mul(stack[:2], stack[:2], out=stack[2:4])
+    torch.mul(stack[0], stack[1], out=stack[4])
+    return stack[:2], _box3x3_sum(stack)
+
+
+def _ssim_terms(sums: torch.Tensor) -> tuple[torch.Tensor, ...]:
+    """(A, Bn, Cd, D, ssim) from the window sums (see the comment above)."""
+    mx, my, sxx, syy, sxy = sums.unbind(0)
+    prod = mx * my
+    sq = mx * mx
+    sq.addcmul_(my, my)
+    a = torch.mul(prod, 2.0).add_(_K1)
+    bn = torch.add(sxy, prod, alpha=-1.0 / 9.0).mul_(2.0).add_(_K2)
+    d = torch.add(sxx, syy).add_(sq, alpha=-1.0 / 9.0).add_(_K2)
+    cd = sq.add_(_K1)
+    ssim = torch.mul(a, bn).div_(torch.mul(cd, d))
+    return a, bn, cd, d, ssim
+
+
+def _dssim_backward(
+    g_s: torch.Tensor,
+    xy_pad: torch.Tensor,
+    mx: torch.Tensor,
+    my: torch.Tensor,
+    terms: tuple[torch.Tensor, ...],
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Gradient w.r.t. the padded images ``(g_x_pad, g_y_pad)`` given ``g_s = dL/dSSIM``."""
+    a, bn, cd, d, ssim = terms
+    q = torch.mul(cd, d).reciprocal_().mul_(g_s)  # g_s / (Cd D)
+    g_a = torch.mul(q, bn)
+    g_b = q.mul_(a)
+    gs_s = torch.mul(g_s, ssim)
+    g_c = torch.div(gs_s, cd).neg_()
+    g_d = gs_s.div_(d).neg_()
+    g_ab = g_a.add_(g_b, alpha=-1.0 / 9.0)  # dS/d(mx my) path
+    g_cd = g_c.add_(g_d, alpha=-1.0 / 9.0)  # dS/d(mx^2 + my^2) path
+    g_sums = g_s.new_empty((4,) + tuple(g_s.shape))
+    torch.mul(my, g_ab, out=g_sums[0]).addcmul_(mx, g_cd).mul_(2.0)
+    torch.mul(mx, g_ab, out=g_sums[1]).addcmul_(my, g_cd).mul_(2.0)
+    g_sums[2].copy_(g_d)  # d/d sxx == d/d syy
+    torch.mul(g_b, 2.0, out=g_sums[3])  # d/d sxy
+    g_pad = _box3x3_adjoint(g_sums)
+    x_pad, y_pad = xy_pad[0], xy_pad[1]
+    two_gd = g_pad[2].mul_(2.0)
+    g_x = torch.addcmul(g_pad[0], two_gd, x_pad).addcmul_(g_pad[3], y_pad)
+    g_y = torch.addcmul(g_pad[1], two_gd, y_pad).addcmul_(g_pad[3], x_pad)
+    return g_x, g_y
+
+
+class _PhotometricFn(torch.autograd.Function):
+    """Fused DSSIM (+ L1, channel mean) with a hand-written backward.
+
+    ``alpha is None``: the per-channel DSSIM map. Otherwise the photometric error
+    ``mean_c(alpha * DSSIM + (1 - alpha) * |x - y|)``. Saves the padded images, the window
+    means and the four SSIM factors (11 image-sized buffers) instead of autograd's ~25
+    intermediates.
+    """
+
+    @staticmethod
+    def forward(ctx, x, y, alpha):  # type: ignore[override]
+        xy_pad, sums = _padded_moments(x, y)
+        a, bn, cd, d, ssim = _ssim_terms(sums)
+        ctx.alpha = alpha
+        # the clamp's pass-through mask (torch.clamp's inclusive rule on 0.5 - 0.5 S)
+        inside = (ssim >= -1.0) & (ssim <= 1.0)
+        ctx.save_for_backward(x, y, xy_pad, sums[0], sums[1], a, bn, cd, d, ssim, inside)
+        ds = ssim.mul(-0.5).add_(0.5).clamp_(0.0, 1.0)
+        if alpha is None:
+            return ds
+        c = x.shape[1]
+        err = ds.mul_(alpha / c).add_(torch.sub(x, y).abs_(), alpha=(1.0 - alpha) / c)
+        return err.sum(dim=1, keepdim=True)
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad_out):  # type: ignore[override]
+        x, y, xy_pad, mx, my, a, bn, cd, d, ssim, inside = ctx.saved_tensors
+        alpha = ctx.alpha
+        c = x.shape[1]
+        # d clamp(0.5 - 0.5 S, 0, 1) / dS = -0.5 where the clamp passes, else 0
+        scale = -0.5 if alpha is None else -0.5 * alpha / c
+        g_s = torch.where(inside, grad_out * scale, 0.0)
+        g_xp, g_yp = _dssim_backward(g_s, xy_pad, mx, my, (a, bn, cd, d, ssim))
+        pad = [1, 1, 1, 1]
+        g_x = g_y = None
+        if alpha is not None and alpha < 1.0:
+            g_l1 = torch.sub(x, y).sign_().mul_(grad_out * ((1.0 - alpha) / c))
+        else:
+            g_l1 = None
+        if ctx.needs_input_grad[0]:
+            g_x = torch.ops.aten.reflection_pad2d_backward(g_xp, x, pad)
+            if g_l1 is not None:
+                g_x.add_(g_l1)
+        if ctx.needs_input_grad[1]:
+            g_y = torch.ops.aten.reflection_pad2d_backward(g_yp, y, pad)
+            if g_l1 is not None:
+                g_y.sub_(g_l1)
+        return g_x, g_y, None
+
+
+def dssim(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    r"""Per-pixel structural dissimilarity ``clamp((1 - SSIM(x, y)) / 2, 0, 1)``.
+
+    .. math::
+
+        \mathrm{SSIM} = \frac{(2\mu_x\mu_y + C_1)(2\sigma_{xy} + C_2)}
+                             {(\mu_x^2 + \mu_y^2 + C_1)(\sigma_x^2 + \sigma_y^2 + C_2)}
+
+    with means, variances and covariance over a 3x3 box window after reflection padding,
+    ``C1 = 0.01**2``, ``C2 = 0.03**2`` (the formulation of monodepth2's ``SSIM`` layer).
+
+    Convention:
+        - ``x`` and ``y`` are ``(B, C, H, W)`` images in [0, 1] of identical shape, dtype and
+          device; ``H, W >= 2``. The result is per channel; average over ``C`` yourself or use
+          :func:`photometric_error`.
+        - Symmetric in ``x`` and ``y``; ``dssim(x, x) == 0`` up to rounding; values in [0, 1].
+        - Fast path: one separable box-sum over the stacked moments ``[x, y, x^2, y^2, xy]``
+          (one padding call, one filter pass) instead of five padded ``AvgPool2d`` calls. It
+          matches the five-pool formulation to ~1e-6 in float32 on textured images (tested to
+          1e-5). In flat bright regions (variances ~0) both formulations lose ~1e-4 to float32
+          cancellation in ``E[x^2] - mu^2``; use float64 if that matters.
+
+    .. note::
+        3x3 box window as in monodepth2 (and most self-supervised depth code), not Kornia's
+        Gaussian-window ``kornia.losses.ssim_loss``: with ``window_size=3`` the two differ by up
+        to 6.8e-2 per pixel (median 8e-3) on random [0, 1] images and by up to 2.0e-2 on smooth
+        natural-like images (measured on 4x3x192x640 uniform noise and on a blurred copy).
+        Kornia's box filter (``kornia.filters.box_blur``) gives the same numbers but runs a 2-D
+        convolution that was ~5x slower than the separable sum used here on CPU, so the window is
+        built from shifted views instead.
+
+    Args:
+        x: first image.
+        y: second image.
+
+    Returns:
+        the DSSIM map, same shape as ``x``.
+
+    Shape:
+        - x, y: :math:`(B, C, H, W)`
+        - output: :math:`(B, C, H, W)`
+
+    Example:
+        >>> x = torch.rand(2, 3, 8, 10)
+        >>> dssim(x, x).abs().max() < 1e-6
+        tensor(True)
+        >>> dssim(x, torch.rand(2, 3, 8, 10)).shape
+        torch.Size([2, 3, 8, 10])
+    """
+    _check_pair(x, y, "x", "y")
+    return _PhotometricFn.apply(x, y, None)
+
+
+def photometric_error(
+    pred: torch.Tensor, target: torch.Tensor, alpha: float = 0.85
+) -> torch.Tensor:
+    r"""Per-pixel photometric error ``alpha * DSSIM + (1 - alpha) * |pred - target|``, channel mean.
+
+    .. math::
+
+        pe(p) = \frac{1}{C}\sum_c \left[\alpha\,\mathrm{DSSIM}_c(p)
+                + (1-\alpha)\,|I^{pred}_c(p) - I^{target}_c(p)|\right]
+
+    the paper's :math:`L_p` before the minimum over sources (monodepth2's
+    ``compute_reprojection_loss``).
+
+    Convention:
+        - ``pred`` (e.g. the source warped into the target) and ``target`` are ``(B, C, H, W)``
+          images in [0, 1] of identical shape, dtype and device. ``alpha`` in [0, 1].
+        - Fused: DSSIM and L1 share one pass (one box filter over the stacked moments, one
+          combination, one channel mean). Equal to the classic two-pass
+          ``alpha * SSIM(pred, target).mean(1) + (1 - alpha) * |pred - target|.mean(1)`` to float
+          rounding (tested to 1e-5 in float32).
+        - No masking here: pass the warp's ``valid`` to :func:`min_reprojection`.
+
+    Args:
+        pred: predicted (warped) image.
+        target: target image.
+        alpha: weight of the DSSIM term (0.85 in monodepth2 and the paper).
+
+    Returns:
+        the per-pixel error, always >= 0, 0 where ``pred == target`` over the 3x3 window.
+
+    Shape:
+        - pred, target: :math:`(B, C, H, W)`
+        - output: :math:`(B, 1, H, W)`
+
+    Example:
+        >>> target = torch.rand(2, 3, 8, 10)
+        >>> photometric_error(target.clone(), target).abs().max() < 1e-6
+        tensor(True)
+        >>> photometric_error(torch.rand(2, 3, 8, 10), target).shape
+        torch.Size([2, 1, 8, 10])
+    """
+    _check_pair(pred, target, "pred", "target")
+    if not 0.0 <= float(alpha) <= 1.0:
+        raise ValueError(f"alpha must be in [0, 1], got {alpha}")
+    return _PhotometricFn.apply(pred, target, float(alpha))
+
+
+class DSSIM(nn.Module):
+    """Module form of :func:`dssim` (3x3 box window, reflection padding, monodepth2 constants).
+
+    Example:
+        >>> DSSIM()(torch.rand(1, 3, 4, 5), torch.rand(1, 3, 4, 5)).shape
+        torch.Size([1, 3, 4, 5])
+    """
+
+    def forward(self, x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+        return dssim(x, y)
+
+    def extra_repr(self) -> str:
+        return f"window=3x3 box, padding=reflect, C1={SSIM_C1:g}, C2={SSIM_C2:g}"
+
+
+class PhotometricError(nn.Module):
+    """Module form of :func:`photometric_error`.
+
+    Args:
+        alpha: weight of the DSSIM term.
+
+    Example:
+        >>> PhotometricError(alpha=0.85)(torch.rand(1, 3, 4, 5), torch.rand(1, 3, 4, 5)).shape
+        torch.Size([1, 1, 4, 5])
+    """
+
+    def __init__(self, alpha: float = 0.85) -> None:
+        super().__init__()
+        if not 0.0 <= float(alpha) <= 1.0:
+            raise ValueError(f"alpha must be in [0, 1], got {alpha}")
+        self.alpha = float(alpha)
+
+    def forward(self, pred: torch.Tensor, target: torch.Tensor) -> torch.Tensor:
+        return photometric_error(pred, target, self.alpha)
+
+    def extra_repr(self) -> str:
+        return f"alpha={self.alpha}"
