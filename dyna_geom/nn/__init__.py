@@ -1,0 +1,28 @@
+"""Network layers: deformable attention, temporal cross-attention, encoders, decoders, motion.
+
+See ``docs/layers.md`` for the output shapes and parameter counts at the paper's settings.
+"""
+
+from dyna_geom.nn.attention import DeformableAttention, deformable_attention
+from dyna_geom.nn.decoders import CoarseDepthHead, HRDepthDecoder, disp_to_depth
+from dyna_geom.nn.motion import MotionNet
+from dyna_geom.nn.resnet import ResNetEncoder, load_torchvision_weights
+from dyna_geom.nn.temporal import (
+    DeformableSelfAttention,
+    TemporalCrossAttention,
+    project_reference_points,
+)
+
+__all__ = [
+    "deformable_attention",
+    "DeformableAttention",
+    "TemporalCrossAttention",
+    "DeformableSelfAttention",
+    "project_reference_points",
+    "ResNetEncoder",
+    "load_torchvision_weights",
+    "HRDepthDecoder",
+    "CoarseDepthHead",
+    "disp_to_depth",
+    "MotionNet",
+]

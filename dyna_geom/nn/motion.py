@@ -1,0 +1,178 @@
+"""Motion network (paper, section III-C): shared pair encoder, pose head, motion-field head.
+
+One :class:`~dyna_geom.nn.ResNetEncoder` with ``num_input_images=2`` encodes image pairs. The
+pose head (monodepth2's ``PoseDecoder``) gives the ego-motion ``src_T_tgt``; the motion-field
+head gives the residual per-pixel translation ``T_res`` (``X_s = R X_t + t + T_res(p)``), and
+:meth:`MotionNet.refine` runs the paper's iterative refinement
+``T_res <- T_res + M(I_t, I_{s->t})``.
+"""
+
+from __future__ import annotations
+
+import os
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from dyna_geom._checks import check_bchw, check_same_batch, check_same_hw
+from dyna_geom.geometry import pose_from_axis_angle
+from dyna_geom.nn.decoders import ConvBlock
+from dyna_geom.nn.resnet import ResNetEncoder
+from dyna_geom.warping import warp
+
+__all__ = ["MotionNet", "PoseHead", "MotionFieldHead"]
+
+
+class PoseHead(nn.Module):
+    """monodepth2's ``PoseDecoder`` for one frame pair: 1x1 squeeze, three convs, global mean.
+
+    Output ``(axis_angle (B, 3), translation (B, 3))``, both scaled by ``0.01``.
+    """
+
+    def __init__(self, in_channels: int, hidden: int = 256, scale: float = 0.01) -> None:
+        super().__init__()
+        self.scale = scale
+        self.squeeze = nn.Conv2d(in_channels, hidden, 1)
+        self.pose_0 = nn.Conv2d(hidden, hidden, 3, padding=1)
+        self.pose_1 = nn.Conv2d(hidden, hidden, 3, padding=1)
+        self.pose_2 = nn.Conv2d(hidden, 6, 1)
+
+    def forward(self, feat: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+        x = F.relu(self.squeeze(feat))
+        x = F.relu(self.pose_0(x))
+        x = F.relu(self.pose_1(x))
+        out = self.pose_2(x).mean((2, 3)) * self.scale
+        return out[:, :3], out[:, 3:]
+
+
+class MotionFieldHead(nn.Module):
+    """U-Net style decoder over the pair features -> ``(B, 3, H, W)`` translation field.
+
+    monodepth2-style upsampling decoder (ConvBlock, nearest x2, skip concat, ConvBlock) to
+    stride 1; the last 3x3 convolution is initialised to zero (weights and bias), so the field
+    is exactly zero at initialisation (training starts rigid).
+    """
+
+    def __init__(
+        self,
+        num_ch_enc: list[int],
+        num_ch_dec: tuple[int, ...] = (16, 32, 64, 128, 256),
+        scale: float = 1.0,
+    ) -> None:
+        super().__init__()
+        self.scale = scale
+        self.up0 = nn.ModuleList()
+        self.up1 = nn.ModuleList()
+        cin = num_ch_enc[4]
+        for i in range(4, -1, -1):
+            self.up0.append(ConvBlock(cin, num_ch_dec[i]))
+            skip = num_ch_enc[i - 1] if i > 0 else 0
+            self.up1.append(ConvBlock(num_ch_dec[i] + skip, num_ch_dec[i]))
+            cin = num_ch_dec[i]
+        last = nn.Conv2d(num_ch_dec[0], 3, 3)
+        nn.init.zeros_(last.weight)
+        nn.init.zeros_(last.bias)
+        self.out = nn.Sequential(nn.ReflectionPad2d(1), last)
+
+    def forward(self, features: list[torch.Tensor], size: tuple[int, int]) -> torch.Tensor:
+        x = features[4]
+        for k, i in enumerate(range(4, -1, -1)):
+            x = self.up0[k](x)
+            target = features[i - 1].shape[-2:] if i > 0 else size
+            x = F.interpolate(x, size=target, mode="nearest")
+            if i > 0:
+                x = torch.cat([x, features[i - 1]], 1)
+            x = self.up1[k](x)
+        return self.out(x) * self.scale
+
+
+class MotionNet(nn.Module):
+    """Shared pair encoder + pose head + motion-field head, with iterative refinement.
+
+    Args:
+        num_layers: ResNet depth of the shared encoder (18, 34, 50).
+        weights: optional local torchvision checkpoint for the encoder (conv1 repeated for the
+            pair, as monodepth2).
+        pose_scale: scale of the pose head's output (monodepth2: 0.01).
+        motion_scale: scale of the motion head's output (default 0.01, like the pose head).
+
+    Convention:
+        Poses are ``src_T_tgt`` (target-frame points into the source frame) built with
+        :func:`dyna_geom.geometry.pose_from_axis_angle`. The network always sees the pair in
+        temporal order, as monodepth2: for a source after the target (``t+1``) the input is
+        ``(I_t, I_s)`` and the output is used as is; for a source before it (``t-1``,
+        ``source_before_target=True``) the input is ``(I_s, I_t)`` and the transform is
+        inverted (``invert=True``). The motion field is ``(B, 3, H, W)`` in the source camera
+        frame at the full input resolution.
+
+    Example:
+        >>> net = MotionNet(18)
+        >>> img_t, img_s = torch.rand(1, 3, 64, 96), torch.rand(1, 3, 64, 96)
+        >>> net.pose(img_t, img_s).shape, net.motion_field(img_t, img_s).abs().max().item()
+        (torch.Size([1, 4, 4]), 0.0)
+    """
+
+    def __init__(
+        self,
+        num_layers: int = 18,
+        weights: str | os.PathLike[str] | None = None,
+        pose_scale: float = 0.01,
+        motion_scale: float = 0.01,
+    ) -> None:
+        super().__init__()
+        self.encoder = ResNetEncoder(num_layers, num_input_images=2, weights=weights)
+        self.pose_head = PoseHead(self.encoder.num_channels[-1], scale=pose_scale)
+        self.motion_head = MotionFieldHead(self.encoder.num_channels, scale=motion_scale)
+
+    def _pair(self, image_a: torch.Tensor, image_b: torch.Tensor) -> torch.Tensor:
+        check_bchw(image_a, "image_tgt", channels=3)
+        check_bchw(image_b, "image_src", channels=3)
+        check_same_batch([("image_tgt", image_a), ("image_src", image_b)])
+        check_same_hw([("image_tgt", image_a), ("image_src", image_b)])
+        return torch.cat([image_a, image_b], 1)
+
+    def pose(
+        self, image_tgt: torch.Tensor, image_src: torch.Tensor, source_before_target: bool = False
+    ) -> torch.Tensor:
+        """Ego-motion ``src_T_tgt`` ``(B, 4, 4)`` from the pair (see the class convention)."""
+        self._pair(image_tgt, image_src)  # validates with the right names
+        if source_before_target:
+            feats = self.encoder(torch.cat([image_src, image_tgt], 1))
+        else:
+            feats = self.encoder(torch.cat([image_tgt, image_src], 1))
+        axis_angle, translation = self.pose_head(feats[-1])
+        return pose_from_axis_angle(axis_angle, translation, invert=source_before_target)
+
+    def motion_field(self, image_tgt: torch.Tensor, image_src_warped: torch.Tensor) -> torch.Tensor:
+        """Residual translation ``Delta T`` ``(B, 3, H, W)`` from ``(I_t, I_{s->t})``."""
+        feats = self.encoder(self._pair(image_tgt, image_src_warped))
+        return self.motion_head(feats, (image_tgt.shape[-2], image_tgt.shape[-1]))
+
+    def refine(
+        self,
+        image_tgt: torch.Tensor,
+        image_src: torch.Tensor,
+        depth_tgt: torch.Tensor,
+        src_T_tgt: torch.Tensor,
+        K: torch.Tensor,
+        iterations: int = 1,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """The paper's iterative refinement (section III-C, "Iterative Refinement").
+
+        ``T_res = 0``; ``I_{s->t} = warp(I_s, D_t, src_T_tgt, K)``; then ``iterations`` times:
+        ``T_res <- T_res + motion_field(I_t, I_{s->t})`` and re-warp with ``motion=T_res``.
+
+        Returns:
+            ``(motion (B, 3, H, W), image_src_in_tgt (B, 3, H, W), valid (B, 1, H, W))``;
+            with ``iterations=0`` the motion is zero and the warp is the rigid one.
+        """
+        if iterations < 0:
+            raise ValueError(f"iterations must be >= 0, got {iterations}")
+        self._pair(image_tgt, image_src)
+        motion = torch.zeros_like(image_tgt[:, :3])
+        warped, valid = warp(image_src, depth_tgt, src_T_tgt, K)
+        for _ in range(iterations):
+            motion = motion + self.motion_field(image_tgt, warped)
+            warped, valid = warp(image_src, depth_tgt, src_T_tgt, K, motion=motion)
+        return motion, warped, valid

@@ -1,0 +1,83 @@
+"""HRDepthDecoder, CoarseDepthHead, disp_to_depth."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+
+from dyna_geom.nn import CoarseDepthHead, HRDepthDecoder, ResNetEncoder, disp_to_depth
+
+R18 = [64, 64, 128, 256, 512]
+R50 = [64, 256, 512, 1024, 2048]
+
+
+def _features(channels, B=2, H=64, W=96):
+    return [torch.rand(B, c, H // s, W // s) for c, s in zip(channels, (2, 4, 8, 16, 32))]
+
+
+@pytest.mark.parametrize("channels", [R18, R50])
+def test_output_scales_shapes_range(channels):
+    dec = HRDepthDecoder(channels)
+    out = dec(_features(channels))
+    assert sorted(out) == [0, 1, 2, 3]
+    for s, d in out.items():
+        assert d.shape == (2, 1, 64 // 2**s, 96 // 2**s)
+        assert (d > 0).all() and (d < 1).all()
+
+
+def test_subset_of_scales_and_gradients():
+    dec = HRDepthDecoder(R18, scales=(0, 2))
+    feats = [f.requires_grad_(True) for f in _features(R18, B=1)]
+    out = dec(feats)
+    assert sorted(out) == [0, 2]
+    sum(v.sum() for v in out.values()).backward()
+    for f in feats:
+        assert f.grad is not None and f.grad.abs().sum() > 0
+
+
+def test_hr_depth_structure_resnet18():
+    """Node layout of HR-Depth: fSE on X_31, X_22, X_13, X_04; 1x1 reduction for j > 1."""
+    dec = HRDepthDecoder(R18)
+    fse = {k for k, m in dec.nodes.items() if type(m).__name__ == "FSEBlock"}
+    assert fse == {"31", "22", "13", "04"}
+    reduce = {k for k, m in dec.nodes.items() if getattr(m, "downsample", None) is not None}
+    assert reduce == {"02", "12", "03"}
+    # HR-Depth's X_04 fSE: high 32 ch (X_13 conv), skips X_00..X_03 = 64 + 3 * 32 -> 32 ch
+    assert dec.nodes["04"].conv_se.in_channels == 32 + 64 + 3 * 32
+    assert dec.nodes["04"].conv_se.out_channels == 32
+
+
+def test_with_encoder_and_errors():
+    enc = ResNetEncoder(18).eval()
+    dec = HRDepthDecoder(enc.num_channels)
+    with torch.no_grad():
+        out = dec(enc(torch.rand(1, 3, 64, 64)))
+    assert out[0].shape == (1, 1, 64, 64)
+    with pytest.raises(ValueError, match=r"features\[2\]"):
+        feats = _features(R18)
+        feats[2] = feats[2][:, :5]
+        dec(feats)
+    with pytest.raises(ValueError, match="scales"):
+        HRDepthDecoder(R18, scales=(4,))
+    with pytest.raises(ValueError, match="num_ch_enc"):
+        HRDepthDecoder(R18[:4])
+
+
+def test_disp_to_depth_monodepth2():
+    disp = torch.tensor([0.0, 0.5, 1.0], dtype=torch.float64)
+    scaled, depth = disp_to_depth(disp, 0.1, 100.0)
+    torch.testing.assert_close(scaled, 0.01 + (10 - 0.01) * disp)
+    torch.testing.assert_close(depth, 1 / scaled)
+    assert depth[0].item() == pytest.approx(100.0) and depth[2].item() == pytest.approx(0.1)
+    with pytest.raises(ValueError, match="min_depth"):
+        disp_to_depth(disp, 10.0, 1.0)
+
+
+def test_coarse_head():
+    head = CoarseDepthHead(32, min_depth=0.5, max_depth=80.0)
+    disp, depth = head(torch.rand(2, 32, 6, 20))
+    assert disp.shape == depth.shape == (2, 1, 6, 20)
+    assert (disp > 0).all() and (disp < 1).all()
+    assert (depth >= 0.5).all() and (depth <= 80.0).all()
+    with pytest.raises(ValueError, match="feat"):
+        head(torch.rand(2, 16, 6, 20))
