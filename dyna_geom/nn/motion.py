@@ -72,6 +72,7 @@ class MotionFieldHead(nn.Module):
             cin = num_ch_dec[i]
         last = nn.Conv2d(num_ch_dec[0], 3, 3)
         nn.init.zeros_(last.weight)
+        assert last.bias is not None
         nn.init.zeros_(last.bias)
         self.out = nn.Sequential(nn.ReflectionPad2d(1), last)
 
