@@ -19,6 +19,7 @@ Usage::
 from __future__ import annotations
 
 import argparse
+import functools
 import json
 import statistics
 import time
@@ -172,6 +173,11 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
         d = d / (d.mean(2, True).mean(3, True) + 1e-7)
         return kornia.losses.inverse_depth_smoothness_loss(d, im)
 
+    def bind(
+        fn: Callable[[torch.Tensor, torch.Tensor], torch.Tensor],
+    ) -> Callable[..., torch.Tensor]:
+        return lambda d: fn(d, image)
+
     for ref_name, ref_fn in (
         ("monodepth2 get_smooth_loss", monodepth2_smooth_loss),
         ("kornia inverse_depth_smoothness_loss (+ mean-normalisation)", kornia_norm),
@@ -179,12 +185,14 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
         with torch.no_grad():
             diff = float((edge_aware_smoothness(disp, image) - ref_fn(disp, image)).abs())
             t_o, t_r = _time_pair(
-                lambda: edge_aware_smoothness(disp, image), lambda f=ref_fn: f(disp, image), repeats
+                lambda: edge_aware_smoothness(disp, image),
+                functools.partial(ref_fn, disp, image),
+                repeats,
             )
         rows.append(_row(f"edge_aware_smoothness fwd B={B} 1x{H}x{W}", t_o, t_r, ref_name, diff))
         t_o, t_r = _time_pair(
             _fwd_bwd(lambda d: edge_aware_smoothness(d, image), disp),
-            _fwd_bwd(lambda d, f=ref_fn: f(d, image), disp),
+            _fwd_bwd(bind(ref_fn), disp),
             repeats,
         )
         rows.append(

@@ -76,8 +76,8 @@ def _padded_moments(x: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, tor
     """
     b, c, h, w = x.shape
     stack = x.new_empty((5, b, c, h + 2, w + 2))
-    torch._C._nn.reflection_pad2d(x, [1, 1, 1, 1], out=stack[0])
-    torch._C._nn.reflection_pad2d(y, [1, 1, 1, 1], out=stack[1])
+    torch.ops.aten.reflection_pad2d.out(x, [1, 1, 1, 1], out=stack[0])
+    torch.ops.aten.reflection_pad2d.out(y, [1, 1, 1, 1], out=stack[1])
     torch.mul(stack[:2], stack[:2], out=stack[2:4])
     torch.mul(stack[0], stack[1], out=stack[4])
     return stack[:2], _box3x3_sum(stack)

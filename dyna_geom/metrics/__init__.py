@@ -1,0 +1,26 @@
+"""Depth evaluation: the seven standard metrics, the protocols' crops, a dataset evaluator."""
+
+from dyna_geom.metrics.depth import METRIC_KEYS, compute_errors, depth_metrics, median
+from dyna_geom.metrics.evaluator import DepthEvaluator
+from dyna_geom.metrics.protocols import (
+    GARG_CROP,
+    PROTOCOLS,
+    cityscapes_crop_mask,
+    cityscapes_gt_height,
+    evaluation_mask,
+    garg_crop_mask,
+)
+
+__all__ = [
+    "METRIC_KEYS",
+    "PROTOCOLS",
+    "GARG_CROP",
+    "depth_metrics",
+    "compute_errors",
+    "median",
+    "garg_crop_mask",
+    "cityscapes_crop_mask",
+    "cityscapes_gt_height",
+    "evaluation_mask",
+    "DepthEvaluator",
+]
