@@ -1,0 +1,131 @@
+"""The training/evaluation engine both recipes share: loop, DDP, checkpoints, logs, pictures.
+
+Written once so that no recipe carries its own loop. A recipe provides
+
+- a config: dataclasses (with a :class:`TrainerConfig` nested, e.g. as ``cfg.train``), presets
+  registered with :func:`register_preset`, overrides applied with :func:`apply_overrides`;
+- a *task*: an ``nn.Module`` with ``training_step(batch, step_info) -> (loss, terms)`` and
+  ``configure_optimizers(cfg) -> (optimizer, scheduler | None)``, plus optional
+  ``on_epoch_start``, ``validation_step``, ``evaluate`` and ``make_picture`` hooks
+  (:class:`TrainingTask`);
+
+and calls ``Trainer(task, train_set, val_set, cfg.train, run_dir, config=cfg,
+preset=name).fit(resume=...)``. Modules:
+
+- :mod:`.config`      typed dataclass configs: YAML, overrides, presets, fingerprints
+- :mod:`.checkpoint`  atomic verified checkpoints, RNG state capture/restore
+- :mod:`.sampler`     resumable seeded sharded sampler
+- :mod:`.distributed` torchrun setup, rank helpers, reductions, SyncBatchNorm
+- :mod:`.trainer`     the loop
+- :mod:`.logging`     CSV (+ TensorBoard when installed)
+- :mod:`.visualize`   colour maps, labelled tiles, PNG
+"""
+
+from .checkpoint import (
+    CheckpointError,
+    capture_rng_state,
+    load_checkpoint,
+    resolve_checkpoint,
+    restore_rng_state,
+    save_checkpoint,
+)
+from .config import (
+    ConfigError,
+    PresetRegistry,
+    apply_overrides,
+    config_diff,
+    config_fingerprint,
+    from_dict,
+    from_yaml,
+    get_preset,
+    list_presets,
+    register_preset,
+    to_dict,
+    to_yaml,
+)
+from .distributed import (
+    DistInfo,
+    all_reduce_mean,
+    barrier,
+    get_rank,
+    get_world_size,
+    init_distributed,
+    is_main_process,
+    maybe_sync_batchnorm,
+    per_rank_batch,
+    rank_zero_only,
+    teardown_distributed,
+)
+from .logging import CSVLogger, RunLogger
+from .sampler import ResumableSampler
+from .trainer import (
+    FitResult,
+    NonFiniteLossError,
+    StepInfo,
+    Trainer,
+    TrainerConfig,
+    TrainingTask,
+    move_to_device,
+    seed_everything,
+)
+from .visualize import (
+    colorize,
+    colorize_depth,
+    colorize_error,
+    colorize_mask,
+    colorize_motion,
+    image_to_rgb,
+    save_png,
+    tile,
+)
+
+__all__ = [
+    "CheckpointError",
+    "capture_rng_state",
+    "load_checkpoint",
+    "resolve_checkpoint",
+    "restore_rng_state",
+    "save_checkpoint",
+    "ConfigError",
+    "PresetRegistry",
+    "apply_overrides",
+    "config_diff",
+    "config_fingerprint",
+    "from_dict",
+    "from_yaml",
+    "get_preset",
+    "list_presets",
+    "register_preset",
+    "to_dict",
+    "to_yaml",
+    "DistInfo",
+    "all_reduce_mean",
+    "barrier",
+    "get_rank",
+    "get_world_size",
+    "init_distributed",
+    "is_main_process",
+    "maybe_sync_batchnorm",
+    "per_rank_batch",
+    "rank_zero_only",
+    "teardown_distributed",
+    "CSVLogger",
+    "RunLogger",
+    "ResumableSampler",
+    "FitResult",
+    "NonFiniteLossError",
+    "StepInfo",
+    "Trainer",
+    "TrainerConfig",
+    "TrainingTask",
+    "move_to_device",
+    "seed_everything",
+    "colorize",
+    "colorize_depth",
+    "colorize_error",
+    "colorize_mask",
+    "colorize_motion",
+    "image_to_rgb",
+    "save_png",
+    "tile",
+]

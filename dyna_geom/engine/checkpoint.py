@@ -1,0 +1,322 @@
+"""Atomic, verified checkpoints and the RNG state that makes a resumed run continue exactly.
+
+A checkpoint is a ``dict`` (model, optimiser and scheduler state dicts, ``epoch``, ``step``,
+``batch_in_epoch``, per-rank RNG states, sampler state, config, and a ``meta`` block). It is
+written atomically and read back only if it is complete and was written for the same preset.
+
+Convention:
+    - **File format**: a 64-byte header (16-byte magic ``DYNAGEOM-CKPT-01``, the payload length
+      as 8 little-endian bytes, then its 32-byte SHA-256 and 8 reserved bytes) followed by the
+      ``torch.save`` payload. A truncated file, a flipped byte, or a file that is not a dyna_geom
+      checkpoint is refused with a :class:`CheckpointError` naming the path. Read checkpoints
+      with :func:`load_checkpoint` (plain ``torch.load`` does not read the header).
+    - **Atomic write**: the payload goes to a temporary file in the same directory, is flushed
+      and ``fsync``-ed, and is renamed over the target with ``os.replace``; the directory is
+      then ``fsync``-ed. At every instant ``latest.pt`` is either the old complete checkpoint or
+      the new complete one. With ``keep_previous=True`` the old one is first hard-linked (or
+      copied) to ``previous.pt``. A failed write removes its temporary file; temporary files of
+      writers that were killed (their pid no longer exists) are removed by the next save.
+    - **Refusal**: ``load_checkpoint(path, expected={"preset": "smoke", ...})`` compares each
+      expected key with ``state["meta"]`` and raises on the first difference.
+    - **Safe loading**: ``weights_only=True`` by default (plain containers, numbers, strings and
+      tensors only); :func:`capture_rng_state` stores RNG states in exactly those types.
+
+Example:
+    >>> import tempfile, torch
+    >>> d = tempfile.mkdtemp()
+    >>> p = save_checkpoint(f"{d}/latest.pt", {"meta": {"preset": "smoke"}, "w": torch.ones(2)})
+    >>> load_checkpoint(p, expected={"preset": "smoke"})["w"]
+    tensor([1., 1.])
+    >>> load_checkpoint(p, expected={"preset": "paper"})  # doctest: +ELLIPSIS
+    Traceback (most recent call last):
+    ...
+    dyna_geom.engine.checkpoint.CheckpointError: checkpoint .../latest.pt was written for preset 'smoke', not 'paper'; ...
+"""
+
+from __future__ import annotations
+
+import hashlib
+import io
+import os
+import pathlib
+import random
+import shutil
+import struct
+from collections.abc import Mapping
+from typing import Any
+
+import numpy as np
+import torch
+
+__all__ = [
+    "CheckpointError",
+    "CHECKPOINT_DIR",
+    "LATEST",
+    "PREVIOUS",
+    "save_checkpoint",
+    "load_checkpoint",
+    "resolve_checkpoint",
+    "capture_rng_state",
+    "restore_rng_state",
+]
+
+MAGIC = b"DYNAGEOM-CKPT-01"
+_HEADER = struct.Struct("<16sQ32s8x")  # magic, payload length, sha256, reserved
+CHECKPOINT_DIR = "checkpoints"
+LATEST = "latest.pt"
+PREVIOUS = "previous.pt"
+
+
+class CheckpointError(RuntimeError):
+    """A checkpoint that is missing, incomplete, corrupt, or written for another run setup."""
+
+
+class _HashingWriter:
+    """File-like sink for ``torch.save``: writes through to ``fh`` and hashes what it writes."""
+
+    def __init__(self, fh: io.BufferedWriter) -> None:
+        self.fh = fh
+        self.sha = hashlib.sha256()
+        self.size = 0
+
+    def write(self, data: bytes) -> int:
+        view = memoryview(data)
+        self.sha.update(view)
+        self.size += view.nbytes
+        _write_bytes(self.fh, view)
+        return view.nbytes
+
+    def flush(self) -> None:
+        self.fh.flush()
+
+
+def _write_bytes(fh: io.BufferedWriter, data: memoryview) -> None:
+    """Write one chunk (a seam for the interrupted-write tests)."""
+    fh.write(data)
+
+
+def _fsync_dir(directory: pathlib.Path) -> None:
+    try:
+        fd = os.open(directory, os.O_RDONLY)
+    except OSError:  # pragma: no cover - e.g. Windows
+        return
+    try:
+        os.fsync(fd)
+    except OSError:  # pragma: no cover
+        pass
+    finally:
+        os.close(fd)
+
+
+def save_checkpoint(
+    path: str | os.PathLike[str], state: Mapping[str, Any], *, keep_previous: bool = False
+) -> pathlib.Path:
+    """Write ``state`` to ``path`` atomically (temp file, flush, fsync, ``os.replace``).
+
+    Args:
+        path: target file, e.g. ``run_dir/checkpoints/latest.pt`` (parents are created).
+        state: anything ``torch.save`` accepts; a ``"meta"`` dict is recommended
+            (``preset``, ``config_fingerprint``) so :func:`load_checkpoint` can refuse mismatches.
+        keep_previous: keep the checkpoint being replaced as ``previous.pt`` next to ``path``.
+
+    Returns:
+        The path written.
+    """
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    _remove_stale_temps(path)
+    tmp = path.with_name(f".{path.name}.tmp.{os.getpid()}")
+    try:
+        with open(tmp, "wb") as fh:
+            fh.write(_HEADER.pack(MAGIC, 0, b"\0" * 32))
+            writer = _HashingWriter(fh)
+            torch.save(dict(state), writer)  # type: ignore[arg-type]
+            fh.flush()
+            fh.seek(0)
+            fh.write(_HEADER.pack(MAGIC, writer.size, writer.sha.digest()))
+            fh.flush()
+            os.fsync(fh.fileno())
+        if keep_previous and path.exists():
+            _keep_copy(path, path.with_name(PREVIOUS))
+        os.replace(tmp, path)
+        _fsync_dir(path.parent)
+    except BaseException:
+        tmp.unlink(missing_ok=True)
+        raise
+    return path
+
+
+def _remove_stale_temps(path: pathlib.Path) -> None:
+    """Delete temporary files left by writers of ``path`` that died mid-write (pid gone)."""
+    for tmp in path.parent.glob(f".{path.name}.tmp.*"):
+        try:
+            pid = int(tmp.name.rsplit(".", 1)[1])
+        except ValueError:
+            continue
+        if pid == os.getpid():
+            continue
+        try:
+            os.kill(pid, 0)
+        except ProcessLookupError:
+            tmp.unlink(missing_ok=True)
+        except OSError:
+            pass
+
+
+def _keep_copy(src: pathlib.Path, dst: pathlib.Path) -> None:
+    """Atomically make ``dst`` a complete copy of ``src`` (hard link, else copy), src untouched."""
+    tmp = dst.with_name(f".{dst.name}.tmp.{os.getpid()}")
+    tmp.unlink(missing_ok=True)
+    try:
+        os.link(src, tmp)
+    except OSError:
+        shutil.copy2(src, tmp)
+    os.replace(tmp, dst)
+
+
+def load_checkpoint(
+    path: str | os.PathLike[str],
+    expected: Mapping[str, Any] | None = None,
+    *,
+    map_location: str | torch.device | None = "cpu",
+    weights_only: bool = True,
+) -> dict[str, Any]:
+    """Read and verify a checkpoint written by :func:`save_checkpoint`.
+
+    Args:
+        path: the checkpoint file.
+        expected: ``meta`` entries that must match, e.g. ``{"preset": "smoke",
+            "config_fingerprint": "..."}``; ``None`` checks integrity only.
+        map_location: passed to ``torch.load``.
+        weights_only: passed to ``torch.load`` (safe unpickling of plain data and tensors).
+
+    Returns:
+        The saved ``dict``.
+
+    Raises:
+        CheckpointError: missing file, not a checkpoint, truncated or corrupt payload, or an
+            ``expected`` entry that differs. The message names the path.
+    """
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise CheckpointError(f"checkpoint not found: {path}")
+    with open(path, "rb") as fh:
+        header = fh.read(_HEADER.size)
+        if len(header) < _HEADER.size or header[: len(MAGIC)] != MAGIC:
+            raise CheckpointError(
+                f"{path} is not a dyna_geom checkpoint (bad header); it may be truncated or "
+                "written by another tool"
+            )
+        _, size, digest = _HEADER.unpack(header)
+        payload = fh.read()
+    if len(payload) != size:
+        raise CheckpointError(
+            f"checkpoint {path} is truncated: {len(payload)} of {size} payload bytes present"
+        )
+    if hashlib.sha256(payload).digest() != digest:
+        raise CheckpointError(
+            f"checkpoint {path} is corrupt: SHA-256 of its payload does not match"
+        )
+    try:
+        state = torch.load(
+            io.BytesIO(payload), map_location=map_location, weights_only=weights_only
+        )
+    except (
+        Exception
+    ) as err:  # pragma: no cover - digest matched, so this is a pickling policy issue
+        first = str(err).splitlines()[0] if str(err) else type(err).__name__
+        raise CheckpointError(f"cannot unpickle checkpoint {path}: {first}") from err
+    if not isinstance(state, dict):
+        raise CheckpointError(f"checkpoint {path} holds a {type(state).__name__}, not a dict")
+    if expected:
+        meta = state.get("meta", {})
+        for key, want in expected.items():
+            got = meta.get(key, "<not recorded>")
+            if got != want:
+                hint = (
+                    "pass the matching preset, or start a new run folder"
+                    if key == "preset"
+                    else "resume with the configuration it was written with, or start a new run folder"
+                )
+                noun = "for preset" if key == "preset" else f"with {key}"
+                raise CheckpointError(
+                    f"checkpoint {path} was written {noun} {got!r}, not {want!r}; {hint}"
+                )
+    return state
+
+
+def resolve_checkpoint(
+    spec: str | os.PathLike[str], run_dir: str | os.PathLike[str]
+) -> pathlib.Path:
+    """Turn a ``--resume`` argument into an existing checkpoint file.
+
+    Args:
+        spec: ``"latest"`` (``run_dir/checkpoints/latest.pt``), a run folder, a checkpoint folder,
+            or a file path.
+        run_dir: the run folder used for ``"latest"``.
+
+    Raises:
+        CheckpointError: nothing to resume from (one line naming where it looked).
+    """
+    run_dir = pathlib.Path(run_dir)
+    if str(spec) == "latest":
+        candidate = run_dir / CHECKPOINT_DIR / LATEST
+        if not candidate.is_file():
+            raise CheckpointError(f"no checkpoint to resume: {candidate} does not exist")
+        return candidate
+    path = pathlib.Path(spec)
+    for candidate in (path, path / CHECKPOINT_DIR / LATEST, path / LATEST):
+        if candidate.is_file():
+            return candidate
+    raise CheckpointError(f"checkpoint not found: {path}")
+
+
+# --------------------------------------------------------------------------- RNG
+
+
+def capture_rng_state() -> dict[str, Any]:
+    """The torch (CPU and every CUDA device), numpy and python RNG states, as plain data.
+
+    Everything is a tensor, list, int, float, str or None, so it loads with ``weights_only``.
+    """
+    np_state: Any = np.random.get_state()
+    py_state = random.getstate()
+    state: dict[str, Any] = {
+        "torch": torch.get_rng_state(),
+        "numpy": {
+            "name": str(np_state[0]),
+            "keys": torch.from_numpy(np.asarray(np_state[1], dtype=np.int64)),
+            "pos": int(np_state[2]),
+            "has_gauss": int(np_state[3]),
+            "cached_gaussian": float(np_state[4]),
+        },
+        "python": {
+            "version": py_state[0],
+            "internal": list(py_state[1]),
+            "gauss_next": py_state[2],
+        },
+        "cuda": torch.cuda.get_rng_state_all() if torch.cuda.is_available() else [],
+    }
+    return state
+
+
+def restore_rng_state(state: Mapping[str, Any]) -> None:
+    """Inverse of :func:`capture_rng_state` (CUDA states restored where devices exist)."""
+    torch.set_rng_state(state["torch"].cpu())
+    np_state = state["numpy"]
+    np.random.set_state(
+        (
+            np_state["name"],
+            np_state["keys"].numpy().astype(np.uint32),
+            np_state["pos"],
+            np_state["has_gauss"],
+            np_state["cached_gaussian"],
+        )
+    )
+    py_state = state["python"]
+    random.setstate((py_state["version"], tuple(py_state["internal"]), py_state["gauss_next"]))
+    cuda = state.get("cuda") or []
+    if cuda and torch.cuda.is_available():
+        count = min(len(cuda), torch.cuda.device_count())
+        for i in range(count):
+            torch.cuda.set_rng_state(cuda[i].cpu(), i)

@@ -1,0 +1,585 @@
+"""Typed dataclass configs: YAML round trip, command-line overrides, presets, fingerprints.
+
+A recipe describes its settings as (nested) dataclasses with annotated fields. This module turns
+them into YAML and back, applies ``section.key=value`` overrides with the value coerced to the
+field's annotation, and keeps a registry of named presets.
+
+Convention:
+    - Supported field annotations: ``int``, ``float``, ``bool``, ``str``, ``pathlib.Path``,
+      ``tuple[X, ...]``, ``tuple[X, Y]``, ``list[X]``, ``dict[str, X]``, ``Optional[X]`` /
+      ``X | None``, ``Literal[...]``, unions of these, and nested dataclasses. Anything else is
+      passed through unchanged.
+    - Overrides are ``dotted.key=value``. Values are parsed from text: ``1e-4`` is a float for a
+      ``float`` field, ``true/false/yes/no/on/off/1/0`` are booleans, ``none``/``null``/``~`` is
+      ``None`` for an ``Optional`` field, sequences are written ``[0,-1]`` (YAML flow syntax) or
+      ``0,-1``.
+    - Every error is a one-line :class:`ConfigError` (a ``ValueError``) naming the key, with
+      close matches for an unknown key (``difflib``).
+    - Configs are treated as values: :func:`apply_overrides` returns a new object and never
+      mutates its input.
+    - :func:`config_fingerprint` is the SHA-256 of the canonical YAML of the config, so two
+      configs have the same fingerprint exactly when every field is equal.
+
+Example:
+    >>> from dataclasses import dataclass, field
+    >>> @dataclass
+    ... class Train:
+    ...     lr: float = 2e-4
+    ...     frame_ids: tuple[int, ...] = (0, -1, 1)
+    >>> @dataclass
+    ... class Config:
+    ...     train: Train = field(default_factory=Train)
+    ...     name: str = "run"
+    >>> cfg = apply_overrides(Config(), ["train.lr=1e-4", "train.frame_ids=[0,-1]"])
+    >>> cfg.train
+    Train(lr=0.0001, frame_ids=(0, -1))
+    >>> apply_overrides(Config(), ["train.l=1"])
+    Traceback (most recent call last):
+    ...
+    dyna_geom.engine.config.ConfigError: unknown config key 'train.l'; did you mean 'train.lr'?
+"""
+
+from __future__ import annotations
+
+import dataclasses
+import difflib
+import hashlib
+import pathlib
+import types
+import typing
+from collections.abc import Callable, Iterable, Mapping
+from typing import Any, Literal, TypeVar, Union, get_args, get_origin
+
+import yaml
+
+__all__ = [
+    "ConfigError",
+    "to_dict",
+    "from_dict",
+    "to_yaml",
+    "from_yaml",
+    "dump_yaml",
+    "apply_overrides",
+    "config_fingerprint",
+    "config_diff",
+    "PresetRegistry",
+    "register_preset",
+    "get_preset",
+    "list_presets",
+]
+
+T = TypeVar("T")
+
+_NONE_WORDS = {"none", "null", "~"}
+_TRUE_WORDS = {"true", "yes", "on", "1"}
+_FALSE_WORDS = {"false", "no", "off", "0"}
+
+
+class ConfigError(ValueError):
+    """A one-line configuration error (unknown key, uncoercible value, unknown preset)."""
+
+
+# --------------------------------------------------------------------------- dict <-> dataclass
+
+
+def _plain(value: Any) -> Any:
+    """Convert a config value into YAML-safe plain data (tuples -> lists, Path -> str)."""
+    if dataclasses.is_dataclass(value) and not isinstance(value, type):
+        return {f.name: _plain(getattr(value, f.name)) for f in dataclasses.fields(value)}
+    if isinstance(value, (list, tuple)):
+        return [_plain(v) for v in value]
+    if isinstance(value, Mapping):
+        return {str(k): _plain(v) for k, v in value.items()}
+    if isinstance(value, pathlib.PurePath):
+        return str(value)
+    return value
+
+
+def to_dict(cfg: Any) -> dict[str, Any]:
+    """Return the config as nested plain data (dicts, lists, scalars), ready for YAML/JSON.
+
+    Args:
+        cfg: a dataclass instance.
+
+    Returns:
+        A new nested ``dict``; tuples become lists and paths become strings.
+
+    Example:
+        >>> from dataclasses import dataclass
+        >>> @dataclass
+        ... class C:
+        ...     ids: tuple[int, ...] = (0, -1)
+        >>> to_dict(C())
+        {'ids': [0, -1]}
+    """
+    if not (dataclasses.is_dataclass(cfg) and not isinstance(cfg, type)):
+        raise ConfigError(f"cfg must be a dataclass instance, got {type(cfg).__name__}")
+    out = _plain(cfg)
+    assert isinstance(out, dict)
+    return out
+
+
+def _hints(cls: type) -> dict[str, Any]:
+    """Resolved field annotations of a dataclass.
+
+    Falls back field by field when ``typing.get_type_hints`` cannot resolve a forward reference
+    (a class defined in a function or a doctest): the annotation is evaluated with the typing
+    names available, and a nested section takes the type of its default value.
+    """
+    try:
+        return typing.get_type_hints(cls)
+    except Exception:
+        pass
+    import sys
+
+    namespace: dict[str, Any] = dict(vars(typing))
+    namespace.update(vars(sys.modules.get(cls.__module__, typing)))
+    namespace.update({"Path": pathlib.Path, "pathlib": pathlib})
+    out: dict[str, Any] = {}
+    for f in dataclasses.fields(cls):
+        annotation: Any = f.type
+        if isinstance(annotation, str):
+            try:
+                annotation = eval(annotation, namespace)  # noqa: S307 - field annotations only
+            except Exception:
+                default = _field_default(f)
+                annotation = type(default) if default is not None else Any
+        out[f.name] = annotation
+    return out
+
+
+def _field_default(f: dataclasses.Field[Any]) -> Any:
+    if f.default is not dataclasses.MISSING:
+        return f.default
+    if f.default_factory is not dataclasses.MISSING:
+        return f.default_factory()
+    return None
+
+
+def _suggest(key: str, choices: Iterable[str]) -> str:
+    pool = sorted(set(choices))
+    same_depth = [c for c in pool if c.count(".") == key.count(".")]
+    candidates = same_depth or pool
+    close = difflib.get_close_matches(key, candidates, n=3, cutoff=0.85)
+    if not close:
+        close = difflib.get_close_matches(key, candidates, n=1, cutoff=0.6)
+    if not close:
+        return ""
+    return "; did you mean " + " or ".join(f"'{c}'" for c in close) + "?"
+
+
+def _all_keys(cls: type, prefix: str = "") -> list[str]:
+    keys: list[str] = []
+    hints = _hints(cls)
+    for f in dataclasses.fields(cls):
+        name = prefix + f.name
+        keys.append(name)
+        sub = _dataclass_type(hints.get(f.name))
+        if sub is not None:
+            keys.extend(_all_keys(sub, name + "."))
+    return keys
+
+
+def _dataclass_type(annotation: Any) -> type | None:
+    """The dataclass type of an annotation (``Sub`` or ``Optional[Sub]``), else ``None``."""
+    if isinstance(annotation, type) and dataclasses.is_dataclass(annotation):
+        return annotation
+    if _is_union(annotation):
+        subs = [a for a in get_args(annotation) if a is not type(None)]
+        if len(subs) == 1:
+            return _dataclass_type(subs[0])
+    return None
+
+
+def _is_union(annotation: Any) -> bool:
+    origin = get_origin(annotation)
+    return origin is Union or origin is types.UnionType
+
+
+def from_dict(cls: type[T], data: Mapping[str, Any], *, _prefix: str = "") -> T:
+    """Build a ``cls`` instance from nested plain data, coercing each value to its annotation.
+
+    Missing keys keep their defaults; unknown keys raise :class:`ConfigError` with suggestions.
+
+    Example:
+        >>> from dataclasses import dataclass
+        >>> @dataclass
+        ... class C:
+        ...     ids: tuple[int, ...] = (0, -1)
+        ...     lr: float = 1.0
+        >>> from_dict(C, {"ids": [0, 1], "lr": "1e-3"})
+        C(ids=(0, 1), lr=0.001)
+    """
+    if not (isinstance(cls, type) and dataclasses.is_dataclass(cls)):
+        raise ConfigError(f"cls must be a dataclass type, got {cls!r}")
+    if not isinstance(data, Mapping):
+        where = _prefix.rstrip(".") or "<root>"
+        raise ConfigError(f"config section '{where}' must be a mapping, got {type(data).__name__}")
+    hints = _hints(cls)
+    names = {f.name for f in dataclasses.fields(cls) if f.init}
+    kwargs: dict[str, Any] = {}
+    for key, value in data.items():
+        full = _prefix + str(key)
+        if key not in names:
+            raise ConfigError(
+                f"unknown config key '{full}'"
+                + _suggest(full, [_prefix + n for n in names] + _all_keys(cls, _prefix))
+            )
+        annotation = hints.get(key, Any)
+        sub = _dataclass_type(annotation)
+        if sub is not None and isinstance(value, Mapping):
+            kwargs[key] = from_dict(sub, value, _prefix=full + ".")
+        else:
+            kwargs[key] = _coerce(value, annotation, full)
+    return cls(**kwargs)
+
+
+# --------------------------------------------------------------------------- coercion
+
+
+def _type_name(annotation: Any) -> str:
+    if isinstance(annotation, type):
+        return annotation.__name__
+    return str(annotation).replace("typing.", "")
+
+
+def _coerce(value: Any, annotation: Any, key: str) -> Any:
+    """Coerce ``value`` (text from the command line, or YAML data) to ``annotation``."""
+    try:
+        return _coerce_inner(value, annotation)
+    except (ValueError, TypeError) as err:
+        detail = f" ({err})" if str(err) else ""
+        raise ConfigError(
+            f"cannot set '{key}' to {value!r}: expected {_type_name(annotation)}{detail}"
+        ) from None
+
+
+def _parse_text(text: str) -> Any:
+    try:
+        return yaml.safe_load(text)
+    except yaml.YAMLError:
+        return text
+
+
+def _coerce_inner(value: Any, annotation: Any) -> Any:
+    if annotation is Any or annotation is None:
+        return _parse_text(value) if isinstance(value, str) else value
+    origin = get_origin(annotation)
+    args = get_args(annotation)
+
+    if _is_union(annotation):
+        allows_none = type(None) in args
+        if value is None or (
+            allows_none and isinstance(value, str) and value.strip().lower() in _NONE_WORDS
+        ):
+            if allows_none:
+                return None
+            raise ValueError("None is not allowed")
+        errors = []
+        for arg in args:
+            if arg is type(None):
+                continue
+            try:
+                return _coerce_inner(value, arg)
+            except (ValueError, TypeError) as err:
+                errors.append(str(err))
+        raise ValueError("; ".join(e for e in errors if e))
+
+    if origin is Literal:
+        for choice in args:
+            try:
+                candidate = _coerce_inner(value, type(choice))
+            except (ValueError, TypeError):
+                continue
+            if candidate == choice:
+                return choice
+        raise ValueError("choose from " + ", ".join(repr(a) for a in args))
+
+    if annotation is bool:
+        if isinstance(value, bool):
+            return value
+        if isinstance(value, int) and value in (0, 1):
+            return bool(value)
+        if isinstance(value, str):
+            word = value.strip().lower()
+            if word in _TRUE_WORDS:
+                return True
+            if word in _FALSE_WORDS:
+                return False
+        raise ValueError("not a boolean")
+    if annotation is int:
+        if isinstance(value, bool):
+            raise ValueError("not an integer")
+        if isinstance(value, int):
+            return value
+        if isinstance(value, float) and value.is_integer():
+            return int(value)
+        if isinstance(value, str):
+            return int(value.strip().replace("_", ""))
+        raise ValueError("not an integer")
+    if annotation is float:
+        if isinstance(value, bool):
+            raise ValueError("not a number")
+        if isinstance(value, (int, float)):
+            return float(value)
+        if isinstance(value, str):
+            return float(value.strip())
+        raise ValueError("not a number")
+    if annotation is str:
+        if isinstance(value, str):
+            text = value
+            if len(text) >= 2 and text[0] == text[-1] and text[0] in "'\"":
+                text = text[1:-1]
+            return text
+        if isinstance(value, (int, float)) and not isinstance(value, bool):
+            return str(value)
+        raise ValueError("not a string")
+    if annotation in (pathlib.Path, pathlib.PurePath):
+        if isinstance(value, (str, pathlib.PurePath)):
+            return pathlib.Path(value)
+        raise ValueError("not a path")
+
+    if origin in (tuple, list) or annotation in (tuple, list):
+        items = _as_sequence(value)
+        container = tuple if (origin or annotation) is tuple else list
+        if not args:
+            return container(items)
+        if container is tuple and not (len(args) == 2 and args[1] is Ellipsis):
+            if len(items) != len(args):
+                raise ValueError(f"need exactly {len(args)} items, got {len(items)}")
+            return tuple(_coerce_inner(v, a) for v, a in zip(items, args))
+        return container(_coerce_inner(v, args[0]) for v in items)
+    if origin is dict or annotation is dict:
+        data = _parse_text(value) if isinstance(value, str) else value
+        if not isinstance(data, Mapping):
+            raise ValueError("not a mapping")
+        if len(args) == 2:
+            return {_coerce_inner(k, args[0]): _coerce_inner(v, args[1]) for k, v in data.items()}
+        return dict(data)
+    if isinstance(annotation, type) and dataclasses.is_dataclass(annotation):
+        if isinstance(value, annotation):
+            return value
+        raise ValueError("a config section cannot be set to a single value; set its keys")
+    return value
+
+
+def _as_sequence(value: Any) -> list[Any]:
+    if isinstance(value, (list, tuple)):
+        return list(value)
+    if isinstance(value, str):
+        text = value.strip()
+        if text in ("", "[]", "()"):
+            return []
+        if text[0] in "[(" and text[-1] in "])":
+            parsed = _parse_text("[" + text[1:-1] + "]")
+            if isinstance(parsed, list):
+                return parsed
+        return [_parse_text(p.strip()) if p.strip() else p for p in text.split(",")]
+    raise ValueError("not a sequence")
+
+
+# --------------------------------------------------------------------------- YAML
+
+
+class _Dumper(yaml.SafeDumper):
+    """Block-style sections, flow-style lists (``frame_ids: [0, -1, 1]``)."""
+
+
+_Dumper.add_representer(
+    list, lambda d, v: d.represent_sequence("tag:yaml.org,2002:seq", v, flow_style=True)
+)
+
+
+def dump_yaml(cfg: Any) -> str:
+    """The canonical YAML text of a config (keys in field order)."""
+    return yaml.dump(to_dict(cfg), Dumper=_Dumper, sort_keys=False, default_flow_style=False)
+
+
+def to_yaml(cfg: Any, path: str | pathlib.Path) -> pathlib.Path:
+    """Write ``cfg`` as YAML to ``path`` (parents created). Returns the path."""
+    path = pathlib.Path(path)
+    path.parent.mkdir(parents=True, exist_ok=True)
+    tmp = path.with_name(f".{path.name}.tmp")
+    tmp.write_text(dump_yaml(cfg))
+    tmp.replace(path)
+    return path
+
+
+def from_yaml(cls: type[T], path: str | pathlib.Path) -> T:
+    """Read a ``cls`` config from a YAML file written by :func:`to_yaml` (or by hand)."""
+    path = pathlib.Path(path)
+    if not path.is_file():
+        raise ConfigError(f"config file not found: {path}")
+    try:
+        data = yaml.safe_load(path.read_text()) or {}
+    except yaml.YAMLError as err:
+        first = str(err).splitlines()[0] if str(err) else "invalid YAML"
+        raise ConfigError(f"cannot parse config file {path}: {first}") from None
+    return from_dict(cls, data)
+
+
+# --------------------------------------------------------------------------- overrides
+
+
+def apply_overrides(cfg: T, overrides: Iterable[str]) -> T:
+    """Return a copy of ``cfg`` with ``dotted.key=value`` overrides applied.
+
+    Args:
+        cfg: a dataclass instance (not modified).
+        overrides: strings such as ``"train.lr=1e-4"``, ``"model.num_points=2"``,
+            ``"data.frame_ids=[0,-1]"``.
+
+    Returns:
+        A new config of the same type.
+
+    Raises:
+        ConfigError: malformed override, unknown key (with suggestions) or a value that cannot
+            be coerced to the field's annotation.
+    """
+    if not (dataclasses.is_dataclass(cfg) and not isinstance(cfg, type)):
+        raise ConfigError(f"cfg must be a dataclass instance, got {type(cfg).__name__}")
+    out = cfg
+    for item in overrides:
+        if "=" not in item:
+            raise ConfigError(f"override {item!r} must look like key=value (e.g. train.lr=1e-4)")
+        key, _, text = item.partition("=")
+        key = key.strip()
+        if key.startswith("--"):
+            key = key[2:]
+        out = _set_path(out, key.split("."), text, key, cfg)
+    return out
+
+
+def _set_path(obj: Any, parts: list[str], text: str, full: str, root: Any) -> Any:
+    name = parts[0]
+    names = [f.name for f in dataclasses.fields(obj)]
+    if name not in names:
+        raise ConfigError(f"unknown config key '{full}'" + _suggest(full, _all_keys(type(root))))
+    annotation = _hints(type(obj)).get(name, Any)
+    current = getattr(obj, name)
+    if len(parts) == 1:
+        if dataclasses.is_dataclass(current) and not isinstance(current, type):
+            data = _parse_text(text)
+            if isinstance(data, Mapping):
+                return dataclasses.replace(obj, **{name: from_dict(type(current), data)})
+        value = _coerce(text, annotation, full)
+    else:
+        if not (dataclasses.is_dataclass(current) and not isinstance(current, type)):
+            raise ConfigError(
+                f"unknown config key '{full}': '{full.rsplit('.', len(parts) - 1)[0]}' is not a "
+                "config section" + _suggest(full, _all_keys(type(root)))
+            )
+        value = _set_path(current, parts[1:], text, full, root)
+    return dataclasses.replace(obj, **{name: value})
+
+
+# --------------------------------------------------------------------------- fingerprints
+
+
+def config_fingerprint(cfg: Any) -> str:
+    """SHA-256 (hex, 16 chars) of the canonical YAML of ``cfg`` (a dataclass or a plain dict)."""
+    data = cfg if isinstance(cfg, Mapping) else to_dict(cfg)
+    text = yaml.safe_dump(_plain(data), sort_keys=True)
+    return hashlib.sha256(text.encode()).hexdigest()[:16]
+
+
+def config_diff(old: Any, new: Any, _prefix: str = "") -> list[str]:
+    """Human-readable differences ``'key: old -> new'`` between two configs (dataclass or dict)."""
+    a = old if isinstance(old, Mapping) else to_dict(old)
+    b = new if isinstance(new, Mapping) else to_dict(new)
+    lines: list[str] = []
+    for key in list(a) + [k for k in b if k not in a]:
+        va, vb = a.get(key, "<missing>"), b.get(key, "<missing>")
+        if isinstance(va, Mapping) and isinstance(vb, Mapping):
+            lines.extend(config_diff(va, vb, _prefix + f"{key}."))
+        elif _plain(va) != _plain(vb):
+            lines.append(f"{_prefix}{key}: {va!r} -> {vb!r}")
+    return lines
+
+
+# --------------------------------------------------------------------------- presets
+
+
+class PresetRegistry:
+    """A named set of preset factories (zero-argument callables returning a config).
+
+    Each recipe may keep its own registry (``PresetRegistry("dyna_depthformer")``) so two
+    recipes can both define ``smoke``; the module-level :func:`register_preset` /
+    :func:`get_preset` use a registry per ``namespace``.
+
+    Example:
+        >>> reg = PresetRegistry("demo")
+        >>> @reg.register("tiny")
+        ... def tiny():
+        ...     return {"size": 1}
+        >>> reg.get("tiny")
+        {'size': 1}
+        >>> reg.get("huge")
+        Traceback (most recent call last):
+        ...
+        dyna_geom.engine.config.ConfigError: unknown preset 'huge'; choose from tiny
+    """
+
+    def __init__(self, name: str = "default") -> None:
+        self.name = name
+        self._factories: dict[str, Callable[[], Any]] = {}
+
+    def register(self, name: str) -> Callable[[Callable[[], T]], Callable[[], T]]:
+        """Decorator registering ``fn`` as the factory of preset ``name``."""
+        if not isinstance(name, str) or not name:
+            raise ConfigError(f"preset name must be a non-empty string, got {name!r}")
+
+        def deco(fn: Callable[[], T]) -> Callable[[], T]:
+            old = self._factories.get(name)
+            if old is not None and getattr(old, "__qualname__", None) != getattr(
+                fn, "__qualname__", None
+            ):
+                raise ConfigError(f"preset '{name}' is already registered in '{self.name}'")
+            self._factories[name] = fn
+            return fn
+
+        return deco
+
+    def get(self, name: str) -> Any:
+        """A fresh config from preset ``name``; unknown names raise a one-line error."""
+        if name not in self._factories:
+            raise ConfigError(
+                f"unknown preset '{name}'; choose from {', '.join(sorted(self._factories)) or '(none)'}"
+            )
+        return self._factories[name]()
+
+    def names(self) -> list[str]:
+        """Registered preset names, sorted."""
+        return sorted(self._factories)
+
+    def __contains__(self, name: object) -> bool:
+        return name in self._factories
+
+    def __repr__(self) -> str:
+        return f"PresetRegistry({self.name!r}, presets={self.names()})"
+
+
+_REGISTRIES: dict[str, PresetRegistry] = {}
+
+
+def _registry(namespace: str) -> PresetRegistry:
+    if namespace not in _REGISTRIES:
+        _REGISTRIES[namespace] = PresetRegistry(namespace)
+    return _REGISTRIES[namespace]
+
+
+def register_preset(
+    name: str, *, namespace: str = "default"
+) -> Callable[[Callable[[], T]], Callable[[], T]]:
+    """Decorator: ``@register_preset("smoke", namespace="monodepth2")`` on a config factory."""
+    return _registry(namespace).register(name)
+
+
+def get_preset(name: str, *, namespace: str = "default") -> Any:
+    """A fresh config from a registered preset; raises ``unknown preset 'x'; choose from ...``."""
+    return _registry(namespace).get(name)
+
+
+def list_presets(*, namespace: str = "default") -> list[str]:
+    """Names registered in ``namespace``."""
+    return _registry(namespace).names()

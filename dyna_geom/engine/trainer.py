@@ -1,0 +1,824 @@
+"""The training loop both recipes share: DDP, resumable sampling, checkpoints, logs, pictures.
+
+A recipe writes a *task* — an ``nn.Module`` that knows how to compute its loss — and hands it
+to :class:`Trainer` with the datasets and a :class:`TrainerConfig`. The engine owns everything
+else: devices and DDP, data loading, the progress bar, gradient clipping, non-finite losses,
+validation, pictures, CSV/TensorBoard logs, atomic checkpoints and exact resume.
+
+The task protocol (:class:`TrainingTask`; the optional hooks are looked up with ``hasattr``)::
+
+    class MyTask(nn.Module):
+        # required
+        def training_step(self, batch, step_info: StepInfo) -> tuple[Tensor, dict[str, float]]:
+            ...  # the scalar loss to minimise, and named loss terms to log (floats)
+        def configure_optimizers(self, cfg: TrainerConfig) -> tuple[Optimizer, LRScheduler | None]:
+            ...
+        # optional
+        def on_epoch_start(self, epoch: int) -> None: ...          # e.g. freeze pose after 15
+        def validation_step(self, batch) -> dict[str, float]: ...  # batch means; averaged by items
+        def evaluate(self, dataset) -> dict[str, float]: ...        # whole-dataset metrics, rank 0
+        def make_picture(self, batch) -> np.ndarray: ...            # (H, W, 3) uint8 RGB
+
+Example (a complete task)::
+
+    class Regress(nn.Module):
+        def __init__(self):
+            super().__init__()
+            self.net = nn.Conv2d(3, 1, 3, padding=1)
+        def training_step(self, batch, step_info):
+            loss = F.mse_loss(self.net(batch["image"]), batch["target"])
+            return loss, {"mse": loss.item()}
+        def configure_optimizers(self, cfg):
+            return torch.optim.Adam(self.parameters(), lr=1e-3), None
+
+    result = Trainer(Regress(), train_set, val_set, TrainerConfig(epochs=2), "runs/demo").fit()
+    result = Trainer(...same...).fit(resume="latest")   # after a crash: continues exactly
+
+Convention:
+    - ``batch_size`` is the **global** batch: each of the ``W`` ranks loads ``batch_size / W``
+      items (a one-line error if ``W`` does not divide it). DDP averages gradients, so for a
+      loss that is a mean over the batch, a run on ``W`` processes follows the 1-process run
+      with the same global batch (same samples per step, see :mod:`.sampler`).
+    - ``step`` counts batches consumed (1-based in logs); a batch whose loss (or, with clipping,
+      gradient norm) is non-finite on any rank is skipped on all ranks: no optimiser step,
+      counted in ``nonfinite_skipped``; ``max_consecutive_nonfinite`` in a row stop the run with
+      :class:`NonFiniteLossError`.
+    - Training stops after ``epochs`` epochs or ``max_steps`` steps, whichever comes first.
+    - The scheduler steps once per epoch (``scheduler_interval="epoch"``) or per optimiser step.
+    - Checkpoints (``run_dir/checkpoints/latest.pt``, previous kept as ``previous.pt``) are
+      written every ``ckpt_every_steps`` steps and every ``ckpt_every_epochs`` epochs and at the
+      end; they hold model, optimiser, scheduler, epoch, step, position inside the epoch, the
+      sampler state, the RNG states of every rank, counters and the config. ``fit(resume=...)``
+      continues exactly: the resumed run's parameters equal those of an uninterrupted run
+      (bit-exact on CPU with a deterministic task). For bit-exact resume with random data
+      augmentation, derive the item's randomness from its index (worker RNGs are seeded per
+      epoch, not per item).
+    - Validation and pictures run under ``torch.no_grad`` in eval mode and restore every RNG
+      state afterwards, so validation frequency never changes training.
+    - Only rank 0 writes files: ``config.yaml``, ``train.csv``, ``val.csv``, ``tb/`` (when
+      TensorBoard is installed), ``pictures/step_XXXXXXX.png``, ``checkpoints/``, ``final.pt``
+      (``{"meta", "config", "model", "epoch", "step"}``). Resuming on several nodes needs the
+      run folder on a shared file system (every rank reads the checkpoint).
+    - If ``on_epoch_start`` changes which parameters require gradients, the DDP wrapper is
+      rebuilt so frozen parameters are excluded from gradient synchronisation.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import dataclasses
+import math
+import os
+import pathlib
+import random
+import time
+import warnings
+from collections.abc import Iterator, Mapping
+from dataclasses import dataclass, field
+from typing import Any, Literal, Protocol, runtime_checkable
+
+import numpy as np
+import torch
+from torch import nn
+from torch.utils.data import DataLoader, Dataset, Subset
+
+from .checkpoint import (
+    CHECKPOINT_DIR,
+    LATEST,
+    CheckpointError,
+    capture_rng_state,
+    load_checkpoint,
+    resolve_checkpoint,
+    restore_rng_state,
+    save_checkpoint,
+)
+from .config import config_diff, config_fingerprint, to_dict, to_yaml
+from .distributed import (
+    DistInfo,
+    all_gather_object,
+    all_ranks_true,
+    barrier,
+    init_distributed,
+    maybe_sync_batchnorm,
+    per_rank_batch,
+)
+from .logging import RunLogger
+from .sampler import ResumableSampler
+from .visualize import save_png
+
+__all__ = [
+    "TrainerConfig",
+    "StepInfo",
+    "TrainingTask",
+    "FitResult",
+    "NonFiniteLossError",
+    "Trainer",
+    "seed_everything",
+    "move_to_device",
+]
+
+
+@dataclass
+class TrainerConfig:
+    """Settings of the shared training loop (a recipe nests it, e.g. as ``cfg.train``).
+
+    Attributes:
+        epochs: number of epochs (training stops at ``epochs`` or ``max_steps``, first reached).
+        max_steps: optional cap on the global step count.
+        batch_size: **global** batch size (summed over ranks).
+        val_batch_size: per-rank validation batch (default: the per-rank training batch).
+        num_workers: DataLoader workers per rank.
+        seed: base seed (model-independent RNG, sampler permutation, workers).
+        shuffle: shuffle the training set every epoch.
+        drop_last: drop the tail that does not fill a global batch (else pad by wrapping).
+        grad_clip_norm: clip the global gradient norm to this value (``None``: no clipping).
+        max_consecutive_nonfinite: stop after this many non-finite losses in a row.
+        scheduler_interval: step the LR scheduler each ``"epoch"`` or each ``"step"``.
+        log_every: log training scalars every this many steps.
+        val_every_steps: validate every this many steps (``None``: not by steps).
+        val_every_epochs: validate every this many epochs (0: never by epochs).
+        ckpt_every_steps: checkpoint every this many steps (``None``: not by steps).
+        ckpt_every_epochs: checkpoint every this many epochs (0: never by epochs).
+        keep_previous: keep the replaced checkpoint as ``previous.pt``.
+        picture: write a PNG picture at every validation (needs ``task.make_picture``).
+        picture_items: number of validation items passed to ``make_picture``.
+        device: ``"auto"`` (CUDA of the local rank if available), ``"cpu"``, ``"cuda"``.
+        deterministic: ``torch.use_deterministic_algorithms(True)``.
+        find_unused_parameters: passed to DDP.
+        sync_batchnorm: convert BatchNorm to SyncBatchNorm when running on several ranks.
+        progress: show a tqdm bar on rank 0.
+        tensorboard: also log to TensorBoard when it is installed.
+    """
+
+    epochs: int = 1
+    max_steps: int | None = None
+    batch_size: int = 8
+    val_batch_size: int | None = None
+    num_workers: int = 0
+    seed: int = 0
+    shuffle: bool = True
+    drop_last: bool = True
+    grad_clip_norm: float | None = None
+    max_consecutive_nonfinite: int = 5
+    scheduler_interval: Literal["epoch", "step"] = "epoch"
+    log_every: int = 10
+    val_every_steps: int | None = None
+    val_every_epochs: int = 1
+    ckpt_every_steps: int | None = None
+    ckpt_every_epochs: int = 1
+    keep_previous: bool = True
+    picture: bool = True
+    picture_items: int = 2
+    device: str = "auto"
+    deterministic: bool = False
+    find_unused_parameters: bool = False
+    sync_batchnorm: bool = False
+    progress: bool = True
+    tensorboard: bool = True
+
+    def __post_init__(self) -> None:
+        positive = [
+            "epochs",
+            "batch_size",
+            "log_every",
+            "max_consecutive_nonfinite",
+            "picture_items",
+        ]
+        for name in positive:
+            if getattr(self, name) < 1:
+                raise ValueError(f"train.{name} must be >= 1, got {getattr(self, name)}")
+        for name in ("max_steps", "val_every_steps", "ckpt_every_steps", "val_batch_size"):
+            value = getattr(self, name)
+            if value is not None and value < 1:
+                raise ValueError(f"train.{name} must be >= 1 or None, got {value}")
+        for name in ("val_every_epochs", "ckpt_every_epochs", "num_workers"):
+            if getattr(self, name) < 0:
+                raise ValueError(f"train.{name} must be >= 0, got {getattr(self, name)}")
+        if self.grad_clip_norm is not None and not self.grad_clip_norm > 0:
+            raise ValueError(f"train.grad_clip_norm must be > 0 or None, got {self.grad_clip_norm}")
+        if self.scheduler_interval not in ("epoch", "step"):
+            raise ValueError(
+                f"train.scheduler_interval must be 'epoch' or 'step', got {self.scheduler_interval!r}"
+            )
+
+
+@dataclass(frozen=True)
+class StepInfo:
+    """Where a training step sits: ``step`` is the number of steps completed before it."""
+
+    epoch: int
+    step: int
+    batch_in_epoch: int
+    steps_per_epoch: int
+    rank: int
+    world_size: int
+
+
+@runtime_checkable
+class TrainingTask(Protocol):
+    """What the engine needs from a task (an ``nn.Module``); optional hooks in the module docs."""
+
+    def training_step(
+        self, batch: Any, step_info: StepInfo
+    ) -> tuple[torch.Tensor, Mapping[str, float]]: ...
+
+    def configure_optimizers(
+        self, cfg: TrainerConfig
+    ) -> tuple[torch.optim.Optimizer, torch.optim.lr_scheduler.LRScheduler | None]: ...
+
+
+@dataclass
+class FitResult:
+    """What :meth:`Trainer.fit` returns (metrics are the last logged values)."""
+
+    step: int
+    epoch: int
+    nonfinite_skipped: int
+    train_metrics: dict[str, float] = field(default_factory=dict)
+    val_metrics: dict[str, float] = field(default_factory=dict)
+    final_path: pathlib.Path | None = None
+    checkpoint_path: pathlib.Path | None = None
+    resumed_from: pathlib.Path | None = None
+
+
+class NonFiniteLossError(RuntimeError):
+    """Raised when too many consecutive steps had a non-finite loss or gradient."""
+
+
+def seed_everything(seed: int) -> None:
+    """Seed python, numpy and torch (CPU and CUDA) RNGs."""
+    random.seed(seed)
+    np.random.seed(seed % 2**32)
+    torch.manual_seed(seed)
+
+
+def move_to_device(batch: Any, device: torch.device) -> Any:
+    """Move every tensor in a (nested) dict/list/tuple to ``device``."""
+    if isinstance(batch, torch.Tensor):
+        return batch.to(device, non_blocking=device.type == "cuda")
+    if isinstance(batch, Mapping):
+        return {k: move_to_device(v, device) for k, v in batch.items()}
+    if isinstance(batch, (list, tuple)):
+        return type(batch)(move_to_device(v, device) for v in batch)
+    return batch
+
+
+def _batch_len(batch: Any) -> int:
+    if isinstance(batch, torch.Tensor):
+        return int(batch.shape[0]) if batch.dim() else 1
+    if isinstance(batch, Mapping):
+        for v in batch.values():
+            return _batch_len(v)
+    if isinstance(batch, (list, tuple)) and batch:
+        return _batch_len(batch[0])
+    return 1
+
+
+def _seed_worker(worker_id: int) -> None:
+    seed = torch.initial_seed() % 2**32
+    np.random.seed(seed)
+    random.seed(seed)
+
+
+@contextlib.contextmanager
+def _preserved_rng() -> Iterator[None]:
+    state = capture_rng_state()
+    try:
+        yield
+    finally:
+        restore_rng_state(state)
+
+
+class _StepWrapper(nn.Module):
+    """Routes ``forward`` to ``task.training_step`` so DDP sees the training computation."""
+
+    def __init__(self, task: nn.Module) -> None:
+        super().__init__()
+        self.task: Any = task
+
+    def forward(self, batch: Any, step_info: StepInfo) -> Any:
+        return self.task.training_step(batch, step_info)
+
+
+class _Window:
+    """Rank-local running sums of the logged scalars between two log rows."""
+
+    def __init__(self) -> None:
+        self.sums: dict[str, float] = {}
+        self.count = 0
+        self.steps = 0
+        self.t0 = time.perf_counter()
+
+    def add(self, scalars: Mapping[str, float]) -> None:
+        for k, v in scalars.items():
+            self.sums[k] = self.sums.get(k, 0.0) + float(v)
+        self.count += 1
+
+    def state(self) -> dict[str, Any]:
+        return {"sums": dict(self.sums), "count": self.count, "steps": self.steps}
+
+    def load(self, state: Mapping[str, Any]) -> None:
+        self.sums = dict(state.get("sums", {}))
+        self.count = int(state.get("count", 0))
+        self.steps = int(state.get("steps", 0))
+
+
+class Trainer:
+    """Train ``task`` on ``train_set``; see the module docstring for the protocol and files.
+
+    Args:
+        task: an ``nn.Module`` implementing :class:`TrainingTask` (+ optional hooks).
+        train_set: a map-style dataset (items collated by ``collate_fn``).
+        val_set: optional validation dataset (for ``validation_step``/``evaluate``/pictures).
+        cfg: loop settings.
+        run_dir: the run folder (written by rank 0 only).
+        config: the recipe's full config (a dataclass), saved as ``config.yaml``, stored in
+            checkpoints and fingerprinted; defaults to ``cfg``.
+        preset: name of the preset the config came from; a checkpoint written for another
+            preset is refused on resume.
+        collate_fn: DataLoader collate function (default: torch's default collate).
+    """
+
+    def __init__(
+        self,
+        task: nn.Module,
+        train_set: Dataset[Any],
+        val_set: Dataset[Any] | None = None,
+        cfg: TrainerConfig | None = None,
+        run_dir: str | os.PathLike[str] = "runs/default",
+        *,
+        config: Any = None,
+        preset: str | None = None,
+        collate_fn: Any = None,
+    ) -> None:
+        if not isinstance(task, nn.Module):
+            raise TypeError(f"task must be an nn.Module, got {type(task).__name__}")
+        if not isinstance(task, TrainingTask):
+            raise TypeError(
+                f"task {type(task).__name__} must define training_step(batch, step_info) and "
+                "configure_optimizers(cfg)"
+            )
+        self.cfg = cfg if cfg is not None else TrainerConfig()
+        self.task: Any = task  # the protocol's optional hooks are looked up dynamically
+        self.train_set = train_set
+        self.val_set = val_set
+        self.run_dir = pathlib.Path(run_dir)
+        self.config = config if config is not None else self.cfg
+        self.preset = preset
+        self.collate_fn = collate_fn
+        self.dist: DistInfo = init_distributed(self.cfg.device)
+        self.per_rank_batch = per_rank_batch(
+            self.cfg.batch_size, self.dist.world_size, "train.batch_size"
+        )
+        n = len(train_set)  # type: ignore[arg-type]
+        if n < self.cfg.batch_size and self.cfg.drop_last:
+            raise ValueError(
+                f"train_set has {n} items, fewer than one global batch (train.batch_size="
+                f"{self.cfg.batch_size}) with drop_last=True"
+            )
+        self.fingerprint = config_fingerprint(self.config)
+        self._logger: RunLogger | None = None
+
+    # ------------------------------------------------------------------ helpers
+    @property
+    def is_main(self) -> bool:
+        """True on rank 0."""
+        return self.dist.is_main
+
+    @property
+    def checkpoint_path(self) -> pathlib.Path:
+        """``run_dir/checkpoints/latest.pt``."""
+        return self.run_dir / CHECKPOINT_DIR / LATEST
+
+    def _meta(self) -> dict[str, Any]:
+        from .. import __version__
+
+        return {
+            "format": 1,
+            "preset": self.preset,
+            "config_fingerprint": self.fingerprint,
+            "world_size": self.dist.world_size,
+            "torch": torch.__version__,
+            "dyna_geom": __version__,
+        }
+
+    def _config_dict(self) -> dict[str, Any]:
+        if dataclasses.is_dataclass(self.config) and not isinstance(self.config, type):
+            return to_dict(self.config)
+        return dict(self.config) if isinstance(self.config, Mapping) else {}
+
+    def _make_ddp(self) -> nn.Module:
+        wrapper = _StepWrapper(self.task)
+        if self.dist.world_size == 1:
+            return wrapper
+        from torch.nn.parallel import DistributedDataParallel as DDP
+
+        device_ids = [self.dist.device] if self.dist.device.type == "cuda" else None
+        return DDP(
+            wrapper,
+            device_ids=device_ids,
+            find_unused_parameters=self.cfg.find_unused_parameters,
+        )
+
+    def _grad_signature(self) -> tuple[bool, ...]:
+        return tuple(p.requires_grad for p in self.task.parameters())
+
+    # ------------------------------------------------------------------ checkpoints
+    def _save(self, path: pathlib.Path, *, epoch: int, step: int, batch_in_epoch: int) -> None:
+        """Collective: every rank contributes its RNG state; rank 0 writes."""
+        rank_state = {"rng": capture_rng_state(), "window": self._window.state()}
+        rank_states = all_gather_object(rank_state)
+        if self.is_main:
+            sampler_state = self._sampler.state_dict()
+            sampler_state.update(epoch=epoch, start=batch_in_epoch * self.per_rank_batch)
+            state = {
+                "meta": self._meta(),
+                "config": self._config_dict(),
+                "model": self.task.state_dict(),
+                "optimizer": self._optimizer.state_dict(),
+                "scheduler": self._scheduler.state_dict() if self._scheduler is not None else None,
+                "epoch": epoch,
+                "step": step,
+                "batch_in_epoch": batch_in_epoch,
+                "sampler": sampler_state,
+                "counters": {
+                    "nonfinite_total": self._nonfinite_total,
+                    "nonfinite_consecutive": self._nonfinite_consecutive,
+                },
+                "rank_states": rank_states,
+            }
+            save_checkpoint(path, state, keep_previous=self.cfg.keep_previous)
+        self._last_ckpt_step = step
+
+    def _load(self, path: pathlib.Path, allow_config_change: bool) -> dict[str, Any]:
+        expected = {"preset": self.preset} if self.preset is not None else None
+        state = load_checkpoint(path, expected, map_location=self.dist.device)
+        meta = state.get("meta", {})
+        if meta.get("config_fingerprint") != self.fingerprint and not allow_config_change:
+            diff = config_diff(state.get("config", {}), self._config_dict())
+            shown = "; ".join(diff[:4]) + (f"; ... ({len(diff)} in all)" if len(diff) > 4 else "")
+            raise CheckpointError(
+                f"checkpoint {path} was written with a different config ({shown or 'fingerprint differs'}); "
+                "resume with the same config or pass allow_config_change=True"
+            )
+        self.task.load_state_dict(state["model"])
+        self._optimizer.load_state_dict(state["optimizer"])
+        if self._scheduler is not None and state.get("scheduler") is not None:
+            self._scheduler.load_state_dict(state["scheduler"])
+        self._sampler.load_state_dict(state["sampler"])
+        counters = state.get("counters", {})
+        self._nonfinite_total = int(counters.get("nonfinite_total", 0))
+        self._nonfinite_consecutive = int(counters.get("nonfinite_consecutive", 0))
+        rank_states = state.get("rank_states", [])
+        if len(rank_states) == self.dist.world_size:
+            restore_rng_state(rank_states[self.dist.rank]["rng"])
+            self._window.load(rank_states[self.dist.rank].get("window", {}))
+        else:
+            warnings.warn(
+                f"checkpoint {path} was written by {len(rank_states)} ranks, resuming on "
+                f"{self.dist.world_size}: RNG states re-seeded, the run will not be bit-exact",
+                stacklevel=2,
+            )
+            seed_everything(self.cfg.seed + self.dist.rank + int(state["step"]))
+        return state
+
+    # ------------------------------------------------------------------ data
+    def _train_loader(self, epoch: int) -> DataLoader[Any]:
+        g = torch.Generator()
+        g.manual_seed((self.cfg.seed + 1) * 1_000_003 + epoch * 7_919 + self.dist.rank)
+        return DataLoader(
+            self.train_set,
+            batch_size=self.per_rank_batch,
+            sampler=self._sampler,
+            num_workers=self.cfg.num_workers,
+            collate_fn=self.collate_fn,
+            drop_last=True,
+            generator=g,
+            worker_init_fn=_seed_worker,
+            pin_memory=self.dist.device.type == "cuda",
+        )
+
+    # ------------------------------------------------------------------ validation
+    def validate(self, step: int, epoch: int) -> dict[str, float]:
+        """Run validation (+ picture) now; collective across ranks. Returns the metrics."""
+        if self.val_set is None:
+            return {}
+        task = self.task
+        metrics: dict[str, float] = {}
+        was_training = task.training
+        with _preserved_rng(), torch.no_grad():
+            task.eval()
+            try:
+                if hasattr(task, "validation_step"):
+                    metrics.update(self._validation_loop())
+                if hasattr(task, "evaluate"):
+                    if self.is_main:
+                        metrics.update(
+                            {k: float(v) for k, v in task.evaluate(self.val_set).items()}
+                        )
+                    barrier()
+                if self.cfg.picture and self.is_main and hasattr(task, "make_picture"):
+                    self._write_picture(step)
+            finally:
+                task.train(was_training)
+        if self.is_main and self._logger is not None and metrics:
+            self._logger.log("val", step, epoch, metrics)
+        self._last_val_step = step
+        return metrics
+
+    def _validation_loop(self) -> dict[str, float]:
+        assert self.val_set is not None
+        n = len(self.val_set)  # type: ignore[arg-type]
+        indices = list(range(self.dist.rank, n, self.dist.world_size))
+        loader = DataLoader(
+            Subset(self.val_set, indices),
+            batch_size=self.cfg.val_batch_size or self.per_rank_batch,
+            shuffle=False,
+            num_workers=self.cfg.num_workers,
+            collate_fn=self.collate_fn,
+        )
+        sums: dict[str, float] = {}
+        counts: dict[str, int] = {}
+        for batch in loader:
+            batch = move_to_device(batch, self.dist.device)
+            items = _batch_len(batch)
+            for k, v in self.task.validation_step(batch).items():
+                sums[k] = sums.get(k, 0.0) + float(v) * items
+                counts[k] = counts.get(k, 0) + items
+        total_sums: dict[str, float] = {}
+        total_counts: dict[str, int] = {}
+        for s, c in all_gather_object((sums, counts)):
+            for k, v in s.items():
+                total_sums[k] = total_sums.get(k, 0.0) + v
+                total_counts[k] = total_counts.get(k, 0) + c[k]
+        return {k: total_sums[k] / max(total_counts[k], 1) for k in total_sums}
+
+    def _write_picture(self, step: int) -> None:
+        assert self.val_set is not None
+        count = min(self.cfg.picture_items, len(self.val_set))  # type: ignore[arg-type]
+        items = [self.val_set[i] for i in range(count)]
+        collate = self.collate_fn or torch.utils.data.default_collate
+        batch = move_to_device(collate(items), self.dist.device)
+        picture = self.task.make_picture(batch)
+        picture = np.asarray(picture)
+        if picture.ndim != 3 or picture.shape[2] != 3 or picture.dtype != np.uint8:
+            raise ValueError(
+                "make_picture must return an (H, W, 3) uint8 RGB array, got "
+                f"shape {picture.shape} dtype {picture.dtype}"
+            )
+        save_png(self.run_dir / "pictures" / f"step_{step:07d}.png", picture)
+        if self._logger is not None:
+            self._logger.log_image("val/picture", step, picture)
+
+    # ------------------------------------------------------------------ fit
+    def fit(
+        self,
+        resume: str | os.PathLike[str] | None = None,
+        *,
+        allow_config_change: bool = False,
+        overwrite: bool = False,
+    ) -> FitResult:
+        """Train until ``epochs``/``max_steps``; returns a :class:`FitResult`.
+
+        Args:
+            resume: ``None`` (fresh run), ``"latest"`` (this run folder's latest checkpoint;
+                error if none), ``"auto"`` (latest if present, else fresh), or a checkpoint /
+                run folder path.
+            allow_config_change: resume although the config fingerprint differs (e.g. more
+                epochs); the preset must still match.
+            overwrite: start fresh although ``run_dir`` already holds a checkpoint.
+
+        Raises:
+            CheckpointError: nothing to resume, a corrupt checkpoint, or another preset/config.
+            NonFiniteLossError: ``max_consecutive_nonfinite`` non-finite steps in a row.
+        """
+        cfg = self.cfg
+        if cfg.deterministic:
+            os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
+            torch.use_deterministic_algorithms(True)
+        resume_path: pathlib.Path | None = None
+        if resume is not None and str(resume) == "auto":
+            resume = "latest" if self.checkpoint_path.is_file() else None
+        if resume is not None:
+            resume_path = resolve_checkpoint(resume, self.run_dir)
+        elif self.checkpoint_path.is_file() and not overwrite:
+            raise CheckpointError(
+                f"{self.run_dir} already holds a checkpoint ({self.checkpoint_path}); pass "
+                "resume='latest' to continue it, overwrite=True to start again, or use a new run_dir"
+            )
+
+        self.task.to(self.dist.device)
+        self.task = maybe_sync_batchnorm(self.task, cfg.sync_batchnorm)
+        optimizer, scheduler = self.task.configure_optimizers(cfg)
+        if not isinstance(optimizer, torch.optim.Optimizer):
+            raise TypeError(
+                f"configure_optimizers must return (optimizer, scheduler or None), got {type(optimizer).__name__}"
+            )
+        self._optimizer, self._scheduler = optimizer, scheduler
+        self._sampler = ResumableSampler(
+            len(self.train_set),  # type: ignore[arg-type]
+            rank=self.dist.rank,
+            world_size=self.dist.world_size,
+            batch_size=cfg.batch_size,
+            shuffle=cfg.shuffle,
+            seed=cfg.seed,
+            drop_last=cfg.drop_last,
+        )
+        steps_per_epoch = self._sampler.num_samples // self.per_rank_batch
+        self._window = _Window()
+        self._nonfinite_total = 0
+        self._nonfinite_consecutive = 0
+        self._last_ckpt_step = -1
+        self._last_val_step = -1
+
+        epoch, step, batch_in_epoch = 0, 0, 0
+        if resume_path is not None:
+            state = self._load(resume_path, allow_config_change)
+            epoch, step, batch_in_epoch = (
+                int(state["epoch"]),
+                int(state["step"]),
+                int(state["batch_in_epoch"]),
+            )
+            self._last_ckpt_step = step
+            del state
+        else:
+            seed_everything(cfg.seed + self.dist.rank)
+
+        if self.is_main:
+            self.run_dir.mkdir(parents=True, exist_ok=True)
+            if dataclasses.is_dataclass(self.config) and not isinstance(self.config, type):
+                to_yaml(self.config, self.run_dir / "config.yaml")
+            self._logger = RunLogger(self.run_dir, tensorboard=cfg.tensorboard, purge_step=step)
+        barrier()
+
+        model = self._make_ddp()
+        signature = self._grad_signature()
+        self.task.train()
+        train_metrics: dict[str, float] = {}
+        val_metrics: dict[str, float] = {}
+        params = [p for p in self.task.parameters()]
+        stop = cfg.max_steps is not None and step >= cfg.max_steps
+        try:
+            while epoch < cfg.epochs and not stop:
+                if hasattr(self.task, "on_epoch_start"):
+                    self.task.on_epoch_start(epoch)
+                    new_signature = self._grad_signature()
+                    if new_signature != signature and self.dist.world_size > 1:
+                        model = self._make_ddp()
+                    signature = new_signature
+                self._sampler.set_epoch(epoch, start=batch_in_epoch * self.per_rank_batch)
+                loader = self._train_loader(epoch)
+                bar = self._progress(epoch, steps_per_epoch, batch_in_epoch)
+                for batch in loader:
+                    info = StepInfo(
+                        epoch,
+                        step,
+                        batch_in_epoch,
+                        steps_per_epoch,
+                        self.dist.rank,
+                        self.dist.world_size,
+                    )
+                    batch = move_to_device(batch, self.dist.device)
+                    loss, terms = model(batch, info)
+                    if not isinstance(loss, torch.Tensor) or loss.dim() != 0:
+                        raise TypeError(
+                            "training_step must return (scalar loss tensor, dict of floats), got loss "
+                            f"{type(loss).__name__} {tuple(getattr(loss, 'shape', ()))}"
+                        )
+                    scalars = {"loss": float(loss.detach())}
+                    scalars.update({k: float(v) for k, v in terms.items()})
+                    ok = all_ranks_true(math.isfinite(scalars["loss"]))
+                    optimizer.zero_grad(set_to_none=True)
+                    if ok:
+                        loss.backward()
+                        if cfg.grad_clip_norm is not None:
+                            norm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip_norm)
+                            ok = bool(
+                                torch.isfinite(norm)
+                            )  # grads are synchronised: same on all ranks
+                            scalars["grad_norm"] = float(norm)
+                    elif self.dist.world_size > 1:
+                        # Keep DDP's reducer consistent: a backward on every rank, result discarded.
+                        (loss * 0.0).nan_to_num(0.0, 0.0, 0.0).backward()
+                    if ok:
+                        optimizer.step()
+                        self._nonfinite_consecutive = 0
+                        if scheduler is not None and cfg.scheduler_interval == "step":
+                            scheduler.step()
+                        self._window.add(scalars)
+                    else:
+                        optimizer.zero_grad(set_to_none=True)
+                        self._nonfinite_total += 1
+                        self._nonfinite_consecutive += 1
+                    step += 1
+                    batch_in_epoch += 1
+                    self._window.steps += 1
+                    if bar is not None:
+                        bar.update(1)
+                    if step % cfg.log_every == 0:
+                        train_metrics = self._log_train(step, epoch, bar)
+                    if self._nonfinite_consecutive >= cfg.max_consecutive_nonfinite:
+                        bad = [k for k, v in scalars.items() if not math.isfinite(v)]
+                        raise NonFiniteLossError(
+                            f"stopping: {self._nonfinite_consecutive} consecutive non-finite losses "
+                            f"(epoch {epoch}, step {step}; non-finite: {', '.join(bad) or 'gradient norm'}; "
+                            f"{self._nonfinite_total} skipped in all); lower the learning rate, set "
+                            "train.grad_clip_norm, or check the data"
+                        )
+                    if cfg.val_every_steps and step % cfg.val_every_steps == 0:
+                        val_metrics = self.validate(step, epoch) or val_metrics
+                    if cfg.ckpt_every_steps and step % cfg.ckpt_every_steps == 0:
+                        self._save(
+                            self.checkpoint_path,
+                            epoch=epoch,
+                            step=step,
+                            batch_in_epoch=batch_in_epoch,
+                        )
+                    if cfg.max_steps is not None and step >= cfg.max_steps:
+                        stop = True
+                        break
+                if bar is not None:
+                    bar.close()
+                if batch_in_epoch >= steps_per_epoch:  # the epoch is complete
+                    if scheduler is not None and cfg.scheduler_interval == "epoch":
+                        scheduler.step()
+                    if cfg.val_every_epochs and (epoch + 1) % cfg.val_every_epochs == 0:
+                        val_metrics = self.validate(step, epoch) or val_metrics
+                    epoch, batch_in_epoch = epoch + 1, 0
+                    if cfg.ckpt_every_epochs and epoch % cfg.ckpt_every_epochs == 0:
+                        self._save(self.checkpoint_path, epoch=epoch, step=step, batch_in_epoch=0)
+            if self._window.steps:
+                train_metrics = self._log_train(step, max(epoch - (batch_in_epoch == 0), 0), None)
+            if self.val_set is not None and self._last_val_step != step:
+                val_metrics = (
+                    self.validate(step, max(epoch - (batch_in_epoch == 0), 0)) or val_metrics
+                )
+            if self._last_ckpt_step != step:
+                self._save(
+                    self.checkpoint_path, epoch=epoch, step=step, batch_in_epoch=batch_in_epoch
+                )
+            final_path = self.run_dir / "final.pt"
+            if self.is_main:
+                save_checkpoint(
+                    final_path,
+                    {
+                        "meta": self._meta(),
+                        "config": self._config_dict(),
+                        "model": self.task.state_dict(),
+                        "epoch": epoch,
+                        "step": step,
+                    },
+                )
+            barrier()
+        finally:
+            if self._logger is not None:
+                self._logger.close()
+                self._logger = None
+        return FitResult(
+            step=step,
+            epoch=epoch,
+            nonfinite_skipped=self._nonfinite_total,
+            train_metrics=train_metrics,
+            val_metrics=val_metrics,
+            final_path=final_path if self.is_main else None,
+            checkpoint_path=self.checkpoint_path if self.is_main else None,
+            resumed_from=resume_path,
+        )
+
+    def _progress(self, epoch: int, total: int, initial: int) -> Any:
+        if not (self.is_main and self.cfg.progress):
+            return None
+        from tqdm import tqdm
+
+        return tqdm(
+            total=total,
+            initial=initial,
+            desc=f"epoch {epoch + 1}/{self.cfg.epochs}",
+            dynamic_ncols=True,
+            leave=False,
+        )
+
+    def _log_train(self, step: int, epoch: int, bar: Any) -> dict[str, float]:
+        """Collective: average the window over ranks, log it on rank 0, reset it."""
+        window = self._window
+        elapsed = max(time.perf_counter() - window.t0, 1e-9)
+        gathered = all_gather_object((window.sums, window.count))
+        sums: dict[str, float] = {}
+        count = 0
+        for s, c in gathered:
+            count += c
+            for k, v in s.items():
+                sums[k] = sums.get(k, 0.0) + v
+        metrics = {k: v / max(count, 1) for k, v in sums.items()}
+        metrics["lr"] = float(self._optimizer.param_groups[0]["lr"])
+        metrics["img_per_s"] = window.steps * self.cfg.batch_size / elapsed
+        metrics["nonfinite_skipped"] = float(self._nonfinite_total)
+        if self.is_main and self._logger is not None:
+            self._logger.log("train", step, epoch, metrics)
+        if bar is not None:
+            shown = {
+                k: f"{v:.4g}" for k, v in metrics.items() if k not in ("lr", "nonfinite_skipped")
+            }
+            bar.set_postfix(shown, refresh=False)
+        self._window = _Window()
+        return metrics
