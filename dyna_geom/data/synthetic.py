@@ -217,7 +217,7 @@ def sample_scene(rng: np.random.Generator, bank: TextureBank | None = None) -> S
         while zs[-1] < backdrop_z + 5:
             zs.append(zs[-1] + u(6.0, 20.0))
         n = len(zs) - 1
-        h = u(4.0, 16.0, n) * (rng.random(n) > 0.15)
+        h = u(3.5, 12.0, n) * (rng.random(n) > 0.15)
         edges.append(np.asarray(zs))
         heights.append(h)
         ftex.append(facade_tex_choices[rng.integers(0, 4, n)])
@@ -418,7 +418,9 @@ def render_frame(
             yh = oy + tfi * dy[idx]
             edges = scene.facade_edges[side]
             seg = np.clip(np.searchsorted(edges, zh) - 1, 0, len(edges) - 2)
-            hit = (zh >= edges[0]) & (zh < edges[-1]) & (yh >= -scene.facade_height[side][seg])
+            hit = (
+                (zh >= edges[0]) & (zh < scene.backdrop_z) & (yh >= -scene.facade_height[side][seg])
+            )
             idx = idx[hit]
             best[idx], surf[idx], aux[idx] = tfi[hit], code, seg[hit]
         # backdrop z = backdrop_z
@@ -758,11 +760,13 @@ class SyntheticScenes(Dataset):
             "depth": frames[0].depth,
             "instance": frames[0].instance.astype(np.int16),
             "dynamic": dyn,
-            "motion_vec": np.stack(motion_vec) if motion_vec else np.zeros((0, 1, 3)),
-            "pose": np.stack([scene.src_T_tgt(s) for s in self.frame_ids[1:]]).reshape(-1, 4, 4),
-            "depth_src": np.stack([f.depth for f in frames[1:]])
-            if self.return_source_depth
-            else None,
+            "motion_vec": np.array(motion_vec).reshape(-1, len(dyn), 3),
+            "pose": np.array([scene.src_T_tgt(s) for s in self.frame_ids[1:]]).reshape(-1, 4, 4),
+            "depth_src": (
+                np.array([f.depth for f in frames[1:]]).reshape(-1, self.height, self.width)
+                if self.return_source_depth
+                else None
+            ),
         }
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
