@@ -195,19 +195,23 @@ def dssim(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
           :func:`photometric_error`.
         - Symmetric in ``x`` and ``y``; ``dssim(x, x) == 0`` up to rounding; values in [0, 1].
         - Fast path: one separable box-sum over the stacked moments ``[x, y, x^2, y^2, xy]``
-          (one padding call, one filter pass) instead of five padded ``AvgPool2d`` calls. It
-          matches the five-pool formulation to ~1e-6 in float32 on textured images (tested to
-          1e-5). In flat bright regions (variances ~0) both formulations lose ~1e-4 to float32
-          cancellation in ``E[x^2] - mu^2``; use float64 if that matters.
+          (one padding call, one filter pass) instead of five padded ``AvgPool2d`` calls, and a
+          hand-written backward. It matches the five-pool formulation to ~3e-6 in float32 on
+          textured images (tested to 1e-5) and to 1e-12 in float64. On smooth images (variances
+          near ``C2``) both float32 formulations lose accuracy to cancellation in
+          ``E[x^2] - mu^2``: measured against float64, the five-pool layer is off by up to ~5e-5
+          and this one by up to ~2.5e-5 (so the two differ by up to ~5e-5 there); use float64
+          if that matters.
 
     .. note::
         3x3 box window as in monodepth2 (and most self-supervised depth code), not Kornia's
         Gaussian-window ``kornia.losses.ssim_loss``: with ``window_size=3`` the two differ by up
-        to 6.8e-2 per pixel (median 8e-3) on random [0, 1] images and by up to 2.0e-2 on smooth
-        natural-like images (measured on 4x3x192x640 uniform noise and on a blurred copy).
-        Kornia's box filter (``kornia.filters.box_blur``) gives the same numbers but runs a 2-D
-        convolution that was ~5x slower than the separable sum used here on CPU, so the window is
-        built from shifted views instead.
+        to 8.9e-2 per pixel (median 1.4e-2) on uniform-noise 4x3x192x640 images, up to 8.4e-2
+        between an image and its 1-px shift, and up to 2.0e-2 on smooth (Gaussian-blurred)
+        images (measured with ``tests/test_losses.py::test_dssim_differs_from_kornia_gaussian``).
+        Kornia's box filter (``kornia.filters.box_blur``, reflect border) gives the same window
+        but runs a 2-D convolution that was ~5x slower than the separable sum used here on CPU,
+        so the window is built from shifted views instead.
 
     Args:
         x: first image.
