@@ -84,8 +84,9 @@ def resize_item(item: dict[str, Any], height: int, width: int) -> dict[str, Any]
     for key in _DENSE_NEAREST:
         if key in item:
             x = item[key]
-            y = F.interpolate(x.double(), size=(height, width), mode="nearest-exact")
-            out[key] = y.to(x.dtype)
+            flat = x.reshape(-1, 1, h0, w0).double()
+            y = F.interpolate(flat, size=(height, width), mode="nearest-exact")
+            out[key] = y.reshape(*x.shape[:-2], height, width).to(x.dtype)
     return out
 
 

@@ -146,7 +146,6 @@ def test_self_check_survives_flip(val_items):
         assert visible.float().mean() > 0.2 and err[visible].mean() < 0.012
 
 
-@pytest.mark.slow
 def test_statistics():
     """The benchmark stays meaningful: enough dynamic pixels, co-moving objects, depth range."""
     ds = SyntheticScenes("val", length=100, frame_ids=(0,))
