@@ -1,0 +1,229 @@
+"""The command line both recipes share: ``train | evaluate | predict | export``.
+
+``python recipes/<recipe>.py`` with no arguments is the **main job**: train the default preset,
+then evaluate the trained network, the same network before training and the row-only prior on
+the test split, print the results table and save ``results.json`` in the run folder.
+
+Usage (``<recipe>`` = ``dyna_depthformer`` or ``monodepth2``)::
+
+    python recipes/<recipe>.py train [--preset cpu] [--config cfg.yaml] [--run-dir D]
+                                     [--resume latest|PATH] [--no-eval] [key=value ...]
+    python recipes/<recipe>.py evaluate --checkpoint RUN_DIR|final.pt [--split test] [key=value ...]
+    python recipes/<recipe>.py predict --checkpoint ... --input IMG|DIR|VIDEO --output DIR
+    python recipes/<recipe>.py export --checkpoint ... --output model.onnx
+
+Overrides are dotted config keys (``train.batch_size=4``, ``model.num_points=2``); an unknown
+preset or key, a missing path or a resolution that is not a multiple of 32 is a one-line error
+before any work starts.
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import platform
+import sys
+import time
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass, replace
+from pathlib import Path
+from typing import Any
+
+import torch
+
+from dyna_geom.engine.config import ConfigError, PresetRegistry, apply_overrides, from_dict, to_dict, to_yaml
+from dyna_geom.engine.depth_task import SelfSupervisedDepthTask
+from dyna_geom.engine.recipe import RowPrior, build_dataset, evaluate_depth, format_results_table
+from dyna_geom.engine.trainer import Trainer, seed_everything
+
+__all__ = ["RecipeSpec", "main", "load_task", "resolve_model_file"]
+
+
+@dataclass
+class RecipeSpec:
+    """What a recipe hands to :func:`main`.
+
+    Attributes:
+        name: the recipe's name (run folders, messages).
+        config_cls: its top-level config dataclass, with fields ``preset``, ``run_dir``,
+            ``model``, ``data``, ``task``, ``loss``, ``train`` (a ``TrainerConfig``) and ``eval``.
+        presets: its preset registry.
+        default_preset: the preset of the main job.
+        build_task: ``cfg -> SelfSupervisedDepthTask``.
+    """
+
+    name: str
+    config_cls: type
+    presets: PresetRegistry
+    default_preset: str
+    build_task: Callable[[Any], SelfSupervisedDepthTask]
+
+
+def _versions() -> dict[str, str]:
+    import kornia
+    import numpy
+
+    from dyna_geom import __version__
+
+    return {"dyna_geom": __version__, "torch": torch.__version__, "kornia": kornia.__version__,
+            "numpy": numpy.__version__, "python": platform.python_version()}  # fmt: skip
+
+
+def _make_config(spec: RecipeSpec, preset: str, config: str | None, overrides: Sequence[str]) -> Any:
+    if config is not None:
+        from dyna_geom.engine.config import from_yaml
+
+        cfg = from_yaml(spec.config_cls, config)
+    else:
+        cfg = spec.presets.get(preset)
+    cfg = apply_overrides(cfg, list(overrides))
+    return cfg
+
+
+def resolve_model_file(checkpoint: str) -> Path:
+    """A run folder (its ``final.pt``, else ``checkpoints/latest.pt``) or a file path."""
+    p = Path(checkpoint)
+    if p.is_dir():
+        for cand in (p / "final.pt", p / "checkpoints" / "latest.pt"):
+            if cand.is_file():
+                return cand
+        raise FileNotFoundError(f"checkpoint: no final.pt or checkpoints/latest.pt in {p}")
+    if not p.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {p}")
+    return p
+
+
+def load_task(spec: RecipeSpec, checkpoint: str, overrides: Sequence[str] = ()) -> tuple[SelfSupervisedDepthTask, Any]:
+    """Rebuild the task from the config stored in a checkpoint and load its weights."""
+    path = resolve_model_file(checkpoint)
+    try:
+        state = torch.load(path, map_location="cpu", weights_only=False)
+    except Exception as err:  # noqa: BLE001 - any unpickling failure is a corrupt file
+        raise ValueError(f"checkpoint {path} cannot be read ({type(err).__name__}: {err})") from None
+    if not isinstance(state, dict) or "model" not in state or "config" not in state:
+        raise ValueError(f"checkpoint {path} is not a {spec.name} model file (no 'model'/'config')")
+    cfg = apply_overrides(from_dict(spec.config_cls, state["config"]), list(overrides))
+    task = spec.build_task(cfg)
+    missing, unexpected = task.load_state_dict(state["model"], strict=False)
+    if missing or unexpected:
+        raise ValueError(
+            f"checkpoint {path} does not match the {spec.name} model of its config: "
+            f"{len(missing)} missing and {len(unexpected)} unexpected keys (e.g. {(missing + unexpected)[:3]})"
+        )
+    task.eval()
+    return task, cfg
+
+
+def _table_rows(label: str, summary: dict[str, Any]) -> dict[str, dict[str, dict[str, float]]]:
+    """Overall and (where the data has a region mask) dynamic-object rows of one model."""
+    rows = {"overall": summary["metrics"]}
+    region = summary.get("region")
+    if region and region.get("num_images", 0):
+        rows["dynamic"] = region["per_image"]
+        rows["dyn (px)"] = region["pixel_weighted"]
+    return {label: rows}
+
+
+def cmd_train(spec: RecipeSpec, args: argparse.Namespace) -> int:
+    cfg = _make_config(spec, args.preset, args.config, args.overrides)
+    if args.run_dir is not None:
+        cfg = replace(cfg, run_dir=args.run_dir)
+    run_dir = Path(cfg.run_dir)
+    train_set = build_dataset(cfg.data, "train")
+    val_set = build_dataset(cfg.data, "val")
+    test_set = None if args.no_eval else build_dataset(cfg.data, "test")
+    seed_everything(cfg.train.seed)
+    task = spec.build_task(cfg)
+    results: dict[str, Any] = {"recipe": spec.name, "preset": cfg.preset, "versions": _versions()}
+    table: dict[str, dict[str, dict[str, float]]] = {}
+    if test_set is not None and args.resume is None:
+        task.eval()
+        before = evaluate_depth(task.predict_batch, test_set, cfg.eval, progress=cfg.train.progress).summary()
+        table.update(_table_rows("untrained (same network)", before))
+        results["untrained"] = before
+    t0 = time.perf_counter()
+    fit = Trainer(task, train_set, val_set, cfg.train, run_dir, config=cfg, preset=cfg.preset).fit(resume=args.resume)
+    results["train"] = {"seconds": time.perf_counter() - t0, "steps": fit.step, "epochs": fit.epoch,
+                        "nonfinite_skipped": fit.nonfinite_skipped, "final": str(fit.final_path)}  # fmt: skip
+    if test_set is None:
+        return 0
+    task.eval()
+    trained = evaluate_depth(task.predict_batch, test_set, cfg.eval, progress=cfg.train.progress).summary()
+    results["trained"] = trained
+    prior = RowPrior().fit(train_set)
+    prior_summary = evaluate_depth(prior, test_set, cfg.eval).summary()
+    results["row_prior"] = prior_summary
+    table = {**_table_rows(f"{spec.name} (trained)", trained), **table, **_table_rows("row prior", prior_summary)}
+    results["protocol"] = to_dict(cfg.eval)
+    results["config"] = to_dict(cfg)
+    text = format_results_table(table)
+    print(f"\n{spec.name}: {len(test_set)} test frames, frames {cfg.data.test_frame_ids}, "  # type: ignore[arg-type]
+          f"{results['train']['steps']} steps in {results['train']['seconds'] / 60:.1f} min")  # fmt: skip
+    print(text)
+    ratio = trained.get("ratio")
+    if ratio:
+        print(f"median scaling ratio (trained): median {ratio['median']:.3f}, std/median {ratio['std_over_median']:.3f}")
+    if torch.distributed.is_available() and torch.distributed.is_initialized() and torch.distributed.get_rank() != 0:
+        return 0
+    run_dir.mkdir(parents=True, exist_ok=True)
+    (run_dir / "results.json").write_text(json.dumps(results, indent=2, default=float))
+    (run_dir / "results.txt").write_text(text + "\n")
+    print(f"results: {run_dir / 'results.json'}")
+    return 0
+
+
+def cmd_evaluate(spec: RecipeSpec, args: argparse.Namespace) -> int:
+    task, cfg = load_task(spec, args.checkpoint, args.overrides)
+    dataset = build_dataset(cfg.data, args.split)
+    summary = evaluate_depth(task.predict_batch, dataset, cfg.eval, progress=cfg.train.progress).summary()
+    print(format_results_table(_table_rows(spec.name, summary)))
+    out = Path(args.output) if args.output else resolve_model_file(args.checkpoint).parent / f"eval_{args.split}.json"
+    out.write_text(json.dumps({"recipe": spec.name, "split": args.split, "metrics": summary,
+                               "protocol": to_dict(cfg.eval), "config": to_dict(cfg),
+                               "versions": _versions()}, indent=2, default=float))  # fmt: skip
+    print(f"results: {out}")
+    return 0
+
+
+def _parser(spec: RecipeSpec) -> argparse.ArgumentParser:
+    p = argparse.ArgumentParser(prog=f"recipes/{spec.name}.py", description=__doc__,
+                                formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    sub = p.add_subparsers(dest="command")
+    t = sub.add_parser("train", help="train (then evaluate on the test split)")
+    t.add_argument("--preset", default=spec.default_preset, help=f"one of {', '.join(spec.presets.names())}")
+    t.add_argument("--config", default=None, help="a YAML config (instead of a preset)")
+    t.add_argument("--run-dir", default=None)
+    t.add_argument("--resume", default=None, help="'latest' or a checkpoint path")
+    t.add_argument("--no-eval", action="store_true", help="skip the test-split evaluation")
+    t.add_argument("overrides", nargs="*", help="config overrides key=value")
+    e = sub.add_parser("evaluate", help="evaluate a trained model")
+    e.add_argument("--checkpoint", required=True, help="a run folder or a model/checkpoint file")
+    e.add_argument("--split", default="test", choices=("val", "test"))
+    e.add_argument("--output", default=None, help="results JSON path")
+    e.add_argument("overrides", nargs="*")
+    try:
+        from dyna_geom.engine import inference
+
+        inference.add_subcommands(sub)
+    except ImportError:  # pragma: no cover - inference module optional while it lands
+        pass
+    return p
+
+
+def main(spec: RecipeSpec, argv: Sequence[str] | None = None) -> int:
+    """Run the recipe's command line; returns the exit code (errors: one line, exit 2)."""
+    argv = list(sys.argv[1:] if argv is None else argv)
+    if not argv or argv[0] not in {"train", "evaluate", "predict", "export", "-h", "--help"}:
+        argv = ["train", *argv]
+    args = _parser(spec).parse_args(argv)
+    try:
+        if args.command == "train":
+            return cmd_train(spec, args)
+        if args.command == "evaluate":
+            return cmd_evaluate(spec, args)
+        from dyna_geom.engine import inference
+
+        return inference.run_subcommand(spec, args)
+    except (ConfigError, ValueError, FileNotFoundError) as err:
+        print(f"error: {err}", file=sys.stderr)
+        return 2

@@ -1,0 +1,291 @@
+"""The self-supervised depth task both recipes train: poses, depth, motion field, objective.
+
+A recipe builds a *depth network* and a :class:`~dyna_geom.nn.MotionNet` and hands them to
+:class:`SelfSupervisedDepthTask`, which implements the engine's task protocol
+(:mod:`dyna_geom.engine.trainer`): one training step is the data flow of DESIGN.md,
+
+1. ``src_T_tgt = motion_net.pose(I_t, I_s)`` for every source ``s``;
+2. ``depth_net(I_t, [I_s], [src_T_tgt], K)`` -> multi-scale sigmoid disparities (and an optional
+   coarse one, trained as one more scale);
+3. disparities upsampled to full resolution -> depth (:func:`~dyna_geom.nn.disp_to_depth`);
+4. with the motion field on: ``motion_net.refine`` runs the paper's ``n`` refinement
+   iterations on the finest depth, giving ``T_res`` per source;
+5. :func:`~dyna_geom.objective.self_supervised_objective`.
+
+The depth-network protocol::
+
+    depth_net(image_tgt (B,3,H,W), images_src [ (B,3,H,W) ], src_T_tgt [ (B,4,4) ], K (B,3,3))
+        -> {"disp": {scale: (B,1,H/2^s,W/2^s) sigmoid}, optional "coarse_disp": (B,1,h,w)}
+
+A single-frame network (the Monodepth2 baseline) simply ignores the sources.
+
+Convention:
+    - batches are DESIGN.md dataset items collated: ``"image"`` ``(B, S, 3, H, W)`` target
+      first, ``"K"`` ``(B, 3, 3)``; ``"depth"`` and ``"dynamic_mask"`` where the data has them;
+    - depth is ``disp_to_depth(sigmoid, min_depth, max_depth)`` (Monodepth2's 0.1 .. 100 m);
+    - the pose network sees the frames in temporal order through ``MotionNet.pose``;
+    - evaluation follows :class:`~dyna_geom.metrics.DepthEvaluator` (median scaling, caps).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from dataclasses import dataclass
+from typing import Any
+
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from dyna_geom.engine.trainer import StepInfo, TrainerConfig
+from dyna_geom.engine.visualize import (
+    colorize_depth,
+    colorize_error,
+    colorize_mask,
+    colorize_motion,
+    image_to_rgb,
+    tile,
+)
+from dyna_geom.metrics import DepthEvaluator
+from dyna_geom.nn import MotionNet, disp_to_depth
+from dyna_geom.objective import ObjectiveOutput, SelfSupervisedObjective
+
+__all__ = ["TaskConfig", "SelfSupervisedDepthTask", "split_frames"]
+
+
+@dataclass
+class TaskConfig:
+    """Settings of the task (a recipe nests it as ``cfg.task``); defaults are the paper's.
+
+    Attributes:
+        min_depth, max_depth: range of the depth decoder's ``disp_to_depth`` (Monodepth2).
+        use_motion: predict the residual motion field (paper section III-C; ablation
+            "Motion").
+        refine_iterations: the paper's iterative refinement ``n`` (6; 0 = one motion head
+            pass without refinement, i.e. the "Refine" ablation off).
+        lr: Adam learning rate (2e-4).
+        betas: Adam betas (0.9, 0.999).
+        lr_drop_epoch: the epoch at which the learning rate drops (15).
+        lr_drop_factor: the factor of that drop (0.1: 2e-4 -> 2e-5).
+        freeze_pose_epoch: freeze the pose network from this epoch on (15); ``None``: never.
+        weight_decay: Adam weight decay (0).
+    """
+
+    min_depth: float = 0.1
+    max_depth: float = 100.0
+    use_motion: bool = True
+    refine_iterations: int = 6
+    lr: float = 2e-4
+    betas: tuple[float, float] = (0.9, 0.999)
+    lr_drop_epoch: int = 15
+    lr_drop_factor: float = 0.1
+    freeze_pose_epoch: int | None = 15
+    weight_decay: float = 0.0
+
+    def __post_init__(self) -> None:
+        if not 0 < self.min_depth < self.max_depth:
+            raise ValueError(
+                f"task.min_depth and task.max_depth must satisfy 0 < min < max, got "
+                f"{self.min_depth} and {self.max_depth}"
+            )
+        if self.refine_iterations < 0:
+            raise ValueError(f"task.refine_iterations must be >= 0, got {self.refine_iterations}")
+        if self.lr <= 0:
+            raise ValueError(f"task.lr must be > 0, got {self.lr}")
+
+
+def split_frames(images: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
+    """``(B, S, 3, H, W)`` -> target ``(B, 3, H, W)`` and the ``S - 1`` sources."""
+    if images.dim() != 5 or images.shape[2] != 3:
+        raise ValueError(
+            f"batch['image'] must have shape (B, S, 3, H, W), got {tuple(images.shape)}"
+        )
+    return images[:, 0], [images[:, i] for i in range(1, images.shape[1])]
+
+
+class SelfSupervisedDepthTask(nn.Module):
+    """Depth network + motion network + objective, as a task for :class:`~dyna_geom.engine.Trainer`.
+
+    Args:
+        depth_net: the depth network (protocol in the module docstring).
+        motion_net: pose (and motion-field) network.
+        objective: the loss.
+        cfg: :class:`TaskConfig`.
+        frame_ids: the training frames, target first (e.g. ``(0, -1, 1)``): the sign of each
+            source's offset tells the pose network the temporal order of the pair.
+        test_frame_ids: the frames of evaluation batches (e.g. ``(0, -1)``).
+    """
+
+    def __init__(
+        self,
+        depth_net: nn.Module,
+        motion_net: MotionNet,
+        objective: SelfSupervisedObjective,
+        cfg: TaskConfig,
+        frame_ids: Sequence[int] = (0, -1, 1),
+        test_frame_ids: Sequence[int] = (0, -1),
+    ) -> None:
+        super().__init__()
+        self.depth_net = depth_net
+        self.motion_net = motion_net
+        self.objective = objective
+        self.cfg = cfg
+        self.frame_ids = tuple(frame_ids)
+        self.test_frame_ids = tuple(test_frame_ids)
+        self.pose_frozen = False
+
+    # ------------------------------------------------------------------ inference graph
+    def poses(
+        self,
+        image_tgt: torch.Tensor,
+        images_src: Sequence[torch.Tensor],
+        offsets: Sequence[int] | None = None,
+    ) -> list[torch.Tensor]:
+        """``src_T_tgt`` for every source; ``offsets`` are the sources' frame offsets (default:
+        all ``-1``, previous frames)."""
+        offsets = [-1] * len(images_src) if offsets is None else list(offsets)
+        if len(offsets) != len(images_src):
+            raise ValueError(f"offsets must have one entry per source, got {len(offsets)} for {len(images_src)}")
+        return [
+            self.motion_net.pose(image_tgt, src, source_before_target=off < 0)
+            for src, off in zip(images_src, offsets)
+        ]
+
+    def disparities(
+        self,
+        image_tgt: torch.Tensor,
+        images_src: Sequence[torch.Tensor],
+        src_T_tgt: Sequence[torch.Tensor],
+        K: torch.Tensor,
+    ) -> list[torch.Tensor]:
+        """The sigmoid disparities, finest scale first (the coarse one, if any, last)."""
+        out = self.depth_net(image_tgt, list(images_src), list(src_T_tgt), K)
+        disps = [out["disp"][s] for s in sorted(out["disp"])]
+        if out.get("coarse_disp") is not None:
+            disps.append(out["coarse_disp"])
+        return disps
+
+    def _to_depth(self, disp: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+        if disp.shape[-2:] != size:
+            disp = F.interpolate(disp, size=size, mode="bilinear", align_corners=False)
+        return disp_to_depth(disp, self.cfg.min_depth, self.cfg.max_depth)[1]
+
+    def forward(
+        self,
+        image_tgt: torch.Tensor,
+        images_src: Sequence[torch.Tensor],
+        K: torch.Tensor,
+        offsets: Sequence[int] | None = None,
+    ) -> torch.Tensor:
+        """Inference: depth ``(B, 1, H, W)`` of ``image_tgt`` given its source frames (test time:
+        the previous frame, ``offsets`` default ``-1`` each; none for a single-frame network)."""
+        src_T_tgt = self.poses(image_tgt, images_src, offsets) if len(images_src) else []
+        disp = self.disparities(image_tgt, images_src, src_T_tgt, K)[0]
+        return self._to_depth(disp, tuple(image_tgt.shape[-2:]))
+
+    # ------------------------------------------------------------------ training
+    def compute(self, batch: Mapping[str, Any]) -> tuple[ObjectiveOutput, dict[str, Any]]:
+        """The full training forward pass; returns the objective and intermediate tensors."""
+        image_tgt, images_src = split_frames(batch["image"])
+        if not images_src:
+            raise ValueError("training needs at least one source frame: batch['image'] has S = 1")
+        K = batch["K"]
+        if len(images_src) != len(self.frame_ids) - 1:
+            raise ValueError(
+                f"batch['image'] holds {len(images_src) + 1} frames, the task trains on frame_ids {self.frame_ids}"
+            )
+        src_T_tgt = self.poses(image_tgt, images_src, self.frame_ids[1:])
+        disps = self.disparities(image_tgt, images_src, src_T_tgt, K)
+        size = tuple(image_tgt.shape[-2:])
+        depths = [self._to_depth(d, size) for d in disps]
+        motions: list[torch.Tensor | None] = [None] * len(images_src)
+        if self.cfg.use_motion:
+            motions = [
+                self.motion_net.refine(image_tgt, src, depths[0], T, K, self.cfg.refine_iterations)[
+                    0
+                ]
+                for src, T in zip(images_src, src_T_tgt)
+            ]
+        out = self.objective(image_tgt, images_src, depths, disps, src_T_tgt, K, motions)
+        return out, {"depth": depths[0], "motions": motions, "src_T_tgt": src_T_tgt}
+
+    def training_step(
+        self, batch: Mapping[str, Any], step_info: StepInfo
+    ) -> tuple[torch.Tensor, dict[str, float]]:
+        out, _ = self.compute(batch)
+        terms = {k: float(v) for k, v in out.terms.items()}
+        terms["loss"] = float(out.loss.detach())
+        return out.loss, terms
+
+    def configure_optimizers(
+        self, cfg: TrainerConfig
+    ) -> tuple[torch.optim.Optimizer, torch.optim.lr_scheduler.LRScheduler | None]:
+        opt = torch.optim.Adam(
+            self.parameters(),
+            lr=self.cfg.lr,
+            betas=self.cfg.betas,
+            weight_decay=self.cfg.weight_decay,
+        )
+        sched = torch.optim.lr_scheduler.MultiStepLR(
+            opt, milestones=[self.cfg.lr_drop_epoch], gamma=self.cfg.lr_drop_factor
+        )
+        return opt, sched
+
+    def on_epoch_start(self, epoch: int) -> None:
+        """Freeze the pose network from ``freeze_pose_epoch`` on (paper: after 15 epochs)."""
+        frozen = self.cfg.freeze_pose_epoch is not None and epoch >= self.cfg.freeze_pose_epoch
+        # the pose network = the shared pair encoder + the pose head; the motion head trains on
+        for p in [*self.motion_net.encoder.parameters(), *self.motion_net.pose_head.parameters()]:
+            p.requires_grad_(not frozen)
+        self.pose_frozen = frozen
+
+    # ------------------------------------------------------------------ evaluation
+    @torch.no_grad()
+    def validation_step(self, batch: Mapping[str, Any]) -> dict[str, float]:
+        out, extra = self.compute(batch)
+        metrics = {"val_loss": float(out.loss), "val_photometric": float(out.terms["photometric"])}
+        if "depth" in batch:
+            ev = DepthEvaluator(min_depth=1e-3, max_depth=80.0)
+            ev.update(extra["depth"], batch["depth"])
+            metrics.update({f"val_{k}": v for k, v in ev.metrics().items()})
+        return metrics
+
+    @torch.no_grad()
+    def predict_batch(self, batch: Mapping[str, Any]) -> torch.Tensor:
+        """Depth of the target frames of a batch, using its source frames (test-time frames)."""
+        image_tgt, images_src = split_frames(batch["image"])
+        ids = self.test_frame_ids if len(images_src) == len(self.test_frame_ids) - 1 else self.frame_ids
+        if len(images_src) != len(ids) - 1:
+            raise ValueError(
+                f"batch['image'] holds {len(images_src) + 1} frames; expected test_frame_ids {self.test_frame_ids}"
+            )
+        return self(image_tgt, images_src, batch["K"], ids[1:])
+
+    @torch.no_grad()
+    def make_picture(self, batch: Mapping[str, Any]) -> np.ndarray:
+        """Input, predicted depth, ground truth, error, motion magnitude, auto-mask: one row per
+        item."""
+        out, extra = self.compute(batch)
+        rows = []
+        for i in range(batch["image"].shape[0]):
+            pred = extra["depth"][i, 0]
+            panels = [image_to_rgb(batch["image"][i, 0]), colorize_depth(pred)]
+            labels = ["input", "predicted depth"]
+            if "depth" in batch:
+                gt = batch["depth"][i, 0]
+                valid = gt > 0
+                scale = (gt[valid].median() / pred[valid].median()) if bool(valid.any()) else 1.0
+                err = torch.where(
+                    valid, (pred * scale - gt).abs() / gt.clamp(min=1e-3), torch.zeros_like(gt)
+                )
+                panels += [colorize_depth(gt, valid=valid), colorize_error(err, valid=valid)]
+                labels += ["ground truth", "abs rel error"]
+            motion = extra["motions"][0]
+            if motion is not None:
+                panels.append(colorize_motion(motion[i]))
+                labels.append("|T_res| (t-1)")
+            panels.append(colorize_mask(out.mask[i, 0]))
+            labels.append("auto-mask")
+            rows.append(tile(panels, labels, columns=len(panels)))
+        return np.concatenate(rows, 0)

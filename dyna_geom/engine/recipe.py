@@ -1,0 +1,266 @@
+"""What both recipes share besides the loop: data, loss and evaluation settings, dataset
+construction, the evaluation runner, the row-prior reference and the results table.
+
+A recipe (``recipes/dyna_depthformer.py``, ``recipes/monodepth2.py``) defines its model config
+and ``build_task(cfg)``; everything else comes from here and from :mod:`dyna_geom.engine.cli`.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Mapping
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+import torch
+from torch.utils.data import DataLoader, Dataset
+
+from dyna_geom.metrics import DepthEvaluator
+from dyna_geom.objective import LossWeights, SelfSupervisedObjective
+
+__all__ = [
+    "DataConfig",
+    "LossConfig",
+    "EvalConfig",
+    "build_dataset",
+    "build_objective",
+    "evaluate_depth",
+    "RowPrior",
+    "format_results_table",
+]
+
+
+@dataclass
+class DataConfig:
+    """Which data to train and evaluate on.
+
+    Attributes:
+        dataset: ``"synthetic"`` (built in, the default), ``"kitti"`` or ``"cityscapes"``.
+        root: dataset folder (KITTI raw / Cityscapes); unused for the synthetic scenes.
+        height, width: network input size, multiples of 32.
+        frame_ids: training frames, target first (paper: ``(0, -1, 1)``).
+        test_frame_ids: frames at test time (paper: ``(0, -1)``; ``(0, -1, 1)`` optional).
+        train_split, val_split, test_split: split files (KITTI: ``folder frame side`` lines;
+            Cityscapes: split names); ignored for the synthetic scenes.
+        train_length, val_length, test_length: synthetic split sizes.
+        seed: the synthetic world's seed.
+        augment: frame-consistent flip + colour jitter during training.
+        cache: keep rendered synthetic items in memory.
+        gt: KITTI ground truth for evaluation: ``"velodyne"`` (eigen) or ``"improved"``
+            (eigen_benchmark).
+    """
+
+    dataset: Literal["synthetic", "kitti", "cityscapes"] = "synthetic"
+    root: str | None = None
+    height: int = 192
+    width: int = 640
+    frame_ids: tuple[int, ...] = (0, -1, 1)
+    test_frame_ids: tuple[int, ...] = (0, -1)
+    train_split: str | None = None
+    val_split: str | None = None
+    test_split: str | None = None
+    train_length: int = 2000
+    val_length: int = 100
+    test_length: int = 200
+    seed: int = 0
+    augment: bool = True
+    cache: bool = True
+    gt: Literal["velodyne", "improved"] = "velodyne"
+
+    def __post_init__(self) -> None:
+        if self.height % 32 or self.width % 32 or self.height <= 0 or self.width <= 0:
+            raise ValueError(
+                f"data.height and data.width must be positive multiples of 32, got "
+                f"{self.height}x{self.width}"
+            )
+        for name in ("frame_ids", "test_frame_ids"):
+            ids = tuple(getattr(self, name))
+            if not ids or ids[0] != 0 or len(set(ids)) != len(ids):
+                raise ValueError(f"data.{name} must start with 0 and be distinct, got {ids}")
+        if len(self.frame_ids) < 2:
+            raise ValueError(f"data.frame_ids needs at least one source frame, got {self.frame_ids}")
+
+    def check_paths(self) -> None:
+        """Raise (one line) unless the dataset's files can be found: run before any work."""
+        if self.dataset == "synthetic":
+            return
+        if self.root is None:
+            raise ValueError(f"data.root is required for data.dataset={self.dataset!r}")
+        if not Path(self.root).is_dir():
+            raise ValueError(f"data.root {self.root!r} does not exist or is not a folder")
+
+
+@dataclass
+class LossConfig:
+    """The objective (paper section III-D); defaults are the paper's.
+
+    Attributes:
+        photometric, motion_smoothness, depth_smoothness, sparsity: the weights
+            ``{1, 0.01, 0.001, 0.01}``.
+        automask: Monodepth2's auto-mask (the "Mask" ablation of Table IV).
+        validity: mask samples outside the source image / behind the camera.
+        alpha: SSIM weight of the photometric error (0.85).
+        smoothness: ``"monodepth2"`` or the paper's ``"squared"`` form.
+    """
+
+    photometric: float = 1.0
+    motion_smoothness: float = 0.01
+    depth_smoothness: float = 0.001
+    sparsity: float = 0.01
+    automask: bool = True
+    validity: bool = True
+    alpha: float = 0.85
+    smoothness: Literal["monodepth2", "squared"] = "monodepth2"
+
+
+@dataclass
+class EvalConfig:
+    """The evaluation protocol (see :class:`~dyna_geom.metrics.DepthEvaluator`).
+
+    Attributes:
+        protocol: ``"none"`` (synthetic: every valid pixel), ``"eigen"``, ``"eigen_benchmark"``
+            or ``"cityscapes"``.
+        median_scaling: per-image median scaling (self-supervised monocular models).
+        min_depth, max_depth: the GT range and prediction caps (1e-3, 80).
+        batch_size: evaluation batch size.
+    """
+
+    protocol: Literal["none", "eigen", "eigen_benchmark", "cityscapes"] = "none"
+    median_scaling: bool = True
+    min_depth: float = 1e-3
+    max_depth: float = 80.0
+    batch_size: int = 8
+
+
+def build_dataset(data: DataConfig, split: Literal["train", "val", "test"]) -> Dataset[Any]:
+    """The dataset of ``split`` with the frames of that split (test: ``test_frame_ids``)."""
+    data.check_paths()
+    frame_ids = data.test_frame_ids if split == "test" else data.frame_ids
+    augment = data.augment and split == "train"
+    if data.dataset == "synthetic":
+        from dyna_geom.data import SyntheticScenes
+
+        length = {"train": data.train_length, "val": data.val_length, "test": data.test_length}[split]
+        return SyntheticScenes(
+            split, height=data.height, width=data.width, frame_ids=frame_ids, seed=data.seed,
+            length=length, augment=augment, cache=data.cache,
+        )  # fmt: skip
+    split_spec = {"train": data.train_split, "val": data.val_split, "test": data.test_split}[split]
+    if split_spec is None:
+        raise ValueError(f"data.{split}_split is required for data.dataset={data.dataset!r}")
+    root = str(data.root)
+    if data.dataset == "kitti":
+        from dyna_geom.data import KITTIRaw
+
+        return KITTIRaw(
+            root, split_spec, height=data.height, width=data.width, frame_ids=frame_ids,
+            gt=data.gt if split == "test" else None, augment=augment,
+        )  # fmt: skip
+    from dyna_geom.data import CityscapesSequences
+
+    return CityscapesSequences(
+        root, split_spec, height=data.height, width=data.width, frame_ids=frame_ids,
+        augment=augment,
+    )  # fmt: skip
+
+
+def build_objective(loss: LossConfig, use_motion: bool) -> SelfSupervisedObjective:
+    """The objective of :mod:`dyna_geom.objective` from a :class:`LossConfig`."""
+    weights = LossWeights(
+        photometric=loss.photometric,
+        motion_smoothness=loss.motion_smoothness if use_motion else 0.0,
+        depth_smoothness=loss.depth_smoothness,
+        sparsity=loss.sparsity if use_motion else 0.0,
+    )
+    return SelfSupervisedObjective(
+        weights, use_automask=loss.automask, use_validity=loss.validity, alpha=loss.alpha,
+        smoothness=loss.smoothness,
+    )  # fmt: skip
+
+
+def _collated(dataset: Dataset[Any], batch_size: int) -> DataLoader[Any]:
+    return DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=0)
+
+
+@torch.no_grad()
+def evaluate_depth(
+    predict: Callable[[Mapping[str, Any]], torch.Tensor],
+    dataset: Dataset[Any],
+    cfg: EvalConfig,
+    device: torch.device | str = "cpu",
+    region_key: str | None = "dynamic_mask",
+    progress: bool = False,
+) -> DepthEvaluator:
+    """Run ``predict(batch) -> depth (B, 1, H, W)`` over ``dataset`` and accumulate the metrics.
+
+    Items need ``"depth"`` ground truth; ``region_key`` (if the items have it) adds the region
+    rows (dynamic objects).
+    """
+    ev = DepthEvaluator(
+        protocol=cfg.protocol, median_scaling=cfg.median_scaling, min_depth=cfg.min_depth,
+        max_depth=cfg.max_depth,
+    )  # fmt: skip
+    loader = _collated(dataset, cfg.batch_size)
+    if progress:
+        from tqdm.auto import tqdm
+
+        loader = tqdm(loader, desc="evaluate", leave=False)  # type: ignore[assignment]
+    for batch in loader:
+        batch = {k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
+        if "depth" not in batch:
+            raise ValueError("evaluation needs ground truth: the dataset items have no 'depth'")
+        pred = predict(batch)
+        region = batch.get(region_key) if region_key else None
+        ev.update(pred.float().cpu(), batch["depth"].float().cpu(),
+                  region=None if region is None else region.cpu() > 0.5)  # fmt: skip
+    return ev
+
+
+class RowPrior:
+    """A predictor that knows only the image row: the median training depth of each row.
+
+    The reference point "knows the layout of a street, not the image": a trained model must do
+    clearly better. Fitted on ground truth of the training split (valid pixels only); rows
+    without any valid pixel get the overall median.
+    """
+
+    def __init__(self) -> None:
+        self.row_depth: torch.Tensor | None = None
+
+    def fit(self, dataset: Dataset[Any], max_items: int = 400) -> RowPrior:
+        """Fit on up to ``max_items`` items' ``"depth"``."""
+        n = min(len(dataset), max_items)  # type: ignore[arg-type]
+        if n == 0:
+            raise ValueError("RowPrior.fit needs a non-empty dataset")
+        depths = torch.stack([dataset[i]["depth"][0] for i in range(n)])  # (N, H, W)
+        valid = depths > 0
+        overall = depths[valid].median()
+        rows = []
+        for r in range(depths.shape[1]):
+            d = depths[:, r][valid[:, r]]
+            rows.append(d.median() if d.numel() else overall)
+        self.row_depth = torch.stack(rows)
+        return self
+
+    def __call__(self, batch: Mapping[str, Any]) -> torch.Tensor:
+        if self.row_depth is None:
+            raise RuntimeError("RowPrior must be fitted before use")
+        B, _, H, W = batch["depth"].shape
+        if H != self.row_depth.numel():
+            raise ValueError(f"RowPrior was fitted on {self.row_depth.numel()} rows, got height {H}")
+        return self.row_depth.to(batch["depth"].device).view(1, 1, H, 1).expand(B, 1, H, W).clone()
+
+
+_COLUMNS = (("abs_rel", "AbsRel"), ("sq_rel", "SqRel"), ("rmse", "RMSE"), ("rmse_log", "RMSE_log"),
+            ("a1", "d<1.25"), ("a2", "d<1.25^2"), ("a3", "d<1.25^3"))  # fmt: skip
+
+
+def format_results_table(rows: Mapping[str, Mapping[str, Mapping[str, float]]]) -> str:
+    """The paper's table: one line per (model, region); ``rows[model][region][metric]``."""
+    head = f"{'model':<28} {'region':<9}" + "".join(f"{t:>10}" for _, t in _COLUMNS)
+    lines = [head, "-" * len(head)]
+    for model, regions in rows.items():
+        for region, m in regions.items():
+            cells = "".join(f"{m.get(k, float('nan')):>10.3f}" for k, _ in _COLUMNS)
+            lines.append(f"{model:<28} {region:<9}{cells}")
+    return "\n".join(lines)

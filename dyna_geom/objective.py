@@ -1,0 +1,217 @@
+"""The complete self-supervised objective of Dyna-DepthFormer (and, with the motion terms off,
+of Monodepth2): multi-scale minimum reprojection with auto-masking and warp validity, edge-aware
+depth smoothness, motion-field smoothness and group sparsity.
+
+.. math::
+
+    L = \\lambda_p L_p + \\lambda_{st} L_{st} + \\lambda_{sd} L_{sd} + \\lambda_{sp} L_{sp},
+    \\qquad \\{\\lambda_p, \\lambda_{st}, \\lambda_{sd}, \\lambda_{sp}\\} = \\{1, 0.01, 0.001, 0.01\\}
+
+(paper, section III-D and IV-B). This module only composes the layers of
+:mod:`dyna_geom.warping` and :mod:`dyna_geom.losses`; it holds no maths of its own.
+
+Convention:
+    - every scale's depth is evaluated **at full resolution** (Monodepth2: the decoder's
+      disparity at scale ``s`` is upsampled to ``H x W`` before warping), so the photometric
+      term of each scale compares full-resolution images;
+    - the depth smoothness of scale ``s`` is computed on that scale's own disparity against
+      the target image resized to it, divided by ``2**s`` (Monodepth2);
+    - the photometric term of a scale is the mean of the per-pixel minimum over the pixels
+      that count (auto-mask and validity), 0 when none count; the scales are averaged;
+    - the motion field of each source (``(B, 3, H, W)``, source frame) is shared by all scales;
+      ``L_st`` and ``L_sp`` are averaged over sources.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass, field
+
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from dyna_geom._checks import check_bchw
+from dyna_geom.losses import (
+    edge_aware_smoothness,
+    group_sparsity,
+    masked_mean,
+    min_reprojection,
+    motion_smoothness,
+    photometric_error,
+)
+from dyna_geom.warping import warp
+
+__all__ = ["LossWeights", "ObjectiveOutput", "self_supervised_objective", "SelfSupervisedObjective"]
+
+
+@dataclass(frozen=True)
+class LossWeights:
+    """The weights of the four terms; defaults are the paper's (section IV-B)."""
+
+    photometric: float = 1.0
+    motion_smoothness: float = 0.01
+    depth_smoothness: float = 0.001
+    sparsity: float = 0.01
+
+
+@dataclass
+class ObjectiveOutput:
+    """What :func:`self_supervised_objective` returns.
+
+    Attributes:
+        loss: the scalar to minimise.
+        terms: the unweighted terms (``photometric``, ``depth_smoothness``,
+            ``motion_smoothness``, ``sparsity``) and ``counted`` (share of pixels in the loss at
+            scale 0), detached.
+        mask: ``(B, 1, H, W)`` bool, the pixels that counted at scale 0 (auto-mask & validity).
+        warped: the warped sources at scale 0, one ``(B, 3, H, W)`` per source.
+    """
+
+    loss: torch.Tensor
+    terms: dict[str, torch.Tensor]
+    mask: torch.Tensor
+    warped: list[torch.Tensor] = field(default_factory=list)
+
+
+def self_supervised_objective(
+    image_tgt: torch.Tensor,
+    images_src: Sequence[torch.Tensor],
+    depths: Sequence[torch.Tensor],
+    disps: Sequence[torch.Tensor],
+    src_T_tgt: Sequence[torch.Tensor],
+    K: torch.Tensor,
+    motions: Sequence[torch.Tensor | None] | None = None,
+    weights: LossWeights = LossWeights(),
+    use_automask: bool = True,
+    use_validity: bool = True,
+    alpha: float = 0.85,
+    smoothness: str = "monodepth2",
+) -> ObjectiveOutput:
+    """Multi-scale self-supervised loss of one training step.
+
+    Args:
+        image_tgt: ``(B, 3, H, W)`` target frame.
+        images_src: the source frames, each ``(B, 3, H, W)``.
+        depths: per scale, the depth **upsampled to** ``(B, 1, H, W)``.
+        disps: per scale, the disparity at its own resolution (for the smoothness term).
+        src_T_tgt: per source, ``(B, 4, 4)``.
+        K: ``(B, 3, 3)`` pixel intrinsics at ``H x W``.
+        motions: per source, the residual motion field ``(B, 3, H, W)`` or ``None`` (rigid).
+        weights: the term weights.
+        use_automask: Monodepth2's auto-mask (the paper's "Mask" ablation).
+        use_validity: drop samples that fall outside the source image or behind the camera.
+        alpha: SSIM weight of the photometric error.
+        smoothness: ``"monodepth2"`` (first-order, mean-normalised disparity) or ``"squared"``
+            (the paper's ``(grad D e^{-grad I})^2``).
+
+    Returns:
+        :class:`ObjectiveOutput`.
+    """
+    check_bchw(image_tgt, "image_tgt", channels=3)
+    if len(images_src) == 0:
+        raise ValueError("images_src must hold at least one source frame, got none")
+    if len(src_T_tgt) != len(images_src):
+        raise ValueError(f"src_T_tgt must have one pose per source: {len(src_T_tgt)} poses, {len(images_src)} sources")
+    if len(depths) == 0 or len(depths) != len(disps):
+        raise ValueError(f"depths and disps must be non-empty and of equal length, got {len(depths)} and {len(disps)}")
+    motions = list(motions) if motions is not None else [None] * len(images_src)
+    if len(motions) != len(images_src):
+        raise ValueError(f"motions must have one entry per source: {len(motions)} for {len(images_src)} sources")
+
+    identity = None
+    if use_automask:
+        identity = torch.cat([photometric_error(src, image_tgt, alpha) for src in images_src], 1)
+
+    photo_terms, smooth_terms = [], []
+    mask0 = torch.ones_like(image_tgt[:, :1], dtype=torch.bool)
+    warped0: list[torch.Tensor] = []
+    for s, (depth, disp) in enumerate(zip(depths, disps)):
+        errors, valids = [], []
+        for i, (src, T) in enumerate(zip(images_src, src_T_tgt)):
+            warped, valid = warp(src, depth, T, K, motion=motions[i])
+            errors.append(photometric_error(warped, image_tgt, alpha))
+            valids.append(valid)
+            if s == 0:
+                warped0.append(warped)
+        per_pixel, mask = min_reprojection(
+            torch.cat(errors, 1), identity, torch.cat(valids, 1) if use_validity else None
+        )
+        photo_terms.append(masked_mean(per_pixel, mask))
+        if s == 0:
+            mask0 = mask
+        guide = image_tgt if disp.shape[-2:] == image_tgt.shape[-2:] else F.interpolate(
+            image_tgt, size=disp.shape[-2:], mode="bilinear", align_corners=False
+        )
+        smooth = edge_aware_smoothness(disp, guide, squared=smoothness == "squared")
+        smooth_terms.append(smooth / (2**s))
+
+    L_p = torch.stack(photo_terms).mean()
+    L_sd = torch.stack(smooth_terms).mean()
+    active = [m for m in motions if m is not None]
+    zero = image_tgt.new_zeros(())
+    L_st = torch.stack([motion_smoothness(m, depths[0]) for m in active]).mean() if active else zero
+    L_sp = torch.stack([group_sparsity(m) for m in active]).mean() if active else zero
+    loss = (
+        weights.photometric * L_p
+        + weights.depth_smoothness * L_sd
+        + weights.motion_smoothness * L_st
+        + weights.sparsity * L_sp
+    )
+    terms = {
+        "photometric": L_p.detach(),
+        "depth_smoothness": L_sd.detach(),
+        "motion_smoothness": L_st.detach(),
+        "sparsity": L_sp.detach(),
+        "counted": mask0.float().mean().detach(),
+    }
+    return ObjectiveOutput(loss=loss, terms=terms, mask=mask0, warped=warped0)
+
+
+class SelfSupervisedObjective(nn.Module):
+    """Module form of :func:`self_supervised_objective` holding its settings.
+
+    Example:
+        >>> obj = SelfSupervisedObjective()
+        >>> obj
+        SelfSupervisedObjective(weights=LossWeights(photometric=1.0, motion_smoothness=0.01, depth_smoothness=0.001, sparsity=0.01), use_automask=True, use_validity=True, alpha=0.85, smoothness='monodepth2')
+    """
+
+    def __init__(
+        self,
+        weights: LossWeights = LossWeights(),
+        use_automask: bool = True,
+        use_validity: bool = True,
+        alpha: float = 0.85,
+        smoothness: str = "monodepth2",
+    ) -> None:
+        super().__init__()
+        if smoothness not in ("monodepth2", "squared"):
+            raise ValueError(f"smoothness must be 'monodepth2' or 'squared', got {smoothness!r}")
+        self.weights = weights
+        self.use_automask = use_automask
+        self.use_validity = use_validity
+        self.alpha = alpha
+        self.smoothness = smoothness
+
+    def forward(
+        self,
+        image_tgt: torch.Tensor,
+        images_src: Sequence[torch.Tensor],
+        depths: Sequence[torch.Tensor],
+        disps: Sequence[torch.Tensor],
+        src_T_tgt: Sequence[torch.Tensor],
+        K: torch.Tensor,
+        motions: Sequence[torch.Tensor | None] | None = None,
+    ) -> ObjectiveOutput:
+        return self_supervised_objective(
+            image_tgt, images_src, depths, disps, src_T_tgt, K, motions,
+            weights=self.weights, use_automask=self.use_automask, use_validity=self.use_validity,
+            alpha=self.alpha, smoothness=self.smoothness,
+        )  # fmt: skip
+
+    def extra_repr(self) -> str:
+        return (
+            f"weights={self.weights}, use_automask={self.use_automask}, "
+            f"use_validity={self.use_validity}, alpha={self.alpha}, smoothness={self.smoothness!r}"
+        )
