@@ -2,7 +2,6 @@
 
 from __future__ import annotations
 
-import io
 from unittest import mock
 
 import pytest
@@ -348,20 +347,20 @@ class _TwoSources(torch.nn.Module):
 
 
 @pytest.mark.slow
-def test_onnx_export_matches_pytorch():
+def test_onnx_export_matches_pytorch(tmp_path):
     ort = pytest.importorskip("onnxruntime", reason="onnxruntime is not installed")
     pytest.importorskip("onnxscript", reason="onnxscript (torch.onnx dynamo exporter) missing")
     torch.manual_seed(0)
     model = _TwoSources(TemporalCrossAttention(16, num_heads=4, num_points=2)).eval()
     ft, fs, d, T, K = _inputs(B=1, C=16, h=6, w=8, S=2, dtype=torch.float32)
     args = (ft, fs[0], fs[1], d, T[0], T[1], K.contiguous())
-    buf = io.BytesIO()
+    path = tmp_path / "tca.onnx"
     # geometry._rays uses torch.linalg.inv, which has no ONNX operator; stand in the
     # closed-form inverse for the export (see the report: the lead's geometry should use it)
     with mock.patch("torch.linalg.inv", _inverse_3x3), torch.no_grad():
         expected = model(*args)
-        torch.onnx.export(model, args, buf, opset_version=17, dynamo=True)
-    sess = ort.InferenceSession(buf.getvalue(), providers=["CPUExecutionProvider"])
+        torch.onnx.export(model, args, str(path), opset_version=17, dynamo=True)
+    sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
     names = [i.name for i in sess.get_inputs()]
     out = sess.run(None, {n: a.numpy() for n, a in zip(names, args)})[0]
     torch.testing.assert_close(torch.from_numpy(out), expected, rtol=1e-4, atol=1e-5)

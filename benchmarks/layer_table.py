@@ -1,0 +1,169 @@
+"""Output shapes and parameter counts of every dyna_geom.nn layer at the paper's settings.
+
+ResNet-50 encoder, M = 8 heads, K = P = 4 points, a 192x640 input, batch 1. The temporal
+layers are listed at each pyramid level where a recipe may place them (the paper does not say
+which); one source frame. Writes ``docs/layers.md``.
+
+Run: ``python benchmarks/layer_table.py [--output docs/layers.md]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+from pathlib import Path
+
+import torch
+from torch import nn
+
+from dyna_geom.geometry import scale_intrinsics
+from dyna_geom.nn import (
+    CoarseDepthHead,
+    DeformableSelfAttention,
+    HRDepthDecoder,
+    MotionNet,
+    ResNetEncoder,
+    TemporalCrossAttention,
+    project_reference_points,
+)
+
+ROOT = Path(__file__).resolve().parent.parent
+H, W, HEADS, POINTS = 192, 640, 8, 4
+
+
+def params(m: nn.Module) -> int:
+    return sum(p.numel() for p in m.parameters())
+
+
+def shape(t: torch.Tensor) -> str:
+    return "x".join(str(s) for s in t.shape)
+
+
+def build_rows() -> list[tuple[str, str, str, int]]:
+    """(layer, input, output, parameters) rows."""
+    torch.manual_seed(0)
+    rows: list[tuple[str, str, str, int]] = []
+    image = torch.rand(1, 3, H, W)
+    K = torch.tensor([[[0.58 * W, 0, W / 2 - 0.5], [0, 1.92 * H, H / 2 - 0.5], [0, 0, 1.0]]])
+    T = torch.eye(4)[None].clone()
+    T[0, 2, 3] = -0.5
+    with torch.no_grad():
+        enc = ResNetEncoder(50).eval()
+        feats = enc(image)
+        stages = [("conv1+bn1", nn.ModuleList([enc.conv1, enc.bn1]))] + [
+            (f"layer{i}", getattr(enc, f"layer{i}")) for i in range(1, 5)
+        ]
+        for (name, mod), f, s in zip(stages, feats, (2, 4, 8, 16, 32)):
+            rows.append((f"ResNetEncoder(50).{name} (stride {s})", "", shape(f), params(mod)))
+        rows.append(("ResNetEncoder(50) total", shape(image), "5 maps", params(enc)))
+        for level in (2, 3, 4):
+            f = feats[level]
+            C, h, w = f.shape[1:]
+            Kf = scale_intrinsics(K, w / W, h / H)
+            head = CoarseDepthHead(C).eval()
+            _, depth = head(f)
+            rows.append(
+                (
+                    f"CoarseDepthHead({C}) @ stride {2 ** (level + 1)}",
+                    shape(f),
+                    f"disp, depth {shape(depth)}",
+                    params(head),
+                )
+            )
+            unit, valid = project_reference_points(depth, T, Kf)
+            rows.append(
+                (
+                    "project_reference_points",
+                    f"depth {shape(depth)}",
+                    f"unit {shape(unit)}, valid {shape(valid)}",
+                    0,
+                )
+            )
+            tca = TemporalCrossAttention(C, HEADS, POINTS).eval()
+            out = tca(f, [f.clone()], depth, [T], Kf)
+            rows.append(
+                (
+                    f"TemporalCrossAttention({C}, M={HEADS}, K={POINTS})",
+                    f"{shape(f)} + 1 source",
+                    shape(out),
+                    params(tca),
+                )
+            )
+            rows.append(("  of which DeformableAttention", "", "", params(tca.attention)))
+            rows.append(("  of which fusion Linear", "", "", params(tca.fuse)))
+            rows.append(
+                (
+                    "  of which FFN (4C) + 2 LayerNorm",
+                    "",
+                    "",
+                    params(tca.ffn) + params(tca.norm1) + params(tca.norm2),
+                )
+            )
+            dsa = DeformableSelfAttention(C, HEADS, POINTS).eval()
+            rows.append(
+                (
+                    f"DeformableSelfAttention({C}, M={HEADS}, K={POINTS})",
+                    shape(out),
+                    shape(dsa(out)),
+                    params(dsa),
+                )
+            )
+        dec = HRDepthDecoder(enc.num_channels).eval()
+        disps = dec(feats)
+        rows.append(
+            (
+                "HRDepthDecoder(ResNet-50 channels)",
+                "5 maps",
+                ", ".join(f"scale {k}: {shape(v)}" for k, v in disps.items()),
+                params(dec),
+            )
+        )
+        for layers in (18, 50):
+            net = MotionNet(layers).eval()
+            pose = net.pose(image, image)
+            motion = net.motion_field(image, image)
+            rows.append(
+                (
+                    f"MotionNet({layers}).encoder (pair input)",
+                    f"2 x {shape(image)}",
+                    "5 maps",
+                    params(net.encoder),
+                )
+            )
+            rows.append((f"MotionNet({layers}).pose", "", shape(pose), params(net.pose_head)))
+            rows.append(
+                (f"MotionNet({layers}).motion_field", "", shape(motion), params(net.motion_head))
+            )
+    return rows
+
+
+def render(rows: list[tuple[str, str, str, int]]) -> str:
+    lines = [
+        "# dyna_geom.nn layers at the paper's settings",
+        "",
+        "Generated by `python benchmarks/layer_table.py` (do not edit by hand). ResNet-50 "
+        f"encoder, M = {HEADS} heads, K = {POINTS} sampling points, input 1x3x{H}x{W}, one "
+        "source frame. The paper does not say at which pyramid level the temporal layers sit, "
+        "so they are listed at strides 8, 16 and 32 (their embed_dim is that level's channels). "
+        "Parameter counts exclude buffers (BatchNorm statistics, normalisation constants); the "
+        "encoder has no classifier `fc` (torchvision's ResNet-50 has 25,557,032 parameters "
+        "with it, 23,508,032 without).",
+        "",
+        "| layer | input | output | parameters |",
+        "|---|---|---|---:|",
+    ]
+    for name, inp, out, n in rows:
+        lines.append(f"| {name} | {inp} | {out} | {n:,} |")
+    return "\n".join(lines) + "\n"
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(description=__doc__.splitlines()[0])
+    p.add_argument("--output", default=str(ROOT / "docs" / "layers.md"))
+    args = p.parse_args()
+    text = render(build_rows())
+    Path(args.output).write_text(text)
+    print(text)
+
+
+if __name__ == "__main__":
+    main()
