@@ -95,7 +95,8 @@ def deformable_attention(
           ``grid_sample(align_corners=False)`` with ``grid = 2 * unit - 1`` (the same choice as
           :data:`dyna_geom.geometry.ALIGN_CORNERS`).
         - bilinear interpolation, zeros outside the map (``padding_mode="zeros"``): a sample
-          half a pixel or more outside the border fades to zero.
+          half a pixel or more outside the border fades to zero; locations far outside
+          (including ``inf``) read exactly zero with a zero gradient.
         - dtype: half/bfloat16 inputs are computed in float32 (autocast is disabled inside);
           float32/float64 are kept. The output has the dtype of ``value``.
         - validated: ranks, the relations between the shapes, ``sum H_l W_l``. Not validated:
@@ -160,7 +161,10 @@ def _deformable_attention_core(
     B, _, M, D = value.shape
     _, N, _, L, P, _ = sampling_locations.shape
     value_levels = value.split([h * w for h, w in shapes], dim=1)
-    grids = 2.0 * sampling_locations - 1.0  # unit -> [-1, 1] for align_corners=False
+    # unit -> [-1, 1] for align_corners=False. Beyond +-2 every bilinear tap lies outside the
+    # map (zeros), so the clamp changes no value; it keeps runaway offsets (even inf) finite
+    # for the sampler's integer maths.
+    grids = (2.0 * sampling_locations - 1.0).clamp(-2.0, 2.0)
     sampled = []
     for lvl, (h, w) in enumerate(shapes):
         # (B, h*w, M, D) -> (B*M, D, h, w)

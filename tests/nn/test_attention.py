@@ -244,3 +244,15 @@ def test_errors_name_the_argument():
         m(torch.randn(1, 3, 8), torch.rand(1, 3, 1, 2), torch.randn(1, 5, 8), [(2, 2)])
     with pytest.raises(ValueError, match="embed_dim"):
         DeformableAttention(10, num_heads=3)
+
+
+def test_far_away_and_infinite_locations_read_zero():
+    value, loc, attn = _random_inputs(B=1, N=2, shapes=[(3, 4)])
+    loc = loc.clone()
+    loc[0, 0] = 1e12
+    loc[0, 1] = float("-inf")
+    loc.requires_grad_(True)
+    out = deformable_attention(value, [(3, 4)], loc, attn)
+    assert torch.equal(out, torch.zeros_like(out))
+    out.sum().backward()
+    assert torch.isfinite(loc.grad).all()
