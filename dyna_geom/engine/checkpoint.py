@@ -221,11 +221,13 @@ def load_checkpoint(
         state = torch.load(
             io.BytesIO(payload), map_location=map_location, weights_only=weights_only
         )
-    except (
-        Exception
-    ) as err:  # pragma: no cover - digest matched, so this is a pickling policy issue
-        first = str(err).splitlines()[0] if str(err) else type(err).__name__
-        raise CheckpointError(f"cannot unpickle checkpoint {path}: {first}") from err
+    except Exception as err:  # digest matched: a pickling-policy problem, not corruption
+        lines = [ln.strip() for ln in str(err).splitlines() if ln.strip()]
+        detail = [ln for ln in lines if "Unsupported global" in ln]
+        first = (detail or lines or [type(err).__name__])[0]
+        raise CheckpointError(
+            f"cannot unpickle checkpoint {path} (weights_only={weights_only}): {first}"
+        ) from err
     if not isinstance(state, dict):
         raise CheckpointError(f"checkpoint {path} holds a {type(state).__name__}, not a dict")
     if expected:

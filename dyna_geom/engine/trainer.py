@@ -398,7 +398,7 @@ class Trainer:
             "preset": self.preset,
             "config_fingerprint": self.fingerprint,
             "world_size": self.dist.world_size,
-            "torch": torch.__version__,
+            "torch": str(torch.__version__),
             "dyna_geom": __version__,
         }
 
@@ -742,7 +742,11 @@ class Trainer:
                 if batch_in_epoch >= steps_per_epoch:  # the epoch is complete
                     if scheduler is not None and cfg.scheduler_interval == "epoch":
                         scheduler.step()
-                    if cfg.val_every_epochs and (epoch + 1) % cfg.val_every_epochs == 0:
+                    if (
+                        cfg.val_every_epochs
+                        and (epoch + 1) % cfg.val_every_epochs == 0
+                        and self._last_val_step != step
+                    ):
                         val_metrics = self.validate(step, epoch) or val_metrics
                     epoch, batch_in_epoch = epoch + 1, 0
                     if cfg.ckpt_every_epochs and epoch % cfg.ckpt_every_epochs == 0:
