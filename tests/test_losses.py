@@ -385,7 +385,9 @@ def test_masked_mean_zero_size_mask() -> None:
     m = masked_mean(loss, empty)
     m.backward()
     assert (
-        float(m.detach()) == 0.0 and torch.isfinite(loss.grad).all() and float(loss.grad.abs().max()) == 0.0
+        float(m.detach()) == 0.0
+        and torch.isfinite(loss.grad).all()
+        and float(loss.grad.abs().max()) == 0.0
     )
     full = torch.ones(2, 1, 3, 3, dtype=torch.bool)
     torch.testing.assert_close(masked_mean(loss, full), loss.mean())

@@ -214,10 +214,6 @@ def test_evaluator_parity_monodepth2_loop(split: str, median_scaling: bool) -> N
     sizes = [(60, 200), (57, 190), (62, 205)]  # KITTI-like aspect, varying per image
     gts = [_sparse_gt(H, W, rng) for H, W in sizes]
     disps = [_pred_disp_for(g, 24, 80, rng) for g in gts]
-    if (
-        split == "none"
-    ):  # our "none" = valid range, no crop; the loop's range-only branch is cityscapes'
-        ref_split_gts = gts
     ev = DepthEvaluator(protocol=split, median_scaling=median_scaling)
     for d, g in zip(disps, gts):
         ev.update(torch.from_numpy(d)[None, None], torch.from_numpy(g), pred_is_disparity=True)
