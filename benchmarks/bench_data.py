@@ -21,13 +21,15 @@ from dyna_geom.data import SyntheticScenes  # noqa: E402
 from dyna_geom.data.textures import texture_bank  # noqa: E402
 
 
-def _fps(ds: SyntheticScenes, n: int) -> tuple[float, float]:
-    t0 = time.perf_counter()
+def _fps(ds: SyntheticScenes, n: int) -> tuple[float, float, float]:
+    """Frames per second by wall clock, ms per frame, and frames per CPU-second of this process
+    (the CPU figure is what one free core gives; the wall figure drops on a shared machine)."""
+    t0, c0 = time.perf_counter(), time.process_time()
     for i in range(n):
         ds[i]
-    dt = time.perf_counter() - t0
+    dt, dc = time.perf_counter() - t0, time.process_time() - c0
     frames = n * len(ds.frame_ids)
-    return frames / dt, 1e3 * dt / frames
+    return frames / dt, 1e3 * dt / frames, frames / max(dc, 1e-9)
 
 
 def run(quick: bool = False) -> list[dict[str, Any]]:
@@ -41,12 +43,13 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
             ds = SyntheticScenes("train", height=h, width=w, length=n, cache=True)
             ds[0]  # warm-up
             ds._cache.clear()
-            fps, ms = _fps(ds, n)  # first epoch: rendering
-            fps_cached, ms_cached = _fps(ds, n)  # later epochs: from the cache
-            for mode, f, m in (("render", fps, ms), ("cached", fps_cached, ms_cached)):
+            first = _fps(ds, n)  # first epoch: rendering
+            later = _fps(ds, n)  # later epochs: from the cache
+            for mode, (f, m, fc) in (("render", first), ("cached", later)):
                 rows.append({
                     "name": f"SyntheticScenes {h}x{w} frame_ids=(0,-1,1), {mode}",
                     "frames_per_s": round(f, 1),
+                    "frames_per_cpu_s": round(fc, 1),
                     "ms_per_frame": round(m, 2),
                     "items": n,
                     "threads": 1,
@@ -61,9 +64,11 @@ def main() -> None:
     p.add_argument("--quick", action="store_true")
     args = p.parse_args()
     print(machine_info())
-    print("| case | frames/s | ms/frame |\n|---|---|---|")
+    print("| case | frames/s (wall) | frames/CPU-s | ms/frame (wall) |\n|---|---|---|---|")
     for r in run(args.quick):
-        print(f"| {r['name']} | {r['frames_per_s']} | {r['ms_per_frame']} |")
+        print(
+            f"| {r['name']} | {r['frames_per_s']} | {r['frames_per_cpu_s']} | {r['ms_per_frame']} |"
+        )
 
 
 if __name__ == "__main__":

@@ -32,14 +32,19 @@ Splits are fixed by disjoint scene-id ranges: train ``[0, 10**6)``, val ``[10**6
 ``[2 10**6, 3 10**6)``; an item is a pure function of ``(seed, scene id)``. The test split (200
 items by default) is the benchmark and is never used for training.
 
-Statistics (measured on the first 100 val items at 96x320 with the defaults; the statistics test
-pins the ranges): dynamic pixels per target frame 8.4 % on average (5th-95th percentile
-0.6-21 %), at least one dynamic pixel in 99 % of frames; co-moving objects are 38 % of the moving
-objects; valid depth spans 1.6-79 m (99 % of valid pixels within 2.4-75 m), sky 15-45 % of the image.
+Statistics (measured on the first 100 val items at 96x320 with the defaults; the statistics
+test pins ranges around them): dynamic pixels per target frame 8.9 % on average (5th-95th
+percentile 0.6-28 %), at least one dynamic pixel in every frame; moving objects are 43 %
+co-moving, 32 % oncoming, 24 % crossing; valid depth spans 1.9-69 m (99 % of valid pixels within
+2.4-66 m; the backdrop closes the street at 50-68 m); sky covers 0-29 % of an image (5 % on
+average). Self-check on the first 30 test items (both sources): mean photometric error of the
+true-geometry warp on visible pixels 0.0035 (worst item 0.0083, median error <= 0.003); on
+visible dynamic pixels dropping the motion raises the error 20x (median; at least 4x).
 
-Speed (one thread, this machine, ``benchmarks/bench_data.py``): about 190 frames/s at 96x320 and
-45 frames/s at 192x640; ``cache=True`` keeps rendered items (8-bit images) in memory so later
-epochs cost only the tensor conversion.
+Speed (``benchmarks/bench_data.py``, one thread, a shared 2-core machine): about 130 frames per
+CPU-second at 96x320 (80 frames/s by wall clock under load) and 28 at 192x640; ``cache=True``
+keeps rendered items in memory (8-bit images, about 0.4 MB per 96x320 item of three frames) so
+later epochs cost only the tensor conversion (over 1500 frames/s).
 """
 
 from __future__ import annotations
@@ -554,12 +559,15 @@ def _shade(
     facade = (code == _FACADE_L) | (code == _FACADE_R)
     mat = mt["base"][code] + np.where(facade, a, 0) + np.where(ground, region, 0)
     axis = np.where(is_box, a, mt["axis"][code])
-    local = P - mt["offset"][mat].T
+    local = P
+    if is_box.any():  # box textures live in object coordinates (they move with the box)
+        local = P.copy()
+        local[:, is_box] -= mt["offset"][mat[is_box]].T
     # face axis 0 -> (z, y), 1 -> (x, z), 2 -> (x, y)
     texel = mt["texel"][mat]
     first = np.where(axis == 0, local[2], local[0]) / texel
     second = np.where(axis == 1, local[2], local[1]) / texel
-    d_axis = di[axis, np.arange(idx.size)]
+    d_axis = np.where(axis == 0, di[0], np.where(axis == 1, di[1], di[2]))
     sign = -np.sign(d_axis)  # the face looks back at the camera
     cos = np.abs(d_axis) / dnorm[idx]
     f_pix = np.float32(min(K[0, 0], K[1, 1]))
@@ -585,7 +593,7 @@ def _shade(
 
     sun = scene.sun.astype(np.float32)
     amb = np.float32(scene.ambient)
-    shade = amb + (1 - amb) * np.maximum(sign * sun[axis], 0)
+    shade = amb + (1 - amb) * np.maximum(sign * sun.take(axis), 0)
     image[:, idx] = albedo * (shade * np.float32(scene.exposure))
     return np.clip(image, 0.0, 1.0)
 

@@ -83,34 +83,42 @@ class TextureBank:
         self.flat = np.concatenate(chunks).astype(np.float32)
         self.offsets = offsets
         self.level_size = (_SIZE >> np.arange(self.levels)).astype(np.int64)
+        self._n32 = self.level_size.astype(np.int32)
+        self._inv_period = (self.level_size / _SIZE).astype(
+            np.float32
+        )  # level-l texels per level-0 texel
+        self._offsets32 = offsets.astype(np.int32).ravel()
 
     def index(self, name: str) -> int:
         """The integer id of texture ``name``."""
         return self.names.index(name)
 
     def _bilinear(
-        self, tex: np.ndarray, s: np.ndarray, t: np.ndarray, lv: np.ndarray
+        self, base: np.ndarray, lv: np.ndarray, s: np.ndarray, t: np.ndarray
     ) -> np.ndarray:
-        n = self.level_size[lv]
-        scale = np.float32(1.0) / n.astype(np.float32) * np.float32(_SIZE)
-        x = s / scale - 0.5
-        y = t / scale - 0.5
+        n = self._n32[lv]
+        inv = self._inv_period[lv]
+        x = s * inv - np.float32(0.5)
+        y = t * inv - np.float32(0.5)
         x0f = np.floor(x)
         y0f = np.floor(y)
-        fx = (x - x0f).astype(np.float32)
-        fy = (y - y0f).astype(np.float32)
+        fx = x - x0f
+        fy = y - y0f
         m = n - 1
-        x0 = x0f.astype(np.int64) & m
-        y0 = y0f.astype(np.int64) & m
+        x0 = x0f.astype(np.int32) & m
+        y0 = y0f.astype(np.int32) & m
         x1 = (x0 + 1) & m
         y1 = (y0 + 1) & m
-        base = self.offsets[tex, lv]
         r0 = base + y0 * n
         r1 = base + y1 * n
         f = self.flat
-        top = f[r0 + x0] * (1 - fx) + f[r0 + x1] * fx
-        bot = f[r1 + x0] * (1 - fx) + f[r1 + x1] * fx
-        return top * (1 - fy) + bot * fy
+        a = f.take(r0 + x0)
+        b = f.take(r0 + x1)
+        c = f.take(r1 + x0)
+        d = f.take(r1 + x1)
+        top = a + (b - a) * fx
+        bot = c + (d - c) * fx
+        return top + (bot - top) * fy
 
     def sample(self, tex: np.ndarray, s: np.ndarray, t: np.ndarray, lod: np.ndarray) -> np.ndarray:
         """Trilinear sample of textures ``tex`` at ``(s, t)`` (level-0 texels), mip level ``lod``.
@@ -123,12 +131,17 @@ class TextureBank:
         Returns:
             ``(N,)`` float32 intensities in ``(0, 1)``.
         """
-        lod = np.clip(lod, 0.0, self.levels - 1.0).astype(np.float32)
-        l0 = np.minimum(lod.astype(np.int64), self.levels - 2)
-        w = lod - l0.astype(np.float32)
-        a = self._bilinear(tex, s, t, l0)
-        b = self._bilinear(tex, s, t, l0 + 1)
-        return (a * (1 - w) + b * w).astype(np.float32)
+        s = np.asarray(s, np.float32)
+        t = np.asarray(t, np.float32)
+        lod = np.clip(np.asarray(lod, np.float32), 0.0, self.levels - 1.0)
+        l0 = np.minimum(lod.astype(np.int32), self.levels - 2)
+        w = lod - l0
+        flat_lv = np.asarray(tex, np.int32) * self.levels + l0
+        base0 = self._offsets32.take(flat_lv)
+        base1 = self._offsets32.take(flat_lv + 1)
+        a = self._bilinear(base0, l0, s, t)
+        b = self._bilinear(base1, l0 + 1, s, t)
+        return a + (b - a) * w
 
 
 @functools.lru_cache(maxsize=1)

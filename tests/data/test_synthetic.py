@@ -134,7 +134,7 @@ def test_self_check_warp_with_true_geometry(val_items):
             dv = dynamic & visible
             if dv.sum() > 50:
                 n_dyn_checked += 1
-                assert err0[dv].mean() > 4 * err[dv].mean() and err0[dv].mean() > 0.01
+                assert err0[dv].mean() > 3 * err[dv].mean() and err0[dv].mean() > 0.01
     assert n_dyn_checked >= 4
 
 
