@@ -126,18 +126,18 @@ class MotionNet(nn.Module):
         self.pose_head = PoseHead(self.encoder.num_channels[-1], scale=pose_scale)
         self.motion_head = MotionFieldHead(self.encoder.num_channels, scale=motion_scale)
 
-    def _pair(self, image_a: torch.Tensor, image_b: torch.Tensor) -> torch.Tensor:
-        check_bchw(image_a, "image_tgt", channels=3)
-        check_bchw(image_b, "image_src", channels=3)
-        check_same_batch([("image_tgt", image_a), ("image_src", image_b)])
-        check_same_hw([("image_tgt", image_a), ("image_src", image_b)])
-        return torch.cat([image_a, image_b], 1)
+    @staticmethod
+    def _check_pair(image_tgt: torch.Tensor, image_src: torch.Tensor) -> None:
+        check_bchw(image_tgt, "image_tgt", channels=3)
+        check_bchw(image_src, "image_src", channels=3)
+        check_same_batch([("image_tgt", image_tgt), ("image_src", image_src)])
+        check_same_hw([("image_tgt", image_tgt), ("image_src", image_src)])
 
     def pose(
         self, image_tgt: torch.Tensor, image_src: torch.Tensor, source_before_target: bool = False
     ) -> torch.Tensor:
         """Ego-motion ``src_T_tgt`` ``(B, 4, 4)`` from the pair (see the class convention)."""
-        self._pair(image_tgt, image_src)  # validates with the right names
+        self._check_pair(image_tgt, image_src)
         if source_before_target:
             feats = self.encoder(torch.cat([image_src, image_tgt], 1))
         else:
@@ -147,7 +147,8 @@ class MotionNet(nn.Module):
 
     def motion_field(self, image_tgt: torch.Tensor, image_src_warped: torch.Tensor) -> torch.Tensor:
         """Residual translation ``Delta T`` ``(B, 3, H, W)`` from ``(I_t, I_{s->t})``."""
-        feats = self.encoder(self._pair(image_tgt, image_src_warped))
+        self._check_pair(image_tgt, image_src_warped)
+        feats = self.encoder(torch.cat([image_tgt, image_src_warped], 1))
         return self.motion_head(feats, (image_tgt.shape[-2], image_tgt.shape[-1]))
 
     def refine(
@@ -170,7 +171,7 @@ class MotionNet(nn.Module):
         """
         if iterations < 0:
             raise ValueError(f"iterations must be >= 0, got {iterations}")
-        self._pair(image_tgt, image_src)
+        self._check_pair(image_tgt, image_src)
         motion = torch.zeros_like(image_tgt[:, :3])
         warped, valid = warp(image_src, depth_tgt, src_T_tgt, K)
         for _ in range(iterations):
