@@ -149,12 +149,14 @@ class CityscapesSequences(Dataset):
             self.split = split_name
             names = self._read_split_file(Path(split))
         self._cameras: dict[str, dict[str, float]] = {}
+        self._sizes: dict[Path, tuple[int, int]] = {}
         report = MissingReport(self.policy)
         self.samples: list[dict[str, Any]] = []
         for name in names:
             s = self._resolve(name, report, validate)
             if s is not None:
                 self.samples.append(s)
+        self._sizes.clear()
         self.missing = report.as_dict()
         report.log(f"CityscapesSequences({split})")
         if not self.samples:
@@ -239,7 +241,7 @@ class CityscapesSequences(Dataset):
             valid.append(False)
         size = None
         if validate != "none":
-            sizes = {p: image_size(p) for p in dict.fromkeys(paths)}
+            sizes = {p: self._size_of(p) for p in dict.fromkeys(paths)}
             if validate == "full":
                 for p in sizes:
                     read_rgb(p)
@@ -257,6 +259,12 @@ class CityscapesSequences(Dataset):
             "size": size,
             "gt_path": gt_path,
         }
+
+    def _size_of(self, path: Path) -> tuple[int, int]:
+        """Image size from the header, read once per file however many split lines use it."""
+        if path not in self._sizes:
+            self._sizes[path] = image_size(path)
+        return self._sizes[path]
 
     def __len__(self) -> int:
         return len(self.samples)

@@ -281,12 +281,14 @@ class KITTIRaw(Dataset):
             self._augmenter = FrameConsistentAugment()
 
         self._calib: dict[tuple[str, int], np.ndarray] = {}
+        self._sizes: dict[Path, tuple[int, int]] = {}
         report = MissingReport(self.policy)
         self.samples: list[dict[str, Any]] = []
         for n, (folder, frame, side) in enumerate(parse_split_file(self.split_path), 1):
             sample = self._resolve(folder, frame, side, n, report, validate)
             if sample is not None:
                 self.samples.append(sample)
+        self._sizes.clear()
         self.missing = report.as_dict()
         report.log(f"KITTIRaw({self.split_path})")
         if not self.samples:
@@ -349,7 +351,7 @@ class KITTIRaw(Dataset):
             valid.append(False)
         size = None
         if validate != "none":
-            sizes = {p: image_size(p) for p in dict.fromkeys(paths)}
+            sizes = {p: self._size_of(p) for p in dict.fromkeys(paths)}
             if validate == "full":
                 for p in sizes:
                     read_rgb(p)
@@ -380,6 +382,12 @@ class KITTIRaw(Dataset):
             "size": size,
             "gt_path": gt_path,
         }
+
+    def _size_of(self, path: Path) -> tuple[int, int]:
+        """Image size from the header, read once per file however many split lines use it."""
+        if path not in self._sizes:
+            self._sizes[path] = image_size(path)
+        return self._sizes[path]
 
     def __len__(self) -> int:
         return len(self.samples)

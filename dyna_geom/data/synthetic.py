@@ -25,7 +25,8 @@ Ground truth of an item (DESIGN.md's format; ``S = len(frame_ids)``, target firs
   frame: ``X_s = R X_t + t + T_res(p)`` exactly, where ``X_t`` is pixel ``p``'s target-frame point;
   objects translate, so ``T_res = s_R_world (c_i(s) - c_i(0))`` per instance, 0 on static pixels,
 - ``"pose"`` ``(S - 1, 4, 4)`` float32 true ``src_T_tgt``,
-- ``"index"`` (int64 scalar) the item index; and with ``return_source_depth=True``
+- ``"frame_valid"`` ``(S,)`` bool, all True (as the real-data loaders), ``"index"`` (int64
+  scalar) the item index; and with ``return_source_depth=True``
   ``"depth_src"`` ``(S - 1, 1, H, W)`` (for occlusion reasoning, see :func:`source_visibility`).
 
 Splits are fixed by disjoint scene-id ranges: train ``[0, 10**6)``, val ``[10**6, 2 10**6)``, test
@@ -664,7 +665,9 @@ class SyntheticScenes(Dataset):
         length: number of items (default 2000 / 100 / 200 for train / val / test).
         augment: apply :class:`~dyna_geom.data.transforms.FrameConsistentAugment` (flip + colour
             jitter, identical across frames; poses, K and motion follow).
-        cache: keep rendered items in memory (8-bit images): later epochs are free.
+        cache: keep rendered items in memory (8-bit images): later epochs are free. With
+            DataLoader workers each worker keeps its own cache; use ``persistent_workers=True``
+            so that it survives the epoch.
         return_source_depth: also return ``"depth_src"`` ``(S-1, 1, H, W)``.
 
     Returns (``__getitem__``):
@@ -798,6 +801,7 @@ class SyntheticScenes(Dataset):
             "instance": instance,
             "motion": motion,
             "pose": torch.from_numpy(raw["pose"]).float(),
+            "frame_valid": torch.ones(len(self.frame_ids), dtype=torch.bool),
             "index": torch.tensor(index, dtype=torch.int64),
         }
         if raw["depth_src"] is not None:

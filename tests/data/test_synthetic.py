@@ -192,3 +192,13 @@ def test_augment_changes_consistently():
     same = [torch.equal(it["pose"], base["pose"]) for it in items]
     assert any(flipped) and any(same)
     assert all(f != s for f, s in zip(flipped, same, strict=True))
+
+
+def test_dataloader_batches():
+    loader = torch.utils.data.DataLoader(
+        SyntheticScenes("val", height=32, width=64, length=4), batch_size=2
+    )
+    batch = next(iter(loader))
+    assert batch["image"].shape == (2, 3, 3, 32, 64) and batch["K"].shape == (2, 3, 3)
+    assert batch["motion"].shape == (2, 2, 3, 32, 64) and batch["pose"].shape == (2, 2, 4, 4)
+    assert batch["frame_valid"].all()
