@@ -30,6 +30,36 @@ ROOT = Path(__file__).resolve().parent.parent
 H, W, HEADS, POINTS = 192, 640, 8, 4
 
 
+NOTES = """## Choices the paper leaves open (how dyna_geom.nn fills them)
+
+- **Unit coordinates**: every sampling location is `(x, y)` in `[0, 1]` with the centre of
+  pixel `u` at `(u + 0.5) / W` (`grid_sample(align_corners=False)`, zeros outside).
+  `project_reference_points` returns `unit` `(B, h*w, 2)` (queries row-major) and `valid`
+  `(B, 1, h, w)`; invalid references fall back to the query's own pixel centre.
+- **Temporal cross-attention** (eq. 10): one `DeformableAttention` (one level) shared by the
+  source frames, which are stacked along the batch; per-source outputs are zeroed where the
+  reference is invalid, averaged over the valid sources and fused by a `Linear` (the paper's
+  "linear projection"; the masked mean makes it work for any number of sources). Pre-norm block
+  `x += g * Fuse(...)`, `x += g * FFN(LN(x))` with `g = 1` where some source is valid: a pixel
+  seen by no source, and every pixel when no source is given, is returned unchanged. Queries
+  are the LayerNorm'd target features without a positional encoding; values are the raw source
+  features (projected). FFN hidden size defaults to `4 * embed_dim` (Deformable DETR: 1024 for
+  256); at 1024/2048 channels this dominates the parameter count, pass `ffn_dim` to shrink it.
+- **Self-attention refinement** (eq. 11): the same block with reference = own pixel, values =
+  the LayerNorm'd features.
+- **HR-Depth decoder**: HR-Depth's code ties node channels to ResNet-18; here node `X_ij`
+  (`j >= 1`) has `num_ch_dec[i+1]` channels, which is HR-Depth layer-for-layer for ResNet-18
+  and also runs on ResNet-50. Output: `{scale: disparity}` for scales 0..3, sigmoid.
+- **MotionNet**: pose head = Monodepth2's PoseDecoder (x 0.01); pairs are fed in temporal
+  order and the pose inverted for a source before the target (`source_before_target=True`).
+  The motion-field head is a Monodepth2-style U-Net decoder to full resolution whose last 3x3
+  convolution is zero-initialised (field exactly 0 at init, x 0.01 output scale).
+
+Attention cost (time and peak memory against dense `scaled_dot_product_attention`) is measured
+by `benchmarks/bench_attention.py` and published in `docs/benchmarks.md`.
+"""
+
+
 def params(m: nn.Module) -> int:
     return sum(p.numel() for p in m.parameters())
 
@@ -153,6 +183,7 @@ def render(rows: list[tuple[str, str, str, int]]) -> str:
     ]
     for name, inp, out, n in rows:
         lines.append(f"| {name} | {inp} | {out} | {n:,} |")
+    lines += ["", NOTES]
     return "\n".join(lines) + "\n"
 
 

@@ -12,6 +12,8 @@ import math
 
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
 from dyna_geom.nn.attention import DeformableAttention, deformable_attention
 
@@ -256,3 +258,22 @@ def test_far_away_and_infinite_locations_read_zero():
     assert torch.equal(out, torch.zeros_like(out))
     out.sum().backward()
     assert torch.isfinite(loc.grad).all()
+
+
+@settings(max_examples=12, deadline=None)
+@given(
+    shapes=st.lists(st.tuples(st.integers(1, 5), st.integers(1, 5)), min_size=1, max_size=3),
+    M=st.integers(1, 3),
+    D=st.integers(1, 3),
+    P=st.integers(1, 3),
+    B=st.integers(1, 2),
+    N=st.integers(1, 4),
+    seed=st.integers(0, 2**16),
+)
+def test_core_matches_hand_loop_property(shapes, M, D, P, B, N, seed):
+    """Random level sizes (including 1-pixel levels) and head/point counts."""
+    value, loc, attn = _random_inputs(B=B, N=N, M=M, D=D, P=P, shapes=shapes, seed=seed)
+    out = deformable_attention(value, shapes, loc, attn)
+    torch.testing.assert_close(
+        out, _reference_loop(value, shapes, loc, attn), rtol=1e-12, atol=1e-12
+    )

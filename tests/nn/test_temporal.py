@@ -283,6 +283,16 @@ def test_errors_name_the_argument():
         project_reference_points(d[:, 0], T[0], K)
 
 
+def test_autocast_bfloat16_is_finite():
+    ft, fs, d, T, K = _inputs(B=1, C=16, S=1, dtype=torch.float32)
+    layer = TemporalCrossAttention(16, num_heads=4, num_points=2)
+    ref = layer(ft, fs, d, T, K)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out = layer(ft, fs, d, T, K)
+    assert torch.isfinite(out).all()
+    torch.testing.assert_close(out.float(), ref, rtol=0.05, atol=0.05)
+
+
 # ---------------------------------------------------------------- self-attention
 def test_self_attention_zero_offsets_single_point_reads_own_pixel():
     torch.manual_seed(0)
