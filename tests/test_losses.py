@@ -236,6 +236,12 @@ def test_photometric_backward_matches_two_pass() -> None:
     (photometric_error(xa, y) * w).sum().backward()
     (ref_photometric(xb, y) * w).sum().backward()
     torch.testing.assert_close(xa.grad, xb.grad, rtol=1e-9, atol=1e-12)
+    ya, yb = y.clone().requires_grad_(True), y.clone().requires_grad_(True)  # target only
+    (photometric_error(x, ya) * w).sum().backward()
+    (ref_photometric(x, yb) * w).sum().backward()
+    torch.testing.assert_close(ya.grad, yb.grad, rtol=1e-9, atol=1e-12)
+    with torch.no_grad():  # the no-grad path (nothing saved, in place) gives the same numbers
+        torch.testing.assert_close(photometric_error(x, y), ref_photometric(x, y), rtol=0, atol=1e-12)
 
 
 def test_photometric_batch_consistency_and_no_mutation() -> None:

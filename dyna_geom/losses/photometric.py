@@ -98,32 +98,48 @@ def _ssim_terms(sums: torch.Tensor) -> tuple[torch.Tensor, ...]:
 
 
 def _dssim_backward(
-    g_s: torch.Tensor,
+    g_s2: torch.Tensor,
     xy_pad: torch.Tensor,
     mx: torch.Tensor,
     my: torch.Tensor,
     terms: tuple[torch.Tensor, ...],
-) -> tuple[torch.Tensor, torch.Tensor]:
-    """Gradient w.r.t. the padded images ``(g_x_pad, g_y_pad)`` given ``g_s = dL/dSSIM``."""
+    need_x: bool,
+    need_y: bool,
+) -> tuple[torch.Tensor | None, torch.Tensor | None]:
+    """Gradients w.r.t. the padded images given ``g_s2 = 2 dL/dSSIM``.
+
+    With ``S = A Bn / (Cd D)`` over window sums (see ``_ssim_terms``) and ``q = g / (Cd D)``:
+    ``dA = q Bn``, ``dBn = q A``, ``dCd = -g S / Cd``, ``dD = -g S / D``; then
+    ``d mx = 2 my (dA - dBn/9) + 2 mx (dCd - dD/9)`` (``my`` symmetric), ``d sxx = d syy = dD``,
+    ``d sxy = 2 dBn``; the window sums' adjoint is a zero-padded box sum, and
+    ``d x_pad = G_mx + 2 x_pad G_sxx + y_pad G_sxy``. The factor 2 rides in ``g_s2``.
+    """
     a, bn, cd, d, ssim = terms
-    q = torch.mul(cd, d).reciprocal_().mul_(g_s)  # g_s / (Cd D)
-    g_a = torch.mul(q, bn)
-    g_b = q.mul_(a)
-    gs_s = torch.mul(g_s, ssim)
-    g_c = torch.div(gs_s, cd).neg_()
-    g_d = gs_s.div_(d).neg_()
-    g_ab = g_a.add_(g_b, alpha=-1.0 / 9.0)  # dS/d(mx my) path
-    g_cd = g_c.add_(g_d, alpha=-1.0 / 9.0)  # dS/d(mx^2 + my^2) path
-    g_sums = g_s.new_empty((4,) + tuple(g_s.shape))
-    torch.mul(my, g_ab, out=g_sums[0]).addcmul_(mx, g_cd).mul_(2.0)
-    torch.mul(mx, g_ab, out=g_sums[1]).addcmul_(my, g_cd).mul_(2.0)
-    g_sums[2].copy_(g_d)  # d/d sxx == d/d syy
-    torch.mul(g_b, 2.0, out=g_sums[3])  # d/d sxy
+    n = 2 + int(need_x) + int(need_y)  # [d sxx (x2), d sxy, d mx?, d my?]
+    g_sums = g_s2.new_empty((n,) + tuple(g_s2.shape))
+    q = torch.mul(cd, d).reciprocal_().mul_(g_s2)
+    g_ab = torch.mul(q, bn)  # 2 dA
+    torch.mul(q, a, out=g_sums[1])  # 2 dBn = d sxy
+    g_ab.add_(g_sums[1], alpha=-1.0 / 9.0)  # 2 (dA - dBn/9)
+    gs_s = q.copy_(g_s2).mul_(ssim)  # 2 g S (reuses q's buffer)
+    t_d = torch.div(gs_s, d, out=g_sums[0])  # -2 dD
+    ng_cd = gs_s.div_(cd).add_(t_d, alpha=-1.0 / 9.0)  # -2 (dCd - dD/9)
+    k = 2
+    if need_x:
+        torch.mul(my, g_ab, out=g_sums[k]).addcmul_(mx, ng_cd, value=-1.0)
+        k += 1
+    if need_y:
+        torch.mul(mx, g_ab, out=g_sums[k]).addcmul_(my, ng_cd, value=-1.0)
+    g_sums[0].neg_()  # 2 dD = 2 d sxx
     g_pad = _box3x3_adjoint(g_sums)
     x_pad, y_pad = xy_pad[0], xy_pad[1]
-    two_gd = g_pad[2].mul_(2.0)
-    g_x = torch.addcmul(g_pad[0], two_gd, x_pad).addcmul_(g_pad[3], y_pad)
-    g_y = torch.addcmul(g_pad[1], two_gd, y_pad).addcmul_(g_pad[3], x_pad)
+    g_x = g_y = None
+    k = 2
+    if need_x:
+        g_x = torch.addcmul(g_pad[k], g_pad[0], x_pad).addcmul_(g_pad[1], y_pad)
+        k += 1
+    if need_y:
+        g_y = torch.addcmul(g_pad[k], g_pad[0], y_pad).addcmul_(g_pad[1], x_pad)
     return g_x, g_y
 
 
@@ -141,10 +157,14 @@ class _PhotometricFn(torch.autograd.Function):
         xy_pad, sums = _padded_moments(x, y)
         a, bn, cd, d, ssim = _ssim_terms(sums)
         ctx.alpha = alpha
-        # the clamp's pass-through mask (torch.clamp's inclusive rule on 0.5 - 0.5 S)
-        inside = (ssim >= -1.0) & (ssim <= 1.0)
-        ctx.save_for_backward(x, y, xy_pad, sums[0], sums[1], a, bn, cd, d, ssim, inside)
-        ds = ssim.mul(-0.5).add_(0.5).clamp_(0.0, 1.0)
+        if ctx.needs_input_grad[0] or ctx.needs_input_grad[1]:
+            # the clamp's pass-through mask (torch.clamp's inclusive rule on 0.5 - 0.5 S)
+            inside = (ssim >= -1.0) & (ssim <= 1.0)
+            ctx.save_for_backward(x, y, xy_pad, sums[0], sums[1], a, bn, cd, d, ssim, inside)
+            ds = ssim.mul(-0.5)
+        else:  # no backward: nothing to keep, work in place
+            ds = ssim.mul_(-0.5)
+        ds = ds.add_(0.5).clamp_(0.0, 1.0)
         if alpha is None:
             return ds
         c = x.shape[1]
@@ -157,21 +177,22 @@ class _PhotometricFn(torch.autograd.Function):
         x, y, xy_pad, mx, my, a, bn, cd, d, ssim, inside = ctx.saved_tensors
         alpha = ctx.alpha
         c = x.shape[1]
-        # d clamp(0.5 - 0.5 S, 0, 1) / dS = -0.5 where the clamp passes, else 0
-        scale = -0.5 if alpha is None else -0.5 * alpha / c
-        g_s = torch.where(inside, grad_out * scale, 0.0)
-        g_xp, g_yp = _dssim_backward(g_s, xy_pad, mx, my, (a, bn, cd, d, ssim))
+        # d clamp(0.5 - 0.5 S, 0, 1) / dS = -0.5 where the clamp passes, else 0 (times 2, see
+        # _dssim_backward)
+        scale = -1.0 if alpha is None else -alpha / c
+        g_s2 = torch.where(inside, grad_out * scale, 0.0)
+        need_x, need_y = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
+        g_xp, g_yp = _dssim_backward(g_s2, xy_pad, mx, my, (a, bn, cd, d, ssim), need_x, need_y)
         pad = [1, 1, 1, 1]
         g_x = g_y = None
+        g_l1 = None
         if alpha is not None and alpha < 1.0:
             g_l1 = torch.sub(x, y).sign_().mul_(grad_out * ((1.0 - alpha) / c))
-        else:
-            g_l1 = None
-        if ctx.needs_input_grad[0]:
+        if g_xp is not None:
             g_x = torch.ops.aten.reflection_pad2d_backward(g_xp, x, pad)
             if g_l1 is not None:
                 g_x.add_(g_l1)
-        if ctx.needs_input_grad[1]:
+        if g_yp is not None:
             g_y = torch.ops.aten.reflection_pad2d_backward(g_yp, y, pad)
             if g_l1 is not None:
                 g_y.sub_(g_l1)
