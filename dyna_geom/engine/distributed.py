@@ -29,6 +29,7 @@ Example:
 from __future__ import annotations
 
 import functools
+import inspect
 import os
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
@@ -112,8 +113,11 @@ def init_distributed(device: str | torch.device = "auto", timeout_s: float = 180
             import datetime
 
             kwargs: dict[str, Any] = {}
-            if dev.type == "cuda":
-                kwargs["device_id"] = dev
+            if (
+                dev.type == "cuda"
+                and "device_id" in inspect.signature(dist.init_process_group).parameters
+            ):
+                kwargs["device_id"] = dev  # binds NCCL to this GPU (torch >= 2.3)
             dist.init_process_group(
                 backend=backend, timeout=datetime.timedelta(seconds=timeout_s), **kwargs
             )

@@ -67,6 +67,7 @@ from __future__ import annotations
 
 import contextlib
 import dataclasses
+import gc
 import math
 import os
 import pathlib
@@ -664,6 +665,8 @@ class Trainer:
                     self.task.on_epoch_start(epoch)
                     new_signature = self._grad_signature()
                     if new_signature != signature and self.dist.world_size > 1:
+                        del model  # drop the old reducer's autograd hooks before re-wrapping
+                        gc.collect()
                         model = self._make_ddp()
                     signature = new_signature
                 self._sampler.set_epoch(epoch, start=batch_in_epoch * self.per_rank_batch)
@@ -823,6 +826,6 @@ class Trainer:
             shown = {
                 k: f"{v:.4g}" for k, v in metrics.items() if k not in ("lr", "nonfinite_skipped")
             }
-            bar.set_postfix(shown, refresh=False)
+            bar.set_postfix(shown, refresh=True)
         self._window = _Window()
         return metrics

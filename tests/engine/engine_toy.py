@@ -66,6 +66,8 @@ class ToyTask(nn.Module):
         noise: float = 0.05,
         nan_steps: tuple[int, ...] | str = (),
         sleep: float = 0.0,
+        freeze_epoch: int | None = None,
+        die_at: int | None = None,
     ) -> None:
         super().__init__()
         self.net = nn.Sequential(
@@ -75,12 +77,16 @@ class ToyTask(nn.Module):
         self.noise = noise
         self.nan_steps = nan_steps
         self.sleep = sleep
+        self.freeze_epoch = freeze_epoch
+        self.die_at = die_at
         self.seen: list[list[int]] = []
         self.epochs_started: list[int] = []
 
     def training_step(
         self, batch: dict[str, torch.Tensor], step_info: StepInfo
     ) -> tuple[torch.Tensor, dict[str, float]]:
+        if step_info.step == self.die_at:
+            raise RuntimeError(f"toy run dies at step {self.die_at} (simulated failure)")
         self.seen.append(batch["index"].tolist())
         image = batch["image"]
         if self.noise:
@@ -101,6 +107,8 @@ class ToyTask(nn.Module):
 
     def on_epoch_start(self, epoch: int) -> None:
         self.epochs_started.append(epoch)
+        if self.freeze_epoch is not None:  # like the pose network frozen after epoch 15
+            self.net[0].requires_grad_(epoch < self.freeze_epoch)
 
     def validation_step(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
         return {"val_mse": float(F.mse_loss(self.net(batch["image"]), batch["target"]))}
@@ -146,7 +154,13 @@ def build(args: argparse.Namespace) -> tuple[ToyTask, ToyDataset, ToyDataset, To
         lr=args.lr,
     )
     seed_everything(0)
-    task = ToyTask(lr=cfg.lr, noise=args.noise, sleep=args.sleep)
+    task = ToyTask(
+        lr=cfg.lr,
+        noise=args.noise,
+        sleep=args.sleep,
+        freeze_epoch=args.freeze_epoch,
+        die_at=args.die_at,
+    )
     return task, ToyDataset(args.n_items), ToyDataset(8, seed=1), cfg
 
 
@@ -165,6 +179,8 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--lr", type=float, default=0.02)
     p.add_argument("--noise", type=float, default=0.05)
     p.add_argument("--sleep", type=float, default=0.0)
+    p.add_argument("--freeze-epoch", type=int, default=None)
+    p.add_argument("--die-at", type=int, default=None)
     return p
 
 

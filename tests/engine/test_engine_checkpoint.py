@@ -169,3 +169,13 @@ def test_no_input_mutation_and_pid_tempname(tmp_path: pathlib.Path) -> None:
     save_checkpoint(tmp_path / "a.pt", state)
     assert state.keys() == before.keys() and state["w"] is before["w"]
     assert not list(tmp_path.glob(f".a.pt.tmp.{os.getpid()}"))
+
+
+def test_unsafe_payload_refused_by_default(tmp_path: pathlib.Path) -> None:
+    """weights_only loading: an arbitrary Python object is refused with the offending global."""
+    path = save_checkpoint(tmp_path / "odd.pt", {"meta": {}, "obj": pathlib.PurePosixPath("/x")})
+    with pytest.raises(
+        CheckpointError, match=r"cannot unpickle checkpoint .*weights_only=True.*Unsupported global"
+    ):
+        load_checkpoint(path)
+    assert load_checkpoint(path, weights_only=False)["obj"] == pathlib.PurePosixPath("/x")

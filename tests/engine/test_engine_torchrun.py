@@ -11,14 +11,19 @@ import sys
 import pytest
 import torch
 
-from dyna_geom.engine import Trainer
+from dyna_geom.engine import Trainer, load_checkpoint
 
 from .engine_toy import build, parser
 
 TOY = pathlib.Path(__file__).with_name("engine_toy.py")
-# 40 items, global batch 8 -> 4 per rank, 5 steps per epoch, 2 epochs = 10 steps. No input noise:
-# per-rank RNG streams differ by design, the comparison with one process needs a deterministic step.
-ARGS = ["--epochs", "2", "--batch-size", "8", "--n-items", "40", "--noise", "0", "--log-every", "1"]
+# 40 items, global batch 8 -> 4 per rank, 5 steps per epoch, 2 epochs = 10 steps; the first conv
+# layer is frozen from epoch 1 (exercises the DDP re-wrap); checkpoints every 3 steps. No input
+# noise: per-rank RNG streams differ by design, the comparison with one process needs a
+# deterministic step.
+ARGS = [
+    "--epochs", "2", "--batch-size", "8", "--n-items", "40", "--noise", "0", "--log-every", "1",
+    "--ckpt-every", "3", "--freeze-epoch", "1",
+]  # fmt: skip
 
 
 def _torchrun(*args: str, timeout: float = 120) -> subprocess.CompletedProcess[str]:
@@ -37,11 +42,21 @@ def _hash(state: dict[str, torch.Tensor]) -> str:
     return h.hexdigest()
 
 
-@pytest.mark.slow
-def test_two_process_run_matches_one_process(tmp_path: pathlib.Path) -> None:
-    run, dump = tmp_path / "run", tmp_path / "dump"
+@pytest.fixture(scope="module")
+def two_process_run(tmp_path_factory: pytest.TempPathFactory) -> pathlib.Path:
+    """One uninterrupted 2-process run (each rank given its own run folder, to see who writes)."""
+    base = tmp_path_factory.mktemp("torchrun")
+    run, dump = base / "run", base / "dump"
     proc = _torchrun("--run-dir", str(run), "--per-rank-run-dir", "--dump-dir", str(dump), *ARGS)
     assert proc.returncode == 0, proc.stderr[-3000:]
+    return base
+
+
+@pytest.mark.slow
+def test_two_process_run_matches_one_process(
+    two_process_run: pathlib.Path, tmp_path: pathlib.Path
+) -> None:
+    run, dump = two_process_run / "run", two_process_run / "dump"
     rank0 = torch.load(dump / "rank0.pt", weights_only=True)
     rank1 = torch.load(dump / "rank1.pt", weights_only=True)
     assert rank0["step"] == rank1["step"] == 10
@@ -78,12 +93,40 @@ def test_two_process_run_matches_one_process(tmp_path: pathlib.Path) -> None:
     for name, p in task.state_dict().items():
         # float32; DDP averages gradients in a different order than one big batch: tolerance 1e-5
         torch.testing.assert_close(rank0["params"][name], p, rtol=1e-5, atol=1e-5)
+    # the layer frozen from epoch 1 did not move after the re-wrap (step-9 checkpoint vs final)
+    previous = load_checkpoint(run / "rank0" / "checkpoints" / "previous.pt")
+    assert previous["step"] == 9
+    assert torch.equal(previous["model"]["net.0.weight"], rank0["params"]["net.0.weight"])
+    assert not torch.equal(previous["model"]["net.2.weight"], rank0["params"]["net.2.weight"])
     # ...and it is not trivially equal because nothing moved
     untrained, *_ = build(parser().parse_args(["--run-dir", "x", *ARGS]))
     assert any(
         (a - b).abs().max() > 1e-3
         for a, b in zip(untrained.state_dict().values(), task.state_dict().values())
     )
+
+
+@pytest.mark.slow
+def test_two_process_run_dies_and_resumes_exactly(
+    two_process_run: pathlib.Path, tmp_path: pathlib.Path
+) -> None:
+    """Both ranks die at step 8 (checkpoint at step 6, mid-epoch 1); torchrun --resume latest."""
+    run, dump = tmp_path / "run", tmp_path / "dump"
+    died = _torchrun("--run-dir", str(run), *ARGS, "--die-at", "8")
+    assert died.returncode != 0 and "toy run dies at step 8" in died.stderr
+    ckpt = load_checkpoint(run / "checkpoints" / "latest.pt", expected={"preset": "toy"})
+    assert (ckpt["epoch"], ckpt["step"], ckpt["batch_in_epoch"]) == (1, 6, 1)
+    assert len(ckpt["rank_states"]) == 2 and ckpt["meta"]["world_size"] == 2
+    resumed = _torchrun("--run-dir", str(run), "--dump-dir", str(dump), "--resume", "latest", *ARGS)
+    assert resumed.returncode == 0, resumed.stderr[-3000:]
+    for rank in (0, 1):
+        ref = torch.load(two_process_run / "dump" / f"rank{rank}.pt", weights_only=True)
+        got = torch.load(dump / f"rank{rank}.pt", weights_only=True)
+        assert got["step"] == 10 and got["seen"] == ref["seen"][6:]
+        for name, p in ref["params"].items():
+            assert torch.equal(got["params"][name], p), name
+    with open(run / "train.csv") as fh:
+        assert [int(line.split(",")[0]) for line in fh.readlines()[1:]] == list(range(1, 11))
 
 
 @pytest.mark.slow

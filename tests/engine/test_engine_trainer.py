@@ -229,3 +229,42 @@ def test_bad_tasks_and_sizes_are_clear_errors(tmp_path: pathlib.Path) -> None:
 
 def test_toy_preset_registered() -> None:
     assert get_preset("toy", namespace="engine_tests").train.ckpt_every_steps == 5
+
+
+def test_tensorboard_used_when_importable_and_progress_bar(
+    tmp_path: pathlib.Path, monkeypatch: pytest.MonkeyPatch, capsys: pytest.CaptureFixture[str]
+) -> None:
+    """A stand-in ``torch.utils.tensorboard`` (the real one is optional) receives scalars and the
+    picture; the tqdm bar on rank 0 shows the loss terms and the throughput."""
+    import sys
+    import types
+
+    calls: list[tuple[str, str, int]] = []
+
+    class FakeWriter:
+        def __init__(self, log_dir: str, purge_step: int | None = None) -> None:
+            calls.append(("init", log_dir, purge_step or 0))
+
+        def add_scalar(self, tag: str, value: float, step: int) -> None:
+            calls.append(("scalar", tag, step))
+
+        def add_image(self, tag: str, image: np.ndarray, step: int, dataformats: str) -> None:
+            assert image.dtype == np.uint8 and dataformats == "HWC"
+            calls.append(("image", tag, step))
+
+        def flush(self) -> None:
+            pass
+
+        def close(self) -> None:
+            calls.append(("close", "", 0))
+
+    monkeypatch.setitem(
+        sys.modules, "torch.utils.tensorboard", types.SimpleNamespace(SummaryWriter=FakeWriter)
+    )
+    torch.manual_seed(0)
+    Trainer(ToyTask(), ToyDataset(16), ToyDataset(4), _cfg(epochs=1, progress=True), tmp_path).fit()
+    assert calls[0] == ("init", str(tmp_path / "tb"), 1)
+    assert ("scalar", "train/loss", 4) in calls and ("scalar", "val/val_mse", 4) in calls
+    assert ("image", "val/picture", 4) in calls and calls[-1][0] == "close"
+    err = capsys.readouterr().err
+    assert "epoch 1/1" in err and "mse=" in err and "img_per_s=" in err
