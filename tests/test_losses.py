@@ -241,7 +241,9 @@ def test_photometric_backward_matches_two_pass() -> None:
     (ref_photometric(x, yb) * w).sum().backward()
     torch.testing.assert_close(ya.grad, yb.grad, rtol=1e-9, atol=1e-12)
     with torch.no_grad():  # the no-grad path (nothing saved, in place) gives the same numbers
-        torch.testing.assert_close(photometric_error(x, y), ref_photometric(x, y), rtol=0, atol=1e-12)
+        torch.testing.assert_close(
+            photometric_error(x, y), ref_photometric(x, y), rtol=0, atol=1e-12
+        )
 
 
 def test_photometric_batch_consistency_and_no_mutation() -> None:
@@ -613,3 +615,49 @@ def test_group_sparsity_gradcheck_module_errors() -> None:
         group_sparsity(m, reference=total)
     with pytest.raises(ValueError, match="reference must have shape"):
         normalize_motion(m, torch.rand(2, 2, 1, 1, dtype=torch.float64))
+
+
+# ---------------------------------------------------------------- with the geometry core
+def test_min_reprojection_with_warp_validity() -> None:
+    # A camera sliding sideways over a fronto-parallel plane: source k is the target shifted by
+    # k px. With the true depth and pose every valid pixel is reconstructed exactly; the k px
+    # strip that leaves source k is invalid there and is won by the other source.
+    from dyna_geom.geometry import pose_from_axis_angle
+    from dyna_geom.warping import warp
+
+    g = torch.Generator().manual_seed(0)
+    B, H, W, Z, fx = 2, 10, 16, 4.0, 8.0
+    target = torch.rand(B, 3, H, W, generator=g, dtype=torch.float64)
+    K = torch.tensor([[fx, 0, (W - 1) / 2], [0, fx, (H - 1) / 2], [0, 0, 1]], dtype=torch.float64)
+    K = K.expand(B, 3, 3)
+    depth = torch.full((B, 1, H, W), Z, dtype=torch.float64)
+    errors, valids, identity = [], [], []
+    for k in (2, -2):
+        source = torch.roll(target, k, dims=-1)
+        pose = pose_from_axis_angle(
+            torch.zeros(B, 3, dtype=torch.float64),
+            torch.tensor([[k * Z / fx, 0.0, 0.0]] * B, dtype=torch.float64),
+        )
+        warped, valid = warp(source, depth, pose, K)
+        errors.append(photometric_error(warped, target, alpha=0.0))
+        valids.append(valid)
+        identity.append(photometric_error(source, target, alpha=0.0))
+    reproj, valid = torch.cat(errors, 1), torch.cat(valids, 1)
+    assert not bool(valid[:, 0, :, -2:].any()) and not bool(valid[:, 1, :, :2].any())
+    loss, mask = min_reprojection(reproj, valid=valid)
+    assert bool(mask.all()) and float(loss.abs().max()) < 1e-9
+    # auto-masking keeps every pixel: the un-warped sources are worse everywhere
+    loss_a, mask_a = min_reprojection(reproj, torch.cat(identity, 1), valid)
+    assert bool(mask_a.all())
+
+
+@pytest.mark.slow
+def test_photometric_torch_compile_matches_eager() -> None:
+    x, y = _images(2, 3, 12, 16, torch.float32, seed=12)
+    x.requires_grad_(True)
+    compiled = torch.compile(photometric_error, backend="aot_eager")
+    a, b = compiled(x, y), photometric_error(x, y)
+    torch.testing.assert_close(a, b, rtol=0, atol=1e-6)
+    (ga,) = torch.autograd.grad(a.sum(), x)
+    (gb,) = torch.autograd.grad(b.sum(), x)
+    torch.testing.assert_close(ga, gb, rtol=1e-5, atol=1e-6)
