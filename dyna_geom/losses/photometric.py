@@ -229,7 +229,7 @@ def dssim(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
         Gaussian-window ``kornia.losses.ssim_loss``: with ``window_size=3`` the two differ by up
         to 8.9e-2 per pixel (median 1.4e-2) on uniform-noise 4x3x192x640 images, up to 8.4e-2
         between an image and its 1-px shift, and up to 2.0e-2 on smooth (Gaussian-blurred)
-        images (measured with ``tests/test_losses.py::test_dssim_differs_from_kornia_gaussian``).
+        images (float32, seed 0; ``tests/test_losses.py`` pins the max to (1e-2, 1e-1)).
         Kornia's box filter (``kornia.filters.box_blur``, reflect border) gives the same window
         but runs a 2-D convolution that was ~5x slower than the separable sum used here on CPU,
         so the window is built from shifted views instead.
