@@ -74,6 +74,7 @@ class BenchResult:
     device: str = "cpu"
     rows: list[dict[str, Any]] = field(default_factory=list)
     error: str | None = None
+    skipped: str | None = None  # why it did not run on this device (not an error)
     seconds: float = 0.0
     doc: str = ""
     explanations: dict[str, str] = field(default_factory=dict)
@@ -125,7 +126,9 @@ def run_one(key: str, path: Path | None, quick: bool, device: str = "cpu") -> Be
             raise AttributeError(f"bench_{key}.py has no run(quick) function")
         if device != "cpu":
             if not _accepts_device(fn):
-                raise NotImplementedError(f"bench_{key}.run() takes no device argument")
+                res.skipped = f"bench_{key}.run() takes no `device` argument (no {device} path)"
+                res.seconds = time.perf_counter() - t0
+                return res
             rows = fn(quick=quick, device=device)
         else:
             rows = fn(quick=quick)
@@ -337,7 +340,17 @@ def render_page(
     out += ["## CUDA", ""]
     if cuda_note:
         out += [f"Skipped: {cuda_note}", ""]
+    no_path = [res for res in cuda_results if res.skipped]
+    if no_path:
+        out += [
+            "No CUDA path (their `run()` takes no `device` argument): "
+            + ", ".join(f"`bench_{res.key}.py`" for res in no_path)
+            + ".",
+            "",
+        ]
     for res in cuda_results:
+        if res.skipped:
+            continue
         out += [f"### {res.key} (cuda)", ""]
         if res.error:
             out += ["```text", res.error, "```", ""]

@@ -59,6 +59,14 @@ def _missing_names(code: str) -> list[str]:
     return missing
 
 
+def test_missing_names_detects_unlanded_modules() -> None:
+    code = (
+        "import torch\nfrom dyna_geom.geometry import project, not_a_name\n"
+        "from dyna_geom.not_a_module import x\nimport dyna_geom.warping\n"
+    )
+    assert _missing_names(code) == ["dyna_geom.geometry.not_a_name", "dyna_geom.not_a_module"]
+
+
 def test_docs_have_examples() -> None:
     pages = {b[0] for b in BLOCKS}
     assert {"conventions.md", "single-layers.md"} <= pages, pages
@@ -188,3 +196,27 @@ def test_run_all_main_writes_page(tmp_path: Path, monkeypatch: pytest.MonkeyPatc
     assert "bench_gone.py does not exist" in page
     assert "No row of this run is slower" in page
     assert (tmp_path / "r.json").exists()
+
+
+def test_run_all_cuda_section(tmp_path: Path) -> None:
+    """Where a GPU exists: benches whose run() takes ``device`` run again on it; others are
+    named as having no CUDA path (faked here, so the test needs no GPU)."""
+    ra = _run_all()
+    (tmp_path / "bench_dev.py").write_text(
+        "def run(quick=False, device='cpu'):\n"
+        "    return [{'name': f'on {device}', 'reference': 'r', 'ours_ms': 1.0, 'ref_ms': 0.5,"
+        " 'speedup': 0.5}]\n"
+    )
+    (tmp_path / "bench_cpuonly.py").write_text("def run(quick=False):\n    return []\n")
+    found = ra.discover(tmp_path)
+    cuda = [ra.run_one(k, p, quick=True, device="cuda") for k, p in found.items()]
+    dev = next(r for r in cuda if r.key == "dev")
+    cpuonly = next(r for r in cuda if r.key == "cpuonly")
+    assert dev.rows[0]["name"] == "on cuda" and dev.skipped is None
+    assert cpuonly.skipped is not None and cpuonly.error is None and not cpuonly.rows
+    page = ra.render_page([], cuda, None, {}, False, "cmd", [])
+    cuda_part = page.split("## CUDA", 1)[1].split("## Slower", 1)[0]
+    assert "Skipped" not in cuda_part and "### dev (cuda)" in cuda_part and "on cuda" in cuda_part
+    assert "No CUDA path" in cuda_part and "`bench_cpuonly.py`" in cuda_part
+    slow = page.split("## Slower than the reference", 1)[1]
+    assert "`on cuda` vs r (cuda): 0.50x" in slow and ra.TODO_MARK in slow
