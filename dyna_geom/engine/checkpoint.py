@@ -5,11 +5,12 @@ A checkpoint is a ``dict`` (model, optimiser and scheduler state dicts, ``epoch`
 written atomically and read back only if it is complete and was written for the same preset.
 
 Convention:
-    - **File format**: a 64-byte header (16-byte magic ``DYNAGEOM-CKPT-01``, the payload length
-      as 8 little-endian bytes, then its 32-byte SHA-256 and 8 reserved bytes) followed by the
-      ``torch.save`` payload. A truncated file, a flipped byte, or a file that is not a dyna_geom
-      checkpoint is refused with a :class:`CheckpointError` naming the path. Read checkpoints
-      with :func:`load_checkpoint` (plain ``torch.load`` does not read the header).
+    - **File format**: exactly what ``torch.save`` writes (a zip archive with a CRC-32 per
+      member), so ``torch.load("final.pt")`` works anywhere. :func:`load_checkpoint` first
+      verifies the archive: a truncated file (no end-of-archive record), a flipped byte in any
+      member (CRC mismatch — plain ``torch.load`` would silently return the damaged tensor), or
+      a file that is not a torch archive is refused with a :class:`CheckpointError` naming the
+      path.
     - **Atomic write**: the payload goes to a temporary file in the same directory, is flushed
       and ``fsync``-ed, and is renamed over the target with ``os.replace``; the directory is
       then ``fsync``-ed. At every instant ``latest.pt`` is either the old complete checkpoint or
@@ -35,14 +36,13 @@ Example:
 
 from __future__ import annotations
 
-import hashlib
-import io
+import contextlib
 import os
 import pathlib
 import random
 import shutil
-import struct
-from collections.abc import Mapping
+import zipfile
+from collections.abc import Iterator, Mapping
 from typing import Any
 
 import numpy as np
@@ -60,8 +60,6 @@ __all__ = [
     "restore_rng_state",
 ]
 
-MAGIC = b"DYNAGEOM-CKPT-01"
-_HEADER = struct.Struct("<16sQ32s8x")  # magic, payload length, sha256, reserved
 CHECKPOINT_DIR = "checkpoints"
 LATEST = "latest.pt"
 PREVIOUS = "previous.pt"
@@ -71,18 +69,14 @@ class CheckpointError(RuntimeError):
     """A checkpoint that is missing, incomplete, corrupt, or written for another run setup."""
 
 
-class _HashingWriter:
-    """File-like sink for ``torch.save``: writes through to ``fh`` and hashes what it writes."""
+class _FileWriter:
+    """File-like sink for ``torch.save`` that writes through :func:`_write_bytes`."""
 
-    def __init__(self, fh: io.BufferedWriter) -> None:
+    def __init__(self, fh: Any) -> None:
         self.fh = fh
-        self.sha = hashlib.sha256()
-        self.size = 0
 
     def write(self, data: bytes) -> int:
         view = memoryview(data)
-        self.sha.update(view)
-        self.size += view.nbytes
         _write_bytes(self.fh, view)
         return view.nbytes
 
@@ -90,7 +84,25 @@ class _HashingWriter:
         self.fh.flush()
 
 
-def _write_bytes(fh: io.BufferedWriter, data: memoryview) -> None:
+@contextlib.contextmanager
+def _crc32_on() -> Iterator[None]:
+    """Make sure torch writes real CRC-32s (``torch.utils.serialization.config``, torch >= 2.6)."""
+    try:
+        from torch.utils.serialization import config as ser_config
+
+        save_cfg = ser_config.save
+        old = save_cfg.compute_crc32
+    except (ImportError, AttributeError):
+        yield
+        return
+    save_cfg.compute_crc32 = True
+    try:
+        yield
+    finally:
+        save_cfg.compute_crc32 = old
+
+
+def _write_bytes(fh: Any, data: memoryview) -> None:
     """Write one chunk (a seam for the interrupted-write tests)."""
     fh.write(data)
 
@@ -127,13 +139,8 @@ def save_checkpoint(
     _remove_stale_temps(path)
     tmp = path.with_name(f".{path.name}.tmp.{os.getpid()}")
     try:
-        with open(tmp, "wb") as fh:
-            fh.write(_HEADER.pack(MAGIC, 0, b"\0" * 32))
-            writer = _HashingWriter(fh)
-            torch.save(dict(state), writer)  # type: ignore[arg-type]
-            fh.flush()
-            fh.seek(0)
-            fh.write(_HEADER.pack(MAGIC, writer.size, writer.sha.digest()))
+        with open(tmp, "wb") as fh, _crc32_on():
+            torch.save(dict(state), _FileWriter(fh))  # type: ignore[arg-type]
             fh.flush()
             os.fsync(fh.fileno())
         if keep_previous and path.exists():
@@ -200,28 +207,15 @@ def load_checkpoint(
     path = pathlib.Path(path)
     if not path.is_file():
         raise CheckpointError(f"checkpoint not found: {path}")
-    with open(path, "rb") as fh:
-        header = fh.read(_HEADER.size)
-        if len(header) < _HEADER.size or header[: len(MAGIC)] != MAGIC:
-            raise CheckpointError(
-                f"{path} is not a dyna_geom checkpoint (bad header); it may be truncated or "
-                "written by another tool"
-            )
-        _, size, digest = _HEADER.unpack(header)
-        payload = fh.read()
-    if len(payload) != size:
-        raise CheckpointError(
-            f"checkpoint {path} is truncated: {len(payload)} of {size} payload bytes present"
-        )
-    if hashlib.sha256(payload).digest() != digest:
-        raise CheckpointError(
-            f"checkpoint {path} is corrupt: SHA-256 of its payload does not match"
-        )
+    _verify_archive(path)
     try:
-        state = torch.load(
-            io.BytesIO(payload), map_location=map_location, weights_only=weights_only
-        )
-    except Exception as err:  # digest matched: a pickling-policy problem, not corruption
+        state = torch.load(path, map_location=map_location, weights_only=weights_only)
+    except Exception as err:
+        if "PytorchStreamReader" in str(err):  # damage outside the members (zip directory)
+            raise CheckpointError(
+                f"checkpoint {path} is corrupt: {str(err).splitlines()[0]}"
+            ) from None
+        # the archive is intact: a pickling-policy problem, not corruption
         lines = [ln.strip() for ln in str(err).splitlines() if ln.strip()]
         detail = [ln for ln in lines if "Unsupported global" in ln]
         first = (detail or lines or [type(err).__name__])[0]
@@ -231,7 +225,9 @@ def load_checkpoint(
     if not isinstance(state, dict):
         raise CheckpointError(f"checkpoint {path} holds a {type(state).__name__}, not a dict")
     if expected:
-        meta = state.get("meta", {})
+        if not isinstance(state.get("meta"), dict):
+            raise CheckpointError(f"{path} is not a dyna_geom checkpoint (it has no 'meta' entry)")
+        meta = state["meta"]
         for key, want in expected.items():
             got = meta.get(key, "<not recorded>")
             if got != want:
@@ -245,6 +241,27 @@ def load_checkpoint(
                     f"checkpoint {path} was written {noun} {got!r}, not {want!r}; {hint}"
                 )
     return state
+
+
+def _verify_archive(path: pathlib.Path) -> None:
+    """Raise unless ``path`` is a complete torch zip archive whose members match their CRC-32."""
+    try:
+        is_zip = zipfile.is_zipfile(path)
+    except Exception:  # noqa: BLE001 - any failure to parse the end record
+        is_zip = False
+    if not is_zip:
+        raise CheckpointError(
+            f"{path} is not a dyna_geom checkpoint (not a torch zip archive); it may be "
+            "truncated or written by another tool"
+        )
+    try:
+        with zipfile.ZipFile(path) as archive:
+            bad = archive.testzip()
+    except Exception as err:  # noqa: BLE001 - damaged headers fail in many ways
+        first = str(err).splitlines()[0] if str(err) else type(err).__name__
+        raise CheckpointError(f"checkpoint {path} is corrupt or truncated: {first}") from None
+    if bad is not None:
+        raise CheckpointError(f"checkpoint {path} is corrupt: CRC-32 mismatch in member {bad!r}")
 
 
 def resolve_checkpoint(

@@ -96,7 +96,7 @@ def test_killed_mid_write_keeps_previous(tmp_path: pathlib.Path) -> None:
     assert proc.returncode == -signal.SIGKILL
     state = load_checkpoint(path)
     assert state["step"] == 1 and torch.equal(state["w"], torch.full((256,), 1.0))
-    with pytest.raises(CheckpointError, match="is not a dyna_geom checkpoint|truncated|corrupt"):
+    with pytest.raises(CheckpointError, match="is not a dyna_geom checkpoint .*truncated"):
         load_checkpoint(temps[0])  # the half-written file itself is refused
     save_checkpoint(path, _state(3.0))  # the next save removes the dead writer's temp file
     assert [p.name for p in tmp_path.iterdir()] == ["latest.pt"]
@@ -106,29 +106,56 @@ def test_killed_mid_write_keeps_previous(tmp_path: pathlib.Path) -> None:
 def test_corrupt_truncated_and_foreign_files_refused(tmp_path: pathlib.Path) -> None:
     path = tmp_path / "latest.pt"
     save_checkpoint(path, _state(1.0))
-    raw = bytearray(path.read_bytes())
+    raw = bytes(path.read_bytes())
+    assert torch.load(path, weights_only=True)["step"] == 1  # plain torch.load works too
 
+    # a flipped byte inside the tensor data: torch.load alone would return the damaged tensor
     flipped = tmp_path / "flipped.pt"
-    raw2 = bytearray(raw)
-    raw2[len(raw2) // 2] ^= 0xFF
-    flipped.write_bytes(bytes(raw2))
-    with pytest.raises(CheckpointError, match=f"checkpoint {flipped} is corrupt"):
+    data = bytearray(raw)
+    data[raw.index(torch.full((256,), 1.0).numpy().tobytes()) + 100] ^= 0xFF
+    flipped.write_bytes(bytes(data))
+    assert not torch.equal(torch.load(flipped, weights_only=True)["w"], torch.full((256,), 1.0))
+    with pytest.raises(CheckpointError, match=f"checkpoint {flipped} is corrupt: CRC-32 mismatch"):
         load_checkpoint(flipped)
 
-    cut = tmp_path / "cut.pt"
-    cut.write_bytes(bytes(raw[: len(raw) - 100]))
-    with pytest.raises(CheckpointError, match=f"checkpoint {cut} is truncated"):
-        load_checkpoint(cut)
+    # damage at the end (zip directory) and truncation at several lengths
+    for k, cut_at in enumerate([len(raw) - 30, len(raw) - 100, len(raw) // 2, 10]):
+        cut = tmp_path / f"cut{k}.pt"
+        cut.write_bytes(raw[:cut_at])
+        with pytest.raises(
+            CheckpointError, match=f"{cut} is not a dyna_geom checkpoint.*truncated"
+        ):
+            load_checkpoint(cut)
+
+    # sweep: a flipped byte anywhere is refused or harmless - never a silently different state
+    want = load_checkpoint(path)
+    refused = 0
+    bad = tmp_path / "bad.pt"
+    for pos in range(0, len(raw), 5):
+        data = bytearray(raw)
+        data[pos] ^= 0xFF
+        bad.write_bytes(bytes(data))
+        try:
+            got = load_checkpoint(bad)
+        except CheckpointError:
+            refused += 1
+            continue
+        assert got["step"] == want["step"] and torch.equal(got["w"], want["w"]), pos
+        assert got["meta"] == want["meta"], pos
+    assert refused > len(raw) // 10
 
     foreign = tmp_path / "foreign.pt"
     torch.save({"w": torch.ones(2)}, foreign)
-    with pytest.raises(CheckpointError, match=f"{foreign} is not a dyna_geom checkpoint"):
-        load_checkpoint(foreign)
+    assert load_checkpoint(foreign)["w"].tolist() == [1.0, 1.0]  # integrity only: fine
+    with pytest.raises(
+        CheckpointError, match=f"{foreign} is not a dyna_geom checkpoint .*no 'meta'"
+    ):
+        load_checkpoint(foreign, expected={"preset": "smoke"})
 
-    empty = tmp_path / "empty.pt"
-    empty.write_bytes(b"")
+    text = tmp_path / "text.pt"
+    text.write_text("hello")
     with pytest.raises(CheckpointError, match="not a dyna_geom checkpoint"):
-        load_checkpoint(empty)
+        load_checkpoint(text)
 
     with pytest.raises(CheckpointError, match="checkpoint not found: .*missing.pt"):
         load_checkpoint(tmp_path / "missing.pt")
