@@ -175,7 +175,9 @@ def sample_at_uv(
 _UV1_CACHE: dict[tuple[int, int, str, torch.dtype], torch.Tensor] = {}
 
 
-def _homogeneous_pixels(height: int, width: int, device: torch.device, dtype: torch.dtype) -> torch.Tensor:
+def _homogeneous_pixels(
+    height: int, width: int, device: torch.device, dtype: torch.dtype
+) -> torch.Tensor:
     """``[u, v, 1]`` of every pixel as ``(1, H*W, 3)``, cached per size/device/dtype (read-only)."""
     key = (height, width, str(device), dtype)
     cached = None if torch.compiler.is_compiling() else _UV1_CACHE.get(key)
@@ -187,10 +189,30 @@ def _homogeneous_pixels(height: int, width: int, device: torch.device, dtype: to
     return cached
 
 
+def _inverse_3x3(M: torch.Tensor) -> torch.Tensor:
+    """Closed-form inverse of ``(B, 3, 3)`` matrices: the adjugate over the determinant.
+
+    Written by hand instead of ``torch.linalg.inv``: no ONNX exporter converts ``linalg.inv``,
+    and for 3x3 matrices the cross-product form is also faster than a batched LAPACK call.
+    Callers validate invertibility at the door (:func:`~dyna_geom._checks.check_intrinsics`).
+    """
+    a, b, c = M[:, 0], M[:, 1], M[:, 2]
+    bc, ca, ab = _cross(b, c), _cross(c, a), _cross(a, b)
+    det = (a * bc).sum(-1, keepdim=True).unsqueeze(-1)
+    return torch.stack((bc, ca, ab), dim=-1) / det
+
+
+def _cross(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
+    """Cross product of ``(B, 3)`` vectors with plain indexing (exports to any ONNX opset)."""
+    x0, x1, x2 = x[:, 0], x[:, 1], x[:, 2]
+    y0, y1, y2 = y[:, 0], y[:, 1], y[:, 2]
+    return torch.stack((x1 * y2 - x2 * y1, x2 * y0 - x0 * y2, x0 * y1 - x1 * y0), dim=-1)
+
+
 def _rays(K: torch.Tensor, height: int, width: int) -> torch.Tensor:
     """``K^-1 [u v 1]^T`` for every pixel: ``(B, 3, H*W)``."""
     uv1 = _homogeneous_pixels(height, width, K.device, K.dtype)
-    return torch.matmul(uv1, torch.linalg.inv(K).transpose(1, 2)).transpose(1, 2)
+    return torch.matmul(uv1, _inverse_3x3(K).transpose(1, 2)).transpose(1, 2)
 
 
 def backproject(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:

@@ -25,7 +25,13 @@ from dyna_geom._checks import (
     check_same_batch,
     check_same_hw,
 )
-from dyna_geom.geometry import _GRID_LIMIT, ALIGN_CORNERS, _divide, _homogeneous_pixels
+from dyna_geom.geometry import (
+    _GRID_LIMIT,
+    ALIGN_CORNERS,
+    _divide,
+    _homogeneous_pixels,
+    _inverse_3x3,
+)
 
 __all__ = ["reproject", "warp"]
 
@@ -53,7 +59,7 @@ def _source_pixels(
     K = K.to(depth_tgt.dtype)
     src_T_tgt = src_T_tgt.to(depth_tgt.dtype)
     P = K if N is None else torch.matmul(N, K)
-    M = torch.matmul(torch.matmul(P, src_T_tgt[:, :3, :3]), torch.linalg.inv(K))
+    M = torch.matmul(torch.matmul(P, src_T_tgt[:, :3, :3]), _inverse_3x3(K))
     uv1 = _homogeneous_pixels(H, W, depth_tgt.device, depth_tgt.dtype)
     p = torch.matmul(uv1, M.transpose(1, 2)) * depth_tgt.reshape(B, H * W, 1)
     p = p + torch.matmul(P, src_T_tgt[:, :3, 3:]).transpose(1, 2)

@@ -292,3 +292,14 @@ def test_errors_name_the_argument() -> None:
         pose_from_axis_angle(torch.zeros(2, 3), torch.zeros(3, 3))
     with pytest.raises(ValueError, match="points_b must have shape"):
         transform_points(make_pose(2), torch.zeros(2, 4, 3, 3, dtype=torch.float64))
+
+
+def test_closed_form_inverse_matches_linalg() -> None:
+    from dyna_geom.geometry import _inverse_3x3
+
+    M = torch.randn(6, 3, 3, dtype=torch.float64) + 3 * torch.eye(3, dtype=torch.float64)
+    torch.testing.assert_close(_inverse_3x3(M), torch.linalg.inv(M), rtol=1e-10, atol=1e-12)
+    K = make_K(4, 96, 320)
+    torch.testing.assert_close(
+        _inverse_3x3(K) @ K, torch.eye(3, dtype=torch.float64).expand(4, 3, 3)
+    )

@@ -287,5 +287,5 @@ class SelfSupervisedDepthTask(nn.Module):
                 labels.append("|T_res| (t-1)")
             panels.append(colorize_mask(out.mask[i, 0]))
             labels.append("auto-mask")
-            rows.append(tile(panels, labels, columns=len(panels)))
+            rows.append(tile(panels, labels))
         return np.concatenate(rows, 0)

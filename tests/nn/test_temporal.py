@@ -2,8 +2,6 @@
 
 from __future__ import annotations
 
-from unittest import mock
-
 import pytest
 import torch
 
@@ -332,21 +330,6 @@ def test_compile_matches_eager():
     torch.testing.assert_close(compiled(ft, fs, d, T, K), eager, rtol=1e-5, atol=1e-5)
 
 
-def _inverse_3x3(K: torch.Tensor) -> torch.Tensor:
-    """Closed-form (adjugate) 3x3 inverse: ONNX has no matrix-inverse operator."""
-    a, b, c = K[..., 0, 0], K[..., 0, 1], K[..., 0, 2]
-    d, e, f = K[..., 1, 0], K[..., 1, 1], K[..., 1, 2]
-    g, h, i = K[..., 2, 0], K[..., 2, 1], K[..., 2, 2]
-    rows = [
-        torch.stack([e * i - f * h, c * h - b * i, b * f - c * e], -1),
-        torch.stack([f * g - d * i, a * i - c * g, c * d - a * f], -1),
-        torch.stack([d * h - e * g, b * g - a * h, a * e - b * d], -1),
-    ]
-    adj = torch.stack(rows, -2)
-    det = a * (e * i - f * h) + b * (f * g - d * i) + c * (d * h - e * g)
-    return adj / det[..., None, None]
-
-
 class _TwoSources(torch.nn.Module):
     def __init__(self, layer: TemporalCrossAttention) -> None:
         super().__init__()
@@ -365,9 +348,7 @@ def test_onnx_export_matches_pytorch(tmp_path):
     ft, fs, d, T, K = _inputs(B=1, C=16, h=6, w=8, S=2, dtype=torch.float32)
     args = (ft, fs[0], fs[1], d, T[0], T[1], K.contiguous())
     path = tmp_path / "tca.onnx"
-    # geometry._rays uses torch.linalg.inv, which has no ONNX operator; stand in the
-    # closed-form inverse for the export (see the report: the lead's geometry should use it)
-    with mock.patch("torch.linalg.inv", _inverse_3x3), torch.no_grad():
+    with torch.no_grad():
         expected = model(*args)
         torch.onnx.export(model, args, str(path), opset_version=17, dynamo=True)
     sess = ort.InferenceSession(str(path), providers=["CPUExecutionProvider"])
