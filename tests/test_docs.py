@@ -99,7 +99,7 @@ def _mkdocs_missing() -> str | None:
 @pytest.mark.slow
 @pytest.mark.skipif(_mkdocs_missing() is not None, reason=str(_mkdocs_missing()))
 def test_mkdocs_build_strict(tmp_path: Path) -> None:
-    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1"}
+    env = {**os.environ, "OMP_NUM_THREADS": "1", "MKL_NUM_THREADS": "1", "NO_MKDOCS_2_WARNING": "1"}
     proc = subprocess.run(
         [sys.executable, "-m", "mkdocs", "build", "--strict", "--site-dir", str(tmp_path / "site")],
         cwd=ROOT,
