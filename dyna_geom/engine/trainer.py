@@ -327,6 +327,12 @@ class _Window:
 class Trainer:
     """Train ``task`` on ``train_set``; see the module docstring for the protocol and files.
 
+    On resume the stored config must equal the current one (else a one-line
+    :class:`CheckpointError` listing the differing keys, unless ``allow_config_change``), except
+    for keys that do not change the computation, named in :attr:`resume_ignored_keys` (matched
+    on the last dotted component: ``run_dir``, ``progress``, ``num_workers``, ``tensorboard``,
+    ``device``).
+
     Args:
         task: an ``nn.Module`` implementing :class:`TrainingTask` (+ optional hooks).
         train_set: a map-style dataset (items collated by ``collate_fn``).
@@ -339,6 +345,10 @@ class Trainer:
             preset is refused on resume.
         collate_fn: DataLoader collate function (default: torch's default collate).
     """
+
+    resume_ignored_keys: frozenset[str] = frozenset(
+        {"run_dir", "progress", "num_workers", "tensorboard", "device"}
+    )
 
     def __init__(
         self,
@@ -451,17 +461,31 @@ class Trainer:
             save_checkpoint(path, state, keep_previous=self.cfg.keep_previous)
         self._last_ckpt_step = step
 
+    def _check_same_config(self, path: pathlib.Path, state: Mapping[str, Any]) -> None:
+        if state.get("meta", {}).get("config_fingerprint") == self.fingerprint:
+            return
+        stored = state.get("config") or {}
+        if stored:
+            diff = [
+                line
+                for line in config_diff(stored, self._config_dict())
+                if line.split(":", 1)[0].rsplit(".", 1)[-1] not in self.resume_ignored_keys
+            ]
+            if not diff:
+                return  # only operational keys (run_dir, progress, ...) changed
+            shown = "; ".join(diff[:4]) + (f"; ... ({len(diff)} in all)" if len(diff) > 4 else "")
+        else:
+            shown = "config fingerprint differs"
+        raise CheckpointError(
+            f"checkpoint {path} was written with a different config ({shown}); "
+            "resume with the same config or pass allow_config_change=True"
+        )
+
     def _load(self, path: pathlib.Path, allow_config_change: bool) -> dict[str, Any]:
         expected = {"preset": self.preset} if self.preset is not None else None
         state = load_checkpoint(path, expected, map_location=self.dist.device)
-        meta = state.get("meta", {})
-        if meta.get("config_fingerprint") != self.fingerprint and not allow_config_change:
-            diff = config_diff(state.get("config", {}), self._config_dict())
-            shown = "; ".join(diff[:4]) + (f"; ... ({len(diff)} in all)" if len(diff) > 4 else "")
-            raise CheckpointError(
-                f"checkpoint {path} was written with a different config ({shown or 'fingerprint differs'}); "
-                "resume with the same config or pass allow_config_change=True"
-            )
+        if not allow_config_change:
+            self._check_same_config(path, state)
         self.task.load_state_dict(state["model"])
         self._optimizer.load_state_dict(state["optimizer"])
         if self._scheduler is not None and state.get("scheduler") is not None:

@@ -133,6 +133,9 @@ def test_resume_refuses_other_preset_and_changed_config(tmp_path: pathlib.Path) 
         Trainer(
             _task(), ToyDataset(16), None, longer.train, tmp_path, config=longer, preset="toy"
         ).fit(resume="latest")
+    quiet = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, progress=True))
+    same = Trainer(_task(), ToyDataset(16), None, quiet.train, tmp_path, config=quiet, preset="toy")
+    assert same.fit(resume="latest").step == 4  # an operational key may change (nothing to do)
     result = Trainer(
         _task(), ToyDataset(16), None, longer.train, tmp_path, config=longer, preset="toy"
     ).fit(resume="latest", allow_config_change=True)
@@ -268,3 +271,17 @@ def test_tensorboard_used_when_importable_and_progress_bar(
     assert ("image", "val/picture", 4) in calls and calls[-1][0] == "close"
     err = capsys.readouterr().err
     assert "epoch 1/1" in err and "mse=" in err and "img_per_s=" in err
+
+
+def test_worker_processes_give_the_same_run(tmp_path: pathlib.Path) -> None:
+    """DataLoader workers (seeded per epoch and rank) do not change the batches or the result."""
+    params, seen = [], []
+    for workers in (0, 1):
+        task = _task()
+        Trainer(
+            task, ToyDataset(16), None, _cfg(num_workers=workers), tmp_path / str(workers)
+        ).fit()
+        params.append(torch.cat([p.detach().flatten() for p in task.parameters()]))
+        seen.append(task.seen)
+    assert seen[0] == seen[1]
+    assert torch.equal(params[0], params[1])
