@@ -396,8 +396,8 @@ def scale_intrinsics(K: torch.Tensor, scale_x: float, scale_y: float | None = No
     Convention:
         Exact under the integer-pixel-centre rule: a pixel centre ``u`` sits at ``u + 0.5`` from
         the image edge, so ``u' = (u + 0.5) s - 0.5``: ``fx' = s fx``, ``cx' = (cx + 0.5) s - 0.5``
-        (not the naive ``s cx``, which is off by ``(1 - s) / 2`` pixels; half a pixel at the
-        level of stride 2 ... nearly a full pixel at stride 32).
+        (not the naive ``s cx``, which is off by ``(1 - s) / 2`` pixels of the new image:
+        0.25 px at stride 2, 0.48 px at stride 32).
 
     Example:
         >>> K = torch.tensor([[[100.0, 0.0, 319.5], [0.0, 100.0, 95.5], [0.0, 0.0, 1.0]]])

@@ -112,12 +112,18 @@ def self_supervised_objective(
     if len(images_src) == 0:
         raise ValueError("images_src must hold at least one source frame, got none")
     if len(src_T_tgt) != len(images_src):
-        raise ValueError(f"src_T_tgt must have one pose per source: {len(src_T_tgt)} poses, {len(images_src)} sources")
+        raise ValueError(
+            f"src_T_tgt must have one pose per source: {len(src_T_tgt)} poses, {len(images_src)} sources"
+        )
     if len(depths) == 0 or len(depths) != len(disps):
-        raise ValueError(f"depths and disps must be non-empty and of equal length, got {len(depths)} and {len(disps)}")
+        raise ValueError(
+            f"depths and disps must be non-empty and of equal length, got {len(depths)} and {len(disps)}"
+        )
     motions = list(motions) if motions is not None else [None] * len(images_src)
     if len(motions) != len(images_src):
-        raise ValueError(f"motions must have one entry per source: {len(motions)} for {len(images_src)} sources")
+        raise ValueError(
+            f"motions must have one entry per source: {len(motions)} for {len(images_src)} sources"
+        )
 
     identity = None
     if use_automask:
@@ -140,8 +146,12 @@ def self_supervised_objective(
         photo_terms.append(masked_mean(per_pixel, mask))
         if s == 0:
             mask0 = mask
-        guide = image_tgt if disp.shape[-2:] == image_tgt.shape[-2:] else F.interpolate(
-            image_tgt, size=disp.shape[-2:], mode="bilinear", align_corners=False
+        guide = (
+            image_tgt
+            if disp.shape[-2:] == image_tgt.shape[-2:]
+            else F.interpolate(
+                image_tgt, size=disp.shape[-2:], mode="bilinear", align_corners=False
+            )
         )
         smooth = edge_aware_smoothness(disp, guide, squared=smoothness == "squared")
         smooth_terms.append(smooth / (2**s))

@@ -29,7 +29,14 @@ from torch import nn
 from dyna_geom.engine.cli import RecipeSpec, main
 from dyna_geom.engine.config import PresetRegistry
 from dyna_geom.engine.depth_task import SelfSupervisedDepthTask, TaskConfig
-from dyna_geom.engine.recipe import DataConfig, EvalConfig, LossConfig, build_objective
+from dyna_geom.engine.recipe import (
+    DataConfig,
+    EvalConfig,
+    LossConfig,
+    build_objective,
+    cpu_budget,
+    smoke_budget,
+)
 from dyna_geom.engine.trainer import TrainerConfig
 from dyna_geom.geometry import scale_intrinsics
 from dyna_geom.nn import (
@@ -52,6 +59,9 @@ class ModelConfig:
             pre-trained; nothing is downloaded, ``None`` trains from scratch).
         pose_layers: MotionNet's shared pair encoder (ours: 18, as Monodepth2's pose network).
         pose_weights: local torchvision checkpoint for it.
+        encoder_width, pose_width: base widths of the two ResNets (torchvision: 64; ours: 32
+            in the CPU preset, trained from scratch).
+        decoder_channels: HR-Depth decoder channels per level (HR-Depth: 16 .. 256).
         num_heads: attention heads M (paper: 8).
         num_points: sampling points K per head (paper: 4; Table III ablates 1, 2, 4, 8).
         cross_attention: the temporal cross-attention (Table III "w/o cross-attn").
@@ -66,8 +76,11 @@ class ModelConfig:
 
     encoder_layers: int = 50
     encoder_weights: str | None = None
+    encoder_width: int = 64
     pose_layers: int = 18
     pose_weights: str | None = None
+    pose_width: int = 64
+    decoder_channels: tuple[int, int, int, int, int] = (16, 32, 64, 128, 256)
     num_heads: int = 8
     num_points: int = 4
     cross_attention: bool = True
@@ -79,11 +92,17 @@ class ModelConfig:
 
     def __post_init__(self) -> None:
         if self.attention_stride not in (4, 8, 16, 32):
-            raise ValueError(f"model.attention_stride must be 4, 8, 16 or 32, got {self.attention_stride}")
+            raise ValueError(
+                f"model.attention_stride must be 4, 8, 16 or 32, got {self.attention_stride}"
+            )
         if self.num_points < 1 or self.num_heads < 1:
-            raise ValueError(f"model.num_points and model.num_heads must be >= 1, got {self.num_points}, {self.num_heads}")
+            raise ValueError(
+                f"model.num_points and model.num_heads must be >= 1, got {self.num_points}, {self.num_heads}"
+            )
         if self.attention_dim % self.num_heads:
-            raise ValueError(f"model.attention_dim ({self.attention_dim}) must be divisible by model.num_heads ({self.num_heads})")
+            raise ValueError(
+                f"model.attention_dim ({self.attention_dim}) must be divisible by model.num_heads ({self.num_heads})"
+            )
 
 
 @dataclass
@@ -110,7 +129,9 @@ class DynaDepthNet(nn.Module):
 
     def __init__(self, m: ModelConfig, min_depth: float, max_depth: float) -> None:
         super().__init__()
-        self.encoder = ResNetEncoder(m.encoder_layers, weights=m.encoder_weights)
+        self.encoder = ResNetEncoder(
+            m.encoder_layers, weights=m.encoder_weights, width=m.encoder_width
+        )
         channels = self.encoder.num_channels
         self.level = {2: 0, 4: 1, 8: 2, 16: 3, 32: 4}[m.attention_stride]
         self.stride = m.attention_stride
@@ -128,11 +149,17 @@ class DynaDepthNet(nn.Module):
         if m.cross_attention:
             self.coarse = CoarseDepthHead(c, min_depth=min_depth, max_depth=max_depth)
             self.cross = TemporalCrossAttention(
-                m.attention_dim, m.num_heads, m.num_points, ffn_dim=ffn, detach_geometry=m.detach_geometry
+                m.attention_dim,
+                m.num_heads,
+                m.num_points,
+                ffn_dim=ffn,
+                detach_geometry=m.detach_geometry,
             )
         if m.self_attention:
-            self.refine = DeformableSelfAttention(m.attention_dim, m.num_heads, m.num_points, ffn_dim=ffn)
-        self.decoder = HRDepthDecoder(channels)
+            self.refine = DeformableSelfAttention(
+                m.attention_dim, m.num_heads, m.num_points, ffn_dim=ffn
+            )
+        self.decoder = HRDepthDecoder(channels, num_ch_dec=m.decoder_channels)
 
     def forward(
         self,
@@ -156,7 +183,9 @@ class DynaDepthNet(nn.Module):
                 sources = feats[self.level][B:]
                 feats_src = [self.proj_in(g) for g in sources.split(B)] if use_sources else []
                 K_level = scale_intrinsics(K, 1.0 / self.stride)
-                x = self.cross(x, feats_src, coarse_depth, src_T_tgt if use_sources else [], K_level)
+                x = self.cross(
+                    x, feats_src, coarse_depth, src_T_tgt if use_sources else [], K_level
+                )
             if self.refine is not None:
                 x = self.refine(x)
             feats_tgt[self.level] = f + self.proj_out(x)
@@ -167,7 +196,9 @@ class DynaDepthNet(nn.Module):
 def build_task(cfg: DynaDepthFormerConfig) -> SelfSupervisedDepthTask:
     """The Dyna-DepthFormer task from its config."""
     depth_net = DynaDepthNet(cfg.model, cfg.task.min_depth, cfg.task.max_depth)
-    motion_net = MotionNet(cfg.model.pose_layers, weights=cfg.model.pose_weights)
+    motion_net = MotionNet(
+        cfg.model.pose_layers, weights=cfg.model.pose_weights, width=cfg.model.pose_width
+    )
     objective = build_objective(cfg.loss, cfg.task.use_motion)
     return SelfSupervisedDepthTask(
         depth_net, motion_net, objective, cfg.task, cfg.data.frame_ids, cfg.data.test_frame_ids
@@ -211,41 +242,52 @@ def paper_cityscapes() -> DynaDepthFormerConfig:
     """The paper's Cityscapes setting (``data.root`` required), test frames ``(0, -2)``."""
     cfg = paper()
     cfg.preset, cfg.run_dir = "paper_cityscapes", "runs/dyna_depthformer_cityscapes"
-    cfg.data = DataConfig(dataset="cityscapes", height=192, width=512, frame_ids=(0, -1, 1),
-                          test_frame_ids=(0, -2), train_split="train", val_split="val", test_split="test")
+    cfg.data = DataConfig(
+        dataset="cityscapes",
+        height=192,
+        width=512,
+        frame_ids=(0, -1, 1),
+        test_frame_ids=(0, -2),
+        train_split="train",
+        val_split="val",
+        test_split="test",
+    )
     cfg.eval = EvalConfig(protocol="cityscapes")
     return cfg
 
 
 @PRESETS.register("cpu")
 def cpu() -> DynaDepthFormerConfig:
-    """The main job: sized for 2 CPU cores (<= 20 minutes for training and evaluation)."""
+    """The main job, sized for 2 CPU cores: ResNet-18, 64x224, 4 heads x 4 points on 64
+    channels at stride 16, one refinement iteration; the data/loop budget is shared with the
+    baseline (:func:`~dyna_geom.engine.recipe.cpu_budget`)."""
+    data, train, ev = cpu_budget()
     return DynaDepthFormerConfig(
         preset="cpu",
         run_dir="runs/dyna_depthformer_cpu",
         model=ModelConfig(encoder_layers=18, num_heads=4, num_points=4, attention_dim=64),
-        data=DataConfig(height=64, width=224, train_length=2000, val_length=16, test_length=200),
-        task=TaskConfig(refine_iterations=1, lr=2e-4, lr_drop_epoch=1000, freeze_pose_epoch=None),
-        loss=LossConfig(),
-        train=TrainerConfig(epochs=100, max_steps=2000, batch_size=8, grad_clip_norm=10.0,
-                            val_every_steps=500, val_every_epochs=0, ckpt_every_steps=250,
-                            ckpt_every_epochs=0, picture_items=2),
-    )  # fmt: skip
+        data=data,
+        task=TaskConfig(refine_iterations=1, lr_drop_epoch=1000, freeze_pose_epoch=None),
+        train=train,
+        eval=ev,
+    )
 
 
 @PRESETS.register("smoke")
 def smoke() -> DynaDepthFormerConfig:
     """For tests: a few steps on tiny images (< 1 minute)."""
+    data, train, ev = smoke_budget()
     return DynaDepthFormerConfig(
         preset="smoke",
         run_dir="runs/dyna_depthformer_smoke",
-        model=ModelConfig(encoder_layers=18, num_heads=2, num_points=2, attention_dim=16, ffn_dim=32),
-        data=DataConfig(height=64, width=96, train_length=8, val_length=2, test_length=4),
+        model=ModelConfig(
+            encoder_layers=18, num_heads=2, num_points=2, attention_dim=16, ffn_dim=32
+        ),
+        data=data,
         task=TaskConfig(refine_iterations=1, freeze_pose_epoch=None),
-        train=TrainerConfig(epochs=1, max_steps=3, batch_size=2, val_every_steps=None,
-                            val_every_epochs=1, ckpt_every_epochs=1, progress=False, picture_items=1),
-        eval=EvalConfig(batch_size=2),
-    )  # fmt: skip
+        train=train,
+        eval=ev,
+    )
 
 
 SPEC = RecipeSpec(

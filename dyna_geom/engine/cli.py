@@ -31,7 +31,13 @@ from typing import Any
 
 import torch
 
-from dyna_geom.engine.config import ConfigError, PresetRegistry, apply_overrides, from_dict, to_dict, to_yaml
+from dyna_geom.engine.config import (
+    ConfigError,
+    PresetRegistry,
+    apply_overrides,
+    from_dict,
+    to_dict,
+)
 from dyna_geom.engine.depth_task import SelfSupervisedDepthTask
 from dyna_geom.engine.recipe import RowPrior, build_dataset, evaluate_depth, format_results_table
 from dyna_geom.engine.trainer import Trainer, seed_everything
@@ -69,11 +75,13 @@ def _versions() -> dict[str, str]:
             "numpy": numpy.__version__, "python": platform.python_version()}  # fmt: skip
 
 
-def _make_config(spec: RecipeSpec, preset: str, config: str | None, overrides: Sequence[str]) -> Any:
+def _make_config(
+    spec: RecipeSpec, preset: str, config: str | None, overrides: Sequence[str]
+) -> Any:
     if config is not None:
         from dyna_geom.engine.config import from_yaml
 
-        cfg = from_yaml(spec.config_cls, config)
+        cfg: Any = from_yaml(spec.config_cls, config)
     else:
         cfg = spec.presets.get(preset)
     cfg = apply_overrides(cfg, list(overrides))
@@ -93,16 +101,20 @@ def resolve_model_file(checkpoint: str) -> Path:
     return p
 
 
-def load_task(spec: RecipeSpec, checkpoint: str, overrides: Sequence[str] = ()) -> tuple[SelfSupervisedDepthTask, Any]:
+def load_task(
+    spec: RecipeSpec, checkpoint: str, overrides: Sequence[str] = ()
+) -> tuple[SelfSupervisedDepthTask, Any]:
     """Rebuild the task from the config stored in a checkpoint and load its weights."""
     path = resolve_model_file(checkpoint)
-    try:
-        state = torch.load(path, map_location="cpu", weights_only=False)
-    except Exception as err:  # noqa: BLE001 - any unpickling failure is a corrupt file
-        raise ValueError(f"checkpoint {path} cannot be read ({type(err).__name__}: {err})") from None
+    from dyna_geom.engine.checkpoint import CheckpointError, load_checkpoint
+
+    try:  # verified read: a corrupt or truncated file is refused, naming the path
+        state = load_checkpoint(path, weights_only=False)
+    except CheckpointError as err:
+        raise ValueError(str(err)) from None
     if not isinstance(state, dict) or "model" not in state or "config" not in state:
         raise ValueError(f"checkpoint {path} is not a {spec.name} model file (no 'model'/'config')")
-    cfg = apply_overrides(from_dict(spec.config_cls, state["config"]), list(overrides))
+    cfg: Any = apply_overrides(from_dict(spec.config_cls, state["config"]), list(overrides))
     task = spec.build_task(cfg)
     missing, unexpected = task.load_state_dict(state["model"], strict=False)
     if missing or unexpected:
@@ -138,22 +150,32 @@ def cmd_train(spec: RecipeSpec, args: argparse.Namespace) -> int:
     table: dict[str, dict[str, dict[str, float]]] = {}
     if test_set is not None and args.resume is None:
         task.eval()
-        before = evaluate_depth(task.predict_batch, test_set, cfg.eval, progress=cfg.train.progress).summary()
+        before = evaluate_depth(
+            task.predict_batch, test_set, cfg.eval, progress=cfg.train.progress
+        ).summary()
         table.update(_table_rows("untrained (same network)", before))
         results["untrained"] = before
     t0 = time.perf_counter()
-    fit = Trainer(task, train_set, val_set, cfg.train, run_dir, config=cfg, preset=cfg.preset).fit(resume=args.resume)
+    fit = Trainer(task, train_set, val_set, cfg.train, run_dir, config=cfg, preset=cfg.preset).fit(
+        resume=args.resume
+    )
     results["train"] = {"seconds": time.perf_counter() - t0, "steps": fit.step, "epochs": fit.epoch,
                         "nonfinite_skipped": fit.nonfinite_skipped, "final": str(fit.final_path)}  # fmt: skip
     if test_set is None:
         return 0
     task.eval()
-    trained = evaluate_depth(task.predict_batch, test_set, cfg.eval, progress=cfg.train.progress).summary()
+    trained = evaluate_depth(
+        task.predict_batch, test_set, cfg.eval, progress=cfg.train.progress
+    ).summary()
     results["trained"] = trained
     prior = RowPrior().fit(train_set)
     prior_summary = evaluate_depth(prior, test_set, cfg.eval).summary()
     results["row_prior"] = prior_summary
-    table = {**_table_rows(f"{spec.name} (trained)", trained), **table, **_table_rows("row prior", prior_summary)}
+    table = {
+        **_table_rows(f"{spec.name} (trained)", trained),
+        **table,
+        **_table_rows("row prior", prior_summary),
+    }
     results["protocol"] = to_dict(cfg.eval)
     results["config"] = to_dict(cfg)
     text = format_results_table(table)
@@ -162,8 +184,14 @@ def cmd_train(spec: RecipeSpec, args: argparse.Namespace) -> int:
     print(text)
     ratio = trained.get("ratio")
     if ratio:
-        print(f"median scaling ratio (trained): median {ratio['median']:.3f}, std/median {ratio['std_over_median']:.3f}")
-    if torch.distributed.is_available() and torch.distributed.is_initialized() and torch.distributed.get_rank() != 0:
+        print(
+            f"median scaling ratio (trained): median {ratio['median']:.3f}, std/median {ratio['std_over_median']:.3f}"
+        )
+    if (
+        torch.distributed.is_available()
+        and torch.distributed.is_initialized()
+        and torch.distributed.get_rank() != 0
+    ):
         return 0
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "results.json").write_text(json.dumps(results, indent=2, default=float))
@@ -175,9 +203,15 @@ def cmd_train(spec: RecipeSpec, args: argparse.Namespace) -> int:
 def cmd_evaluate(spec: RecipeSpec, args: argparse.Namespace) -> int:
     task, cfg = load_task(spec, args.checkpoint, args.overrides)
     dataset = build_dataset(cfg.data, args.split)
-    summary = evaluate_depth(task.predict_batch, dataset, cfg.eval, progress=cfg.train.progress).summary()
+    summary = evaluate_depth(
+        task.predict_batch, dataset, cfg.eval, progress=cfg.train.progress
+    ).summary()
     print(format_results_table(_table_rows(spec.name, summary)))
-    out = Path(args.output) if args.output else resolve_model_file(args.checkpoint).parent / f"eval_{args.split}.json"
+    out = (
+        Path(args.output)
+        if args.output
+        else resolve_model_file(args.checkpoint).parent / f"eval_{args.split}.json"
+    )
     out.write_text(json.dumps({"recipe": spec.name, "split": args.split, "metrics": summary,
                                "protocol": to_dict(cfg.eval), "config": to_dict(cfg),
                                "versions": _versions()}, indent=2, default=float))  # fmt: skip
@@ -190,7 +224,9 @@ def _parser(spec: RecipeSpec) -> argparse.ArgumentParser:
                                 formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     sub = p.add_subparsers(dest="command")
     t = sub.add_parser("train", help="train (then evaluate on the test split)")
-    t.add_argument("--preset", default=spec.default_preset, help=f"one of {', '.join(spec.presets.names())}")
+    t.add_argument(
+        "--preset", default=spec.default_preset, help=f"one of {', '.join(spec.presets.names())}"
+    )
     t.add_argument("--config", default=None, help="a YAML config (instead of a preset)")
     t.add_argument("--run-dir", default=None)
     t.add_argument("--resume", default=None, help="'latest' or a checkpoint path")

@@ -146,7 +146,9 @@ class SelfSupervisedDepthTask(nn.Module):
         all ``-1``, previous frames)."""
         offsets = [-1] * len(images_src) if offsets is None else list(offsets)
         if len(offsets) != len(images_src):
-            raise ValueError(f"offsets must have one entry per source, got {len(offsets)} for {len(images_src)}")
+            raise ValueError(
+                f"offsets must have one entry per source, got {len(offsets)} for {len(images_src)}"
+            )
         return [
             self.motion_net.pose(image_tgt, src, source_before_target=off < 0)
             for src, off in zip(images_src, offsets)
@@ -166,7 +168,7 @@ class SelfSupervisedDepthTask(nn.Module):
             disps.append(out["coarse_disp"])
         return disps
 
-    def _to_depth(self, disp: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    def _to_depth(self, disp: torch.Tensor, size: tuple[int, ...]) -> torch.Tensor:
         if disp.shape[-2:] != size:
             disp = F.interpolate(disp, size=size, mode="bilinear", align_corners=False)
         return disp_to_depth(disp, self.cfg.min_depth, self.cfg.max_depth)[1]
@@ -255,7 +257,11 @@ class SelfSupervisedDepthTask(nn.Module):
     def predict_batch(self, batch: Mapping[str, Any]) -> torch.Tensor:
         """Depth of the target frames of a batch, using its source frames (test-time frames)."""
         image_tgt, images_src = split_frames(batch["image"])
-        ids = self.test_frame_ids if len(images_src) == len(self.test_frame_ids) - 1 else self.frame_ids
+        ids = (
+            self.test_frame_ids
+            if len(images_src) == len(self.test_frame_ids) - 1
+            else self.frame_ids
+        )
         if len(images_src) != len(ids) - 1:
             raise ValueError(
                 f"batch['image'] holds {len(images_src) + 1} frames; expected test_frame_ids {self.test_frame_ids}"

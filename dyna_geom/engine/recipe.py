@@ -15,10 +15,13 @@ from typing import Any, Literal
 import torch
 from torch.utils.data import DataLoader, Dataset
 
+from dyna_geom.engine.trainer import TrainerConfig
 from dyna_geom.metrics import DepthEvaluator
 from dyna_geom.objective import LossWeights, SelfSupervisedObjective
 
 __all__ = [
+    "cpu_budget",
+    "smoke_budget",
     "DataConfig",
     "LossConfig",
     "EvalConfig",
@@ -78,7 +81,9 @@ class DataConfig:
             if not ids or ids[0] != 0 or len(set(ids)) != len(ids):
                 raise ValueError(f"data.{name} must start with 0 and be distinct, got {ids}")
         if len(self.frame_ids) < 2:
-            raise ValueError(f"data.frame_ids needs at least one source frame, got {self.frame_ids}")
+            raise ValueError(
+                f"data.frame_ids needs at least one source frame, got {self.frame_ids}"
+            )
 
     def check_paths(self) -> None:
         """Raise (one line) unless the dataset's files can be found: run before any work."""
@@ -132,6 +137,27 @@ class EvalConfig:
     batch_size: int = 8
 
 
+def cpu_budget() -> tuple[DataConfig, TrainerConfig, EvalConfig]:
+    """Data, loop and evaluation settings of the CPU main job, shared by both recipes so that
+    the baseline and Dyna-DepthFormer get the same budget (2 cores, <= 20 minutes)."""
+    data = DataConfig(height=64, width=224, train_length=2000, val_length=16, test_length=200)
+    train = TrainerConfig(
+        epochs=100, max_steps=1200, batch_size=4, grad_clip_norm=10.0, val_every_steps=400,
+        val_every_epochs=0, ckpt_every_steps=200, ckpt_every_epochs=0, picture_items=2,
+    )  # fmt: skip
+    return data, train, EvalConfig(batch_size=8)
+
+
+def smoke_budget() -> tuple[DataConfig, TrainerConfig, EvalConfig]:
+    """Tiny settings for tests (a few steps on 64x96 images, < 1 minute)."""
+    data = DataConfig(height=64, width=96, train_length=8, val_length=2, test_length=4)
+    train = TrainerConfig(
+        epochs=1, max_steps=3, batch_size=2, val_every_steps=None, val_every_epochs=1,
+        ckpt_every_epochs=1, progress=False, picture_items=1,
+    )  # fmt: skip
+    return data, train, EvalConfig(batch_size=2)
+
+
 def build_dataset(data: DataConfig, split: Literal["train", "val", "test"]) -> Dataset[Any]:
     """The dataset of ``split`` with the frames of that split (test: ``test_frame_ids``)."""
     data.check_paths()
@@ -140,7 +166,9 @@ def build_dataset(data: DataConfig, split: Literal["train", "val", "test"]) -> D
     if data.dataset == "synthetic":
         from dyna_geom.data import SyntheticScenes
 
-        length = {"train": data.train_length, "val": data.val_length, "test": data.test_length}[split]
+        length = {"train": data.train_length, "val": data.val_length, "test": data.test_length}[
+            split
+        ]
         return SyntheticScenes(
             split, height=data.height, width=data.width, frame_ids=frame_ids, seed=data.seed,
             length=length, augment=augment, cache=data.cache,
@@ -155,6 +183,9 @@ def build_dataset(data: DataConfig, split: Literal["train", "val", "test"]) -> D
         return KITTIRaw(
             root, split_spec, height=data.height, width=data.width, frame_ids=frame_ids,
             gt=data.gt if split == "test" else None, augment=augment,
+            # test: native-resolution GT (the protocol resizes the prediction to it) and no
+            # dropped frames (a missing neighbour repeats the target, counted by the loader)
+            native_gt=split == "test", missing_frame_policy="repeat" if split == "test" else "skip",
         )  # fmt: skip
     from dyna_geom.data import CityscapesSequences
 
@@ -178,8 +209,25 @@ def build_objective(loss: LossConfig, use_motion: bool) -> SelfSupervisedObjecti
     )  # fmt: skip
 
 
+def _collate_ragged(items: list[dict[str, Any]]) -> dict[str, Any]:
+    """Default collation, except that tensors whose shapes differ between items (native-size
+    KITTI ground truth) stay a list."""
+    from torch.utils.data import default_collate
+
+    out: dict[str, Any] = {}
+    for key in items[0]:
+        values = [it[key] for it in items]
+        if isinstance(values[0], torch.Tensor) and len({tuple(v.shape) for v in values}) > 1:
+            out[key] = values
+        else:
+            out[key] = default_collate(values)
+    return out
+
+
 def _collated(dataset: Dataset[Any], batch_size: int) -> DataLoader[Any]:
-    return DataLoader(dataset, batch_size=batch_size, shuffle=False, num_workers=0)
+    return DataLoader(
+        dataset, batch_size=batch_size, shuffle=False, num_workers=0, collate_fn=_collate_ragged
+    )
 
 
 @torch.no_grad()
@@ -211,8 +259,13 @@ def evaluate_depth(
             raise ValueError("evaluation needs ground truth: the dataset items have no 'depth'")
         pred = predict(batch)
         region = batch.get(region_key) if region_key else None
-        ev.update(pred.float().cpu(), batch["depth"].float().cpu(),
-                  region=None if region is None else region.cpu() > 0.5)  # fmt: skip
+        gt = batch["depth"]
+        gt = [g.float().cpu() for g in gt] if isinstance(gt, list) else gt.float().cpu()
+        if region is not None:
+            region = (
+                [r.cpu() > 0.5 for r in region] if isinstance(region, list) else region.cpu() > 0.5
+            )
+        ev.update(pred.float().cpu(), gt, region=region)
     return ev
 
 
@@ -247,7 +300,9 @@ class RowPrior:
             raise RuntimeError("RowPrior must be fitted before use")
         B, _, H, W = batch["depth"].shape
         if H != self.row_depth.numel():
-            raise ValueError(f"RowPrior was fitted on {self.row_depth.numel()} rows, got height {H}")
+            raise ValueError(
+                f"RowPrior was fitted on {self.row_depth.numel()} rows, got height {H}"
+            )
         return self.row_depth.to(batch["depth"].device).view(1, 1, H, 1).expand(B, 1, H, W).clone()
 
 

@@ -97,6 +97,7 @@ class MotionNet(nn.Module):
             pair, as monodepth2).
         pose_scale: scale of the pose head's output (monodepth2: 0.01).
         motion_scale: scale of the motion head's output (default 0.01, like the pose head).
+        width: the encoder's base width (see :class:`~dyna_geom.nn.ResNetEncoder`).
 
     Convention:
         Poses are ``src_T_tgt`` (target-frame points into the source frame) built with
@@ -120,9 +121,10 @@ class MotionNet(nn.Module):
         weights: str | os.PathLike[str] | None = None,
         pose_scale: float = 0.01,
         motion_scale: float = 0.01,
+        width: int = 64,
     ) -> None:
         super().__init__()
-        self.encoder = ResNetEncoder(num_layers, num_input_images=2, weights=weights)
+        self.encoder = ResNetEncoder(num_layers, num_input_images=2, weights=weights, width=width)
         self.pose_head = PoseHead(self.encoder.num_channels[-1], scale=pose_scale)
         self.motion_head = MotionFieldHead(self.encoder.num_channels, scale=motion_scale)
 

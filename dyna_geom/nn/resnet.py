@@ -120,9 +120,9 @@ def load_torchvision_weights(encoder: ResNetEncoder, path: str | os.PathLike[str
         so a pair of identical images gives the single-image response.
 
     Raises:
-        FileNotFoundError: the file does not exist. ValueError: unreadable, not a state_dict,
-        or keys/shapes that do not match this encoder (the message names the path and the
-        first offending keys).
+        FileNotFoundError: the file does not exist.
+        ValueError: unreadable, not a state_dict, or keys/shapes that do not match this
+            encoder (the message names the path and the first offending keys).
     """
     state = _read_state_dict(path)
     ignored = sorted(k for k in state if k.startswith("fc."))
@@ -163,6 +163,10 @@ class ResNetEncoder(nn.Module):
         num_input_images: images concatenated along channels (2 for a pose/motion network).
         weights: ``None`` (random init, torchvision's scheme) or the path of a local
             torchvision checkpoint (see :func:`load_torchvision_weights`).
+        width: channels of the stem and of ``layer1`` (torchvision: 64); the stages have
+            ``width * (1, 2, 4, 8)`` planes. A narrower encoder (e.g. 32: about 4x fewer
+            multiply-adds) is for training from scratch on a CPU; torchvision weights only
+            fit ``width=64``.
 
     Shape:
         - image: :math:`(B, 3 n, H, W)`, values in [0, 1]
@@ -191,22 +195,26 @@ class ResNetEncoder(nn.Module):
         num_layers: int = 18,
         num_input_images: int = 1,
         weights: str | os.PathLike[str] | None = None,
+        width: int = 64,
     ) -> None:
         super().__init__()
+        if width < 8:
+            raise ValueError(f"width must be >= 8, got {width}")
         if num_layers not in _CONFIGS:
             raise ValueError(f"num_layers must be one of 18, 34, 50, got {num_layers}")
         if num_input_images < 1:
             raise ValueError(f"num_input_images must be >= 1, got {num_input_images}")
         self.num_layers = num_layers
         self.num_input_images = num_input_images
+        self.width = width
         block, counts = _CONFIGS[num_layers]
-        self.conv1 = nn.Conv2d(3 * num_input_images, 64, 7, stride=2, padding=3, bias=False)
-        self.bn1 = nn.BatchNorm2d(64)
+        self.conv1 = nn.Conv2d(3 * num_input_images, width, 7, stride=2, padding=3, bias=False)
+        self.bn1 = nn.BatchNorm2d(width)
         self.relu = nn.ReLU(inplace=True)
         self.maxpool = nn.MaxPool2d(3, stride=2, padding=1)
-        inplanes = 64
+        inplanes = width
         layers = []
-        for i, (planes, count) in enumerate(zip((64, 128, 256, 512), counts)):
+        for i, (planes, count) in enumerate(zip((width, 2 * width, 4 * width, 8 * width), counts)):
             blocks = []
             for j in range(count):
                 stride = 2 if (i > 0 and j == 0) else 1
@@ -215,7 +223,7 @@ class ResNetEncoder(nn.Module):
             layers.append(nn.Sequential(*blocks))
         self.layer1, self.layer2, self.layer3, self.layer4 = layers
         e = block.expansion
-        self.num_channels = [64, 64 * e, 128 * e, 256 * e, 512 * e]
+        self.num_channels = [width, width * e, 2 * width * e, 4 * width * e, 8 * width * e]
         self.register_buffer(
             "mean", torch.tensor(IMAGENET_MEAN * num_input_images).view(1, -1, 1, 1), False
         )
@@ -235,7 +243,10 @@ class ResNetEncoder(nn.Module):
                 nn.init.zeros_(m.bias)
 
     def extra_repr(self) -> str:
-        return f"num_layers={self.num_layers}, num_input_images={self.num_input_images}"
+        return (
+            f"num_layers={self.num_layers}, num_input_images={self.num_input_images}, "
+            f"width={self.width}"
+        )
 
     def forward(self, image: torch.Tensor) -> list[torch.Tensor]:
         check_bchw(image, "image", channels=3 * self.num_input_images)

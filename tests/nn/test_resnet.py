@@ -165,3 +165,24 @@ def test_weight_errors_name_the_path(tmp_path):
         ResNetEncoder(18, weights=tmp_path / "bad.pth")
     with pytest.raises(ValueError, match="num_layers"):
         ResNetEncoder(101)
+
+
+def test_width_scales_every_stage_and_refuses_torchvision_weights(tmp_path) -> None:
+    import torch
+
+    from dyna_geom.nn import ResNetEncoder
+
+    enc = ResNetEncoder(18, width=32)
+    assert enc.num_channels == [32, 32, 64, 128, 256]
+    feats = enc(torch.rand(1, 3, 64, 96))
+    assert [f.shape[1] for f in feats] == enc.num_channels
+    full = ResNetEncoder(18).state_dict()
+    assert set(enc.state_dict()) == set(full)  # same key names, narrower tensors
+    path = tmp_path / "r18.pth"
+    torch.save(full, path)
+    import pytest
+
+    with pytest.raises(ValueError, match="shape mismatch"):
+        ResNetEncoder(18, weights=path, width=32)
+    with pytest.raises(ValueError, match="width must be >= 8"):
+        ResNetEncoder(18, width=4)

@@ -1,0 +1,165 @@
+"""The Monodepth2-style baseline (Godard et al. 2019), from the same dyna_geom layers.
+
+Single-frame depth (ResNet encoder + HR-Depth decoder, the decoder Dyna-DepthFormer uses, so the
+comparison isolates the attention and the motion field), a pose network (the pose head of
+:class:`~dyna_geom.nn.MotionNet`), and the same objective without the motion terms:
+
+    I_t --ResNetEncoder--HRDepthDecoder--> multi-scale disparity -> D_t
+    I_t, I_s --MotionNet.pose--> src_T_tgt
+    loss = min-reprojection (SSIM + L1, auto-mask, validity) + 0.001 edge-aware smoothness
+
+Training frames ``(0, -1, 1)``; at test time the network sees ``I_t`` only. Same commands as
+``recipes/dyna_depthformer.py``; presets ``cpu`` (default; the same data and step budget as
+Dyna-DepthFormer's), ``paper`` (Monodepth2's KITTI settings at 192x640 on the synthetic
+scenes), ``smoke``.
+"""
+
+from __future__ import annotations
+
+import sys
+from dataclasses import dataclass, field
+from typing import Any
+
+import torch
+from torch import nn
+
+from dyna_geom.engine.cli import RecipeSpec, main
+from dyna_geom.engine.config import PresetRegistry
+from dyna_geom.engine.depth_task import SelfSupervisedDepthTask, TaskConfig
+from dyna_geom.engine.recipe import (
+    DataConfig,
+    EvalConfig,
+    LossConfig,
+    build_objective,
+    cpu_budget,
+    smoke_budget,
+)
+from dyna_geom.engine.trainer import TrainerConfig
+from dyna_geom.nn import HRDepthDecoder, MotionNet, ResNetEncoder
+
+
+@dataclass
+class ModelConfig:
+    """The networks (Monodepth2's defaults: ResNet-18 depth and pose encoders).
+
+    Attributes:
+        encoder_layers: depth-encoder ResNet (18, 34 or 50).
+        encoder_weights: local torchvision checkpoint for it (``None``: from scratch).
+        pose_layers: pose-network ResNet.
+        pose_weights: local torchvision checkpoint for it.
+        encoder_width, pose_width: base widths of the two ResNets (torchvision: 64).
+        decoder_channels: HR-Depth decoder channels per level.
+    """
+
+    encoder_layers: int = 18
+    encoder_weights: str | None = None
+    encoder_width: int = 64
+    pose_layers: int = 18
+    pose_weights: str | None = None
+    pose_width: int = 64
+    decoder_channels: tuple[int, int, int, int, int] = (16, 32, 64, 128, 256)
+
+
+@dataclass
+class Monodepth2Config:
+    """The whole recipe configuration (saved as ``config.yaml`` in each run)."""
+
+    preset: str = "paper"
+    run_dir: str = "runs/monodepth2"
+    model: ModelConfig = field(default_factory=ModelConfig)
+    data: DataConfig = field(default_factory=lambda: DataConfig(test_frame_ids=(0,)))
+    task: TaskConfig = field(
+        default_factory=lambda: TaskConfig(use_motion=False, refine_iterations=0)
+    )
+    loss: LossConfig = field(default_factory=LossConfig)
+    train: TrainerConfig = field(default_factory=TrainerConfig)
+    eval: EvalConfig = field(default_factory=EvalConfig)
+
+
+class SingleFrameDepthNet(nn.Module):
+    """Encoder + decoder on the target frame only (the sources and poses are ignored)."""
+
+    def __init__(self, m: ModelConfig) -> None:
+        super().__init__()
+        self.encoder = ResNetEncoder(
+            m.encoder_layers, weights=m.encoder_weights, width=m.encoder_width
+        )
+        self.decoder = HRDepthDecoder(self.encoder.num_channels, num_ch_dec=m.decoder_channels)
+
+    def forward(
+        self,
+        image_tgt: torch.Tensor,
+        images_src: list[torch.Tensor],
+        src_T_tgt: list[torch.Tensor],
+        K: torch.Tensor,
+    ) -> dict[str, Any]:
+        return {"disp": self.decoder(self.encoder(image_tgt)), "coarse_disp": None}
+
+
+def build_task(cfg: Monodepth2Config) -> SelfSupervisedDepthTask:
+    """The baseline task from its config (the motion terms are always off)."""
+    if cfg.task.use_motion:
+        raise ValueError(
+            "task.use_motion must be false for the Monodepth2 baseline (no motion field)"
+        )
+    motion_net = MotionNet(
+        cfg.model.pose_layers, weights=cfg.model.pose_weights, width=cfg.model.pose_width
+    )
+    return SelfSupervisedDepthTask(
+        SingleFrameDepthNet(cfg.model), motion_net, build_objective(cfg.loss, use_motion=False),
+        cfg.task, cfg.data.frame_ids, cfg.data.test_frame_ids,
+    )  # fmt: skip
+
+
+PRESETS = PresetRegistry("monodepth2")
+
+
+def _task(**kw: Any) -> TaskConfig:
+    return TaskConfig(use_motion=False, refine_iterations=0, **kw)
+
+
+@PRESETS.register("paper")
+def paper() -> Monodepth2Config:
+    """Monodepth2's KITTI settings: 192x640, batch 12, Adam 1e-4 for 15 epochs then 1e-5, 20
+    epochs, on the synthetic scenes."""
+    return Monodepth2Config(
+        preset="paper",
+        run_dir="runs/monodepth2_paper",
+        data=DataConfig(height=192, width=640, test_frame_ids=(0,), train_length=40000),
+        task=_task(lr=1e-4, lr_drop_epoch=15, freeze_pose_epoch=None),
+        train=TrainerConfig(epochs=20, batch_size=12, ckpt_every_steps=2000, val_every_steps=2000, num_workers=4),
+    )  # fmt: skip
+
+
+@PRESETS.register("cpu")
+def cpu() -> Monodepth2Config:
+    """The same data, loop and step budget as Dyna-DepthFormer's ``cpu`` preset."""
+    data, train, ev = cpu_budget()
+    data.test_frame_ids = (0,)
+    return Monodepth2Config(
+        preset="cpu", run_dir="runs/monodepth2_cpu", data=data,
+        task=_task(lr_drop_epoch=1000, freeze_pose_epoch=None), train=train, eval=ev,
+    )  # fmt: skip
+
+
+@PRESETS.register("smoke")
+def smoke() -> Monodepth2Config:
+    """For tests: a few steps on tiny images (< 1 minute)."""
+    data, train, ev = smoke_budget()
+    data.test_frame_ids = (0,)
+    return Monodepth2Config(
+        preset="smoke", run_dir="runs/monodepth2_smoke", data=data,
+        task=_task(freeze_pose_epoch=None), train=train, eval=ev,
+    )  # fmt: skip
+
+
+SPEC = RecipeSpec(
+    name="monodepth2",
+    config_cls=Monodepth2Config,
+    presets=PRESETS,
+    default_preset="cpu",
+    build_task=build_task,
+)
+
+if __name__ == "__main__":
+    sys.exit(main(SPEC))

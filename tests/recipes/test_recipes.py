@@ -1,0 +1,188 @@
+"""The two recipes: train + evaluate on the smoke preset, every ablation switch, bad input."""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+import pytest
+import torch
+
+from dyna_geom.engine.config import ConfigError, apply_overrides
+from dyna_geom.engine.recipe import build_dataset
+from dyna_geom.nn import CoarseDepthHead, DeformableSelfAttention, TemporalCrossAttention
+
+ROOT = Path(__file__).resolve().parents[2]
+
+
+def _load(name: str) -> ModuleType:
+    spec = importlib.util.spec_from_file_location(f"recipe_{name}", ROOT / "recipes" / f"{name}.py")
+    assert spec is not None and spec.loader is not None
+    mod = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = mod
+    spec.loader.exec_module(mod)
+    return mod
+
+
+DYNA = _load("dyna_depthformer")
+MONO = _load("monodepth2")
+
+
+def _batch(cfg: Any, n: int = 2) -> dict[str, torch.Tensor]:
+    ds = build_dataset(cfg.data, "train")
+    items = [ds[i] for i in range(n)]
+    return {k: torch.stack([it[k] for it in items]) for k in ("image", "K", "depth")}
+
+
+@pytest.fixture(scope="module", params=["dyna_depthformer", "monodepth2"])
+def trained_run(
+    request: pytest.FixtureRequest, tmp_path_factory: pytest.TempPathFactory
+) -> tuple[ModuleType, Path]:
+    mod = DYNA if request.param == "dyna_depthformer" else MONO
+    run = tmp_path_factory.mktemp(request.param)
+    assert mod.main(mod.SPEC, ["train", "--preset", "smoke", "--run-dir", str(run)]) == 0
+    return mod, run
+
+
+@pytest.mark.slow
+def test_train_writes_run_folder_and_results(trained_run: tuple[ModuleType, Path]) -> None:
+    mod, run = trained_run
+    for name in ("config.yaml", "final.pt", "train.csv", "val.csv", "results.json", "results.txt"):
+        assert (run / name).is_file(), name
+    assert list((run / "pictures").glob("*.png"))
+    res = json.loads((run / "results.json").read_text())
+    for model in ("trained", "untrained", "row_prior"):
+        m = res[model]["metrics"]
+        assert set(m) >= {"abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"}
+        assert all(v == v for v in m.values())  # no NaN
+        assert res[model]["region"]["num_images"] > 0  # dynamic-object rows exist
+    assert res["train"]["steps"] == 3
+    assert res["protocol"]["protocol"] == "none" and "versions" in res
+    assert "AbsRel" in (run / "results.txt").read_text()
+
+
+@pytest.mark.slow
+def test_evaluate_reloads_the_trained_model(
+    trained_run: tuple[ModuleType, Path], tmp_path: Path
+) -> None:
+    mod, run = trained_run
+    out = tmp_path / "eval.json"
+    assert mod.main(mod.SPEC, ["evaluate", "--checkpoint", str(run), "--output", str(out)]) == 0
+    ev = json.loads(out.read_text())
+    trained = json.loads((run / "results.json").read_text())["trained"]["metrics"]
+    assert ev["metrics"]["metrics"]["abs_rel"] == pytest.approx(trained["abs_rel"], rel=1e-6)
+
+
+# ---------------------------------------------------------------- ablation switches
+def _has(module: torch.nn.Module, kind: type) -> bool:
+    return any(isinstance(m, kind) for m in module.modules())
+
+
+@pytest.mark.parametrize(
+    ("overrides", "absent"),
+    [
+        (["model.cross_attention=false"], [TemporalCrossAttention, CoarseDepthHead]),
+        (["model.self_attention=false"], [DeformableSelfAttention]),
+        (["model.cross_attention=false", "model.self_attention=false"],
+         [TemporalCrossAttention, DeformableSelfAttention, CoarseDepthHead]),
+        (["task.use_motion=false"], []),
+        (["task.refine_iterations=0"], []),
+        (["loss.automask=false"], []),
+        (["model.num_points=1"], []),
+    ],
+)  # fmt: skip
+def test_ablation_switch_builds_runs_and_removes(overrides: list[str], absent: list[type]) -> None:
+    cfg = apply_overrides(DYNA.smoke(), overrides)
+    torch.manual_seed(0)
+    task = DYNA.build_task(cfg)
+    for kind in absent:
+        assert not _has(task, kind), f"{kind.__name__} still present with {overrides}"
+    if "model.cross_attention=false" in overrides and "model.self_attention=false" in overrides:
+        assert not hasattr(task.depth_net, "proj_in")  # the baseline encoder-decoder
+    batch = _batch(cfg)
+    calls: list[int] = []
+    real = task.motion_net.motion_field
+    task.motion_net.motion_field = lambda *a: calls.append(1) or real(*a)  # type: ignore[method-assign]
+    loss, terms = task.training_step(batch, None)  # type: ignore[arg-type]
+    assert torch.isfinite(loss)
+    loss.backward()
+    grads = [p.grad for p in task.depth_net.parameters() if p.grad is not None]
+    assert grads and all(torch.isfinite(g).all() for g in grads)
+    if "task.use_motion=false" in overrides or "task.refine_iterations=0" in overrides:
+        assert not calls  # no motion-field pass: rigid warps only
+        assert terms["sparsity"] == 0.0
+    else:
+        assert len(calls) == cfg.task.refine_iterations * (len(cfg.data.frame_ids) - 1)
+    if "loss.automask=false" in overrides:
+        assert terms["counted"] == 1.0 or terms["counted"] > 0.9  # only validity masks pixels
+    if "model.num_points=1" in overrides:
+        assert task.depth_net.cross.attention.num_points == 1
+
+
+def test_points_and_heads_reach_the_attention() -> None:
+    cfg = apply_overrides(DYNA.smoke(), ["model.num_points=8", "model.num_heads=4"])
+    task = DYNA.build_task(cfg)
+    assert task.depth_net.cross.attention.num_points == 8
+    assert task.depth_net.refine.attention.num_heads == 4
+
+
+def test_monodepth2_is_single_frame_at_test_time() -> None:
+    cfg = MONO.smoke()
+    task = MONO.build_task(cfg)
+    assert not _has(task, TemporalCrossAttention) and cfg.data.test_frame_ids == (0,)
+    batch = _batch(cfg)
+    depth = task.predict_batch({"image": batch["image"][:, :1], "K": batch["K"]})
+    assert depth.shape == (2, 1, cfg.data.height, cfg.data.width) and bool((depth > 0).all())
+
+
+def test_dyna_uses_the_previous_frame_at_test_time() -> None:
+    cfg = DYNA.smoke()
+    torch.manual_seed(0)
+    task = DYNA.build_task(cfg).eval()
+    # make the attention matter: the zero-initialised output projection otherwise hides it
+    torch.nn.init.normal_(task.depth_net.proj_out.weight, std=0.1)
+    batch = _batch(cfg)
+    two = {"image": batch["image"][:, :2], "K": batch["K"]}
+    d1 = task.predict_batch(two)
+    swapped = {
+        "image": torch.stack([batch["image"][:, 0], batch["image"][:, 2]], 1),
+        "K": batch["K"],
+    }
+    d2 = task.predict_batch(swapped)
+    assert (d1 - d2).abs().max() > 0  # the source frame changes the prediction
+
+
+# ---------------------------------------------------------------- bad input
+@pytest.mark.parametrize(
+    ("argv", "message"),
+    [
+        (["train", "--preset", "nope"], "unknown preset 'nope'"),
+        (["train", "--preset", "smoke", "model.num_pointz=2"], "num_pointz"),
+        (["train", "--preset", "smoke", "data.height=70"], "multiples of 32"),
+        (
+            ["train", "--preset", "smoke", "data.dataset=kitti", "data.root=/does/not/exist"],
+            "does not exist",
+        ),
+        (["evaluate", "--checkpoint", "/does/not/exist.pt"], "checkpoint not found"),
+    ],
+)
+def test_bad_input_is_one_line_error(
+    argv: list[str], message: str, capsys: pytest.CaptureFixture[str]
+) -> None:
+    assert DYNA.main(DYNA.SPEC, argv) == 2
+    err = capsys.readouterr().err.strip()
+    assert message in err and len(err.splitlines()) == 1 and err.startswith("error:")
+
+
+def test_unknown_key_raises_config_error() -> None:
+    with pytest.raises(ConfigError, match="num_pointz"):
+        apply_overrides(DYNA.smoke(), ["model.num_pointz=2"])
+
+
+def test_monodepth2_refuses_motion() -> None:
+    with pytest.raises(ValueError, match="use_motion"):
+        MONO.build_task(apply_overrides(MONO.smoke(), ["task.use_motion=true"]))
