@@ -1,0 +1,667 @@
+"""Using a trained model: ``predict`` (an image, a folder, a video) and ``export`` (ONNX).
+
+Both are sub-commands of the recipes' shared command line (:mod:`dyna_geom.engine.cli`)::
+
+    python recipes/<recipe>.py predict --checkpoint RUN_DIR|final.pt --input IMG|DIR|VIDEO --output DIR
+        [--intrinsics "fx,fy,cx,cy" | --intrinsics K.txt|K.npy | --normalized-intrinsics "fx,fy,cx,cy"]
+        [--batch-size N] [--first-frame repeat|skip] [--device auto|cpu|cuda] [--no-progress]
+    python recipes/<recipe>.py export --checkpoint RUN_DIR|final.pt --output model.onnx
+        [--opset 18] [--exporter dynamo|legacy] [--device cpu]
+
+Convention:
+    - **Network size.** Every image is resized to the model's training size
+      (``cfg.data.height x cfg.data.width``, aspect ratio not kept) with OpenCV (``INTER_AREA``
+      when shrinking, ``INTER_LINEAR`` otherwise; both use the half-pixel-centre rule), and the
+      intrinsics follow exactly: ``K_net = scale_intrinsics(K, W / w, H / h)``
+      (:func:`~dyna_geom.geometry.scale_intrinsics`, ``fx' = s fx``, ``cx' = (cx + 0.5) s - 0.5``).
+    - **Outputs.** For every predicted frame ``<name>.npy`` (float32 ``(h, w)`` depth in the
+      model's units at the input's *original* resolution: the network's depth resized back
+      bilinearly, ``align_corners=False``; depth values are not rescaled, resizing an image does
+      not change depth) and ``<name>.png`` (:func:`~dyna_geom.engine.visualize.colorize_depth`:
+      disparity, magma). A video also gives ``<stem>_depth.mp4`` (``mp4v``): input | depth side
+      by side at the original resolution and frame rate. ``predict.json`` records the settings.
+      Names: an image's file stem; frame ``i`` of a video ``<stem>_<i:06d>``.
+    - **Intrinsics.** ``--intrinsics`` are *pixel* intrinsics of the input at its original
+      resolution (integer pixel centres): four numbers ``fx,fy,cx,cy`` or a ``.txt``/``.npy``
+      file holding a ``3 x 3`` matrix (last row ``0 0 1``); ``--normalized-intrinsics`` are
+      KITTI-style normalised ``fx/w, fy/h, cx/w, cy/h`` (``cx = 0.5`` is centred), converted with
+      :func:`~dyna_geom.geometry.intrinsics_from_normalized` (``"exact"``). Without either the
+      **default** is the synthetic scenes' / KITTI-like normalised camera
+      ``fx = 0.58 W, fy = 1.92 H``, principal point at the centre (:data:`DEFAULT_NORMALIZED_K`).
+      A focal length that is not positive, a non-finite value or a wrong shape is a one-line
+      error.
+    - **Source frames and the first-frame policy.** A multi-frame model (its
+      ``test_frame_ids`` hold a source, e.g. ``(0, -1)``) gets the *previous* frame as its source
+      (offset ``-1``): the previous image of a folder sorted by file name, or the previous frame
+      of a video (streamed, never held in memory as a whole). The first frame has no previous
+      frame: ``--first-frame repeat`` (default) uses the frame itself as its own previous frame
+      (a static camera: pose near identity, the attention sees a consistent pair),
+      ``--first-frame skip`` writes nothing for it. One image alone is always its own previous
+      frame. A single-frame model (``test_frame_ids == (0,)`` or a depth network with
+      ``uses_sources = False``) gets no source and every frame is predicted (the policy is moot).
+    - **Batches.** ``--batch-size`` (target, source) pairs run together; a video is batched
+      while streaming.
+    - **ONNX graph** (:class:`InferenceGraph`): inputs ``image_tgt`` and ``image_prev``
+      ``(1, 3, H, W)`` float32 RGB in [0, 1] at the network size, ``K`` ``(1, 3, 3)`` float32
+      pixel intrinsics **at H x W** (scale them with the rule above); output ``depth``
+      ``(1, 1, H, W)``. The pose network runs inside. A single-frame model exports
+      ``image_tgt`` only. The export is checked with onnxruntime against PyTorch on random and
+      real (synthetic-scene) inputs; ``<output>.json`` documents the graph and the errors.
+
+Example:
+    >>> parse_intrinsics("100,110,47.5,31.5").tolist()
+    [[100.0, 0.0, 47.5], [0.0, 110.0, 31.5], [0.0, 0.0, 1.0]]
+    >>> CameraModel().at(original_hw=(128, 192), network_hw=(64, 96))[0]
+    tensor([[ 55.6800,   0.0000,  47.5000],
+            [  0.0000, 122.8800,  31.5000],
+            [  0.0000,   0.0000,   1.0000]])
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import math
+import time
+from collections.abc import Iterator
+from dataclasses import dataclass, field
+from pathlib import Path
+from typing import Any, Literal
+
+import cv2
+import numpy as np
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from dyna_geom.engine.visualize import colorize_depth, save_png
+from dyna_geom.geometry import intrinsics_from_normalized, scale_intrinsics
+
+__all__ = [
+    "DEFAULT_NORMALIZED_K",
+    "IMAGE_SUFFIXES",
+    "VIDEO_SUFFIXES",
+    "CameraModel",
+    "InferenceGraph",
+    "parse_intrinsics",
+    "parse_normalized_intrinsics",
+    "is_multi_frame",
+    "predict",
+    "export_onnx",
+    "add_subcommands",
+    "run_subcommand",
+]
+
+#: The default camera: normalised ``(fx/W, fy/H, cx/W, cy/H)`` of the synthetic scenes and of
+#: the KITTI-like setting (Monodepth2's KITTI intrinsics), centred principal point.
+DEFAULT_NORMALIZED_K: tuple[float, float, float, float] = (0.58, 1.92, 0.5, 0.5)
+IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm")
+VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv")
+
+
+# ---------------------------------------------------------------------------- intrinsics
+def _numbers(text: str, name: str, count: int) -> list[float]:
+    parts = [p for p in text.replace(";", ",").replace(" ", ",").split(",") if p]
+    try:
+        values = [float(p) for p in parts]
+    except ValueError:
+        raise ValueError(f"{name} must be {count} comma-separated numbers, got {text!r}") from None
+    if len(values) != count:
+        raise ValueError(
+            f"{name} must have shape (4,) 'fx,fy,cx,cy' (or be a .txt/.npy file holding a 3x3 "
+            f"matrix), got {len(values)} values {text!r}"
+        )
+    return values
+
+
+def _check_pixel_K(K: np.ndarray, name: str) -> np.ndarray:
+    if K.shape != (3, 3):
+        raise ValueError(f"{name} must be a 3x3 matrix, got shape {K.shape}")
+    if not np.isfinite(K).all():
+        raise ValueError(f"{name} must be finite, got {K.tolist()}")
+    if not (K[0, 0] > 0 and K[1, 1] > 0):
+        raise ValueError(f"{name}: focal lengths must be positive, got fx={K[0, 0]}, fy={K[1, 1]}")
+    if not np.allclose(K[2], [0.0, 0.0, 1.0]) or abs(K[1, 0]) > 0:
+        raise ValueError(
+            f"{name} must be upper triangular with last row (0, 0, 1), got {K.tolist()}"
+        )
+    return K
+
+
+def parse_intrinsics(value: str, name: str = "--intrinsics") -> np.ndarray:
+    """Pixel intrinsics from ``"fx,fy,cx,cy"`` or a ``.txt``/``.npy`` file holding a 3x3 matrix.
+
+    Args:
+        value: the option's text.
+        name: the option's name (for messages).
+
+    Returns:
+        ``(3, 3)`` float64 pixel intrinsics at the input's original resolution.
+
+    Raises:
+        FileNotFoundError: a path that does not exist.
+        ValueError: wrong shape, non-finite values, non-positive focal length, bad last row.
+    """
+    path = Path(value)
+    if path.suffix.lower() in (".txt", ".npy", ".csv") or path.is_file():
+        if not path.is_file():
+            raise FileNotFoundError(f"{name} file not found: {path}")
+        try:
+            raw = np.load(path) if path.suffix.lower() == ".npy" else np.loadtxt(path, ndmin=2)
+        except Exception as err:  # noqa: BLE001 - any parse failure is a bad file
+            raise ValueError(
+                f"{name} file {path} cannot be read ({type(err).__name__}: {err})"
+            ) from None
+        K = np.asarray(raw, dtype=np.float64)
+        if K.shape != (3, 3):
+            raise ValueError(f"{name} file {path} must hold a 3x3 matrix, got shape {K.shape}")
+        return _check_pixel_K(K, name)
+    fx, fy, cx, cy = _numbers(value, name, 4)
+    return _check_pixel_K(np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]), name)
+
+
+def parse_normalized_intrinsics(value: str, name: str = "--normalized-intrinsics") -> np.ndarray:
+    """Normalised ``"fx,fy,cx,cy"`` (row 0 over the width, row 1 over the height) as a 3x3."""
+    fx, fy, cx, cy = _numbers(value, name, 4)
+    K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
+    return _check_pixel_K(K, name)
+
+
+@dataclass
+class CameraModel:
+    """The camera of the input frames: pixel intrinsics at the original size, or normalised.
+
+    Attributes:
+        pixel_K: ``(3, 3)`` pixel intrinsics at the input's original resolution, or ``None``.
+        normalized_K: ``(3, 3)`` normalised intrinsics (used when ``pixel_K`` is ``None``;
+            default :data:`DEFAULT_NORMALIZED_K`).
+        source: how the intrinsics were given (recorded in ``predict.json``).
+    """
+
+    pixel_K: np.ndarray | None = None
+    normalized_K: np.ndarray = field(
+        default_factory=lambda: parse_normalized_intrinsics(
+            ",".join(map(str, DEFAULT_NORMALIZED_K))
+        )
+    )
+    source: str = "default (normalised fx=0.58, fy=1.92, centred)"
+
+    def at(self, original_hw: tuple[int, int], network_hw: tuple[int, int]) -> torch.Tensor:
+        """``(1, 3, 3)`` float32 pixel intrinsics of a frame of ``original_hw`` resized to
+        ``network_hw`` (exact for the integer-pixel-centre rule)."""
+        h, w = original_hw
+        H, W = network_hw
+        if self.pixel_K is not None:
+            K = torch.as_tensor(self.pixel_K, dtype=torch.float64)[None]
+            return scale_intrinsics(K, W / w, H / h).float()
+        return intrinsics_from_normalized(torch.as_tensor(self.normalized_K), H, W).float()
+
+
+# ---------------------------------------------------------------------------- frames
+@dataclass
+class _Frame:
+    name: str
+    rgb: np.ndarray  # (h, w, 3) uint8 RGB
+
+
+def _read_image(path: Path) -> np.ndarray:
+    bgr = cv2.imread(str(path), cv2.IMREAD_COLOR)
+    if bgr is None:
+        raise ValueError(f"--input: cannot read image {path}")
+    return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+@dataclass
+class _Source:
+    kind: Literal["image", "folder", "video"]
+    frames: Iterator[_Frame]
+    total: int | None
+    stem: str
+    fps: float = 10.0
+    close: Any = None
+
+
+def _open_input(value: str) -> _Source:
+    path = Path(value)
+    if not path.exists():
+        raise FileNotFoundError(f"--input not found: {path}")
+    if path.is_dir():
+        files = sorted(
+            (p for p in path.iterdir() if p.is_file() and p.suffix.lower() in IMAGE_SUFFIXES),
+            key=lambda p: p.name,
+        )
+        if not files:
+            raise ValueError(
+                f"--input folder {path} is empty: no images ({', '.join(IMAGE_SUFFIXES)})"
+            )
+        stems = [p.stem for p in files]
+        dup = sorted({s for s in stems if stems.count(s) > 1})
+        if dup:
+            raise ValueError(f"--input folder {path} has images with the same name stem: {dup[:3]}")
+        return _Source(
+            "folder", (_Frame(p.stem, _read_image(p)) for p in files), len(files), path.name
+        )
+    suffix = path.suffix.lower()
+    if suffix in VIDEO_SUFFIXES:
+        cap = cv2.VideoCapture(str(path))
+        ok, first = cap.read() if cap.isOpened() else (False, None)
+        if not ok or first is None:
+            cap.release()
+            raise ValueError(f"--input video {path} cannot be opened or holds no frame")
+        count = int(cap.get(cv2.CAP_PROP_FRAME_COUNT))
+        fps = float(cap.get(cv2.CAP_PROP_FPS))
+
+        def frames() -> Iterator[_Frame]:
+            i, bgr, ok = 0, first, True
+            while ok and bgr is not None:
+                yield _Frame(f"{path.stem}_{i:06d}", cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB))
+                ok, bgr = cap.read()
+                i += 1
+
+        return _Source("video", frames(), count if count > 0 else None, path.stem,
+                       fps if math.isfinite(fps) and fps > 0 else 10.0, cap.release)  # fmt: skip
+    if suffix in IMAGE_SUFFIXES:
+        return _Source("image", iter([_Frame(path.stem, _read_image(path))]), 1, path.stem)
+    raise ValueError(
+        f"--input {path}: not a folder, an image ({', '.join(IMAGE_SUFFIXES)}) or a video "
+        f"({', '.join(VIDEO_SUFFIXES)})"
+    )
+
+
+def _to_network(rgb: np.ndarray, network_hw: tuple[int, int]) -> torch.Tensor:
+    H, W = network_hw
+    h, w = rgb.shape[:2]
+    if (h, w) != (H, W):
+        interp = cv2.INTER_AREA if h > H and w > W else cv2.INTER_LINEAR
+        rgb = cv2.resize(rgb, (W, H), interpolation=interp)
+    return torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).float() / 255.0
+
+
+# ---------------------------------------------------------------------------- models
+def is_multi_frame(task: nn.Module) -> bool:
+    """True if the task's depth network uses a source frame at test time.
+
+    ``task.depth_net.uses_sources`` decides where the network defines it; otherwise a task whose
+    ``test_frame_ids`` hold more than the target (e.g. ``(0, -1)``) is multi-frame.
+    """
+    flag = getattr(getattr(task, "depth_net", None), "uses_sources", None)
+    if flag is not None:
+        return bool(flag)
+    return len(tuple(getattr(task, "test_frame_ids", (0,)))) > 1
+
+
+class InferenceGraph(nn.Module):
+    """The exported inference graph: ``(image_tgt, image_prev, K) -> depth``.
+
+    Args:
+        task: a trained :class:`~dyna_geom.engine.depth_task.SelfSupervisedDepthTask`.
+        multi_frame: use ``image_prev`` as the source frame (offset ``-1``); ``False``: the
+            graph takes ``image_tgt`` only (a single-frame model; ``K`` is then the default
+            camera at the network size, unused by such networks).
+
+    Shape:
+        - image_tgt, image_prev: ``(B, 3, H, W)`` in [0, 1].
+        - K: ``(B, 3, 3)`` pixel intrinsics at ``H x W``.
+        - Output: ``(B, 1, H, W)`` depth.
+    """
+
+    def __init__(self, task: nn.Module, multi_frame: bool, network_hw: tuple[int, int]) -> None:
+        super().__init__()
+        self.task = task
+        self.multi_frame = multi_frame
+        self.register_buffer(
+            "default_K", CameraModel().at(network_hw, network_hw), persistent=False
+        )
+
+    def forward(
+        self,
+        image_tgt: torch.Tensor,
+        image_prev: torch.Tensor | None = None,
+        K: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        if K is None:
+            default_K: torch.Tensor = self.default_K  # type: ignore[assignment]
+            K = default_K.expand(image_tgt.shape[0], 3, 3)
+        if self.multi_frame:
+            if image_prev is None:
+                raise ValueError("image_prev is required by a multi-frame model")
+            return self.task(image_tgt, [image_prev], K, offsets=[-1])
+        return self.task(image_tgt, [], K)
+
+    def extra_repr(self) -> str:
+        return f"multi_frame={self.multi_frame}"
+
+
+def _device(name: str) -> torch.device:
+    if name == "auto":
+        return torch.device("cuda" if torch.cuda.is_available() else "cpu")
+    if name.startswith("cuda") and not torch.cuda.is_available():
+        raise ValueError(f"--device {name}: CUDA is not available")
+    return torch.device(name)
+
+
+# ---------------------------------------------------------------------------- predict
+@dataclass
+class PredictSummary:
+    """What :func:`predict` wrote."""
+
+    names: list[str]
+    skipped: list[str]
+    output: Path
+    video: Path | None
+    multi_frame: bool
+    seconds: float
+
+
+def predict(
+    task: nn.Module,
+    network_hw: tuple[int, int],
+    input_path: str,
+    output: str,
+    camera: CameraModel | None = None,
+    batch_size: int = 4,
+    first_frame: Literal["repeat", "skip"] = "repeat",
+    device: str = "auto",
+    progress: bool = True,
+) -> PredictSummary:
+    """Depth of an image, a folder of images (a sequence, sorted by name) or a video.
+
+    Args:
+        task: a trained task in eval mode (``task(image_tgt, images_src, K, offsets)``).
+        network_hw: the model's input size ``(H, W)``.
+        input_path: an image, a folder of images or a video file.
+        output: the output folder (created).
+        camera: the input's intrinsics (default: :class:`CameraModel` ``()``).
+        batch_size: frames per forward pass.
+        first_frame: ``"repeat"`` or ``"skip"`` (module docstring).
+        device: ``"auto"``, ``"cpu"`` or ``"cuda"``.
+        progress: show a tqdm bar.
+
+    Returns:
+        A :class:`PredictSummary`.
+    """
+    if batch_size < 1:
+        raise ValueError(f"--batch-size must be >= 1, got {batch_size}")
+    if first_frame not in ("repeat", "skip"):
+        raise ValueError(f"--first-frame must be 'repeat' or 'skip', got {first_frame!r}")
+    camera = camera or CameraModel()
+    dev = _device(device)
+    source = _open_input(input_path)
+    multi = is_multi_frame(task)
+    if source.kind == "image" and first_frame == "skip" and multi:
+        if source.close is not None:
+            source.close()
+        raise ValueError("--first-frame skip leaves nothing to predict for a single --input image")
+    out_dir = Path(output)
+    out_dir.mkdir(parents=True, exist_ok=True)
+    task = task.to(dev).eval()
+    t0 = time.perf_counter()
+    names: list[str] = []
+    skipped: list[str] = []
+    Ks: list[list[list[float]]] = []
+    writer: cv2.VideoWriter | None = None
+    video_path = out_dir / f"{source.stem}_depth.mp4" if source.kind == "video" else None
+    pending: list[tuple[_Frame, torch.Tensor, torch.Tensor, torch.Tensor]] = []
+
+    def flush() -> None:
+        nonlocal writer
+        if not pending:
+            return
+        tgt = torch.stack([p[1] for p in pending]).to(dev)
+        src = torch.stack([p[2] for p in pending]).to(dev)
+        K = torch.cat([p[3] for p in pending]).to(dev)
+        with torch.no_grad():
+            depth = task(tgt, [src], K, offsets=[-1]) if multi else task(tgt, [], K)
+        for (frame, *_), d in zip(pending, depth):
+            h, w = frame.rgb.shape[:2]
+            full = F.interpolate(d[None].float(), size=(h, w), mode="bilinear", align_corners=False)
+            arr = full[0, 0].cpu().numpy().astype(np.float32)
+            np.save(out_dir / f"{frame.name}.npy", arr)
+            colour = colorize_depth(arr)
+            save_png(out_dir / f"{frame.name}.png", colour)
+            if video_path is not None:
+                if writer is None:
+                    fourcc = cv2.VideoWriter_fourcc(*"mp4v")  # type: ignore[attr-defined]
+                    writer = cv2.VideoWriter(str(video_path), fourcc, source.fps, (2 * w, h))
+                    if not writer.isOpened():
+                        raise ValueError(f"--output: cannot write the video {video_path} (mp4v)")
+                side = np.concatenate([frame.rgb, colour], 1)
+                writer.write(cv2.cvtColor(side, cv2.COLOR_RGB2BGR))
+            names.append(frame.name)
+        pending.clear()
+
+    from tqdm.auto import tqdm
+
+    bar = tqdm(
+        total=source.total, desc=f"predict ({source.kind})", unit="frame", disable=not progress
+    )
+    prev: torch.Tensor | None = None
+    try:
+        for frame in source.frames:
+            h, w = frame.rgb.shape[:2]
+            x = _to_network(frame.rgb, network_hw)
+            K = camera.at((h, w), network_hw)
+            if not Ks:
+                Ks = K[0].tolist()  # type: ignore[assignment]
+            if multi and prev is None and first_frame == "skip":
+                skipped.append(frame.name)
+            else:
+                pending.append((frame, x, x if prev is None else prev, K))
+            prev = x
+            if len(pending) >= batch_size:
+                flush()
+            bar.update(1)
+        flush()
+    finally:
+        bar.close()
+        if source.close is not None:
+            source.close()
+        if writer is not None:
+            writer.release()
+    seconds = time.perf_counter() - t0
+    record = {
+        "input": str(input_path), "kind": source.kind, "network_size": list(network_hw),
+        "multi_frame": multi, "first_frame": first_frame if multi else "n/a (single-frame model)",
+        "intrinsics": camera.source, "K_network_first_frame": Ks, "frames": names,
+        "skipped": skipped, "video": None if video_path is None else video_path.name,
+        "depth": "float32 .npy at the input's original resolution (bilinear from the network size)",
+        "seconds": seconds,
+    }  # fmt: skip
+    (out_dir / "predict.json").write_text(json.dumps(record, indent=2))
+    return PredictSummary(names, skipped, out_dir, video_path, multi, seconds)
+
+
+# ---------------------------------------------------------------------------- export
+def _synthetic_pair(cfg: Any, network_hw: tuple[int, int]) -> tuple[torch.Tensor, ...]:
+    from dyna_geom.data import SyntheticScenes
+
+    H, W = network_hw
+    seed = int(getattr(getattr(cfg, "data", None), "seed", 0))
+    item = SyntheticScenes("test", height=H, width=W, frame_ids=(0, -1), seed=seed, length=1)[0]
+    return item["image"][0:1], item["image"][1:2], item["K"][None]
+
+
+def export_onnx(
+    task: nn.Module,
+    cfg: Any,
+    output: str,
+    opset: int = 18,
+    exporter: Literal["dynamo", "legacy"] = "dynamo",
+    rtol: float = 1e-3,
+    atol: float = 1e-5,
+) -> dict[str, Any]:
+    """Export the inference graph to ONNX and check it with onnxruntime against PyTorch.
+
+    Args:
+        task: a trained task (moved to the CPU, eval mode).
+        cfg: its recipe config (``cfg.data.height/width``; the synthetic seed for the real input).
+        output: the ``.onnx`` path; ``<output>.json`` documents the model.
+        opset: ONNX opset (16+: ``grid_sample``). The dynamo exporter's own opset is 18; if it
+            cannot deliver the requested one the legacy (TorchScript) exporter is used.
+        exporter: ``"dynamo"`` (``torch.onnx.export(..., dynamo=True)``) or ``"legacy"``.
+        rtol, atol: the check passes if ``max |onnx - torch| <= atol + rtol * max |depth|`` on
+            both inputs.
+
+    Returns:
+        The documentation dict (also written as JSON), with ``"passed"``.
+    """
+    if opset < 16:
+        raise ValueError(
+            f"--opset must be >= 16 (grid_sample of the deformable attention), got {opset}"
+        )
+    import onnx
+    import onnxruntime as ort
+
+    H, W = int(cfg.data.height), int(cfg.data.width)
+    task = task.cpu().eval()
+    multi = is_multi_frame(task)
+    graph = InferenceGraph(task, multi, (H, W)).eval()
+    out = Path(output)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    gen = torch.Generator().manual_seed(0)
+    rand = (torch.rand(1, 3, H, W, generator=gen), torch.rand(1, 3, H, W, generator=gen),
+            CameraModel().at((H, W), (H, W)))  # fmt: skip
+    real = _synthetic_pair(cfg, (H, W))
+    names = ["image_tgt", "image_prev", "K"] if multi else ["image_tgt"]
+    args = rand if multi else rand[:1]
+    large = sum(p.numel() * p.element_size() for p in task.parameters()) > 1.5 * 2**30
+    used, notes = exporter, []
+    t0 = time.perf_counter()
+    if exporter == "dynamo":
+        try:
+            torch.onnx.export(graph, args, str(out), input_names=names, output_names=["depth"],
+                              opset_version=opset, dynamo=True, external_data=large,
+                              verbose=False)  # fmt: skip
+            got = max(o.version for o in onnx.load(str(out), load_external_data=False).opset_import
+                      if o.domain in ("", "ai.onnx"))  # fmt: skip
+            if got != opset:
+                notes.append(
+                    f"dynamo exporter produced opset {got}, not {opset}: legacy exporter used"
+                )
+                used = "legacy"
+        except Exception as err:  # noqa: BLE001 - fall back to the other exporter
+            notes.append(
+                f"dynamo exporter failed ({type(err).__name__}: {str(err)[:200]}): legacy used"
+            )
+            used = "legacy"
+    if used == "legacy":
+        for extra in (out.with_name(out.name + ".data"),):
+            extra.unlink(missing_ok=True)
+        torch.onnx.export(graph, args, str(out), input_names=names, output_names=["depth"],
+                          opset_version=opset, dynamo=False, do_constant_folding=True)  # fmt: skip
+    export_s = time.perf_counter() - t0
+    model = onnx.load(str(out))
+    onnx.checker.check_model(model)
+    opset_got = max(o.version for o in model.opset_import if o.domain in ("", "ai.onnx"))
+    session = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    checks: dict[str, dict[str, float]] = {}
+    passed = True
+    for label, inputs in (("random", rand), ("real (synthetic scene)", real)):
+        feed = dict(zip(names, (t.numpy() for t in inputs)))
+        with torch.no_grad():
+            ref = graph(*inputs[: len(names)]).numpy()
+        got_depth = session.run(["depth"], feed)[0]
+        max_err = float(np.abs(got_depth - ref).max())
+        scale = float(np.abs(ref).max())
+        ok = bool(np.isfinite(got_depth).all()) and max_err <= atol + rtol * scale
+        passed &= ok
+        checks[label] = {"max_abs_error": max_err, "max_abs_depth": scale, "passed": ok}
+    described = {
+        "image_tgt": f"(1, 3, {H}, {W}) float32 RGB in [0, 1], the target frame at the network size",
+        "image_prev": f"(1, 3, {H}, {W}) float32 RGB in [0, 1], the previous frame (source, offset -1); "
+        "for the first frame of a sequence pass image_tgt again",
+        "K": f"(1, 3, 3) float32 pixel intrinsics at {H} x {W}, integer pixel centres "
+        "(resize rule: fx' = s fx, cx' = (cx + 0.5) s - 0.5)",
+    }
+    doc: dict[str, Any] = {
+        "model": out.name,
+        "exporter": used,
+        "opset": opset_got,
+        "inputs": [{"name": n, "description": described[n]} for n in names],
+        "outputs": [{"name": "depth", "description": f"(1, 1, {H}, {W}) float32 depth, the model's "
+                     "units (self-supervised: up to scale; median-scale for metric use)"}],
+        "network_size": [H, W],
+        "multi_frame": multi,
+        "pose_network_inside": multi,
+        "expected_intrinsics": "pixel K at the network size; default camera fx=0.58 W, "
+        "fy=1.92 H, cx=(W-1)/2, cy=(H-1)/2 (the synthetic scenes / KITTI-like)",
+        "default_K": CameraModel().at((H, W), (H, W))[0].tolist(),
+        "verification": {"tolerance": f"max abs error <= {atol} + {rtol} * max |depth|",
+                         **checks},
+        "passed": passed,
+        "export_seconds": export_s,
+        "notes": notes,
+        "versions": {"torch": str(torch.__version__), "onnx": onnx.__version__,
+                     "onnxruntime": ort.__version__},
+    }  # fmt: skip
+    out.with_name(out.name + ".json").write_text(json.dumps(doc, indent=2))
+    return doc
+
+
+# ---------------------------------------------------------------------------- CLI
+def add_subcommands(subparsers: Any) -> None:
+    """Add ``predict`` and ``export`` to the recipe's sub-command parser."""
+    p = subparsers.add_parser("predict", help="depth for an image, a folder or a video")
+    p.add_argument("--checkpoint", required=True, help="a run folder or a model/checkpoint file")
+    p.add_argument("--input", required=True, help="an image, a folder of images or a video")
+    p.add_argument("--output", required=True, help="output folder")
+    cam = p.add_mutually_exclusive_group()
+    cam.add_argument("--intrinsics", default=None,
+                     help="pixel K at the input's size: 'fx,fy,cx,cy' or a .txt/.npy 3x3 file")  # fmt: skip
+    cam.add_argument("--normalized-intrinsics", default=None,
+                     help="KITTI-style normalised 'fx,fy,cx,cy' (default 0.58,1.92,0.5,0.5)")  # fmt: skip
+    p.add_argument("--batch-size", type=int, default=4)
+    p.add_argument("--first-frame", choices=("repeat", "skip"), default="repeat",
+                   help="frame 0 of a sequence: its own previous frame, or no output")  # fmt: skip
+    p.add_argument("--device", default="auto")
+    p.add_argument("--no-progress", action="store_true")
+    p.add_argument("overrides", nargs="*", help="config overrides key=value")
+    e = subparsers.add_parser(
+        "export", help="ONNX of the inference graph, checked with onnxruntime"
+    )
+    e.add_argument("--checkpoint", required=True, help="a run folder or a model/checkpoint file")
+    e.add_argument("--output", required=True, help="the .onnx file")
+    e.add_argument("--opset", type=int, default=18)
+    e.add_argument("--exporter", choices=("dynamo", "legacy"), default="dynamo")
+    e.add_argument("overrides", nargs="*", help="config overrides key=value")
+
+
+def _camera(args: argparse.Namespace) -> CameraModel:
+    if args.intrinsics is not None:
+        return CameraModel(pixel_K=parse_intrinsics(args.intrinsics),
+                           source=f"pixel intrinsics {args.intrinsics}")  # fmt: skip
+    if args.normalized_intrinsics is not None:
+        return CameraModel(normalized_K=parse_normalized_intrinsics(args.normalized_intrinsics),
+                           source=f"normalised intrinsics {args.normalized_intrinsics}")  # fmt: skip
+    return CameraModel()
+
+
+def run_subcommand(spec: Any, args: argparse.Namespace) -> int:
+    """Run ``predict`` or ``export``; returns the exit code (errors raise ``ValueError`` /
+    ``FileNotFoundError``, which the CLI prints as one line with exit code 2)."""
+    from dyna_geom.engine.cli import load_task
+
+    if args.command == "predict":
+        camera = _camera(args)  # validate the cheap arguments before loading the model
+        if not Path(args.input).exists():
+            raise FileNotFoundError(f"--input not found: {args.input}")
+        task, cfg = load_task(spec, args.checkpoint, args.overrides)
+        summary = predict(task, (int(cfg.data.height), int(cfg.data.width)), args.input,
+                          args.output, camera, args.batch_size, args.first_frame, args.device,
+                          progress=not args.no_progress)  # fmt: skip
+        extra = f", video {summary.video}" if summary.video else ""
+        skipped = f" ({len(summary.skipped)} skipped: first frame)" if summary.skipped else ""
+        print(f"predict: {len(summary.names)} depth maps{skipped} in {summary.output}{extra} "
+              f"({summary.seconds:.1f} s)")  # fmt: skip
+        return 0
+    if args.command == "export":
+        task, cfg = load_task(spec, args.checkpoint, args.overrides)
+        doc = export_onnx(task, cfg, args.output, args.opset, args.exporter)
+        for label in ("random", "real (synthetic scene)"):
+            c = doc["verification"][label]
+            print(f"onnxruntime vs PyTorch, {label} input: max abs error {c['max_abs_error']:.3g} "
+                  f"(max depth {c['max_abs_depth']:.3g}) {'ok' if c['passed'] else 'FAILED'}")  # fmt: skip
+        print(f"export: {args.output} (opset {doc['opset']}, {doc['exporter']} exporter), "
+              f"documented in {args.output}.json")  # fmt: skip
+        return 0 if doc["passed"] else 1
+    raise ValueError(f"unknown command {args.command!r}")
