@@ -31,7 +31,7 @@ from __future__ import annotations
 
 from collections.abc import Mapping, Sequence
 from dataclasses import dataclass
-from typing import Any
+from typing import Any, Literal
 
 import numpy as np
 import torch
@@ -47,6 +47,7 @@ from dyna_geom.engine.visualize import (
     image_to_rgb,
     tile,
 )
+from dyna_geom.losses import silog_loss
 from dyna_geom.metrics import DepthEvaluator
 from dyna_geom.nn import MotionNet, disp_to_depth
 from dyna_geom.objective import ObjectiveOutput, SelfSupervisedObjective
@@ -70,6 +71,11 @@ class TaskConfig:
         lr_drop_factor: the factor of that drop (0.1: 2e-4 -> 2e-5).
         freeze_pose_epoch: freeze the pose network from this epoch on (15); ``None``: never.
         weight_decay: Adam weight decay (0).
+        pose_source: ``"network"`` (self-supervised), or ``"ground_truth"``: the batch's true
+            ``"pose"`` replaces the pose network (a rung of the sanity ladder).
+        supervision: ``"self"`` (the photometric objective) or ``"depth"``: the same network
+            trained on the true depth with :func:`~dyna_geom.losses.silog_loss` over its
+            scales (the ladder's ceiling).
     """
 
     min_depth: float = 0.1
@@ -82,6 +88,8 @@ class TaskConfig:
     lr_drop_factor: float = 0.1
     freeze_pose_epoch: int | None = 15
     weight_decay: float = 0.0
+    pose_source: Literal["network", "ground_truth"] = "network"
+    supervision: Literal["self", "depth"] = "self"
 
     def __post_init__(self) -> None:
         if not 0 < self.min_depth < self.max_depth:
@@ -197,10 +205,27 @@ class SelfSupervisedDepthTask(nn.Module):
             raise ValueError(
                 f"batch['image'] holds {len(images_src) + 1} frames, the task trains on frame_ids {self.frame_ids}"
             )
-        src_T_tgt = self.poses(image_tgt, images_src, self.frame_ids[1:])
+        if self.cfg.pose_source == "ground_truth":
+            if "pose" not in batch:
+                raise ValueError(
+                    "task.pose_source='ground_truth' needs batch['pose'] (true src_T_tgt)"
+                )
+            src_T_tgt = [batch["pose"][:, i] for i in range(len(images_src))]
+        else:
+            src_T_tgt = self.poses(image_tgt, images_src, self.frame_ids[1:])
         disps = self.disparities(image_tgt, images_src, src_T_tgt, K)
         size = tuple(image_tgt.shape[-2:])
         depths = [self._to_depth(d, size) for d in disps]
+        if self.cfg.supervision == "depth":
+            if "depth" not in batch:
+                raise ValueError("task.supervision='depth' needs batch['depth'] ground truth")
+            loss = torch.stack([silog_loss(d, batch["depth"]) for d in depths]).mean()
+            none: list[torch.Tensor | None] = [None] * len(images_src)
+            mask = batch["depth"] > 0
+            sup = ObjectiveOutput(
+                loss=loss, terms={"silog": loss.detach(), "counted": mask.float().mean()}, mask=mask
+            )
+            return sup, {"depth": depths[0], "motions": none, "src_T_tgt": src_T_tgt}
         motions: list[torch.Tensor | None] = [None] * len(images_src)
         if self.cfg.use_motion:
             motions = [
@@ -246,7 +271,9 @@ class SelfSupervisedDepthTask(nn.Module):
     @torch.no_grad()
     def validation_step(self, batch: Mapping[str, Any]) -> dict[str, float]:
         out, extra = self.compute(batch)
-        metrics = {"val_loss": float(out.loss), "val_photometric": float(out.terms["photometric"])}
+        metrics = {"val_loss": float(out.loss)}
+        if "photometric" in out.terms:
+            metrics["val_photometric"] = float(out.terms["photometric"])
         if "depth" in batch:
             ev = DepthEvaluator(min_depth=1e-3, max_depth=80.0)
             ev.update(extra["depth"], batch["depth"])

@@ -26,6 +26,7 @@ from dyna_geom.losses.smoothness import (
     motion_smoothness,
 )
 from dyna_geom.losses.sparsity import GroupSparsity, group_sparsity, normalize_motion
+from dyna_geom.losses.supervised import SILogLoss, silog_loss
 
 __all__ = [
     "dssim",
@@ -37,6 +38,8 @@ __all__ = [
     "motion_smoothness",
     "group_sparsity",
     "normalize_motion",
+    "silog_loss",
+    "SILogLoss",
     "DSSIM",
     "PhotometricError",
     "MinReprojection",

@@ -186,3 +186,33 @@ def test_unknown_key_raises_config_error() -> None:
 def test_monodepth2_refuses_motion() -> None:
     with pytest.raises(ValueError, match="use_motion"):
         MONO.build_task(apply_overrides(MONO.smoke(), ["task.use_motion=true"]))
+
+
+# ---------------------------------------------------------------- sanity-ladder options
+def test_true_pose_option_bypasses_the_pose_network() -> None:
+    cfg = apply_overrides(DYNA.smoke(), ["task.pose_source=ground_truth"])
+    task = DYNA.build_task(cfg)
+    batch = _batch(cfg)
+    ds = build_dataset(cfg.data, "train")
+    batch["pose"] = torch.stack([ds[i]["pose"] for i in range(2)])
+    task.motion_net.pose = lambda *a, **k: pytest.fail("pose network called")  # type: ignore[method-assign]
+    loss, _ = task.training_step(batch, None)  # type: ignore[arg-type]
+    assert torch.isfinite(loss)
+    with pytest.raises(ValueError, match="needs batch\\['pose'\\]"):
+        task.training_step({k: v for k, v in batch.items() if k != "pose"}, None)  # type: ignore[arg-type]
+
+
+def test_depth_supervision_option_trains_on_ground_truth() -> None:
+    cfg = apply_overrides(MONO.smoke(), ["task.supervision=depth"])
+    torch.manual_seed(0)
+    task = MONO.build_task(cfg)
+    batch = _batch(cfg)
+    opt = torch.optim.Adam(task.parameters(), lr=1e-3)
+    losses = []
+    for _ in range(5):
+        loss, terms = task.training_step(batch, None)  # type: ignore[arg-type]
+        opt.zero_grad()
+        loss.backward()
+        opt.step()
+        losses.append(float(loss.detach()))
+    assert "silog" in terms and losses[-1] < losses[0]
