@@ -63,6 +63,7 @@ import argparse
 import json
 import math
 import time
+import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -527,31 +528,33 @@ def export_onnx(
     large = sum(p.numel() * p.element_size() for p in task.parameters()) > 1.5 * 2**30
     used, notes = exporter, []
     t0 = time.perf_counter()
-    if exporter == "dynamo":
-        try:
-            torch.onnx.export(graph, args, str(out), input_names=names, output_names=["depth"],
-                              opset_version=opset, dynamo=True, external_data=large,
-                              verbose=False)  # fmt: skip
-            got = max(o.version for o in onnx.load(str(out), load_external_data=False).opset_import
-                      if o.domain in ("", "ai.onnx"))  # fmt: skip
-            if got != opset:
+    with warnings.catch_warnings():  # the exporters' tracer/deprecation chatter
+        warnings.simplefilter("ignore")
+        if exporter == "dynamo":
+            try:
+                torch.onnx.export(graph, args, str(out), input_names=names, output_names=["depth"],
+                                  opset_version=opset, dynamo=True, external_data=large,
+                                  verbose=False)  # fmt: skip
+                got = max(o.version for o in onnx.load(str(out), load_external_data=False).opset_import
+                          if o.domain in ("", "ai.onnx"))  # fmt: skip
+                if got != opset:
+                    notes.append(
+                        f"dynamo exporter produced opset {got}, not {opset}: legacy exporter used"
+                    )
+                    used = "legacy"
+            except Exception as err:  # noqa: BLE001 - fall back to the other exporter
                 notes.append(
-                    f"dynamo exporter produced opset {got}, not {opset}: legacy exporter used"
+                    f"dynamo exporter failed ({type(err).__name__}: {str(err)[:200]}): legacy used"
                 )
                 used = "legacy"
-        except Exception as err:  # noqa: BLE001 - fall back to the other exporter
-            notes.append(
-                f"dynamo exporter failed ({type(err).__name__}: {str(err)[:200]}): legacy used"
-            )
-            used = "legacy"
-    if used == "legacy":
-        for extra in (out.with_name(out.name + ".data"),):
-            extra.unlink(missing_ok=True)
-        torch.onnx.export(graph, args, str(out), input_names=names, output_names=["depth"],
-                          opset_version=opset, dynamo=False, do_constant_folding=True)  # fmt: skip
+        if used == "legacy":
+            for extra in (out.with_name(out.name + ".data"),):
+                extra.unlink(missing_ok=True)
+            torch.onnx.export(graph, args, str(out), input_names=names, output_names=["depth"],
+                              opset_version=opset, dynamo=False, do_constant_folding=True)  # fmt: skip
     export_s = time.perf_counter() - t0
     model = onnx.load(str(out))
-    onnx.checker.check_model(model)
+    onnx.checker.check_model(str(out))
     opset_got = max(o.version for o in model.opset_import if o.domain in ("", "ai.onnx"))
     session = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
     checks: dict[str, dict[str, float]] = {}
