@@ -5,14 +5,15 @@ Both are sub-commands of the recipes' shared command line (:mod:`dyna_geom.engin
     python recipes/<recipe>.py predict --checkpoint RUN_DIR|final.pt --input IMG|DIR|VIDEO --output DIR
         [--intrinsics "fx,fy,cx,cy" | --intrinsics K.txt|K.npy | --normalized-intrinsics "fx,fy,cx,cy"]
         [--batch-size N] [--first-frame repeat|skip] [--device auto|cpu|cuda] [--no-progress]
+        [key=value ...]
     python recipes/<recipe>.py export --checkpoint RUN_DIR|final.pt --output model.onnx
-        [--opset 18] [--exporter dynamo|legacy] [--device cpu]
+        [--opset 18] [--exporter dynamo|legacy] [key=value ...]
 
 Convention:
     - **Network size.** Every image is resized to the model's training size
       (``cfg.data.height x cfg.data.width``, aspect ratio not kept) with OpenCV (``INTER_AREA``
-      when shrinking, ``INTER_LINEAR`` otherwise; both use the half-pixel-centre rule), and the
-      intrinsics follow exactly: ``K_net = scale_intrinsics(K, W / w, H / h)``
+      when shrinking both sides, ``INTER_LINEAR`` otherwise; both follow the half-pixel-centre
+      rule), and the intrinsics follow exactly: ``K_net = scale_intrinsics(K, W / w, H / h)``
       (:func:`~dyna_geom.geometry.scale_intrinsics`, ``fx' = s fx``, ``cx' = (cx + 0.5) s - 0.5``).
     - **Outputs.** For every predicted frame ``<name>.npy`` (float32 ``(h, w)`` depth in the
       model's units at the input's *original* resolution: the network's depth resized back
@@ -47,6 +48,9 @@ Convention:
       ``(1, 1, H, W)``. The pose network runs inside. A single-frame model exports
       ``image_tgt`` only. The export is checked with onnxruntime against PyTorch on random and
       real (synthetic-scene) inputs; ``<output>.json`` documents the graph and the errors.
+      The default exporter is ``torch.onnx.export(..., dynamo=True)`` at opset 18 (its native
+      opset); another opset, or a failure, falls back to the TorchScript exporter (opset 16+:
+      ``grid_sample`` of the deformable attention). Batch size 1, static shapes.
 
 Example:
     >>> parse_intrinsics("100,110,47.5,31.5").tolist()
