@@ -31,6 +31,7 @@ from typing import Any
 
 import torch
 
+from dyna_geom.engine.checkpoint import CheckpointError
 from dyna_geom.engine.config import (
     ConfigError,
     PresetRegistry,
@@ -260,6 +261,6 @@ def main(spec: RecipeSpec, argv: Sequence[str] | None = None) -> int:
         from dyna_geom.engine import inference
 
         return inference.run_subcommand(spec, args)
-    except (ConfigError, ValueError, FileNotFoundError) as err:
+    except (ConfigError, CheckpointError, ValueError, FileNotFoundError) as err:
         print(f"error: {err}", file=sys.stderr)
         return 2

@@ -13,9 +13,10 @@ batch coupling; these prove the real recipe through its command line:
 - A world size that does not divide the global batch is a one-line error (exit code 2).
 - A run killed with SIGKILL mid-epoch and resumed with ``--resume latest`` ends at the same step
   as the uninterrupted run, with the same parameters, and its ``train.csv`` continues from the
-  checkpoint's step (no restart at 0, no duplicated rows).
+  checkpoint's step (no restart at 0, no duplicated rows). Resuming it under another preset, or
+  from a corrupt file, is a one-line error.
 
-Run time: about 70 s on 2 CPU cores (two processes per torchrun).
+Run time: about 80 s on 2 CPU cores (two processes per torchrun).
 """
 
 from __future__ import annotations
@@ -246,3 +247,20 @@ def test_sigkill_mid_epoch_then_resume_latest(tmp_path: Path) -> None:
     assert after[:ckpt_step] == before[:ckpt_step]
     for r, ref in zip(after, reference):
         assert float(r["loss"]) == pytest.approx(float(ref["loss"]), rel=1e-6), r["step"]
+
+    # a checkpoint of another preset, or a corrupt file, is refused with a one-line error
+    other = _run([sys.executable, str(RECIPE), "train", "--preset", "cpu", "--no-eval",
+                  "--run-dir", str(run), "--resume", "latest"])  # fmt: skip
+    assert other.returncode == 2
+    assert other.stderr.strip().splitlines() == [
+        f"error: checkpoint {latest} was written for preset 'smoke', not 'cpu'; pass the "
+        "matching preset, or start a new run folder"
+    ]
+    garbage = tmp_path / "garbage.pt"
+    garbage.write_bytes(b"not a checkpoint" * 64)
+    corrupt = _train(tmp_path / "fresh", "--resume", str(garbage))
+    assert corrupt.returncode == 2
+    lines = corrupt.stderr.strip().splitlines()
+    assert len(lines) == 1 and lines[0].startswith(
+        f"error: {garbage} is not a dyna_geom checkpoint"
+    )
