@@ -100,7 +100,9 @@ def self_supervised_objective(
         motions: per source, the residual motion field ``(B, 3, H, W)`` or ``None`` (rigid).
         weights: the term weights.
         use_automask: Monodepth2's auto-mask (the paper's "Mask" ablation).
-        use_validity: drop samples that fall outside the source image or behind the camera.
+        use_validity: drop samples that fall outside the source image or behind the camera;
+            a pixel valid in no source falls back to the unmasked minimum (so a degenerate
+            pose or depth that makes everything invalid cannot zero the loss).
         alpha: SSIM weight of the photometric error.
         smoothness: ``"monodepth2"`` (first-order, mean-normalised disparity) or ``"squared"``
             (the paper's ``(grad D e^{-grad I})^2``).
@@ -140,9 +142,19 @@ def self_supervised_objective(
             valids.append(valid)
             if s == 0:
                 warped0.append(warped)
+        error = torch.cat(errors, 1)
         per_pixel, mask = min_reprojection(
-            torch.cat(errors, 1), identity, torch.cat(valids, 1) if use_validity else None
+            error, identity, torch.cat(valids, 1) if use_validity else None
         )
+        if use_validity:
+            # a pixel that no source sees validly would leave the loss; if the network drifts to
+            # a pose/depth where (almost) nothing is valid, the loss would be ~0 with no
+            # gradient back (an attractor, seen at lr 1e-3). Such pixels fall back to the
+            # unmasked (border-padded) minimum, which points the way back.
+            seen = torch.cat(valids, 1).any(1, keepdim=True)
+            fallback, fallback_mask = min_reprojection(error, identity)
+            per_pixel = torch.where(seen, per_pixel, fallback)
+            mask = torch.where(seen, mask, fallback_mask)
         photo_terms.append(masked_mean(per_pixel, mask))
         if s == 0:
             mask0 = mask

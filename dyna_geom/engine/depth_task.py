@@ -71,6 +71,9 @@ class TaskConfig:
         lr_drop_factor: the factor of that drop (0.1: 2e-4 -> 2e-5).
         freeze_pose_epoch: freeze the pose network from this epoch on (15); ``None``: never.
         weight_decay: Adam weight decay (0).
+        motion_start_step: train rigid-only (no motion field) for this many steps first
+            (0 = the paper: motion from the start). A staged schedule keeps the motion field
+            from explaining the static world before the depth has any structure.
         pose_source: ``"network"`` (self-supervised), or ``"ground_truth"``: the batch's true
             ``"pose"`` replaces the pose network (a rung of the sanity ladder).
         supervision: ``"self"`` (the photometric objective) or ``"depth"``: the same network
@@ -88,6 +91,7 @@ class TaskConfig:
     lr_drop_factor: float = 0.1
     freeze_pose_epoch: int | None = 15
     weight_decay: float = 0.0
+    motion_start_step: int = 0
     pose_source: Literal["network", "ground_truth"] = "network"
     supervision: Literal["self", "depth"] = "self"
 
@@ -142,6 +146,7 @@ class SelfSupervisedDepthTask(nn.Module):
         self.frame_ids = tuple(frame_ids)
         self.test_frame_ids = tuple(test_frame_ids)
         self.pose_frozen = False
+        self.motion_active = cfg.use_motion and cfg.motion_start_step == 0
 
     # ------------------------------------------------------------------ inference graph
     def poses(
@@ -227,7 +232,7 @@ class SelfSupervisedDepthTask(nn.Module):
             )
             return sup, {"depth": depths[0], "motions": none, "src_T_tgt": src_T_tgt}
         motions: list[torch.Tensor | None] = [None] * len(images_src)
-        if self.cfg.use_motion:
+        if self.cfg.use_motion and self.motion_active:
             motions = [
                 self.motion_net.refine(image_tgt, src, depths[0], T, K, self.cfg.refine_iterations)[
                     0
@@ -240,6 +245,8 @@ class SelfSupervisedDepthTask(nn.Module):
     def training_step(
         self, batch: Mapping[str, Any], step_info: StepInfo
     ) -> tuple[torch.Tensor, dict[str, float]]:
+        step = step_info.step if step_info is not None else self.cfg.motion_start_step
+        self.motion_active = self.cfg.use_motion and step >= self.cfg.motion_start_step
         out, _ = self.compute(batch)
         terms = {k: float(v) for k, v in out.terms.items()}
         terms["loss"] = float(out.loss.detach())
