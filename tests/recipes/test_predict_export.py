@@ -9,7 +9,8 @@ Reference for the predicted depth: the task's own inference graph ``task(image_t
 K_net, offsets=[-1])`` on the image resized with OpenCV (``INTER_AREA``), resized back
 bilinearly (``align_corners=False``); tolerance 1e-5 absolute (float32, same operations).
 ONNX parity: onnxruntime against PyTorch on a real synthetic pair, max abs error <= 1e-5 +
-1e-3 * max |depth| (measured about 5e-8 on depths of about 0.2).
+1e-3 * max |depth| (measured: 4.5e-8 on the smoke model's depths of about 0.2; 6.7e-6 on the
+perturbed model's depths of about 2.8, both exporters).
 """
 
 from __future__ import annotations
@@ -346,6 +347,47 @@ def test_export_onnx_matches_pytorch(runs, tmp_path, capsys) -> None:  # type: i
     np.testing.assert_allclose(doc["default_K"], CameraModel().at(NET_HW, NET_HW)[0], atol=1e-6)
     task, _ = load_task(DYNA.SPEC, str(runs["dyna"]))
     _onnx_parity(model, task, multi=True)
+
+
+@pytest.mark.slow
+def test_export_graph_uses_the_previous_frame(runs, tmp_path) -> None:  # type: ignore[no-untyped-def]
+    """The exported pose + cross-attention path responds to ``image_prev`` exactly as PyTorch.
+
+    After 3 smoke steps the attention's zero-initialised output projection keeps the source's
+    influence below 1e-7, so the weights are perturbed first (projection ~ N(0, 1), finest
+    disparity head ~ N(0, 0.3) with bias -3): depths of about 2.2-2.6 whose change with the
+    source (about 7e-4) is far above the export error.
+    """
+    import onnxruntime as ort
+
+    from dyna_geom.engine.inference import export_onnx
+
+    task, cfg = load_task(DYNA.SPEC, str(runs["dyna"]))
+    g = torch.Generator().manual_seed(0)
+    with torch.no_grad():
+        task.depth_net.proj_out.weight.normal_(0, 1.0, generator=g)
+        head = dict(task.depth_net.decoder.named_parameters())
+        head["disp_convs.0.1.weight"].normal_(0, 0.3, generator=g)
+        head["disp_convs.0.1.bias"].sub_(3.0)
+    model = tmp_path / "perturbed.onnx"
+    doc = export_onnx(task, cfg, str(model))
+    assert doc["passed"], doc["verification"]
+    item = SyntheticScenes("test", height=NET_HW[0], width=NET_HW[1], frame_ids=(0, -1), length=2,
+                           seed=9)[1]  # fmt: skip
+    tgt, prev, K = item["image"][0:1], item["image"][1:2], item["K"][None]
+    session = ort.InferenceSession(str(model), providers=["CPUExecutionProvider"])
+    outs, refs = [], []
+    for source in (prev, tgt):  # the true previous frame, and the target repeated
+        outs.append(session.run(["depth"], {"image_tgt": tgt.numpy(), "image_prev": source.numpy(),
+                                            "K": K.numpy()})[0])  # fmt: skip
+        with torch.no_grad():
+            refs.append(task(tgt, [source], K, offsets=[-1]).numpy())
+    assert float(refs[0].std()) > 1e-2  # a depth map with structure, not a constant
+    change = np.abs(refs[0] - refs[1]).max()
+    assert change > 1e-4  # the source frame matters ...
+    for out, ref in zip(outs, refs):  # ... and the ONNX graph follows it
+        assert np.abs(out - ref).max() <= 1e-5 + 1e-3 * np.abs(ref).max()
+    np.testing.assert_allclose(outs[0] - outs[1], refs[0] - refs[1], rtol=0, atol=0.05 * change)
 
 
 @pytest.mark.slow
