@@ -606,9 +606,29 @@ def export_onnx(
 
 
 # ---------------------------------------------------------------------------- CLI
+_PREDICT_HELP = """Depth for an image, a folder of images (a sequence, sorted by name) or a video.
+
+Writes <name>.npy (float32 depth at the input's original resolution) and <name>.png (colour
+map) per frame, <stem>_depth.mp4 (input | depth) for a video, and predict.json. Frames are
+resized to the model's training size; the intrinsics are scaled exactly with them. A
+multi-frame model gets the previous frame as its source; the first frame is its own previous
+frame (--first-frame repeat) or has no output (skip). Without --intrinsics or
+--normalized-intrinsics the camera is fx = 0.58 W, fy = 1.92 H, centred (synthetic / KITTI-like).
+"""
+
+_EXPORT_HELP = """ONNX of the inference graph (pose network inside), checked with onnxruntime.
+
+Inputs image_tgt, image_prev (1, 3, H, W) RGB in [0, 1] at the training size and K (1, 3, 3)
+pixel intrinsics at H x W (a single-frame model: image_tgt only); output depth (1, 1, H, W).
+<output>.json documents the graph, the expected intrinsics and the measured errors.
+"""
+
+
 def add_subcommands(subparsers: Any) -> None:
     """Add ``predict`` and ``export`` to the recipe's sub-command parser."""
-    p = subparsers.add_parser("predict", help="depth for an image, a folder or a video")
+    raw = argparse.RawDescriptionHelpFormatter
+    p = subparsers.add_parser("predict", help="depth for an image, a folder or a video",
+                              description=_PREDICT_HELP, formatter_class=raw)  # fmt: skip
     p.add_argument("--checkpoint", required=True, help="a run folder or a model/checkpoint file")
     p.add_argument("--input", required=True, help="an image, a folder of images or a video")
     p.add_argument("--output", required=True, help="output folder")
@@ -617,19 +637,20 @@ def add_subcommands(subparsers: Any) -> None:
                      help="pixel K at the input's size: 'fx,fy,cx,cy' or a .txt/.npy 3x3 file")  # fmt: skip
     cam.add_argument("--normalized-intrinsics", default=None,
                      help="KITTI-style normalised 'fx,fy,cx,cy' (default 0.58,1.92,0.5,0.5)")  # fmt: skip
-    p.add_argument("--batch-size", type=int, default=4)
+    p.add_argument("--batch-size", type=int, default=4, help="frames per forward pass (4)")
     p.add_argument("--first-frame", choices=("repeat", "skip"), default="repeat",
-                   help="frame 0 of a sequence: its own previous frame, or no output")  # fmt: skip
-    p.add_argument("--device", default="auto")
-    p.add_argument("--no-progress", action="store_true")
+                   help="frame 0 of a sequence: its own previous frame (default), or no output")  # fmt: skip
+    p.add_argument("--device", default="auto", help="auto (CUDA if available), cpu or cuda")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("overrides", nargs="*", help="config overrides key=value")
-    e = subparsers.add_parser(
-        "export", help="ONNX of the inference graph, checked with onnxruntime"
-    )
+    e = subparsers.add_parser("export", help="ONNX of the inference graph, checked with onnxruntime",
+                              description=_EXPORT_HELP, formatter_class=raw)  # fmt: skip
     e.add_argument("--checkpoint", required=True, help="a run folder or a model/checkpoint file")
     e.add_argument("--output", required=True, help="the .onnx file")
-    e.add_argument("--opset", type=int, default=18)
-    e.add_argument("--exporter", choices=("dynamo", "legacy"), default="dynamo")
+    e.add_argument("--opset", type=int, default=18,
+                   help="ONNX opset, >= 16 (18: the dynamo exporter's own; others: legacy exporter)")  # fmt: skip
+    e.add_argument("--exporter", choices=("dynamo", "legacy"), default="dynamo",
+                   help="torch.onnx.export(dynamo=True) (default) or the TorchScript exporter")  # fmt: skip
     e.add_argument("overrides", nargs="*", help="config overrides key=value")
 
 
