@@ -133,12 +133,14 @@ def paper() -> Monodepth2Config:
 
 @PRESETS.register("cpu")
 def cpu() -> Monodepth2Config:
-    """The same data, loop and step budget as Dyna-DepthFormer's ``cpu`` preset."""
+    """The same data, loop, step budget, widths and learning rate as Dyna-DepthFormer's ``cpu``
+    preset."""
     data, train, ev = cpu_budget()
     data.test_frame_ids = (0,)
     return Monodepth2Config(
         preset="cpu", run_dir="runs/monodepth2_cpu", data=data,
-        task=_task(lr_drop_epoch=1000, freeze_pose_epoch=None), train=train, eval=ev,
+        model=ModelConfig(encoder_width=32, pose_width=32, decoder_channels=(8, 16, 32, 64, 128)),
+        task=_task(lr=5e-4, lr_drop_epoch=5, freeze_pose_epoch=None), train=train, eval=ev,
     )  # fmt: skip
 
 

@@ -139,11 +139,18 @@ class EvalConfig:
 
 def cpu_budget() -> tuple[DataConfig, TrainerConfig, EvalConfig]:
     """Data, loop and evaluation settings of the CPU main job, shared by both recipes so that
-    the baseline and Dyna-DepthFormer get the same budget (2 cores, <= 20 minutes)."""
-    data = DataConfig(height=64, width=224, train_length=2000, val_length=16, test_length=200)
+    the baseline and Dyna-DepthFormer get the same budget (2 cores, <= 20 minutes).
+
+    64x224 frames, 1000 cached training clips (rendered once, ~30 s), no augmentation (the
+    procedural world is already varied; the jitter cost more than a training step), batch 4,
+    1500 steps of Adam with clipping at norm 10.
+    """
+    data = DataConfig(
+        height=64, width=224, train_length=1000, val_length=16, test_length=200, augment=False
+    )
     train = TrainerConfig(
-        epochs=100, max_steps=1200, batch_size=4, grad_clip_norm=10.0, val_every_steps=400,
-        val_every_epochs=0, ckpt_every_steps=200, ckpt_every_epochs=0, picture_items=2,
+        epochs=100, max_steps=1500, batch_size=4, grad_clip_norm=10.0, val_every_steps=500,
+        val_every_epochs=0, ckpt_every_steps=250, ckpt_every_epochs=0, picture_items=2,
     )  # fmt: skip
     return data, train, EvalConfig(batch_size=8)
 
