@@ -22,6 +22,22 @@ from _timing import compare, format_rows, machine_info  # noqa: E402
 from dyna_geom.geometry import backproject, pose_from_axis_angle, transform_points  # noqa: E402
 from dyna_geom.warping import warp  # noqa: E402
 
+SLOW_EXPLANATIONS = {
+    "warp forward (torch.compile)": "inductor does not call ATen's grid_sampler_2d on CPU: it "
+    "decomposes it (torch._inductor.decomposition.grid_sampler_2d, bilinear, not expanding the "
+    "grid on CPU) into a generated C++ loop over (batch, channel, pixel) that recomputes the "
+    "corner indices and weights for every channel and reads the 4 corners through scalar "
+    "indirect loads with a bounds check each (not vectorised), where ATen's CPU kernel computes "
+    "them once per pixel and is vectorised. Measured on this machine (1 thread, "
+    "B=4 3x192x640, bilinear, border): F.grid_sample alone 4-7 ms eager vs 37-44 ms compiled "
+    "(5-9x slower); the reprojection part alone (reproject) 20 ms eager vs 29 ms compiled. The "
+    "eager classic formulation keeps ATen's kernel, hence ours compiled < classic eager; eager, "
+    "ours is the faster (rows above).",
+    "warp forward+backward (torch.compile)": "the forward's grid_sample is inductor's scalar "
+    "gather loop rather than ATen's vectorised kernel (see the forward row), which the backward "
+    "does not win back in this run. Eager, ours is the faster.",
+}
+
 
 def classic_warp(image_src: torch.Tensor, depth_tgt: torch.Tensor, src_T_tgt: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
     """Monodepth2's BackprojectDepth + Project3D + grid_sample, written with our primitives."""
