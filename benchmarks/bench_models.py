@@ -260,6 +260,9 @@ class _Trainee(NamedTuple):
         self.opt.zero_grad(set_to_none=True)
         self.forward_backward()
         self.opt.step()
+        # free the gradients now rather than at the next step (the other variants' steps run
+        # in between; at 192x640 eight models' gradients would otherwise stay resident)
+        self.opt.zero_grad(set_to_none=True)
 
 
 def _build_trainee(label: str, recipe: str, overrides: list[str], setting: Setting, device: str,
