@@ -357,11 +357,17 @@ def test_automask_static_camera_selects_identity_exactly() -> None:
             assert not bool(mask[interior].any()) and bool(mask[exterior].all())
 
 
-def test_automask_exact_ties_go_to_identity() -> None:
+def test_automask_ties_count_with_deterministic_margin() -> None:
+    """Ties count (a warp equal to the identity must keep its gradient); an identity better by
+    more than the 1e-5 margin masks the pixel; the rule is deterministic."""
+    from dyna_geom.losses.reprojection import AUTOMASK_TIE_BREAK
+
     reproj = torch.full((1, 2, 2, 2), 0.25)
     loss, mask = min_reprojection(reproj, reproj.clone())
-    assert not bool(mask.any()) and float(loss.abs().max()) == 0.0
-    assert bool(min_reprojection(reproj, reproj + 1e-6)[1].all())  # any real win counts
+    assert bool(mask.all()) and torch.allclose(loss, torch.full_like(loss, 0.25))
+    assert not bool(min_reprojection(reproj, reproj - 2 * AUTOMASK_TIE_BREAK)[1].any())
+    assert bool(min_reprojection(reproj, reproj - 0.5 * AUTOMASK_TIE_BREAK)[1].all())
+    assert torch.equal(min_reprojection(reproj, reproj)[1], min_reprojection(reproj, reproj)[1])
 
 
 def test_min_reprojection_gradient_to_winner_only() -> None:

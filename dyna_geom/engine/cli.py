@@ -142,6 +142,15 @@ def cmd_train(spec: RecipeSpec, args: argparse.Namespace) -> int:
     if args.run_dir is not None:
         cfg = replace(cfg, run_dir=args.run_dir)
     run_dir = Path(cfg.run_dir)
+    if (
+        args.resume is None
+        and not args.overwrite
+        and (run_dir / "checkpoints" / "latest.pt").is_file()
+    ):
+        raise ValueError(
+            f"{run_dir} already holds a run: add --resume latest to continue it, --overwrite to "
+            "start again, or --run-dir for a new folder"
+        )
     train_set = build_dataset(cfg.data, "train")
     val_set = build_dataset(cfg.data, "val")
     test_set = None if args.no_eval else build_dataset(cfg.data, "test")
@@ -158,7 +167,7 @@ def cmd_train(spec: RecipeSpec, args: argparse.Namespace) -> int:
         results["untrained"] = before
     t0 = time.perf_counter()
     fit = Trainer(task, train_set, val_set, cfg.train, run_dir, config=cfg, preset=cfg.preset).fit(
-        resume=args.resume
+        resume=args.resume, overwrite=args.overwrite, allow_config_change=args.allow_config_change
     )
     results["train"] = {"seconds": time.perf_counter() - t0, "steps": fit.step, "epochs": fit.epoch,
                         "nonfinite_skipped": fit.nonfinite_skipped, "final": str(fit.final_path)}  # fmt: skip
@@ -232,6 +241,13 @@ def _parser(spec: RecipeSpec) -> argparse.ArgumentParser:
     t.add_argument("--run-dir", default=None)
     t.add_argument("--resume", default=None, help="'latest' or a checkpoint path")
     t.add_argument("--no-eval", action="store_true", help="skip the test-split evaluation")
+    t.add_argument(
+        "--overwrite",
+        action="store_true",
+        help="start again in a run folder that holds a checkpoint",
+    )
+    t.add_argument("--allow-config-change", action="store_true",
+                   help="resume although the config differs (e.g. more epochs)")  # fmt: skip
     t.add_argument("overrides", nargs="*", help="config overrides key=value")
     e = sub.add_parser("evaluate", help="evaluate a trained model")
     e.add_argument("--checkpoint", required=True, help="a run folder or a model/checkpoint file")

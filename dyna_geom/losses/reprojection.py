@@ -58,11 +58,16 @@ def _min_valid(
     return best, valid.any(dim=1, keepdim=True)
 
 
+#: Deterministic tie-break of the auto-mask: a pixel counts where the best reprojection error is
+#: below the lowest identity error plus this margin (monodepth2 adds ``1e-5 * randn`` instead).
+AUTOMASK_TIE_BREAK = 1e-5
+
+
 def _automask_from(
     best: torch.Tensor, any_valid: torch.Tensor, identity: torch.Tensor
 ) -> torch.Tensor:
-    # strict "<": exact ties go to the identity (pixel masked out), see min_reprojection
-    return any_valid & (best < identity.min(dim=1, keepdim=True).values)
+    # ties (and near-ties) count, see min_reprojection
+    return any_valid & (best < identity.min(dim=1, keepdim=True).values + AUTOMASK_TIE_BREAK)
 
 
 def min_reprojection(
@@ -86,9 +91,13 @@ def min_reprojection(
           (mask False). Without masking, border-padded out-of-image samples can win the minimum
           and drive near-road depth to the minimum (observed on street scenes).
         - ``identity`` (auto-masking): a pixel counts only where the best reprojection error is
-          *strictly* lower than every identity error; exact ties go to the identity and mask
-          the pixel out, as in the paper's Iverson bracket. This deterministic rule replaces
-          monodepth2's ``identity + 1e-5 * randn`` tie-break (no unseeded noise). The identity
+          lower than every identity error plus :data:`AUTOMASK_TIE_BREAK` (1e-5), a
+          deterministic version of monodepth2's ``identity + 1e-5 * randn`` (no unseeded
+          noise). Exact ties *count*: a warp that equals the identity (e.g. infinite depth
+          under forward motion) ties with it, and masking ties would give such pixels zero
+          loss and zero gradient, a trap we saw training fall into (the road "flew away" to
+          infinite depth). A source unchanged from the target (static camera) has identity
+          error 0 and is masked wherever the warp is off by more than the margin. The identity
           errors are not restricted by ``valid`` (an un-warped source has no validity).
         - Returns ``loss`` equal to the minimum where ``mask`` and exactly 0 elsewhere (finite
           everywhere, zero gradient outside the mask). ``loss.mean()`` reproduces monodepth2's
@@ -219,4 +228,4 @@ class MinReprojection(nn.Module):
         return min_reprojection(reprojection, identity if self.use_automask else None, valid)
 
     def extra_repr(self) -> str:
-        return f"use_automask={self.use_automask}, tie=identity wins (strict <)"
+        return f"use_automask={self.use_automask}, tie_break={AUTOMASK_TIE_BREAK}"

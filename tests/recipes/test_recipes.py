@@ -216,3 +216,33 @@ def test_depth_supervision_option_trains_on_ground_truth() -> None:
         opt.step()
         losses.append(float(loss.detach()))
     assert "silog" in terms and losses[-1] < losses[0]
+
+
+@pytest.mark.slow
+def test_training_is_reproducible_on_cpu(
+    trained_run: tuple[ModuleType, Path], tmp_path: Path
+) -> None:
+    mod, run = trained_run
+    again = tmp_path / "again"
+    assert (
+        mod.main(mod.SPEC, ["train", "--preset", "smoke", "--no-eval", "--run-dir", str(again)])
+        == 0
+    )
+    first = (run / "train.csv").read_text().splitlines()
+    second = (again / "train.csv").read_text().splitlines()
+    cols = first[0].split(",")
+    keep = [i for i, c in enumerate(cols) if c not in ("img_per_s",)]  # wall-clock column differs
+
+    def rows(lines: list[str]) -> list[list[str]]:
+        return [[r.split(",")[i] for i in keep] for r in lines]
+
+    assert rows(first) == rows(second)
+
+
+def test_existing_run_folder_is_refused_before_work(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str]
+) -> None:
+    (tmp_path / "checkpoints").mkdir()
+    (tmp_path / "checkpoints" / "latest.pt").write_bytes(b"x")
+    assert DYNA.main(DYNA.SPEC, ["train", "--preset", "smoke", "--run-dir", str(tmp_path)]) == 2
+    assert "--resume latest" in capsys.readouterr().err
