@@ -95,7 +95,10 @@ def machine_info() -> dict[str, str]:
 
 def format_rows(rows: list[dict[str, Any]]) -> str:
     """A markdown table of :func:`compare` rows."""
-    out = ["| layer | reference | ours (ms) | reference (ms) | speed-up (ref / ours) |", "|---|---|---|---|---|"]
+    out = [
+        "| layer | reference | ours (ms) | reference (ms) | speed-up (ref / ours) |",
+        "|---|---|---|---|---|",
+    ]
     for r in rows:
         out.append(
             f"| {r['name']} | {r['reference']} | {r['ours_ms']:.2f} ± {r['ours_spread_ms']:.2f} "

@@ -39,7 +39,9 @@ SLOW_EXPLANATIONS = {
 }
 
 
-def classic_warp(image_src: torch.Tensor, depth_tgt: torch.Tensor, src_T_tgt: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
+def classic_warp(
+    image_src: torch.Tensor, depth_tgt: torch.Tensor, src_T_tgt: torch.Tensor, K: torch.Tensor
+) -> torch.Tensor:
     """Monodepth2's BackprojectDepth + Project3D + grid_sample, written with our primitives."""
     B, _, H, W = depth_tgt.shape
     pts = transform_points(src_T_tgt, backproject(depth_tgt, K)).flatten(2)
@@ -53,8 +55,14 @@ def _inputs(B: int, H: int, W: int, grad: bool) -> tuple[torch.Tensor, ...]:
     g = torch.Generator().manual_seed(0)
     img = torch.rand(B, 3, H, W, generator=g)
     depth = 1.0 + 30 * torch.rand(B, 1, H, W, generator=g)
-    K = torch.tensor([[0.58 * W, 0, (W - 1) / 2], [0, 1.92 * H, (H - 1) / 2], [0, 0, 1]]).expand(B, 3, 3).contiguous()
-    T = pose_from_axis_angle(0.01 * torch.randn(B, 3, generator=g), 0.5 * torch.randn(B, 3, generator=g))
+    K = (
+        torch.tensor([[0.58 * W, 0, (W - 1) / 2], [0, 1.92 * H, (H - 1) / 2], [0, 0, 1]])
+        .expand(B, 3, 3)
+        .contiguous()
+    )
+    T = pose_from_axis_angle(
+        0.01 * torch.randn(B, 3, generator=g), 0.5 * torch.randn(B, 3, generator=g)
+    )
     if grad:
         depth.requires_grad_(True)
         img.requires_grad_(True)
@@ -70,9 +78,9 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
         grad = mode != "forward"
         img, depth, T, K = _inputs(B, H, W, grad)
 
-        def call(fn):  # noqa: ANN001, ANN202
+        def call(fn, args=(img, depth, T, K), grad=grad):  # noqa: ANN001, ANN202
             def f() -> None:
-                out = fn(img, depth, T, K)
+                out = fn(*args)
                 if grad:
                     out.sum().backward()
 
@@ -85,7 +93,13 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
         }
         for r in compare(f"warp {mode} (eager) B={B} 3x{H}x{W}", ours, refs, repeats=repeats):
             rows.append(r)
-        rows += compare(f"warp {mode} (torch.compile) B={B} 3x{H}x{W}", call(compiled), refs, repeats=repeats, warmup=3)
+        rows += compare(
+            f"warp {mode} (torch.compile) B={B} 3x{H}x{W}",
+            call(compiled),
+            refs,
+            repeats=repeats,
+            warmup=3,
+        )
     return rows
 
 

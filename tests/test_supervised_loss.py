@@ -24,14 +24,20 @@ def test_ignores_missing_ground_truth_and_empty_is_zero() -> None:
     assert float(silog_loss(pred, gt_holes)) < 1e-3
     empty = silog_loss(pred.requires_grad_(True), torch.zeros_like(gt))
     empty.backward()
-    assert float(empty.detach()) == 0.0 and pred.grad is not None and bool(torch.isfinite(pred.grad).all())
+    assert (
+        float(empty.detach()) == 0.0
+        and pred.grad is not None
+        and bool(torch.isfinite(pred.grad).all())
+    )
 
 
 def test_gradcheck_and_module() -> None:
     gt = torch.rand(1, 1, 3, 4, dtype=torch.float64) * 10 + 1
     pred = (gt * (1 + 0.1 * torch.rand_like(gt))).requires_grad_(True)
     assert torch.autograd.gradcheck(lambda p: silog_loss(p, gt), (pred,))
-    assert float(SILogLoss(1.0)(pred, gt)) == pytest.approx(float(silog_loss(pred, gt, variance_focus=1.0)))
+    assert float(SILogLoss(1.0)(pred, gt)) == pytest.approx(
+        float(silog_loss(pred, gt, variance_focus=1.0))
+    )
 
 
 def test_errors() -> None:
