@@ -59,6 +59,8 @@ class ModelConfig:
             pre-trained; nothing is downloaded, ``None`` trains from scratch).
         pose_layers: MotionNet's shared pair encoder (ours: 18, as Monodepth2's pose network).
         pose_weights: local torchvision checkpoint for it.
+        pose_scale: output scale of the pose head (Monodepth2: 0.01, tuned for ImageNet-initialised
+            encoders; from scratch a larger scale lets the ego-motion grow to its size sooner).
         encoder_width, pose_width: base widths of the two ResNets (torchvision: 64; ours: 32
             in the CPU preset, trained from scratch).
         decoder_channels: HR-Depth decoder channels per level (HR-Depth: 16 .. 256).
@@ -80,6 +82,7 @@ class ModelConfig:
     pose_layers: int = 18
     pose_weights: str | None = None
     pose_width: int = 64
+    pose_scale: float = 0.01
     decoder_channels: tuple[int, int, int, int, int] = (16, 32, 64, 128, 256)
     num_heads: int = 8
     num_points: int = 4
@@ -197,7 +200,10 @@ def build_task(cfg: DynaDepthFormerConfig) -> SelfSupervisedDepthTask:
     """The Dyna-DepthFormer task from its config."""
     depth_net = DynaDepthNet(cfg.model, cfg.task.min_depth, cfg.task.max_depth)
     motion_net = MotionNet(
-        cfg.model.pose_layers, weights=cfg.model.pose_weights, width=cfg.model.pose_width
+        cfg.model.pose_layers,
+        weights=cfg.model.pose_weights,
+        width=cfg.model.pose_width,
+        pose_scale=cfg.model.pose_scale,
     )
     objective = build_objective(cfg.loss, cfg.task.use_motion)
     return SelfSupervisedDepthTask(

@@ -47,6 +47,8 @@ class ModelConfig:
         encoder_weights: local torchvision checkpoint for it (``None``: from scratch).
         pose_layers: pose-network ResNet.
         pose_weights: local torchvision checkpoint for it.
+        pose_scale: output scale of the pose head (Monodepth2: 0.01, tuned for ImageNet-initialised
+            encoders; from scratch a larger scale lets the ego-motion grow to its size sooner).
         encoder_width, pose_width: base widths of the two ResNets (torchvision: 64).
         decoder_channels: HR-Depth decoder channels per level.
     """
@@ -57,6 +59,7 @@ class ModelConfig:
     pose_layers: int = 18
     pose_weights: str | None = None
     pose_width: int = 64
+    pose_scale: float = 0.01
     decoder_channels: tuple[int, int, int, int, int] = (16, 32, 64, 128, 256)
 
 
@@ -103,7 +106,10 @@ def build_task(cfg: Monodepth2Config) -> SelfSupervisedDepthTask:
             "task.use_motion must be false for the Monodepth2 baseline (no motion field)"
         )
     motion_net = MotionNet(
-        cfg.model.pose_layers, weights=cfg.model.pose_weights, width=cfg.model.pose_width
+        cfg.model.pose_layers,
+        weights=cfg.model.pose_weights,
+        width=cfg.model.pose_width,
+        pose_scale=cfg.model.pose_scale,
     )
     return SelfSupervisedDepthTask(
         SingleFrameDepthNet(cfg.model), motion_net, build_objective(cfg.loss, use_motion=False),
