@@ -61,6 +61,8 @@ class ModelConfig:
         pose_weights: local torchvision checkpoint for it.
         pose_scale: output scale of the pose head (Monodepth2: 0.01, tuned for ImageNet-initialised
             encoders; from scratch a larger scale lets the ego-motion grow to its size sooner).
+        pose_init_translation: initial pose-head translation, a forward-motion prior for
+            training from scratch (Monodepth2: zero).
         encoder_width, pose_width: base widths of the two ResNets (torchvision: 64; ours: 32
             in the CPU preset, trained from scratch).
         decoder_channels: HR-Depth decoder channels per level (HR-Depth: 16 .. 256).
@@ -83,6 +85,7 @@ class ModelConfig:
     pose_weights: str | None = None
     pose_width: int = 64
     pose_scale: float = 0.01
+    pose_init_translation: tuple[float, float, float] = (0.0, 0.0, 0.0)
     decoder_channels: tuple[int, int, int, int, int] = (16, 32, 64, 128, 256)
     num_heads: int = 8
     num_points: int = 4
@@ -204,6 +207,7 @@ def build_task(cfg: DynaDepthFormerConfig) -> SelfSupervisedDepthTask:
         weights=cfg.model.pose_weights,
         width=cfg.model.pose_width,
         pose_scale=cfg.model.pose_scale,
+        init_translation=cfg.model.pose_init_translation,
     )
     objective = build_objective(cfg.loss, cfg.task.use_motion)
     return SelfSupervisedDepthTask(

@@ -49,6 +49,8 @@ class ModelConfig:
         pose_weights: local torchvision checkpoint for it.
         pose_scale: output scale of the pose head (Monodepth2: 0.01, tuned for ImageNet-initialised
             encoders; from scratch a larger scale lets the ego-motion grow to its size sooner).
+        pose_init_translation: initial pose-head translation, a forward-motion prior for
+            training from scratch (Monodepth2: zero).
         encoder_width, pose_width: base widths of the two ResNets (torchvision: 64).
         decoder_channels: HR-Depth decoder channels per level.
     """
@@ -60,6 +62,7 @@ class ModelConfig:
     pose_weights: str | None = None
     pose_width: int = 64
     pose_scale: float = 0.01
+    pose_init_translation: tuple[float, float, float] = (0.0, 0.0, 0.0)
     decoder_channels: tuple[int, int, int, int, int] = (16, 32, 64, 128, 256)
 
 
@@ -110,6 +113,7 @@ def build_task(cfg: Monodepth2Config) -> SelfSupervisedDepthTask:
         weights=cfg.model.pose_weights,
         width=cfg.model.pose_width,
         pose_scale=cfg.model.pose_scale,
+        init_translation=cfg.model.pose_init_translation,
     )
     return SelfSupervisedDepthTask(
         SingleFrameDepthNet(cfg.model), motion_net, build_objective(cfg.loss, use_motion=False),

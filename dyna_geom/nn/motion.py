@@ -98,6 +98,10 @@ class MotionNet(nn.Module):
         pose_scale: scale of the pose head's output (monodepth2: 0.01).
         motion_scale: scale of the motion head's output (default 0.01, like the pose head).
         width: the encoder's base width (see :class:`~dyna_geom.nn.ResNetEncoder`).
+        init_translation: initial translation of the pose head (a motion prior, e.g.
+            ``(0, 0, -v)`` for a camera driving forward: points of the earlier frame come
+            closer); default zero (Monodepth2). Trained from scratch, the pose network can
+            otherwise settle on a lateral motion and drag the depth into a wrong basin.
 
     Convention:
         Poses are ``src_T_tgt`` (target-frame points into the source frame) built with
@@ -122,10 +126,18 @@ class MotionNet(nn.Module):
         pose_scale: float = 0.01,
         motion_scale: float = 0.01,
         width: int = 64,
+        init_translation: tuple[float, float, float] = (0.0, 0.0, 0.0),
     ) -> None:
         super().__init__()
         self.encoder = ResNetEncoder(num_layers, num_input_images=2, weights=weights, width=width)
         self.pose_head = PoseHead(self.encoder.num_channels[-1], scale=pose_scale)
+        if any(init_translation):
+            # a motion prior: the head starts at this translation of the later frame relative
+            # to the earlier one (b_T_a for the pair (a, b) in temporal order)
+            with torch.no_grad():
+                bias = self.pose_head.pose_2.bias
+                assert bias is not None
+                bias[3:] = torch.tensor(init_translation) / pose_scale
         self.motion_head = MotionFieldHead(self.encoder.num_channels, scale=motion_scale)
 
     @staticmethod

@@ -89,3 +89,18 @@ def test_errors(net):
             K[:1],
             -1,
         )
+
+
+def test_init_translation_prior_sets_the_starting_ego_motion() -> None:
+    import torch
+
+    from dyna_geom.geometry import invert_pose
+    from dyna_geom.nn import MotionNet
+
+    torch.manual_seed(0)
+    net = MotionNet(18, width=16, init_translation=(0.0, 0.0, -0.02))
+    a, b = torch.rand(2, 3, 64, 96), torch.rand(2, 3, 64, 96)
+    after = net.pose(a, b)  # source after the target: b_T_a, points come closer
+    torch.testing.assert_close(after[:, 2, 3], torch.full((2,), -0.02), atol=2e-3, rtol=0)
+    before = net.pose(b, a, source_before_target=True)  # the same pair, inverted
+    torch.testing.assert_close(before, invert_pose(after), atol=1e-6, rtol=0)
