@@ -1,4 +1,4 @@
-"""The synthetic-scene study of docs/results.md: Dyna-DepthFormer on several seeds, the
+"""The synthetic-scene study behind docs/results.md: Dyna-DepthFormer on several seeds, the
 Monodepth2 baseline and the motion-field ablation with the same budget, and the sanity ladder
 (the same network supervised with the true depth; self-supervised with the true poses).
 
@@ -38,17 +38,37 @@ RUNS: dict[str, tuple[str, list[str], str]] = {
 _KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
 
 
-def run_one(name: str, runs_dir: Path) -> dict[str, Any]:
+def _command(name: str, runs_dir: Path) -> list[str]:
     recipe, overrides, _ = RUNS[name]
-    out = runs_dir / name
-    if not (out / "results.json").is_file():
-        cmd = [sys.executable, str(ROOT / "recipes" / f"{recipe}.py"), "train", "--preset", "cpu",
-               "--run-dir", str(out), "train.progress=false", *overrides]  # fmt: skip
-        t0 = time.perf_counter()
-        print("+", " ".join(cmd), flush=True)
-        subprocess.run(cmd, check=True, cwd=ROOT, env={**os.environ})
-        print(f"  {name}: {(time.perf_counter() - t0) / 60:.1f} min", flush=True)
-    return json.loads((out / "results.json").read_text())
+    return [sys.executable, str(ROOT / "recipes" / f"{recipe}.py"), "train", "--preset", "cpu",
+            "--run-dir", str(runs_dir / name), "--overwrite", "train.progress=false", *overrides]  # fmt: skip
+
+
+def run_all(names: list[str], runs_dir: Path, parallel: int = 1) -> dict[str, dict[str, Any]]:
+    """Run what is missing, ``parallel`` at a time (each with ``OMP_NUM_THREADS`` threads)."""
+    todo = [n for n in names if not (runs_dir / n / "results.json").is_file()]
+    runs_dir.mkdir(parents=True, exist_ok=True)
+    while todo:
+        wave, todo = todo[:parallel], todo[parallel:]
+        procs = []
+        for name in wave:
+            cmd = _command(name, runs_dir)
+            print("+", " ".join(cmd), flush=True)
+            log = open(runs_dir / f"{name}.log", "w")  # noqa: SIM115 - closed below
+            procs.append(
+                (
+                    name,
+                    subprocess.Popen(cmd, cwd=ROOT, env={**os.environ}, stdout=log, stderr=log),
+                    log,
+                    time.perf_counter(),
+                )
+            )
+        for name, proc, log, t0 in procs:
+            if proc.wait() != 0:
+                raise RuntimeError(f"run {name} failed, see {runs_dir / (name + '.log')}")
+            log.close()
+            print(f"  {name}: {(time.perf_counter() - t0) / 60:.1f} min", flush=True)
+    return {n: json.loads((runs_dir / n / "results.json").read_text()) for n in names}
 
 
 def _row(label: str, m: dict[str, float]) -> str:
@@ -94,24 +114,27 @@ def main() -> None:
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
     )
     p.add_argument("--runs-dir", default="runs/study")
+    p.add_argument(
+        "--parallel", type=int, default=1, help="runs at a time (set OMP_NUM_THREADS to match)"
+    )
     p.add_argument("--only", default=None, help="comma-separated run names")
     p.add_argument(
         "--write-only", action="store_true", help="only rewrite the page from existing runs"
     )
-    p.add_argument("--output", default=str(ROOT / "docs" / "results_table.md"))
+    p.add_argument(
+        "--output", default=None, help="markdown table path (default: RUNS_DIR/results_table.md)"
+    )
     a = p.parse_args()
     names = a.only.split(",") if a.only else list(RUNS)
     runs_dir = Path(a.runs_dir)
-    results = {}
-    for n in names:
-        if a.write_only:
-            f = runs_dir / n / "results.json"
-            if f.is_file():
-                results[n] = json.loads(f.read_text())
-        else:
-            results[n] = run_one(n, runs_dir)
-    write_page(results, Path(a.output))
-    print(f"wrote {a.output}")
+    if a.write_only:
+        results = {n: json.loads((runs_dir / n / "results.json").read_text())
+                   for n in names if (runs_dir / n / "results.json").is_file()}  # fmt: skip
+    else:
+        results = run_all(names, runs_dir, a.parallel)
+    output = Path(a.output) if a.output else runs_dir / "results_table.md"
+    write_page(results, output)
+    print(f"wrote {output}")
 
 
 if __name__ == "__main__":

@@ -271,8 +271,10 @@ def cpu() -> DynaDepthFormerConfig:
     """The main job, sized for 2 CPU cores and trained from scratch: ResNet-18 at half width
     (32), a half-width HR-Depth decoder, 64x224, 4 heads x 4 points on 64 channels at stride 16,
     one refinement iteration, Adam 5e-4 (x0.1 for the sixth epoch, the paper's 15-of-25 drop
-    in miniature); the motion field joins after the first half of the
-    steps (rigid warm-up). The data/loop budget is shared with the baseline
+    in miniature); the motion field joins after the first half of the steps (rigid warm-up);
+    the pose head starts from a forward-motion prior (translation (0, 0, -0.02)), without which
+    a pose network trained from scratch settled on a sideways motion in our runs. The
+    data/loop budget is shared with the baseline
     (:func:`~dyna_geom.engine.recipe.cpu_budget`)."""
     data, train, ev = cpu_budget()
     assert train.max_steps is not None
@@ -281,7 +283,7 @@ def cpu() -> DynaDepthFormerConfig:
         run_dir="runs/dyna_depthformer_cpu",
         model=ModelConfig(
             encoder_layers=18, encoder_width=32, pose_width=32, decoder_channels=(8, 16, 32, 64, 128),
-            num_heads=4, num_points=4, attention_dim=64,
+            pose_init_translation=(0.0, 0.0, -0.02), num_heads=4, num_points=4, attention_dim=64,
         ),
         data=data,
         task=TaskConfig(

@@ -149,7 +149,10 @@ def cpu() -> Monodepth2Config:
     data.test_frame_ids = (0,)
     return Monodepth2Config(
         preset="cpu", run_dir="runs/monodepth2_cpu", data=data,
-        model=ModelConfig(encoder_width=32, pose_width=32, decoder_channels=(8, 16, 32, 64, 128)),
+        model=ModelConfig(
+            encoder_width=32, pose_width=32, decoder_channels=(8, 16, 32, 64, 128),
+            pose_init_translation=(0.0, 0.0, -0.02),
+        ),
         task=_task(lr=5e-4, lr_drop_epoch=5, freeze_pose_epoch=None), train=train, eval=ev,
     )  # fmt: skip
 
