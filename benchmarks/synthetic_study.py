@@ -26,13 +26,13 @@ RUNS: dict[str, tuple[str, list[str], str]] = {
     "dyna_s0": ("dyna_depthformer", ["train.seed=0"], "Dyna-DepthFormer, seed 0"),
     "dyna_s1": ("dyna_depthformer", ["train.seed=1"], "Dyna-DepthFormer, seed 1"),
     "dyna_s2": ("dyna_depthformer", ["train.seed=2"], "Dyna-DepthFormer, seed 2"),
-    "mono_s0": ("monodepth2", ["train.seed=0"], "Monodepth2 baseline (same layers, same budget)"),
     "dyna_nomotion_s0": ("dyna_depthformer", ["train.seed=0", "task.use_motion=false"],
                          "Dyna-DepthFormer without the motion field"),
-    "dyna_truepose_s0": ("dyna_depthformer", ["train.seed=0", "task.pose_source=ground_truth"],
-                         "ladder: self-supervised with the true poses"),
-    "dyna_supervised_s0": ("dyna_depthformer", ["train.seed=0", "task.supervision=depth"],
-                           "ladder: supervised with the true depth (ceiling)"),
+    "mono_s0": ("monodepth2", ["train.seed=0"], "Monodepth2 baseline (fully self-supervised)"),
+    "mono_truepose_s0": ("monodepth2", ["train.seed=0", "task.pose_source=ground_truth"],
+                         "baseline network, self-supervised with the true poses"),
+    "mono_supervised_s0": ("monodepth2", ["train.seed=0", "task.supervision=depth"],
+                           "baseline network, supervised with the true depth (ceiling)"),
 }  # fmt: skip
 
 _KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
