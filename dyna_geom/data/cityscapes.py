@@ -25,17 +25,9 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch.utils.data import Dataset
 
-from dyna_geom.data._io import (
-    MISSING_POLICIES,
-    MissingReport,
-    image_size,
-    read_png_uint16,
-    read_rgb,
-    resample_sparse_depth,
-    resize_rgb,
-)
+from dyna_geom.data._io import MissingReport, read_png_uint16, read_rgb
+from dyna_geom.data._sequence import _SequenceDataset
 
 __all__ = ["CityscapesSequences", "read_camera_json", "disparity_to_depth"]
 
@@ -74,7 +66,7 @@ def disparity_to_depth(disparity_png: np.ndarray, baseline: float, fx: float) ->
     return depth.astype(np.float32)
 
 
-class CityscapesSequences(Dataset):
+class CityscapesSequences(_SequenceDataset):
     """Cityscapes video frames with the ego-car crop, for training and (with GT) evaluation.
 
     Args:
@@ -101,6 +93,9 @@ class CityscapesSequences(Dataset):
         are per camera; Cityscapes ships one json per annotated frame).
     """
 
+    _NAME = "CityscapesSequences"
+    _GT_CHOICES = (None, "disparity")
+
     def __init__(
         self,
         root: str | Path,
@@ -115,33 +110,9 @@ class CityscapesSequences(Dataset):
         split_name: str = "test",
         validate: str = "header",
     ) -> None:
-        if missing_frame_policy not in MISSING_POLICIES:
-            raise ValueError(
-                f"missing_frame_policy must be one of {MISSING_POLICIES}, got {missing_frame_policy!r}"
-            )
-        if gt not in (None, "disparity"):
-            raise ValueError(f"gt must be None or 'disparity', got {gt!r}")
-        if validate not in ("header", "full", "none"):
-            raise ValueError(f"validate must be 'header', 'full' or 'none', got {validate!r}")
-        frame_ids = tuple(int(f) for f in frame_ids)
-        if not frame_ids or frame_ids[0] != 0 or len(set(frame_ids)) != len(frame_ids):
-            raise ValueError(f"frame_ids must start with 0 and be distinct, got {frame_ids}")
-        if height <= 0 or width <= 0:
-            raise ValueError(f"height and width must be positive, got ({height}, {width})")
-        self.root = Path(root)
-        if not self.root.is_dir():
-            raise ValueError(f"root folder does not exist: {self.root}")
-        self.height, self.width = int(height), int(width)
-        self.frame_ids = frame_ids
-        self.policy = missing_frame_policy
-        self.gt = gt
-        self.native_gt = bool(native_gt)
-        self._augmenter: Any = None
-        if augment:
-            from dyna_geom.data.transforms import FrameConsistentAugment
-
-            self._augmenter = FrameConsistentAugment()
-
+        self._setup(
+            root, height, width, frame_ids, missing_frame_policy, gt, native_gt, augment, validate
+        )
         if str(split) in ("train", "val", "test"):
             self.split = str(split)
             names = self._scan()
@@ -149,20 +120,12 @@ class CityscapesSequences(Dataset):
             self.split = split_name
             names = self._read_split_file(Path(split))
         self._cameras: dict[str, dict[str, float]] = {}
-        self._sizes: dict[Path, tuple[int, int]] = {}
-        report = MissingReport(self.policy)
-        self.samples: list[dict[str, Any]] = []
-        for name in names:
-            s = self._resolve(name, report, validate)
-            if s is not None:
-                self.samples.append(s)
-        self._sizes.clear()
-        self.missing = report.as_dict()
-        report.log(f"CityscapesSequences({split})")
-        if not self.samples:
-            raise ValueError(
-                f"no usable frames for split {split!r} under {self.root}: {self.missing}"
-            )
+        self._collect(
+            names,
+            validate,
+            f"CityscapesSequences({split})",
+            f"for split {split!r} under {self.root}",
+        )
 
     # --- paths ---------------------------------------------------------------------------------
     def _image_path(self, city: str, seq: str, frame: int) -> Path:
@@ -225,27 +188,16 @@ class CityscapesSequences(Dataset):
         if not target.is_file():
             raise ValueError(f"missing image file {target}")
         camera = self._camera(city, seq, frame)
-        paths, valid = [], []
-        for f in self.frame_ids:
-            p = self._image_path(city, seq, frame + f)
-            if p.is_file():
-                paths.append(p)
-                valid.append(True)
-                continue
-            if self.policy == "error":
-                raise ValueError(f"frame {name}: missing neighbour frame {f:+d}: {p}")
-            report.add(str(p), skipped=self.policy == "skip")
-            if self.policy == "skip":
-                return None
-            paths.append(target)
-            valid.append(False)
-        size = None
-        if validate != "none":
-            sizes = {p: self._size_of(p) for p in dict.fromkeys(paths)}
-            if validate == "full":
-                for p in sizes:
-                    read_rgb(p)
-            size = sizes[target]
+        frames = self._frames(
+            target,
+            lambda f: self._image_path(city, seq, frame + f),
+            f"frame {name}",
+            report,
+            validate,
+        )
+        if frames is None:
+            return None
+        paths, valid, size = frames
         gt_path = None
         if self.gt == "disparity":
             gt_path = self.root / "disparity" / self.split / city / f"{name}_disparity.png"
@@ -260,21 +212,8 @@ class CityscapesSequences(Dataset):
             "gt_path": gt_path,
         }
 
-    def _size_of(self, path: Path) -> tuple[int, int]:
-        """Image size from the header, read once per file however many split lines use it."""
-        if path not in self._sizes:
-            self._sizes[path] = image_size(path)
-        return self._sizes[path]
-
-    def __len__(self) -> int:
-        return len(self.samples)
-
-    def __repr__(self) -> str:
-        return (
-            f"CityscapesSequences(split={self.split!r}, items={len(self)}, height={self.height}, "
-            f"width={self.width}, frame_ids={self.frame_ids}, missing_frame_policy={self.policy!r}, "
-            f"gt={self.gt!r})"
-        )
+    def _split_label(self) -> str:
+        return self.split
 
     def load_gt(self, index: int) -> np.ndarray:
         """Cropped native-resolution GT depth ``(H * 3 // 4, W)`` float32 of item ``index``."""
@@ -291,29 +230,9 @@ class CityscapesSequences(Dataset):
         for p in s["paths"]:
             img = read_rgb(p)
             frames.append(img[: img.shape[0] * 3 // 4])
-        h0, w0 = frames[0].shape[:2]
-        image = np.stack([resize_rgb(f, self.height, self.width) for f in frames])
-        from dyna_geom.geometry import scale_intrinsics
-
         c = s["camera"]
         K = torch.tensor(
             [[[c["fx"], 0.0, c["u0"]], [0.0, c["fy"], c["v0"]], [0.0, 0.0, 1.0]]],
             dtype=torch.float64,
         )
-        K = scale_intrinsics(K, self.width / w0, self.height / h0)[0].float()
-        item: dict[str, torch.Tensor] = {
-            "image": torch.from_numpy(image),
-            "K": K,
-            "frame_valid": torch.tensor(s["valid"]),
-            "index": torch.tensor(index, dtype=torch.int64),
-        }
-        if self.gt is not None:
-            depth = self.load_gt(index)
-            if not self.native_gt:
-                depth = resample_sparse_depth(depth, self.height, self.width)
-            item["depth"] = torch.from_numpy(depth)[None]
-        if self._augmenter is not None:
-            if self.native_gt and "depth" in item:
-                raise ValueError("augment=True needs native_gt=False (GT must follow the flip)")
-            item = self._augmenter(item)
-        return item
+        return self._item(index, frames, K)

@@ -35,17 +35,9 @@ from typing import Any
 
 import numpy as np
 import torch
-from torch.utils.data import Dataset
 
-from dyna_geom.data._io import (
-    MISSING_POLICIES,
-    MissingReport,
-    image_size,
-    read_png_uint16,
-    read_rgb,
-    resample_sparse_depth,
-    resize_rgb,
-)
+from dyna_geom.data._io import MissingReport, read_png_uint16, read_rgb
+from dyna_geom.data._sequence import _SequenceDataset
 
 __all__ = [
     "KITTIRaw",
@@ -200,7 +192,7 @@ def parse_split_file(path: str | Path) -> list[tuple[str, int, str]]:
     return out
 
 
-class KITTIRaw(Dataset):
+class KITTIRaw(_SequenceDataset):
     """KITTI raw sequences for self-supervised training and evaluation.
 
     Args:
@@ -235,6 +227,9 @@ class KITTIRaw(Dataset):
         centres). Images are read with OpenCV and resized with area averaging.
     """
 
+    _NAME = "KITTIRaw"
+    _GT_CHOICES = (None, "velodyne", "improved")
+
     def __init__(
         self,
         root: str | Path,
@@ -250,49 +245,23 @@ class KITTIRaw(Dataset):
         img_ext: str = ".png",
         validate: str = "header",
     ) -> None:
-        if missing_frame_policy not in MISSING_POLICIES:
-            raise ValueError(
-                f"missing_frame_policy must be one of {MISSING_POLICIES}, got {missing_frame_policy!r}"
-            )
-        if gt not in (None, "velodyne", "improved"):
-            raise ValueError(f"gt must be None, 'velodyne' or 'improved', got {gt!r}")
-        if validate not in ("header", "full", "none"):
-            raise ValueError(f"validate must be 'header', 'full' or 'none', got {validate!r}")
-        frame_ids = tuple(int(f) for f in frame_ids)
-        if not frame_ids or frame_ids[0] != 0 or len(set(frame_ids)) != len(frame_ids):
-            raise ValueError(f"frame_ids must start with 0 and be distinct, got {frame_ids}")
-        if height <= 0 or width <= 0:
-            raise ValueError(f"height and width must be positive, got ({height}, {width})")
-        self.root = Path(root)
-        if not self.root.is_dir():
-            raise ValueError(f"root folder does not exist: {self.root}")
+        self._setup(
+            root, height, width, frame_ids, missing_frame_policy, gt, native_gt, augment, validate
+        )
         self.split_path = Path(split)
-        self.height, self.width = int(height), int(width)
-        self.frame_ids = frame_ids
-        self.policy = missing_frame_policy
-        self.gt = gt
         self.gt_root = Path(gt_root) if gt_root is not None else self.root
-        self.native_gt = bool(native_gt)
         self.img_ext = img_ext
-        self._augmenter: Any = None
-        if augment:
-            from dyna_geom.data.transforms import FrameConsistentAugment
-
-            self._augmenter = FrameConsistentAugment()
-
         self._calib: dict[tuple[str, int], np.ndarray] = {}
-        self._sizes: dict[Path, tuple[int, int]] = {}
-        report = MissingReport(self.policy)
-        self.samples: list[dict[str, Any]] = []
-        for n, (folder, frame, side) in enumerate(parse_split_file(self.split_path), 1):
-            sample = self._resolve(folder, frame, side, n, report, validate)
-            if sample is not None:
-                self.samples.append(sample)
-        self._sizes.clear()
-        self.missing = report.as_dict()
-        report.log(f"KITTIRaw({self.split_path})")
-        if not self.samples:
-            raise ValueError(f"no usable frames in split file {self.split_path}: {self.missing}")
+        lines = [
+            (folder, frame, side, n)
+            for n, (folder, frame, side) in enumerate(parse_split_file(self.split_path), 1)
+        ]
+        self._collect(
+            lines,
+            validate,
+            f"KITTIRaw({self.split_path})",
+            f"in split file {self.split_path}",
+        )
 
     def _image_path(self, folder: str, frame: int, side: str) -> Path:
         return (
@@ -322,8 +291,9 @@ class KITTIRaw(Dataset):
         return self._calib[key]
 
     def _resolve(
-        self, folder: str, frame: int, side: str, n: int, report: MissingReport, validate: str
+        self, line: tuple[str, int, str, int], report: MissingReport, validate: str
     ) -> dict[str, Any] | None:
+        folder, frame, side, n = line
         where = f"split file {self.split_path} line {n}"
         drive = self.root / folder
         if not drive.is_dir():
@@ -334,28 +304,12 @@ class KITTIRaw(Dataset):
         target = self._image_path(folder, frame, side)
         if not target.is_file():
             raise ValueError(f"{where}: missing image file {target}")
-        paths: list[Path] = []
-        valid: list[bool] = []
-        for f in self.frame_ids:
-            p = self._image_path(folder, frame + f, side)
-            if p.is_file():
-                paths.append(p)
-                valid.append(True)
-                continue
-            if self.policy == "error":
-                raise ValueError(f"{where}: missing neighbour frame {f:+d}: {p}")
-            report.add(str(p), skipped=self.policy == "skip")
-            if self.policy == "skip":
-                return None
-            paths.append(target)
-            valid.append(False)
-        size = None
-        if validate != "none":
-            sizes = {p: self._size_of(p) for p in dict.fromkeys(paths)}
-            if validate == "full":
-                for p in sizes:
-                    read_rgb(p)
-            size = sizes[target]
+        frames = self._frames(
+            target, lambda f: self._image_path(folder, frame + f, side), where, report, validate
+        )
+        if frames is None:
+            return None
+        paths, valid, size = frames
         gt_path = None
         if self.gt == "velodyne":
             gt_path = drive / "velodyne_points" / "data" / f"{frame:010d}.bin"
@@ -383,21 +337,8 @@ class KITTIRaw(Dataset):
             "gt_path": gt_path,
         }
 
-    def _size_of(self, path: Path) -> tuple[int, int]:
-        """Image size from the header, read once per file however many split lines use it."""
-        if path not in self._sizes:
-            self._sizes[path] = image_size(path)
-        return self._sizes[path]
-
-    def __len__(self) -> int:
-        return len(self.samples)
-
-    def __repr__(self) -> str:
-        return (
-            f"KITTIRaw(split={str(self.split_path)!r}, items={len(self)}, height={self.height}, "
-            f"width={self.width}, frame_ids={self.frame_ids}, missing_frame_policy={self.policy!r}, "
-            f"gt={self.gt!r})"
-        )
+    def _split_label(self) -> str:
+        return str(self.split_path)
 
     def load_gt(self, index: int) -> np.ndarray:
         """Native-resolution ground truth ``(H0, W0)`` float32 of item ``index``."""
@@ -414,27 +355,7 @@ class KITTIRaw(Dataset):
         h0, w0 = frames[0].shape[:2]
         if s["size"] is not None and s["size"] != (h0, w0):
             raise ValueError(f"image {s['paths'][0]} changed size since validation")
-        image = np.stack([resize_rgb(f, self.height, self.width) for f in frames])
-        from dyna_geom.geometry import scale_intrinsics
-
-        K = torch.from_numpy(s["K"]).double()[None]
-        K = scale_intrinsics(K, self.width / w0, self.height / h0)[0].float()
-        item: dict[str, torch.Tensor] = {
-            "image": torch.from_numpy(image),
-            "K": K,
-            "frame_valid": torch.tensor(s["valid"]),
-            "index": torch.tensor(index, dtype=torch.int64),
-        }
-        if self.gt is not None:
-            depth = self.load_gt(index)
-            if not self.native_gt:
-                depth = resample_sparse_depth(depth, self.height, self.width)
-            item["depth"] = torch.from_numpy(depth)[None]
-        if self._augmenter is not None:
-            if self.native_gt and "depth" in item:
-                raise ValueError("augment=True needs native_gt=False (GT must follow the flip)")
-            item = self._augmenter(item)
-        return item
+        return self._item(index, frames, torch.from_numpy(s["K"]).double()[None])
 
 
 def export_gt_depth(

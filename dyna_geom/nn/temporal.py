@@ -116,7 +116,45 @@ def _check_feature(feat: torch.Tensor, name: str, channels: int) -> None:
         )
 
 
-class TemporalCrossAttention(nn.Module):
+class _AttentionBlock(nn.Module):
+    """Pre-norm transformer block around a one-level :class:`~dyna_geom.nn.DeformableAttention`.
+
+    ``x <- x + g * Dropout(A(LN1(x))); x <- x + g * FFN(LN2(x))``: subclasses compute ``A`` (and
+    the gate ``g``, 1 when ``None``) in ``forward`` and call :meth:`_residual`.
+    """
+
+    def __init__(
+        self,
+        embed_dim: int,
+        num_heads: int,
+        num_points: int,
+        ffn_dim: int | None,
+        dropout: float,
+        fuse: bool = False,
+    ) -> None:
+        super().__init__()
+        self.embed_dim = embed_dim
+        self.norm1 = nn.LayerNorm(embed_dim)
+        self.attention = DeformableAttention(embed_dim, num_heads, 1, num_points)
+        # ``fuse`` is built here, between ``attention`` and ``ffn``, so that the initialisation
+        # draws from the RNG in the same order and the state_dict keys keep their order.
+        if fuse:
+            self.fuse = nn.Linear(embed_dim, embed_dim)
+        self.dropout = nn.Dropout(dropout)
+        self.norm2 = nn.LayerNorm(embed_dim)
+        self.ffn = _FeedForward(embed_dim, ffn_dim or 4 * embed_dim, dropout)
+
+    def _residual(
+        self, x: torch.Tensor, attended: torch.Tensor, gate: torch.Tensor | None = None
+    ) -> torch.Tensor:
+        """Both residual steps on tokens ``x`` ``(B, N, C)`` given ``attended`` = ``A(LN1(x))``."""
+        update = self.dropout(attended)
+        x = x + (update if gate is None else gate * update)
+        update = self.ffn(self.norm2(x))
+        return x + (update if gate is None else gate * update)
+
+
+class TemporalCrossAttention(_AttentionBlock):
     r"""Deformable temporal cross-attention block (paper, equations (9)-(10)).
 
     The target features are the queries. For every source frame ``s`` the reference point of
@@ -178,15 +216,8 @@ class TemporalCrossAttention(nn.Module):
         dropout: float = 0.0,
         detach_geometry: bool = False,
     ) -> None:
-        super().__init__()
-        self.embed_dim = embed_dim
+        super().__init__(embed_dim, num_heads, num_points, ffn_dim, dropout, fuse=True)
         self.detach_geometry = detach_geometry
-        self.norm1 = nn.LayerNorm(embed_dim)
-        self.attention = DeformableAttention(embed_dim, num_heads, 1, num_points)
-        self.fuse = nn.Linear(embed_dim, embed_dim)
-        self.dropout = nn.Dropout(dropout)
-        self.norm2 = nn.LayerNorm(embed_dim)
-        self.ffn = _FeedForward(embed_dim, ffn_dim or 4 * embed_dim, dropout)
 
     def extra_repr(self) -> str:
         return f"embed_dim={self.embed_dim}, detach_geometry={self.detach_geometry}"
@@ -268,12 +299,11 @@ class TemporalCrossAttention(nn.Module):
         B, C, h, w = feat_tgt.shape
         x = feat_tgt.flatten(2).transpose(1, 2)  # (B, h*w, C)
         fused, gate = self.cross_attend(self.norm1(x), feats_src, depth_tgt, src_T_tgt, K)
-        x = x + gate * self.dropout(fused)
-        x = x + gate * self.ffn(self.norm2(x))
+        x = self._residual(x, fused, gate)
         return x.transpose(1, 2).reshape(B, C, h, w)
 
 
-class DeformableSelfAttention(nn.Module):
+class DeformableSelfAttention(_AttentionBlock):
     r"""Deformable self-attention refinement (paper, equation (11)).
 
     Every pixel attends to ``P`` learned samples per head around its own pixel centre in the
@@ -307,13 +337,7 @@ class DeformableSelfAttention(nn.Module):
         ffn_dim: int | None = None,
         dropout: float = 0.0,
     ) -> None:
-        super().__init__()
-        self.embed_dim = embed_dim
-        self.norm1 = nn.LayerNorm(embed_dim)
-        self.attention = DeformableAttention(embed_dim, num_heads, 1, num_points)
-        self.dropout = nn.Dropout(dropout)
-        self.norm2 = nn.LayerNorm(embed_dim)
-        self.ffn = _FeedForward(embed_dim, ffn_dim or 4 * embed_dim, dropout)
+        super().__init__(embed_dim, num_heads, num_points, ffn_dim, dropout)
 
     def extra_repr(self) -> str:
         return f"embed_dim={self.embed_dim}"
@@ -324,6 +348,5 @@ class DeformableSelfAttention(nn.Module):
         x = feat.flatten(2).transpose(1, 2)
         ref = _own_pixel_unit(B, h, w, feat.device, feat.dtype)[:, :, None, :]
         y = self.norm1(x)
-        x = x + self.dropout(self.attention(y, ref, y, [(h, w)]))
-        x = x + self.ffn(self.norm2(x))
+        x = self._residual(x, self.attention(y, ref, y, [(h, w)]))
         return x.transpose(1, 2).reshape(B, C, h, w)
