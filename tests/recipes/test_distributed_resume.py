@@ -144,13 +144,14 @@ def test_torchrun_two_processes_smoke(ddp_runs: Path) -> None:
     for name, p in task.named_parameters():
         assert torch.equal(p.detach(), rank0["params"][name]), name
 
-    # the same loss curve as the 1-process run within 2 % (BatchNorm over the per-rank batch
-    # and the per-rank auto-masked mean make it approximate; measured <= 0.2 %)
+    # the same loss curve as the 1-process run within 5 % (BatchNorm over the per-rank batch
+    # and the per-rank auto-masked mean make it approximate: each rank divides by its own
+    # count of counted pixels; measured 0.05-0.2 % before auto-mask ties counted, 2.9 % after)
     curve2 = _rows(two / "run0" / "train.csv")
     curve1 = _rows(one / "run0" / "train.csv")
     assert [r["step"] for r in curve2] == [r["step"] for r in curve1] == ["1", "2"]
     for r2, r1 in zip(curve2, curve1):
-        assert float(r2["loss"]) == pytest.approx(float(r1["loss"]), rel=2e-2)
+        assert float(r2["loss"]) == pytest.approx(float(r1["loss"]), rel=5e-2)
 
 
 def _recipe_spec():  # type: ignore[no-untyped-def]
