@@ -252,7 +252,11 @@ class _Trainee(NamedTuple):
     batch: dict[str, torch.Tensor]
 
     def forward_backward(self) -> None:
-        info = StepInfo(epoch=0, step=0, batch_in_epoch=0, steps_per_epoch=1, rank=0, world_size=1)
+        # a step after the rigid warm-up (task.motion_start_step), when the motion field is on
+        step = int(getattr(self.cfg.task, "motion_start_step", 0))
+        info = StepInfo(
+            epoch=0, step=step, batch_in_epoch=0, steps_per_epoch=1, rank=0, world_size=1
+        )
         loss, _ = self.task.training_step(self.batch, info)  # type: ignore[operator]
         loss.backward()
 
