@@ -31,6 +31,14 @@ from torch import nn
 
 from dyna_geom.losses import edge_aware_smoothness, photometric_error
 
+#: Why a row may show a ratio below 1 (read by benchmarks/run_all.py).
+SLOW_EXPLANATIONS: dict[str, str] = {
+    "edge_aware_smoothness": "the same arithmetic as both references (first-order differences of "
+    "the mean-normalised disparity weighted by exp(-|grad I|), mean-reduced; identical values, "
+    "max_abs_diff 0): ours adds the argument checks and a detached guide, a few percent of a "
+    "sub-millisecond call, within the spread of the measurement; we claim no speed-up here.",
+}
+
 
 class _ReferenceSSIM(nn.Module):
     """monodepth2's SSIM layer: reflection pad, five separate 3x3 AvgPool2d moments."""

@@ -33,6 +33,11 @@ SLOW_EXPLANATIONS = {
     "(5-9x slower); the reprojection part alone (reproject) 20 ms eager vs 29 ms compiled. The "
     "eager classic formulation keeps ATen's kernel, hence ours compiled < classic eager; eager, "
     "ours is the faster (rows above).",
+    "warp forward+backward (eager)": "against the classic formulation the two are level within "
+    "the spread (0.92x here, 1.03x in an earlier run on the same machine; spreads of 7-8 ms on "
+    "51-55 ms): ours does the same bilinear grid_sample and its backward, plus the validity "
+    "mask and the input checks (finite depth, invertible K) that the classic form skips; the "
+    "fused projection saves less than that costs once the backward dominates.",
     "warp forward+backward (torch.compile)": "the forward's grid_sample is inductor's scalar "
     "gather loop rather than ATen's vectorised kernel (see the forward row), which the backward "
     "does not win back in this run. Eager, ours is the faster.",
