@@ -63,8 +63,9 @@ class TaskConfig:
         min_depth, max_depth: range of the depth decoder's ``disp_to_depth`` (Monodepth2).
         use_motion: predict the residual motion field (paper section III-C; ablation
             "Motion").
-        refine_iterations: the paper's iterative refinement ``n`` (6; 0 = one motion head
-            pass without refinement, i.e. the "Refine" ablation off).
+        refine_iterations: the paper's iterative refinement ``n`` (6); ``1`` = a single
+            motion-head pass (Table IV's "Motion" without "Refine"); ``0`` = no motion-head
+            pass at all (rigid warps, the same as ``use_motion=False``).
         lr: Adam learning rate (2e-4).
         betas: Adam betas (0.9, 0.999).
         lr_drop_epoch: the epoch at which the learning rate drops (15).
