@@ -31,7 +31,7 @@ from typing import Any
 
 import torch
 
-from dyna_geom.engine.checkpoint import CheckpointError
+from dyna_geom.engine.checkpoint import CheckpointError, load_checkpoint
 from dyna_geom.engine.config import (
     ConfigError,
     PresetRegistry,
@@ -107,8 +107,6 @@ def load_task(
 ) -> tuple[SelfSupervisedDepthTask, Any]:
     """Rebuild the task from the config stored in a checkpoint and load its weights."""
     path = resolve_model_file(checkpoint)
-    from dyna_geom.engine.checkpoint import CheckpointError, load_checkpoint
-
     try:  # verified read: a corrupt or truncated file is refused, naming the path
         state = load_checkpoint(path, weights_only=False)
     except CheckpointError as err:
