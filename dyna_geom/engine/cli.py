@@ -21,6 +21,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import os
 import platform
 import sys
 import time
@@ -276,5 +277,20 @@ def main(spec: RecipeSpec, argv: Sequence[str] | None = None) -> int:
 
         return inference.run_subcommand(spec, args)
     except (ConfigError, CheckpointError, ValueError, FileNotFoundError) as err:
-        print(f"error: {err}", file=sys.stderr)
+        _print_error_line(f"error: {err}")
         return 2
+
+
+def _print_error_line(line: str) -> None:
+    """Write ``line`` to stderr in one ``write`` call.
+
+    Under torchrun every rank reports the same refusal into one shared pipe; ``print`` writes
+    the text and the newline separately, so two ranks' lines could interleave mid-line. A single
+    write below ``PIPE_BUF`` (4096 bytes on Linux) is atomic, so each rank's line stays whole.
+    """
+    sys.stderr.flush()
+    data = (" ".join(line.splitlines()) + "\n").encode("utf-8", "replace")
+    try:
+        os.write(sys.stderr.fileno(), data)
+    except (OSError, ValueError, AttributeError):  # stderr replaced (pytest capture, IDEs)
+        print(line, file=sys.stderr)
