@@ -46,6 +46,7 @@ from dyna_geom.nn import (
     MotionNet,
     ResNetEncoder,
     TemporalCrossAttention,
+    depth_to_sigmoid,
 )
 
 
@@ -61,8 +62,16 @@ class ModelConfig:
         pose_weights: local torchvision checkpoint for it.
         pose_scale: output scale of the pose head (Monodepth2: 0.01, tuned for ImageNet-initialised
             encoders; from scratch a larger scale lets the ego-motion grow to its size sooner).
+        pose_translation_scale: output scale of the pose head's translation (``None``: as
+            ``pose_scale``; ours from scratch: 0.1, see :class:`~dyna_geom.nn.PoseHead`).
         pose_init_translation: initial pose-head translation, a forward-motion prior for
             training from scratch (Monodepth2: zero).
+        init_depth: the depth the untrained depth network starts around (ours, for training
+            from scratch; ``None``: the sigmoid midpoint, about ``2 * min_depth``). With
+            ``pose_init_translation`` it sets the scale the self-supervised depth starts at: keep
+            their ratio near the scene's (motion per frame / typical depth) and choose the
+            size so the scene's near and far depths both fit well inside
+            ``[min_depth, max_depth]`` (see the ``cpu`` preset).
         encoder_width, pose_width: base widths of the two ResNets (torchvision: 64; ours: 32
             in the CPU preset, trained from scratch).
         decoder_channels: HR-Depth decoder channels per level (HR-Depth: 16 .. 256).
@@ -85,7 +94,9 @@ class ModelConfig:
     pose_weights: str | None = None
     pose_width: int = 64
     pose_scale: float = 0.01
+    pose_translation_scale: float | None = None
     pose_init_translation: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    init_depth: float | None = None
     decoder_channels: tuple[int, int, int, int, int] = (16, 32, 64, 128, 256)
     num_heads: int = 8
     num_points: int = 4
@@ -153,7 +164,9 @@ class DynaDepthNet(nn.Module):
             nn.init.zeros_(self.proj_out.bias)
         ffn = m.ffn_dim or 4 * m.attention_dim
         if m.cross_attention:
-            self.coarse = CoarseDepthHead(c, min_depth=min_depth, max_depth=max_depth)
+            self.coarse = CoarseDepthHead(
+                c, min_depth=min_depth, max_depth=max_depth, init_depth=m.init_depth
+            )
             self.cross = TemporalCrossAttention(
                 m.attention_dim,
                 m.num_heads,
@@ -165,7 +178,10 @@ class DynaDepthNet(nn.Module):
             self.refine = DeformableSelfAttention(
                 m.attention_dim, m.num_heads, m.num_points, ffn_dim=ffn
             )
-        self.decoder = HRDepthDecoder(channels, num_ch_dec=m.decoder_channels)
+        init_disp = None
+        if m.init_depth is not None:
+            init_disp = depth_to_sigmoid(m.init_depth, min_depth, max_depth)
+        self.decoder = HRDepthDecoder(channels, num_ch_dec=m.decoder_channels, init_disp=init_disp)
 
     def forward(
         self,
@@ -208,6 +224,7 @@ def build_task(cfg: DynaDepthFormerConfig) -> SelfSupervisedDepthTask:
         width=cfg.model.pose_width,
         pose_scale=cfg.model.pose_scale,
         init_translation=cfg.model.pose_init_translation,
+        translation_scale=cfg.model.pose_translation_scale,
     )
     objective = build_objective(cfg.loss, cfg.task.use_motion)
     return SelfSupervisedDepthTask(

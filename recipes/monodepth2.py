@@ -35,7 +35,7 @@ from dyna_geom.engine.recipe import (
     smoke_budget,
 )
 from dyna_geom.engine.trainer import TrainerConfig
-from dyna_geom.nn import HRDepthDecoder, MotionNet, ResNetEncoder
+from dyna_geom.nn import HRDepthDecoder, MotionNet, ResNetEncoder, depth_to_sigmoid
 
 
 @dataclass
@@ -49,8 +49,16 @@ class ModelConfig:
         pose_weights: local torchvision checkpoint for it.
         pose_scale: output scale of the pose head (Monodepth2: 0.01, tuned for ImageNet-initialised
             encoders; from scratch a larger scale lets the ego-motion grow to its size sooner).
+        pose_translation_scale: output scale of the pose head's translation (``None``: as
+            ``pose_scale``; ours from scratch: 0.1, see :class:`~dyna_geom.nn.PoseHead`).
         pose_init_translation: initial pose-head translation, a forward-motion prior for
             training from scratch (Monodepth2: zero).
+        init_depth: the depth the untrained depth network starts around (ours, for training
+            from scratch; ``None``: the sigmoid midpoint, about ``2 * min_depth``). With
+            ``pose_init_translation`` it sets the scale the self-supervised depth starts at: keep
+            their ratio near the scene's (motion per frame / typical depth) and choose the
+            size so the scene's near and far depths both fit well inside
+            ``[min_depth, max_depth]`` (see the ``cpu`` preset).
         encoder_width, pose_width: base widths of the two ResNets (torchvision: 64).
         decoder_channels: HR-Depth decoder channels per level.
     """
@@ -62,7 +70,9 @@ class ModelConfig:
     pose_weights: str | None = None
     pose_width: int = 64
     pose_scale: float = 0.01
+    pose_translation_scale: float | None = None
     pose_init_translation: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    init_depth: float | None = None
     decoder_channels: tuple[int, int, int, int, int] = (16, 32, 64, 128, 256)
 
 
@@ -85,12 +95,17 @@ class Monodepth2Config:
 class SingleFrameDepthNet(nn.Module):
     """Encoder + decoder on the target frame only (the sources and poses are ignored)."""
 
-    def __init__(self, m: ModelConfig) -> None:
+    def __init__(self, m: ModelConfig, min_depth: float = 0.1, max_depth: float = 100.0) -> None:
         super().__init__()
         self.encoder = ResNetEncoder(
             m.encoder_layers, weights=m.encoder_weights, width=m.encoder_width
         )
-        self.decoder = HRDepthDecoder(self.encoder.num_channels, num_ch_dec=m.decoder_channels)
+        init_disp = None
+        if m.init_depth is not None:
+            init_disp = depth_to_sigmoid(m.init_depth, min_depth, max_depth)
+        self.decoder = HRDepthDecoder(
+            self.encoder.num_channels, num_ch_dec=m.decoder_channels, init_disp=init_disp
+        )
 
     def forward(
         self,
@@ -114,9 +129,10 @@ def build_task(cfg: Monodepth2Config) -> SelfSupervisedDepthTask:
         width=cfg.model.pose_width,
         pose_scale=cfg.model.pose_scale,
         init_translation=cfg.model.pose_init_translation,
+        translation_scale=cfg.model.pose_translation_scale,
     )
     return SelfSupervisedDepthTask(
-        SingleFrameDepthNet(cfg.model), motion_net, build_objective(cfg.loss, use_motion=False),
+        SingleFrameDepthNet(cfg.model, cfg.task.min_depth, cfg.task.max_depth), motion_net, build_objective(cfg.loss, use_motion=False),
         cfg.task, cfg.data.frame_ids, cfg.data.test_frame_ids,
     )  # fmt: skip
 

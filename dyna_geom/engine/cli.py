@@ -41,7 +41,13 @@ from dyna_geom.engine.config import (
     to_dict,
 )
 from dyna_geom.engine.depth_task import SelfSupervisedDepthTask
-from dyna_geom.engine.recipe import RowPrior, build_dataset, evaluate_depth, format_results_table
+from dyna_geom.engine.recipe import (
+    RowPrior,
+    build_dataset,
+    evaluate_depth,
+    evaluate_pose,
+    format_results_table,
+)
 from dyna_geom.engine.trainer import Trainer, seed_everything
 
 __all__ = ["RecipeSpec", "main", "load_task", "resolve_model_file"]
@@ -164,6 +170,7 @@ def cmd_train(spec: RecipeSpec, args: argparse.Namespace) -> int:
         ).summary()
         table.update(_table_rows("untrained (same network)", before))
         results["untrained"] = before
+        results["untrained_pose"] = evaluate_pose(task, cfg.data, cfg.eval)
     t0 = time.perf_counter()
     fit = Trainer(task, train_set, val_set, cfg.train, run_dir, config=cfg, preset=cfg.preset).fit(
         resume=args.resume, overwrite=args.overwrite, allow_config_change=args.allow_config_change
@@ -177,6 +184,7 @@ def cmd_train(spec: RecipeSpec, args: argparse.Namespace) -> int:
         task.predict_batch, test_set, cfg.eval, progress=cfg.train.progress
     ).summary()
     results["trained"] = trained
+    results["pose"] = evaluate_pose(task, cfg.data, cfg.eval)
     prior = RowPrior().fit(train_set)
     prior_summary = evaluate_depth(prior, test_set, cfg.eval).summary()
     results["row_prior"] = prior_summary
@@ -196,6 +204,8 @@ def cmd_train(spec: RecipeSpec, args: argparse.Namespace) -> int:
         print(
             f"median scaling ratio (trained): median {ratio['median']:.3f}, std/median {ratio['std_over_median']:.3f}"
         )
+    if results["pose"] is not None:
+        print(pose_line("ego-motion (trained)", results["pose"]))
     if (
         torch.distributed.is_available()
         and torch.distributed.is_initialized()
@@ -209,6 +219,17 @@ def cmd_train(spec: RecipeSpec, args: argparse.Namespace) -> int:
     return 0
 
 
+def pose_line(label: str, pose: dict[str, Any]) -> str:
+    """One line of :func:`~dyna_geom.engine.recipe.evaluate_pose`'s figures."""
+    return (
+        f"{label}, {pose['num_pairs']} (t, t-1) pairs: rotation error {pose['rot_deg_median']:.2f} deg "
+        f"(true rotations {pose['gt_rot_deg_median']:.2f} deg), translation direction "
+        f"{pose['dir_deg_median']:.2f} deg, speed correlation {pose['speed_corr']:.2f}, "
+        f"speed-ratio std/median {pose['speed_ratio_spread']:.2f} (true speeds "
+        f"{pose['gt_speed_spread']:.2f})"
+    )
+
+
 def cmd_evaluate(spec: RecipeSpec, args: argparse.Namespace) -> int:
     task, cfg = load_task(spec, args.checkpoint, args.overrides)
     dataset = build_dataset(cfg.data, args.split)
@@ -216,13 +237,16 @@ def cmd_evaluate(spec: RecipeSpec, args: argparse.Namespace) -> int:
         task.predict_batch, dataset, cfg.eval, progress=cfg.train.progress
     ).summary()
     print(format_results_table(_table_rows(spec.name, summary)))
+    pose = evaluate_pose(task, cfg.data, cfg.eval) if args.split == "test" else None
+    if pose is not None:
+        print(pose_line("ego-motion", pose))
     out = (
         Path(args.output)
         if args.output
         else resolve_model_file(args.checkpoint).parent / f"eval_{args.split}.json"
     )
     out.write_text(json.dumps({"recipe": spec.name, "split": args.split, "metrics": summary,
-                               "protocol": to_dict(cfg.eval), "config": to_dict(cfg),
+                               "pose": pose, "protocol": to_dict(cfg.eval), "config": to_dict(cfg),
                                "versions": _versions()}, indent=2, default=float))  # fmt: skip
     print(f"results: {out}")
     return 0

@@ -10,14 +10,17 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import Any, Literal
+from typing import TYPE_CHECKING, Any, Literal
 
 import torch
 from torch.utils.data import DataLoader, Dataset
 
 from dyna_geom.engine.trainer import TrainerConfig
-from dyna_geom.metrics import DepthEvaluator
+from dyna_geom.metrics import DepthEvaluator, PoseEvaluator
 from dyna_geom.objective import LossWeights, SelfSupervisedObjective
+
+if TYPE_CHECKING:
+    from dyna_geom.engine.depth_task import SelfSupervisedDepthTask
 
 __all__ = [
     "cpu_budget",
@@ -28,6 +31,7 @@ __all__ = [
     "build_dataset",
     "build_objective",
     "evaluate_depth",
+    "evaluate_pose",
     "RowPrior",
     "format_results_table",
 ]
@@ -274,6 +278,39 @@ def evaluate_depth(
             )
         ev.update(pred.float().cpu(), gt, region=region)
     return ev
+
+
+@torch.no_grad()
+def evaluate_pose(
+    task: SelfSupervisedDepthTask,
+    data: DataConfig,
+    cfg: EvalConfig,
+    device: torch.device | str = "cpu",
+) -> dict[str, Any] | None:
+    """The pose network's ego-motion on the test split against the true poses.
+
+    The pairs are (target, previous frame) -- the test-time pair of Dyna-DepthFormer; for a
+    single-frame recipe the test split is rebuilt with frames ``(0, -1)`` -- and the figures
+    are :meth:`dyna_geom.metrics.PoseEvaluator.summary`'s. Returns ``None`` where the data
+    has no true poses (``batch["pose"]``; the synthetic scenes have them).
+    """
+    from dataclasses import replace
+
+    if data.dataset != "synthetic" or task.cfg.pose_source != "network":
+        return None  # no true poses to compare with, or no pose network in use
+    ids = tuple(data.test_frame_ids)
+    if -1 not in ids:
+        ids = (0, -1)
+    dataset = build_dataset(replace(data, test_frame_ids=ids), "test")
+    source = ids.index(-1) - 1  # index among the sources
+    ev = PoseEvaluator()
+    for batch in _collated(dataset, cfg.batch_size):
+        if "pose" not in batch:
+            return None
+        images = batch["image"].to(device)
+        pred = task.motion_net.pose(images[:, 0], images[:, 1 + source], source_before_target=True)
+        ev.update(pred, batch["pose"][:, source])
+    return ev.summary()
 
 
 class RowPrior:

@@ -1,7 +1,9 @@
-"""Depth evaluation: the seven standard metrics, the protocols' crops, a dataset evaluator."""
+"""Depth evaluation: the seven standard metrics, the protocols' crops, a dataset evaluator;
+and the ego-motion figures of frame pairs (:class:`PoseEvaluator`)."""
 
 from dyna_geom.metrics.depth import METRIC_KEYS, compute_errors, depth_metrics, median
 from dyna_geom.metrics.evaluator import DepthEvaluator
+from dyna_geom.metrics.pose import PoseEvaluator, pose_errors
 from dyna_geom.metrics.protocols import (
     GARG_CROP,
     PROTOCOLS,
@@ -23,4 +25,6 @@ __all__ = [
     "cityscapes_gt_height",
     "evaluation_mask",
     "DepthEvaluator",
+    "PoseEvaluator",
+    "pose_errors",
 ]

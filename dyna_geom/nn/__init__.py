@@ -4,8 +4,8 @@ See ``docs/layers.md`` for the output shapes and parameter counts at the paper's
 """
 
 from dyna_geom.nn.attention import DeformableAttention, deformable_attention
-from dyna_geom.nn.decoders import CoarseDepthHead, HRDepthDecoder, disp_to_depth
-from dyna_geom.nn.motion import MotionNet
+from dyna_geom.nn.decoders import CoarseDepthHead, HRDepthDecoder, depth_to_sigmoid, disp_to_depth
+from dyna_geom.nn.motion import MotionFieldHead, MotionNet, PoseHead
 from dyna_geom.nn.resnet import ResNetEncoder, load_torchvision_weights
 from dyna_geom.nn.temporal import (
     DeformableSelfAttention,
@@ -24,5 +24,8 @@ __all__ = [
     "HRDepthDecoder",
     "CoarseDepthHead",
     "disp_to_depth",
+    "depth_to_sigmoid",
     "MotionNet",
+    "PoseHead",
+    "MotionFieldHead",
 ]

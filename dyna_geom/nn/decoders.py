@@ -16,7 +16,14 @@ from torch import nn
 
 from dyna_geom._checks import check_bchw, check_tensor
 
-__all__ = ["HRDepthDecoder", "CoarseDepthHead", "disp_to_depth", "ConvBlock", "FSEBlock"]
+__all__ = [
+    "HRDepthDecoder",
+    "CoarseDepthHead",
+    "disp_to_depth",
+    "depth_to_sigmoid",
+    "ConvBlock",
+    "FSEBlock",
+]
 
 
 def disp_to_depth(
@@ -47,6 +54,40 @@ def disp_to_depth(
     min_disp, max_disp = 1.0 / max_depth, 1.0 / min_depth
     scaled = min_disp + (max_disp - min_disp) * disp
     return scaled, 1.0 / scaled
+
+
+def depth_to_sigmoid(depth: float, min_depth: float = 0.1, max_depth: float = 100.0) -> float:
+    """The inverse of :func:`disp_to_depth`: the sigmoid output whose depth is ``depth``.
+
+    Used to start a disparity head at a chosen depth (see ``init_disp`` of
+    :class:`HRDepthDecoder`).
+
+    Example:
+        >>> s = depth_to_sigmoid(3.0, 0.1, 100.0)
+        >>> round(float(disp_to_depth(torch.tensor(s), 0.1, 100.0)[1]), 6)
+        3.0
+    """
+    if not 0 < min_depth < max_depth:
+        raise ValueError(
+            f"min_depth and max_depth must satisfy 0 < min_depth < max_depth, "
+            f"got {min_depth} and {max_depth}"
+        )
+    if not min_depth < depth < max_depth:
+        raise ValueError(f"depth must lie strictly inside ({min_depth}, {max_depth}), got {depth}")
+    min_disp, max_disp = 1.0 / max_depth, 1.0 / min_depth
+    return (1.0 / depth - min_disp) / (max_disp - min_disp)
+
+
+def _init_sigmoid_bias(head: nn.Module, target: float | None, name: str) -> None:
+    """Set the bias of ``head``'s last convolution so the sigmoid of its output starts near
+    ``target`` (None: keep PyTorch's default)."""
+    if target is None:
+        return
+    if not 0.0 < target < 1.0:
+        raise ValueError(f"{name} must lie in (0, 1), got {target}")
+    conv = [m for m in head.modules() if isinstance(m, nn.Conv2d)][-1]
+    assert conv.bias is not None
+    nn.init.constant_(conv.bias, float(torch.logit(torch.tensor(target, dtype=torch.float64))))
 
 
 class ConvBlock(nn.Sequential):
@@ -120,6 +161,9 @@ class HRDepthDecoder(nn.Module):
         scales: output scales, a subset of ``(0, 1, 2, 3)``.
         num_output_channels: channels of each disparity map.
         num_ch_dec: decoder channels per row (HR-Depth's ``[16, 32, 64, 128, 256]``).
+        init_disp: the sigmoid output the untrained decoder starts around (the bias of the
+            disparity convolutions is ``logit(init_disp)``; ``None``: PyTorch's default bias,
+            i.e. about 0.5). :func:`depth_to_sigmoid` turns a starting depth into it.
 
     Shape:
         - features: list of 5 maps ``(B, num_ch_enc[k], H / 2^(k+1), W / 2^(k+1))``
@@ -150,6 +194,7 @@ class HRDepthDecoder(nn.Module):
         scales: Sequence[int] = (0, 1, 2, 3),
         num_output_channels: int = 1,
         num_ch_dec: Sequence[int] = (16, 32, 64, 128, 256),
+        init_disp: float | None = None,
     ) -> None:
         super().__init__()
         if len(num_ch_enc) != 5 or len(num_ch_dec) != 5:
@@ -183,6 +228,8 @@ class HRDepthDecoder(nn.Module):
         self.disp_convs = nn.ModuleDict(
             {str(s): _Conv3x3(dec[s], num_output_channels) for s in self.scales}
         )
+        for head in self.disp_convs.values():
+            _init_sigmoid_bias(head, init_disp, "init_disp")
 
     def extra_repr(self) -> str:
         return f"num_ch_enc={self.num_ch_enc}, scales={self.scales}"
@@ -216,6 +263,8 @@ class CoarseDepthHead(nn.Module):
         in_channels: channels of the feature map.
         hidden_channels: channels of the hidden ConvBlock.
         min_depth, max_depth: range of :func:`disp_to_depth`.
+        init_depth: the depth the untrained head starts around (``None``: PyTorch's default
+            bias, a sigmoid of about 0.5, i.e. about ``2 * min_depth``).
 
     Shape:
         - feat: :math:`(B, C, h, w)`
@@ -234,6 +283,7 @@ class CoarseDepthHead(nn.Module):
         hidden_channels: int = 64,
         min_depth: float = 0.1,
         max_depth: float = 100.0,
+        init_depth: float | None = None,
     ) -> None:
         super().__init__()
         self.in_channels = in_channels
@@ -241,6 +291,10 @@ class CoarseDepthHead(nn.Module):
         self.max_depth = max_depth
         self.block = ConvBlock(in_channels, hidden_channels)
         self.out = _Conv3x3(hidden_channels, 1)
+        if init_depth is not None:
+            _init_sigmoid_bias(
+                self.out, depth_to_sigmoid(init_depth, min_depth, max_depth), "init_depth"
+            )
 
     def extra_repr(self) -> str:
         return (

@@ -27,12 +27,31 @@ __all__ = ["MotionNet", "PoseHead", "MotionFieldHead"]
 class PoseHead(nn.Module):
     """monodepth2's ``PoseDecoder`` for one frame pair: 1x1 squeeze, three convs, global mean.
 
-    Output ``(axis_angle (B, 3), translation (B, 3))``, both scaled by ``0.01``.
+    Output ``(axis_angle (B, 3), translation (B, 3))``, scaled by ``scale`` (monodepth2: 0.01
+    for both) and, if given, the translation by ``translation_scale`` instead.
+
+    Why a separate translation scale: with Adam a parameter moves by about the learning rate
+    per step, so an output scaled by ``s`` moves by about ``s * lr`` per step in its own units.
+    Rotations between frames are ~0.01 rad but translations are metres, so one scale cannot
+    suit both. (In our from-scratch CPU runs neither 0.01 nor 0.1 made the pose network learn
+    the per-pair speed within 750-1500 steps -- its output stayed near its initial value; see
+    ``docs/results.md`` -- so this is a knob for experiments, not a cure.)
     """
 
-    def __init__(self, in_channels: int, hidden: int = 256, scale: float = 0.01) -> None:
+    def __init__(
+        self,
+        in_channels: int,
+        hidden: int = 256,
+        scale: float = 0.01,
+        translation_scale: float | None = None,
+    ) -> None:
         super().__init__()
+        if scale <= 0 or (translation_scale is not None and translation_scale <= 0):
+            raise ValueError(
+                f"scale and translation_scale must be > 0, got {scale} and {translation_scale}"
+            )
         self.scale = scale
+        self.translation_scale = scale if translation_scale is None else translation_scale
         self.squeeze = nn.Conv2d(in_channels, hidden, 1)
         self.pose_0 = nn.Conv2d(hidden, hidden, 3, padding=1)
         self.pose_1 = nn.Conv2d(hidden, hidden, 3, padding=1)
@@ -42,8 +61,8 @@ class PoseHead(nn.Module):
         x = F.relu(self.squeeze(feat))
         x = F.relu(self.pose_0(x))
         x = F.relu(self.pose_1(x))
-        out = self.pose_2(x).mean((2, 3)) * self.scale
-        return out[:, :3], out[:, 3:]
+        out = self.pose_2(x).mean((2, 3))
+        return out[:, :3] * self.scale, out[:, 3:] * self.translation_scale
 
 
 class MotionFieldHead(nn.Module):
@@ -96,6 +115,8 @@ class MotionNet(nn.Module):
         weights: optional local torchvision checkpoint for the encoder (conv1 repeated for the
             pair, as monodepth2).
         pose_scale: scale of the pose head's output (monodepth2: 0.01).
+        translation_scale: scale of its translation output (default: ``pose_scale``; see
+            :class:`PoseHead` for why training from scratch wants a larger one).
         motion_scale: scale of the motion head's output (default 0.01, like the pose head).
         width: the encoder's base width (see :class:`~dyna_geom.nn.ResNetEncoder`).
         init_translation: initial translation of the pose head (a motion prior, e.g.
@@ -127,17 +148,20 @@ class MotionNet(nn.Module):
         motion_scale: float = 0.01,
         width: int = 64,
         init_translation: tuple[float, float, float] = (0.0, 0.0, 0.0),
+        translation_scale: float | None = None,
     ) -> None:
         super().__init__()
         self.encoder = ResNetEncoder(num_layers, num_input_images=2, weights=weights, width=width)
-        self.pose_head = PoseHead(self.encoder.num_channels[-1], scale=pose_scale)
+        self.pose_head = PoseHead(
+            self.encoder.num_channels[-1], scale=pose_scale, translation_scale=translation_scale
+        )
         if any(init_translation):
             # a motion prior: the head starts at this translation of the later frame relative
             # to the earlier one (b_T_a for the pair (a, b) in temporal order)
             with torch.no_grad():
                 bias = self.pose_head.pose_2.bias
                 assert bias is not None
-                bias[3:] = torch.tensor(init_translation) / pose_scale
+                bias[3:] = torch.tensor(init_translation) / self.pose_head.translation_scale
         self.motion_head = MotionFieldHead(self.encoder.num_channels, scale=motion_scale)
 
     @staticmethod

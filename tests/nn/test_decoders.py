@@ -4,8 +4,16 @@ from __future__ import annotations
 
 import pytest
 import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
 
-from dyna_geom.nn import CoarseDepthHead, HRDepthDecoder, ResNetEncoder, disp_to_depth
+from dyna_geom.nn import (
+    CoarseDepthHead,
+    HRDepthDecoder,
+    ResNetEncoder,
+    depth_to_sigmoid,
+    disp_to_depth,
+)
 
 R18 = [64, 64, 128, 256, 512]
 R50 = [64, 256, 512, 1024, 2048]
@@ -81,3 +89,46 @@ def test_coarse_head():
     assert (depth >= 0.5).all() and (depth <= 80.0).all()
     with pytest.raises(ValueError, match="feat"):
         head(torch.rand(2, 16, 6, 20))
+
+
+@settings(max_examples=50, deadline=None)
+@given(
+    min_depth=st.floats(1e-3, 1.0),
+    span=st.floats(2.0, 1e4),
+    t=st.floats(0.01, 0.99),
+)
+def test_depth_to_sigmoid_inverts_disp_to_depth(min_depth, span, t):
+    max_depth = min_depth * span
+    depth = min_depth * span**t  # strictly inside the range, log-uniformly
+    s = depth_to_sigmoid(depth, min_depth, max_depth)
+    assert 0.0 < s < 1.0
+    _, back = disp_to_depth(torch.tensor(s, dtype=torch.float64), min_depth, max_depth)
+    assert back.item() == pytest.approx(depth, rel=1e-9)
+
+
+def test_depth_to_sigmoid_errors():
+    with pytest.raises(ValueError, match="depth must lie strictly inside"):
+        depth_to_sigmoid(0.1, 0.1, 100.0)
+    with pytest.raises(ValueError, match="min_depth"):
+        depth_to_sigmoid(1.0, 10.0, 1.0)
+
+
+def test_init_disp_and_init_depth_set_the_starting_depth():
+    """Without the options the heads start at a sigmoid of ~0.5 (depth ~2 * min_depth); with
+    them the untrained output is centred (in logit space) on the requested value."""
+    torch.manual_seed(0)
+    feats = _features(R18, B=2, H=64, W=96)
+    target = depth_to_sigmoid(3.0, 0.1, 100.0)  # ~0.03
+    out = HRDepthDecoder(R18, init_disp=target)(feats)
+    default = HRDepthDecoder(R18)(feats)
+    for s in (0, 1, 2, 3):
+        med = torch.logit(out[s]).median().item()
+        assert med == pytest.approx(float(torch.logit(torch.tensor(target))), abs=0.5)
+        assert abs(torch.logit(default[s]).median().item()) < 0.5
+    head = CoarseDepthHead(32, min_depth=0.1, max_depth=100.0, init_depth=3.0)
+    _, depth = head(torch.rand(2, 32, 6, 20))
+    assert 3.0 / 1.6 < depth.median().item() < 3.0 * 1.6
+    with pytest.raises(ValueError, match="init_disp"):
+        HRDepthDecoder(R18, init_disp=1.5)
+    with pytest.raises(ValueError, match="depth must lie"):
+        CoarseDepthHead(32, min_depth=0.1, max_depth=100.0, init_depth=200.0)

@@ -104,3 +104,23 @@ def test_init_translation_prior_sets_the_starting_ego_motion() -> None:
     torch.testing.assert_close(after[:, 2, 3], torch.full((2,), -0.02), atol=2e-3, rtol=0)
     before = net.pose(b, a, source_before_target=True)  # the same pair, inverted
     torch.testing.assert_close(before, invert_pose(after), atol=1e-6, rtol=0)
+
+
+def test_translation_scale_scales_only_the_translation() -> None:
+    """The head's raw output is shared; rotation uses ``pose_scale`` and translation
+    ``translation_scale``, and the init prior is in metres whatever the scale."""
+    from dyna_geom.nn import PoseHead
+
+    torch.manual_seed(0)
+    feat = torch.rand(2, 64, 2, 3)
+    one = PoseHead(64, scale=0.01)
+    two = PoseHead(64, scale=0.01, translation_scale=0.3)
+    two.load_state_dict(one.state_dict())
+    (r1, t1), (r2, t2) = one(feat), two(feat)
+    torch.testing.assert_close(r2, r1)
+    torch.testing.assert_close(t2, t1 * 30.0)
+    net = MotionNet(18, width=16, init_translation=(0.0, 0.0, -0.3), translation_scale=0.1)
+    pose = net.pose(torch.rand(2, 3, 64, 96), torch.rand(2, 3, 64, 96))
+    torch.testing.assert_close(pose[:, 2, 3], torch.full((2,), -0.3), atol=3e-2, rtol=0)
+    with pytest.raises(ValueError, match="translation_scale"):
+        PoseHead(64, translation_scale=0.0)
