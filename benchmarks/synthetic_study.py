@@ -75,6 +75,12 @@ def _row(label: str, m: dict[str, float]) -> str:
     return f"| {label} | " + " | ".join(f"{m[k]:.3f}" for k in _KEYS) + " |"
 
 
+def _pose(res: dict[str, Any]) -> dict[str, Any] | None:
+    """The run's pose figures: from ``results.json`` or, for runs older than the pose
+    evaluation, from the ``evaluate`` output ``eval_test_pose.json`` of the same checkpoint."""
+    return res.get("pose") or res.get("_pose_from_evaluate")
+
+
 def write_page(results: dict[str, dict[str, Any]], path: Path) -> None:
     head = "| model | AbsRel | SqRel | RMSE | RMSE_log | δ<1.25 | δ<1.25² | δ<1.25³ |\n|---|---|---|---|---|---|---|---|"
     lines = ["# Results on the synthetic dynamic scenes", "",
@@ -100,6 +106,21 @@ def write_page(results: dict[str, dict[str, Any]], path: Path) -> None:
         ):
             m = first[key]["metrics"] if region == "overall" else first[key]["region"]["per_image"]
             lines.append(_row(label, m))
+        lines.append("")
+    poses = {n: _pose(res) for n, res in results.items()}
+    if any(v is not None for v in poses.values()):
+        lines += ["## Ego-motion of the pose network ((t, t-1) test pairs)", "",
+                  "| model | rotation error (deg) | true rotation (deg) | direction error (deg) "
+                  "| speed correlation | speed-ratio std/median | true speeds std/median |",
+                  "|---|---|---|---|---|---|---|"]  # fmt: skip
+        for name, pose in poses.items():
+            if pose is not None:
+                lines.append(
+                    f"| {RUNS[name][2]} | {pose['rot_deg_median']:.2f} | "
+                    f"{pose['gt_rot_deg_median']:.2f} | {pose['dir_deg_median']:.2f} | "
+                    f"{pose['speed_corr']:.2f} | {pose['speed_ratio_spread']:.2f} | "
+                    f"{pose['gt_speed_spread']:.2f} |"
+                )
         lines.append("")
     lines += ["## Run times", "", "| run | steps | minutes |", "|---|---|---|"]
     for name, res in results.items():
@@ -132,6 +153,10 @@ def main() -> None:
                    for n in names if (runs_dir / n / "results.json").is_file()}  # fmt: skip
     else:
         results = run_all(names, runs_dir, a.parallel)
+    for name, res in results.items():
+        extra = runs_dir / name / "eval_test_pose.json"
+        if res.get("pose") is None and extra.is_file():
+            res["_pose_from_evaluate"] = json.loads(extra.read_text()).get("pose")
     output = Path(a.output) if a.output else runs_dir / "results_table.md"
     write_page(results, output)
     print(f"wrote {output}")
