@@ -47,6 +47,7 @@ from dyna_geom.engine.recipe import (
     evaluate_depth,
     evaluate_pose,
     format_results_table,
+    pose_test_dataset,
 )
 from dyna_geom.engine.trainer import Trainer, seed_everything
 
@@ -159,6 +160,9 @@ def cmd_train(spec: RecipeSpec, args: argparse.Namespace) -> int:
     train_set = build_dataset(cfg.data, "train")
     val_set = build_dataset(cfg.data, "val")
     test_set = None if args.no_eval else build_dataset(cfg.data, "test")
+    pose_set = None
+    if test_set is not None:
+        pose_set = test_set if -1 in cfg.data.test_frame_ids else pose_test_dataset(cfg.data)
     seed_everything(cfg.train.seed)
     task = spec.build_task(cfg)
     results: dict[str, Any] = {"recipe": spec.name, "preset": cfg.preset, "versions": _versions()}
@@ -170,7 +174,7 @@ def cmd_train(spec: RecipeSpec, args: argparse.Namespace) -> int:
         ).summary()
         table.update(_table_rows("untrained (same network)", before))
         results["untrained"] = before
-        results["untrained_pose"] = evaluate_pose(task, cfg.data, cfg.eval)
+        results["untrained_pose"] = evaluate_pose(task, pose_set, cfg.eval)
     t0 = time.perf_counter()
     fit = Trainer(task, train_set, val_set, cfg.train, run_dir, config=cfg, preset=cfg.preset).fit(
         resume=args.resume, overwrite=args.overwrite, allow_config_change=args.allow_config_change
@@ -184,7 +188,7 @@ def cmd_train(spec: RecipeSpec, args: argparse.Namespace) -> int:
         task.predict_batch, test_set, cfg.eval, progress=cfg.train.progress
     ).summary()
     results["trained"] = trained
-    results["pose"] = evaluate_pose(task, cfg.data, cfg.eval)
+    results["pose"] = evaluate_pose(task, pose_set, cfg.eval)
     prior = RowPrior().fit(train_set)
     prior_summary = evaluate_depth(prior, test_set, cfg.eval).summary()
     results["row_prior"] = prior_summary
@@ -237,7 +241,9 @@ def cmd_evaluate(spec: RecipeSpec, args: argparse.Namespace) -> int:
         task.predict_batch, dataset, cfg.eval, progress=cfg.train.progress
     ).summary()
     print(format_results_table(_table_rows(spec.name, summary)))
-    pose = evaluate_pose(task, cfg.data, cfg.eval) if args.split == "test" else None
+    pose = (
+        evaluate_pose(task, pose_test_dataset(cfg.data), cfg.eval) if args.split == "test" else None
+    )
     if pose is not None:
         print(pose_line("ego-motion", pose))
     out = (

@@ -32,6 +32,7 @@ __all__ = [
     "build_objective",
     "evaluate_depth",
     "evaluate_pose",
+    "pose_test_dataset",
     "RowPrior",
     "format_results_table",
 ]
@@ -280,28 +281,37 @@ def evaluate_depth(
     return ev
 
 
+def pose_test_dataset(data: DataConfig) -> Dataset[Any] | None:
+    """The test split as (target, previous frame) pairs with true poses, for
+    :func:`evaluate_pose`; ``None`` where the data has no true poses (only the synthetic scenes
+    have them). Frames ``(0, -1)`` -- the test-time pair of Dyna-DepthFormer -- also for a
+    single-frame recipe, whose own test split has no source frame."""
+    from dataclasses import replace
+
+    if data.dataset != "synthetic":
+        return None
+    ids = tuple(data.test_frame_ids)
+    return build_dataset(replace(data, test_frame_ids=ids if -1 in ids else (0, -1)), "test")
+
+
 @torch.no_grad()
 def evaluate_pose(
     task: SelfSupervisedDepthTask,
-    data: DataConfig,
+    dataset: Dataset[Any] | None,
     cfg: EvalConfig,
     device: torch.device | str = "cpu",
 ) -> dict[str, Any] | None:
-    """The pose network's ego-motion on the test split against the true poses.
-
-    The pairs are (target, previous frame) -- the test-time pair of Dyna-DepthFormer; for a
-    single-frame recipe the test split is rebuilt with frames ``(0, -1)`` -- and the figures
-    are :meth:`dyna_geom.metrics.PoseEvaluator.summary`'s. Returns ``None`` where the data
-    has no true poses (``batch["pose"]``; the synthetic scenes have them).
+    """The pose network's ego-motion on ``dataset`` (from :func:`pose_test_dataset`) against
+    the true poses: :meth:`dyna_geom.metrics.PoseEvaluator.summary`'s figures for the
+    (target, previous frame) pairs. ``None`` without a dataset, without true poses
+    (``batch["pose"]``) or where the task does not use its pose network
+    (``task.pose_source="ground_truth"``).
     """
-    from dataclasses import replace
-
-    if data.dataset != "synthetic" or task.cfg.pose_source != "network":
-        return None  # no true poses to compare with, or no pose network in use
-    ids = tuple(data.test_frame_ids)
+    if dataset is None or task.cfg.pose_source != "network":
+        return None
+    ids = list(getattr(dataset, "frame_ids", (0, -1)))
     if -1 not in ids:
-        ids = (0, -1)
-    dataset = build_dataset(replace(data, test_frame_ids=ids), "test")
+        return None
     source = ids.index(-1) - 1  # index among the sources
     ev = PoseEvaluator()
     for batch in _collated(dataset, cfg.batch_size):

@@ -61,8 +61,17 @@ def test_train_writes_run_folder_and_results(trained_run: tuple[ModuleType, Path
         assert all(v == v for v in m.values())  # no NaN
         assert res[model]["region"]["num_images"] > 0  # dynamic-object rows exist
     assert res["train"]["steps"] == 3
+    for key in ("pose", "untrained_pose"):  # the pose network against the true poses
+        pose = res[key]
+        assert pose["num_pairs"] == _num_test_images(res)
+        assert 0.0 <= pose["rot_deg_median"] < 180.0 and pose["gt_rot_deg_median"] > 0.0
+        assert -1.0 <= pose["speed_corr"] <= 1.0 and pose["gt_speed_spread"] > 0.0
     assert res["protocol"]["protocol"] == "none" and "versions" in res
     assert "AbsRel" in (run / "results.txt").read_text()
+
+
+def _num_test_images(res: dict) -> int:
+    return int(res["trained"]["num_images"])
 
 
 @pytest.mark.slow
@@ -75,6 +84,8 @@ def test_evaluate_reloads_the_trained_model(
     ev = json.loads(out.read_text())
     trained = json.loads((run / "results.json").read_text())["trained"]["metrics"]
     assert ev["metrics"]["metrics"]["abs_rel"] == pytest.approx(trained["abs_rel"], rel=1e-6)
+    pose = json.loads((run / "results.json").read_text())["pose"]
+    assert ev["pose"]["speed_corr"] == pytest.approx(pose["speed_corr"], rel=1e-6, abs=1e-9)
 
 
 # ---------------------------------------------------------------- ablation switches
