@@ -47,18 +47,8 @@ class ModelConfig:
         encoder_weights: local torchvision checkpoint for it (``None``: from scratch).
         pose_layers: pose-network ResNet.
         pose_weights: local torchvision checkpoint for it.
-        pose_scale: output scale of the pose head (Monodepth2: 0.01, tuned for ImageNet-initialised
-            encoders; from scratch a larger scale lets the ego-motion grow to its size sooner).
-        pose_translation_scale: output scale of the pose head's translation (``None``: as
-            ``pose_scale``; ours from scratch: 0.1, see :class:`~dyna_geom.nn.PoseHead`).
-        pose_init_translation: initial pose-head translation, a forward-motion prior for
-            training from scratch (Monodepth2: zero).
-        init_depth: the depth the untrained depth network starts around (ours, for training
-            from scratch; ``None``: the sigmoid midpoint, about ``2 * min_depth``). With
-            ``pose_init_translation`` it sets the scale the self-supervised depth starts at: keep
-            their ratio near the scene's (motion per frame / typical depth) and choose the
-            size so the scene's near and far depths both fit well inside
-            ``[min_depth, max_depth]`` (see the ``cpu`` preset).
+        pose_scale, pose_translation_scale, pose_init_translation, init_depth: as in
+            Dyna-DepthFormer's ``ModelConfig`` (``recipes/dyna_depthformer.py``).
         encoder_width, pose_width: base widths of the two ResNets (torchvision: 64).
         decoder_channels: HR-Depth decoder channels per level.
     """
