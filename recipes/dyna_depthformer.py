@@ -33,6 +33,7 @@ from dyna_geom.engine.recipe import (
     DataConfig,
     EvalConfig,
     LossConfig,
+    build_motion_net,
     build_objective,
     cpu_budget,
     smoke_budget,
@@ -43,7 +44,6 @@ from dyna_geom.nn import (
     CoarseDepthHead,
     DeformableSelfAttention,
     HRDepthDecoder,
-    MotionNet,
     ResNetEncoder,
     TemporalCrossAttention,
     depth_to_sigmoid,
@@ -177,9 +177,9 @@ class DynaDepthNet(nn.Module):
             self.refine = DeformableSelfAttention(
                 m.attention_dim, m.num_heads, m.num_points, ffn_dim=ffn
             )
-        init_disp = None
-        if m.init_depth is not None:
-            init_disp = depth_to_sigmoid(m.init_depth, min_depth, max_depth)
+        init_disp = (
+            None if m.init_depth is None else depth_to_sigmoid(m.init_depth, min_depth, max_depth)
+        )
         self.decoder = HRDepthDecoder(channels, num_ch_dec=m.decoder_channels, init_disp=init_disp)
 
     def forward(
@@ -217,14 +217,7 @@ class DynaDepthNet(nn.Module):
 def build_task(cfg: DynaDepthFormerConfig) -> SelfSupervisedDepthTask:
     """The Dyna-DepthFormer task from its config."""
     depth_net = DynaDepthNet(cfg.model, cfg.task.min_depth, cfg.task.max_depth)
-    motion_net = MotionNet(
-        cfg.model.pose_layers,
-        weights=cfg.model.pose_weights,
-        width=cfg.model.pose_width,
-        pose_scale=cfg.model.pose_scale,
-        init_translation=cfg.model.pose_init_translation,
-        translation_scale=cfg.model.pose_translation_scale,
-    )
+    motion_net = build_motion_net(cfg.model)
     objective = build_objective(cfg.loss, cfg.task.use_motion)
     return SelfSupervisedDepthTask(
         depth_net, motion_net, objective, cfg.task, cfg.data.frame_ids, cfg.data.test_frame_ids

@@ -30,12 +30,13 @@ from dyna_geom.engine.recipe import (
     DataConfig,
     EvalConfig,
     LossConfig,
+    build_motion_net,
     build_objective,
     cpu_budget,
     smoke_budget,
 )
 from dyna_geom.engine.trainer import TrainerConfig
-from dyna_geom.nn import HRDepthDecoder, MotionNet, ResNetEncoder, depth_to_sigmoid
+from dyna_geom.nn import HRDepthDecoder, ResNetEncoder, depth_to_sigmoid
 
 
 @dataclass
@@ -90,9 +91,9 @@ class SingleFrameDepthNet(nn.Module):
         self.encoder = ResNetEncoder(
             m.encoder_layers, weights=m.encoder_weights, width=m.encoder_width
         )
-        init_disp = None
-        if m.init_depth is not None:
-            init_disp = depth_to_sigmoid(m.init_depth, min_depth, max_depth)
+        init_disp = (
+            None if m.init_depth is None else depth_to_sigmoid(m.init_depth, min_depth, max_depth)
+        )
         self.decoder = HRDepthDecoder(
             self.encoder.num_channels, num_ch_dec=m.decoder_channels, init_disp=init_disp
         )
@@ -113,14 +114,7 @@ def build_task(cfg: Monodepth2Config) -> SelfSupervisedDepthTask:
         raise ValueError(
             "task.use_motion must be false for the Monodepth2 baseline (no motion field)"
         )
-    motion_net = MotionNet(
-        cfg.model.pose_layers,
-        weights=cfg.model.pose_weights,
-        width=cfg.model.pose_width,
-        pose_scale=cfg.model.pose_scale,
-        init_translation=cfg.model.pose_init_translation,
-        translation_scale=cfg.model.pose_translation_scale,
-    )
+    motion_net = build_motion_net(cfg.model)
     return SelfSupervisedDepthTask(
         SingleFrameDepthNet(cfg.model, cfg.task.min_depth, cfg.task.max_depth), motion_net, build_objective(cfg.loss, use_motion=False),
         cfg.task, cfg.data.frame_ids, cfg.data.test_frame_ids,

@@ -5,6 +5,7 @@ with the missing-neighbour policy and header validation, and the item assembly (
 
 from __future__ import annotations
 
+import abc
 from collections.abc import Callable, Iterable, Sequence
 from pathlib import Path
 from typing import Any
@@ -31,7 +32,7 @@ def _one_of(options: Sequence[object]) -> str:
     return ", ".join(words[:-1]) + " or " + words[-1]
 
 
-class _SequenceDataset(Dataset):
+class _SequenceDataset(Dataset, abc.ABC):
     """Base of the real-data loaders; subclasses give ``_NAME``, ``_GT_CHOICES``, ``_resolve``,
     ``_split_label`` and ``load_gt``, and build their samples with :meth:`_collect`."""
 
@@ -145,15 +146,17 @@ class _SequenceDataset(Dataset):
             self._sizes[path] = image_size(path)
         return self._sizes[path]
 
+    @abc.abstractmethod
     def _resolve(self, entry: Any, report: MissingReport, validate: str) -> dict[str, Any] | None:
         """The sample of one split entry, or ``None`` if the policy skips it."""
-        raise NotImplementedError
 
+    @abc.abstractmethod
     def _split_label(self) -> str:
-        raise NotImplementedError
+        """The split's name in messages."""
 
+    @abc.abstractmethod
     def load_gt(self, index: int) -> np.ndarray:
-        raise NotImplementedError
+        """The ground-truth depth of item ``index`` at its native resolution."""
 
     def __len__(self) -> int:
         return len(self.samples)

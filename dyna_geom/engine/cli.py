@@ -160,9 +160,7 @@ def cmd_train(spec: RecipeSpec, args: argparse.Namespace) -> int:
     train_set = build_dataset(cfg.data, "train")
     val_set = build_dataset(cfg.data, "val")
     test_set = None if args.no_eval else build_dataset(cfg.data, "test")
-    pose_set = None
-    if test_set is not None:
-        pose_set = test_set if -1 in cfg.data.test_frame_ids else pose_test_dataset(cfg.data)
+    pose_set = None if test_set is None else pose_test_dataset(cfg.data, test_set)
     seed_everything(cfg.train.seed)
     task = spec.build_task(cfg)
     results: dict[str, Any] = {"recipe": spec.name, "preset": cfg.preset, "versions": _versions()}

@@ -10,13 +10,14 @@ from __future__ import annotations
 from collections.abc import Callable, Mapping
 from dataclasses import dataclass
 from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal
+from typing import TYPE_CHECKING, Any, Literal, Protocol
 
 import torch
 from torch.utils.data import DataLoader, Dataset
 
 from dyna_geom.engine.trainer import TrainerConfig
 from dyna_geom.metrics import DepthEvaluator, PoseEvaluator
+from dyna_geom.nn import MotionNet
 from dyna_geom.objective import LossWeights, SelfSupervisedObjective
 
 if TYPE_CHECKING:
@@ -32,6 +33,7 @@ __all__ = [
     "build_objective",
     "evaluate_depth",
     "evaluate_pose",
+    "build_motion_net",
     "pose_test_dataset",
     "RowPrior",
     "format_results_table",
@@ -221,6 +223,29 @@ def build_objective(loss: LossConfig, use_motion: bool) -> SelfSupervisedObjecti
     )  # fmt: skip
 
 
+class MotionNetFields(Protocol):
+    """The model-config fields both recipes' ``ModelConfig`` share for the motion network."""
+
+    pose_layers: int
+    pose_weights: str | None
+    pose_width: int
+    pose_scale: float
+    pose_init_translation: tuple[float, float, float]
+    pose_translation_scale: float | None
+
+
+def build_motion_net(m: MotionNetFields) -> MotionNet:
+    """The pose (and motion-field) network from a recipe's model config."""
+    return MotionNet(
+        m.pose_layers,
+        weights=m.pose_weights,
+        width=m.pose_width,
+        pose_scale=m.pose_scale,
+        init_translation=m.pose_init_translation,
+        translation_scale=m.pose_translation_scale,
+    )
+
+
 def _collate_ragged(items: list[dict[str, Any]]) -> dict[str, Any]:
     """Default collation, except that tensors whose shapes differ between items (native-size
     KITTI ground truth) stay a list."""
@@ -281,17 +306,22 @@ def evaluate_depth(
     return ev
 
 
-def pose_test_dataset(data: DataConfig) -> Dataset[Any] | None:
+def pose_test_dataset(
+    data: DataConfig, test_set: Dataset[Any] | None = None
+) -> Dataset[Any] | None:
     """The test split as (target, previous frame) pairs with true poses, for
     :func:`evaluate_pose`; ``None`` where the data has no true poses (only the synthetic scenes
     have them). Frames ``(0, -1)`` -- the test-time pair of Dyna-DepthFormer -- also for a
-    single-frame recipe, whose own test split has no source frame."""
+    single-frame recipe, whose own test split has no source frame. ``test_set`` (the split
+    already built with ``data.test_frame_ids``) is reused when those frames include ``-1``."""
     from dataclasses import replace
 
     if data.dataset != "synthetic":
         return None
     ids = tuple(data.test_frame_ids)
-    return build_dataset(replace(data, test_frame_ids=ids if -1 in ids else (0, -1)), "test")
+    if -1 in ids:
+        return test_set if test_set is not None else build_dataset(data, "test")
+    return build_dataset(replace(data, test_frame_ids=(0, -1)), "test")
 
 
 @torch.no_grad()

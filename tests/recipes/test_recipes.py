@@ -63,15 +63,11 @@ def test_train_writes_run_folder_and_results(trained_run: tuple[ModuleType, Path
     assert res["train"]["steps"] == 3
     for key in ("pose", "untrained_pose"):  # the pose network against the true poses
         pose = res[key]
-        assert pose["num_pairs"] == _num_test_images(res)
+        assert pose["num_pairs"] == res["trained"]["num_images"]
         assert 0.0 <= pose["rot_deg_median"] < 180.0 and pose["gt_rot_deg_median"] > 0.0
         assert -1.0 <= pose["speed_corr"] <= 1.0 and pose["gt_speed_spread"] > 0.0
     assert res["protocol"]["protocol"] == "none" and "versions" in res
     assert "AbsRel" in (run / "results.txt").read_text()
-
-
-def _num_test_images(res: dict) -> int:
-    return int(res["trained"]["num_images"])
 
 
 @pytest.mark.slow
