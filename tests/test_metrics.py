@@ -308,35 +308,104 @@ def test_evaluator_skips_images_without_gt_and_records() -> None:
 def test_evaluator_region_metrics() -> None:
     rng = np.random.default_rng(3)
     ev = DepthEvaluator(protocol="none")
-    per_image, all_g, all_p = [], [], []
-    for i in range(3):
+    ref: dict[str, dict[str, list[np.ndarray]]] = {
+        part: {"per_image": [], "g": [], "p": []} for part in ("region", "static")
+    }
+    for i in range(4):
         gt = _sparse_gt(20, 30, rng, density=0.8, hi=70)
         pred = rng.uniform(1, 60, size=(20, 30))
         region = np.zeros((20, 30), dtype=bool)
-        region[2 : 5 + 4 * i, 3:20] = True  # region sizes differ per image
+        if i < 3:  # region sizes differ per image; the last image's region is empty
+            region[2 : 5 + 4 * i, 3:20] = True
         ev.update(torch.from_numpy(pred), torch.from_numpy(gt), region=torch.from_numpy(region))
         m = (gt > MIN_DEPTH) & (gt < MAX_DEPTH)
-        ratio = np.median(gt[m]) / np.median(pred[m])  # from the whole image
-        rm = m & region
-        g, p = gt[rm], np.clip(pred[rm] * ratio, MIN_DEPTH, MAX_DEPTH)
-        per_image.append(np_compute_errors(g, p))
-        all_g.append(g)
-        all_p.append(p)
-    ev.update(
-        torch.rand(20, 30, dtype=torch.float64) + 1,
-        torch.from_numpy(_sparse_gt(20, 30, rng)),
-        region=torch.zeros(20, 30, dtype=torch.bool),
-    )  # empty region: counted, not averaged
-    rmet = ev.region_metrics()
-    for k, r in zip(METRIC_KEYS, np.mean(per_image, 0)):
-        assert rmet["per_image"][k] == pytest.approx(float(r), rel=1e-9)
-    pooled = np_compute_errors(np.concatenate(all_g), np.concatenate(all_p))
-    for k, r in zip(METRIC_KEYS, pooled):
-        assert rmet["pixel_weighted"][k] == pytest.approx(float(r), rel=1e-9)
+        ratio = np.median(gt[m]) / np.median(pred[m])  # from the whole image, for both parts
+        for part, sub in (("region", m & region), ("static", m & ~region)):
+            if not sub.any():  # empty: counted, not averaged
+                continue
+            g, p = gt[sub], np.clip(pred[sub] * ratio, MIN_DEPTH, MAX_DEPTH)
+            ref[part]["per_image"].append(np.array(np_compute_errors(g, p)))
+            ref[part]["g"].append(g)
+            ref[part]["p"].append(p)
+    for part, got in (("region", ev.region_metrics()), ("static", ev.static_metrics())):
+        r = ref[part]
+        pooled = np_compute_errors(np.concatenate(r["g"]), np.concatenate(r["p"]))
+        for k, a, b in zip(METRIC_KEYS, np.mean(r["per_image"], 0), pooled):
+            assert got["per_image"][k] == pytest.approx(float(a), rel=1e-9), (part, k)
+            assert got["pixel_weighted"][k] == pytest.approx(float(b), rel=1e-9), (part, k)
     s = ev.summary()
     assert s["region"]["num_images"] == 3 and s["region"]["num_empty"] == 1
-    assert s["region"]["num_pixels"] == sum(len(g) for g in all_g)
+    assert s["region"]["num_pixels"] == sum(len(g) for g in ref["region"]["g"])
+    assert s["static"]["num_images"] == 4 and s["static"]["num_empty"] == 0
+    assert s["region"]["num_pixels"] + s["static"]["num_pixels"] == s["num_pixels"]
     assert "region, pixel-weighted" in ev.format_table()
+    assert "static (not region), per-image mean" in ev.format_table()
+
+
+def test_evaluator_static_equals_overall_without_region_pixels() -> None:
+    rng = np.random.default_rng(4)
+    ev = DepthEvaluator(protocol="none")
+    for _ in range(3):
+        gt = torch.from_numpy(_sparse_gt(20, 30, rng, density=0.7))
+        ev.update(torch.from_numpy(rng.uniform(1, 60, size=(20, 30))), gt,
+                  region=torch.zeros(20, 30, dtype=torch.bool))  # fmt: skip
+    s = ev.summary()
+    assert s["static"]["per_image"] == s["metrics"]  # the same pixels, the same ratio: exact
+    assert s["static"]["num_pixels"] == s["num_pixels"] > 0 and s["static"]["num_images"] == 3
+    assert s["region"]["num_pixels"] == 0 and s["region"]["num_empty"] == 3
+    assert all(math.isnan(v) for v in s["region"]["per_image"].values())
+    assert "static" not in DepthEvaluator().summary()  # no region masks: no region rows
+
+
+def test_evaluator_static_and_dynamic_partition_hand_computed() -> None:
+    """Two 4x5 images, true depth 10 m, predicted at twice the scale (median ratio 0.5 from the
+    whole image); after scaling:
+    image 0: (3, 4) has no ground truth (in the region mask, not evaluated); region (0, 0) and
+    (0, 1) predicted 12; static (2, 2) predicted 11, the other 16 static pixels exact;
+    image 1: region = row 1 (5 pixels), exact; static (3, 0) predicted 7, 14 others exact;
+    image 2: no ground truth at all (skipped, empty for both subsets)."""
+    gt = torch.full((3, 1, 4, 5), 10.0, dtype=torch.float64)
+    gt[0, 0, 3, 4] = 0.0
+    gt[2] = 0.0
+    pred = 2.0 * torch.full_like(gt, 10.0)
+    region = torch.zeros(3, 1, 4, 5, dtype=torch.bool)
+    region[0, 0, 0, :2] = region[0, 0, 3, 4] = True
+    region[1, 0, 1] = True
+    pred[0, 0, 0, :2], pred[0, 0, 2, 2], pred[1, 0, 3, 0] = 24.0, 22.0, 14.0
+    ev = DepthEvaluator(protocol="none")
+    ev.update(pred, gt, region=region)
+    s = ev.summary()
+    assert s["ratio"]["median"] == 0.5 and s["num_skipped"] == 1
+    assert (s["num_pixels"], s["region"]["num_pixels"], s["static"]["num_pixels"]) == (39, 7, 32)
+    assert (s["region"]["num_images"], s["region"]["num_empty"]) == (2, 1)
+    assert (s["static"]["num_images"], s["static"]["num_empty"]) == (2, 1)
+    expected = {
+        "metrics": {"abs_rel": (0.5 / 19 + 0.3 / 20) / 2, "a1": (1.0 + 19 / 20) / 2},
+        "region": {
+            "per_image": {"abs_rel": (0.2 + 0.0) / 2, "rmse": (2.0 + 0.0) / 2, "a1": 1.0},
+            "pixel_weighted": {"abs_rel": 0.4 / 7, "rmse": math.sqrt(8 / 7), "a1": 1.0},
+        },
+        "static": {
+            "per_image": {
+                "abs_rel": (0.1 / 17 + 0.3 / 15) / 2,
+                "rmse": (math.sqrt(1 / 17) + math.sqrt(9 / 15)) / 2,
+                "a1": (1.0 + 14 / 15) / 2,
+            },
+            "pixel_weighted": {"abs_rel": 0.4 / 32, "rmse": math.sqrt(10 / 32), "a1": 31 / 32},
+        },
+    }
+    for k, v in expected["metrics"].items():
+        assert s["metrics"][k] == pytest.approx(v, rel=1e-12), k
+    for part in ("region", "static"):
+        for avg in ("per_image", "pixel_weighted"):
+            for k, v in expected[part][avg].items():
+                assert s[part][avg][k] == pytest.approx(v, rel=1e-12), (part, avg, k)
+    # the partition: pooled error sums of the two subsets add up to the whole set's
+    total_abs = 0.4 + 0.1 + 0.3
+    pooled = {
+        p: s[p]["pixel_weighted"]["abs_rel"] * s[p]["num_pixels"] for p in ("region", "static")
+    }
+    assert pooled["region"] + pooled["static"] == pytest.approx(total_abs, rel=1e-12)
 
 
 def test_evaluator_table_json_and_reset(tmp_path) -> None:

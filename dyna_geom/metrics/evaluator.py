@@ -55,6 +55,66 @@ def _split(x: ArrayLike | Sequence[ArrayLike] | None, name: str) -> list[Any]:
     return [t]
 
 
+_SUM_KEYS = ("n", "abs_rel", "sq_rel", "sq", "sq_log", "a1", "a2", "a3")
+
+
+class _SubsetAccumulator:
+    """Per-image metrics and pooled pixel sums of one pixel subset (a region or its complement)
+    over a data set."""
+
+    def __init__(self) -> None:
+        self.per_image: list[dict[str, float]] = []
+        self.empty = 0
+        self.sums: dict[str, float] = dict.fromkeys(_SUM_KEYS, 0.0)
+
+    def add(self, gt: torch.Tensor, pred: torch.Tensor) -> None:
+        """One image's subset values (1-D, already scaled and clamped); empty: counted only."""
+        if gt.numel() == 0:
+            self.empty += 1
+            return
+        self.per_image.append({k: float(v) for k, v in compute_errors(gt, pred).items()})
+        diff = gt - pred
+        thresh = torch.maximum(gt / pred, pred / gt)
+        s = self.sums
+        s["n"] += gt.numel()
+        s["abs_rel"] += float((diff.abs() / gt).sum())
+        s["sq_rel"] += float((diff * diff / gt).sum())
+        s["sq"] += float((diff * diff).sum())
+        s["sq_log"] += float(((gt.log() - pred.log()) ** 2).sum())
+        for k, e in (("a1", 1), ("a2", 2), ("a3", 3)):
+            s[k] += float((thresh < 1.25**e).sum())
+
+    def metrics(self) -> dict[str, dict[str, float]]:
+        nan = dict.fromkeys(METRIC_KEYS, math.nan)
+        per_image = (
+            {k: float(np.mean([m[k] for m in self.per_image])) for k in METRIC_KEYS}
+            if self.per_image
+            else dict(nan)
+        )
+        s = self.sums
+        if s["n"] == 0:
+            return {"per_image": per_image, "pixel_weighted": dict(nan)}
+        n = s["n"]
+        pixel = {
+            "abs_rel": s["abs_rel"] / n,
+            "sq_rel": s["sq_rel"] / n,
+            "rmse": math.sqrt(s["sq"] / n),
+            "rmse_log": math.sqrt(s["sq_log"] / n),
+            "a1": s["a1"] / n,
+            "a2": s["a2"] / n,
+            "a3": s["a3"] / n,
+        }
+        return {"per_image": per_image, "pixel_weighted": pixel}
+
+    def summary(self) -> dict[str, Any]:
+        return {
+            **self.metrics(),
+            "num_images": len(self.per_image),
+            "num_empty": self.empty,
+            "num_pixels": int(self.sums["n"]),
+        }
+
+
 class DepthEvaluator:
     r"""Accumulate depth metrics over a test set under a standard protocol.
 
@@ -76,10 +136,15 @@ class DepthEvaluator:
     (median and ``std(ratios / median)``) plus their mean and std.
 
     Region metrics (``region`` masks in :meth:`update`, e.g. dynamic objects): the same metrics
-    on ``evaluated & region`` pixels, with the ratio taken from the *whole* image's evaluated
-    pixels; reported per-image-averaged (over images whose region has pixels) and pixel-weighted
-    (every region pixel of the dataset weighs the same; ``rmse`` = root of the pooled mean
-    square).
+    on ``evaluated & region`` pixels (:meth:`region_metrics`, ``summary()["region"]``) and on
+    their complement ``evaluated & ~region`` (:meth:`static_metrics`, ``summary()["static"]``:
+    the static scene when the region is the moving objects). The two subsets partition each
+    image's evaluated pixels. Both are scored with the ratio taken from the *whole* image's
+    evaluated pixels (the values are those of the overall metrics, restricted), and both are
+    reported per-image-averaged (over the images whose subset has pixels; an empty region leaves
+    the complement equal to the whole image, so its per-image metrics are the overall ones) and
+    pixel-weighted (every subset pixel of the data set weighs the same; ``rmse`` = root of the
+    pooled mean square).
 
     Args:
         protocol: ``"eigen"``, ``"eigen_benchmark"``, ``"cityscapes"`` or ``"none"``.
@@ -133,11 +198,9 @@ class DepthEvaluator:
         self.per_image: list[dict[str, float]] = []
         self.ratios: list[float] = []
         self.num_skipped = 0
-        self.region_per_image: list[dict[str, float]] = []
-        self.region_empty = 0
-        self._region_sums: dict[str, float] = {
-            k: 0.0 for k in ("n", "abs_rel", "sq_rel", "sq", "sq_log", "a1", "a2", "a3")
-        }
+        self.num_pixels = 0
+        self._region = _SubsetAccumulator()
+        self._static = _SubsetAccumulator()
         self._has_region = False
 
     def update(
@@ -154,7 +217,9 @@ class DepthEvaluator:
                 ``(B, 1, h, w)``, ``(h, w)``, or a list of maps (tensors or numpy arrays).
             gt: ground-truth depth at its native resolution (0 = none), ``(B, 1, H, W)``,
                 ``(H, W)`` or a list (KITTI sizes vary per image).
-            region: optional bool masks at the ground-truth resolution, like ``gt``.
+            region: optional bool masks at the ground-truth resolution, like ``gt`` (e.g. the
+                moving objects): adds the region's metrics and its complement's (the static
+                scene), see the class docstring.
             pred_is_disparity: ``pred`` holds disparity (``1 / depth``, any scale).
         """
         preds, gts, regions = _split(pred, "pred"), _split(gt, "gt"), _split(region, "region")
@@ -191,7 +256,8 @@ class DepthEvaluator:
         if not bool(mask.any()):
             self.num_skipped += 1
             if r is not None:
-                self.region_empty += 1
+                self._region.empty += 1
+                self._static.empty += 1
             return
         gv = g[mask]
         pv, ratio = scale_and_clamp(
@@ -205,25 +271,12 @@ class DepthEvaluator:
         if self.median_scaling:
             self.ratios.append(ratio)
         self.per_image.append({k: float(v) for k, v in compute_errors(gv, pv).items()})
+        self.num_pixels += gv.numel()
         if r is None:
             return
-        rmask = mask & r
-        if not bool(rmask.any()):
-            self.region_empty += 1
-            return
-        rg = g[rmask]
-        rp = (depth[rmask] * (self.pred_scale_factor * ratio)).clamp(self.min_depth, self.max_depth)
-        self.region_per_image.append({k: float(v) for k, v in compute_errors(rg, rp).items()})
-        diff = rg - rp
-        thresh = torch.maximum(rg / rp, rp / rg)
-        sums = self._region_sums
-        sums["n"] += rg.numel()
-        sums["abs_rel"] += float((diff.abs() / rg).sum())
-        sums["sq_rel"] += float((diff * diff / rg).sum())
-        sums["sq"] += float((diff * diff).sum())
-        sums["sq_log"] += float(((rg.log() - rp.log()) ** 2).sum())
-        for k, e in (("a1", 1), ("a2", 2), ("a3", 3)):
-            sums[k] += float((thresh < 1.25**e).sum())
+        inside = r[mask]  # the region among the evaluated pixels, in the order of gv and pv
+        self._region.add(gv[inside], pv[inside])
+        self._static.add(gv[~inside], pv[~inside])
 
     def _resize(self, pred: torch.Tensor, size: torch.Size, is_disp: bool) -> torch.Tensor:
         resize_disp = self.resize == "disparity"
@@ -262,27 +315,25 @@ class DepthEvaluator:
         return {k: float(np.mean([m[k] for m in self.per_image])) for k in METRIC_KEYS}
 
     def region_metrics(self) -> dict[str, dict[str, float]]:
-        """``{"per_image": ..., "pixel_weighted": ...}`` region metrics (NaN if no region pixel)."""
-        nan = {k: math.nan for k in METRIC_KEYS}
-        per_image = (
-            {k: float(np.mean([m[k] for m in self.region_per_image])) for k in METRIC_KEYS}
-            if self.region_per_image
-            else dict(nan)
-        )
-        s = self._region_sums
-        if s["n"] == 0:
-            return {"per_image": per_image, "pixel_weighted": dict(nan)}
-        n = s["n"]
-        pixel = {
-            "abs_rel": s["abs_rel"] / n,
-            "sq_rel": s["sq_rel"] / n,
-            "rmse": math.sqrt(s["sq"] / n),
-            "rmse_log": math.sqrt(s["sq_log"] / n),
-            "a1": s["a1"] / n,
-            "a2": s["a2"] / n,
-            "a3": s["a3"] / n,
-        }
-        return {"per_image": per_image, "pixel_weighted": pixel}
+        """``{"per_image": ..., "pixel_weighted": ...}`` metrics of the ``evaluated & region``
+        pixels (NaN if there is no region pixel)."""
+        return self._region.metrics()
+
+    def static_metrics(self) -> dict[str, dict[str, float]]:
+        """``{"per_image": ..., "pixel_weighted": ...}`` metrics of the complement,
+        ``evaluated & ~region`` (the static scene; NaN if there is no such pixel).
+
+        Example:
+            >>> gt = torch.full((1, 1, 4, 4), 10.0)
+            >>> pred = gt.clone(); pred[..., 0, 0] = 12.0  # one moving pixel, 20 % off
+            >>> region = torch.zeros(1, 1, 4, 4, dtype=torch.bool); region[..., 0, 0] = True
+            >>> ev = DepthEvaluator(protocol="none"); ev.update(pred, gt, region=region)
+            >>> ev.static_metrics()["per_image"]["abs_rel"], ev.metrics()["abs_rel"]
+            (0.0, 0.0125)
+            >>> round(ev.region_metrics()["per_image"]["abs_rel"], 12)
+            0.2
+        """
+        return self._static.metrics()
 
     def ratio_stats(self) -> dict[str, float]:
         """Median-scaling ratios: median, ``std(ratios / median)`` (monodepth2), mean, std."""
@@ -298,22 +349,28 @@ class DepthEvaluator:
         }
 
     def summary(self) -> dict[str, Any]:
-        """Everything as one JSON-ready dict: settings, counts, metrics, ratios, regions."""
+        """Everything as one JSON-ready dict: settings, counts, metrics, ratios, regions.
+
+        Keys: ``settings``, ``num_images``, ``num_skipped``, ``num_pixels`` (evaluated pixels),
+        ``metrics`` (per-image mean); with median scaling ``ratio``; where region masks were
+        given, ``region`` (``evaluated & region``) and ``static`` (``evaluated & ~region``), each
+        ``{"per_image", "pixel_weighted", "num_images", "num_empty", "num_pixels"}``: an image
+        counts in ``num_empty`` where its subset has no pixel (or the image none at all); where
+        every image came with a mask, ``region["num_pixels"] + static["num_pixels"] ==
+        num_pixels``.
+        """
         out: dict[str, Any] = {
             "settings": self.settings(),
             "num_images": self.num_images,
             "num_skipped": self.num_skipped,
+            "num_pixels": self.num_pixels,
             "metrics": self.metrics(),
         }
         if self.median_scaling:
             out["ratio"] = self.ratio_stats()
         if self._has_region:
-            out["region"] = {
-                **self.region_metrics(),
-                "num_images": len(self.region_per_image),
-                "num_empty": self.region_empty,
-                "num_pixels": int(self._region_sums["n"]),
-            }
+            out["region"] = self._region.summary()
+            out["static"] = self._static.summary()
         return out
 
     def format_table(self) -> str:
@@ -334,6 +391,9 @@ class DepthEvaluator:
             rm = self.region_metrics()
             lines.append(row(rm["per_image"], "region, per-image mean"))
             lines.append(row(rm["pixel_weighted"], "region, pixel-weighted"))
+            sm = self.static_metrics()
+            lines.append(row(sm["per_image"], "static (not region), per-image mean"))
+            lines.append(row(sm["pixel_weighted"], "static (not region), pixel-weighted"))
         if self.median_scaling and self.ratios:
             rs = self.ratio_stats()
             lines.append(
