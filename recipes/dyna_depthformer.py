@@ -153,6 +153,7 @@ class DynaDepthNet(nn.Module):
         self.stride = m.attention_stride
         c = channels[self.level]
         self.uses_attention = m.cross_attention or m.self_attention
+        self.uses_sources = m.cross_attention  # the depth depends on the source frames and poses
         self.coarse: CoarseDepthHead | None = None
         self.cross: TemporalCrossAttention | None = None
         self.refine: DeformableSelfAttention | None = None

@@ -86,6 +86,8 @@ class Monodepth2Config:
 class SingleFrameDepthNet(nn.Module):
     """Encoder + decoder on the target frame only (the sources and poses are ignored)."""
 
+    uses_sources = False
+
     def __init__(self, m: ModelConfig, min_depth: float = 0.1, max_depth: float = 100.0) -> None:
         super().__init__()
         self.encoder = ResNetEncoder(

@@ -38,6 +38,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from dyna_geom.alignment import align_pose
 from dyna_geom.engine.trainer import StepInfo, TrainerConfig
 from dyna_geom.engine.visualize import (
     colorize_depth,
@@ -51,6 +52,7 @@ from dyna_geom.losses import silog_loss
 from dyna_geom.metrics import DepthEvaluator
 from dyna_geom.nn import MotionNet, disp_to_depth
 from dyna_geom.objective import ObjectiveOutput, SelfSupervisedObjective
+from dyna_geom.warping import reproject
 
 __all__ = ["TaskConfig", "SelfSupervisedDepthTask", "split_frames"]
 
@@ -80,6 +82,18 @@ class TaskConfig:
         supervision: ``"self"`` (the photometric objective) or ``"depth"``: the same network
             trained on the true depth with :func:`~dyna_geom.losses.silog_loss` over its
             scales (the ladder's ceiling).
+        pose_alignment: refine the pose network's output at every training step with
+            :func:`~dyna_geom.alignment.align_pose` on the current (detached) depth; the
+            photometric loss and the motion field use the refined pose, and the pose network
+            learns toward it (``pose_distillation``). See docs/training.md.
+        test_alignment: also refine the pose at test time (``test_pose``, ``forward``); a
+            multi-frame depth network then runs again with the refined pose.
+        alignment_iterations: Levenberg-Marquardt iterations per pyramid level, coarsest
+            first (its length is the number of levels).
+        alignment_huber: the Huber threshold of the alignment's photometric residual.
+        pose_distillation: weight of the distillation term: the mean distance in pixels
+            between the target pixels reprojected with the network's pose and with the refined
+            pose (on the detached depth; only the pose network gets its gradient).
     """
 
     min_depth: float = 0.1
@@ -95,6 +109,11 @@ class TaskConfig:
     motion_start_step: int = 0
     pose_source: Literal["network", "ground_truth"] = "network"
     supervision: Literal["self", "depth"] = "self"
+    pose_alignment: bool = False
+    test_alignment: bool = False
+    alignment_iterations: tuple[int, ...] = (10, 10, 5)
+    alignment_huber: float = 0.01
+    pose_distillation: float = 0.01
 
     def __post_init__(self) -> None:
         if not 0 < self.min_depth < self.max_depth:
@@ -106,6 +125,17 @@ class TaskConfig:
             raise ValueError(f"task.refine_iterations must be >= 0, got {self.refine_iterations}")
         if self.lr <= 0:
             raise ValueError(f"task.lr must be > 0, got {self.lr}")
+        iters = tuple(self.alignment_iterations)
+        if not iters or min(iters) < 0:
+            raise ValueError(
+                f"task.alignment_iterations must be a non-empty list of counts >= 0, got {iters}"
+            )
+        self.alignment_iterations = iters
+        if self.alignment_huber <= 0 or self.pose_distillation < 0:
+            raise ValueError(
+                f"task.alignment_huber must be > 0 and task.pose_distillation >= 0, got "
+                f"{self.alignment_huber} and {self.pose_distillation}"
+            )
 
 
 def split_frames(images: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
@@ -197,8 +227,69 @@ class SelfSupervisedDepthTask(nn.Module):
         """Inference: depth ``(B, 1, H, W)`` of ``image_tgt`` given its source frames (test time:
         the previous frame, ``offsets`` default ``-1`` each; none for a single-frame network)."""
         src_T_tgt = self.poses(image_tgt, images_src, offsets) if len(images_src) else []
-        disp = self.disparities(image_tgt, images_src, src_T_tgt, K)[0]
-        return self._to_depth(disp, tuple(image_tgt.shape[-2:]))
+        size = tuple(image_tgt.shape[-2:])
+        depth = self._to_depth(self.disparities(image_tgt, images_src, src_T_tgt, K)[0], size)
+        if self.cfg.test_alignment and len(images_src) and self._depth_uses_sources:
+            refined = self.align(image_tgt, images_src, depth, K, src_T_tgt)
+            depth = self._to_depth(self.disparities(image_tgt, images_src, refined, K)[0], size)
+        return depth
+
+    @property
+    def _depth_uses_sources(self) -> bool:
+        return bool(getattr(self.depth_net, "uses_sources", True))
+
+    def align(
+        self,
+        image_tgt: torch.Tensor,
+        images_src: Sequence[torch.Tensor],
+        depth_tgt: torch.Tensor,
+        K: torch.Tensor,
+        src_T_tgt: Sequence[torch.Tensor],
+    ) -> list[torch.Tensor]:
+        """The poses refined by :func:`~dyna_geom.alignment.align_pose` on ``depth_tgt``
+        (detached), all sources in one batched solve on the grey images."""
+        S, B = len(images_src), image_tgt.shape[0]
+        gray_tgt = image_tgt.detach().mean(1, keepdim=True).repeat(S, 1, 1, 1)
+        gray_src = torch.cat([s.detach().mean(1, keepdim=True) for s in images_src])
+        iters = self.cfg.alignment_iterations
+        refined, _ = align_pose(
+            gray_tgt, gray_src, depth_tgt.detach().repeat(S, 1, 1, 1), K.repeat(S, 1, 1),
+            torch.cat([T.detach() for T in src_T_tgt]), levels=len(iters), iterations=iters,
+            huber_delta=self.cfg.alignment_huber,
+        )  # fmt: skip
+        return list(refined.split(B))
+
+    def test_pose(
+        self, image_tgt: torch.Tensor, image_src: torch.Tensor, K: torch.Tensor, offset: int = -1
+    ) -> torch.Tensor:
+        """The ``src_T_tgt`` ``(B, 4, 4)`` the model uses at test time for one source: the pose
+        network's, refined by alignment on the predicted depth if ``test_alignment`` is on."""
+        src_T_tgt = self.poses(image_tgt, [image_src], [offset])
+        if not self.cfg.test_alignment:
+            return src_T_tgt[0]
+        disp = self.disparities(image_tgt, [image_src], src_T_tgt, K)[0]
+        depth = self._to_depth(disp, tuple(image_tgt.shape[-2:]))
+        return self.align(image_tgt, [image_src], depth, K, src_T_tgt)[0]
+
+    @staticmethod
+    def pose_distillation(
+        depth_tgt: torch.Tensor,
+        K: torch.Tensor,
+        src_T_tgt: Sequence[torch.Tensor],
+        targets: Sequence[torch.Tensor],
+    ) -> torch.Tensor:
+        """Mean L1 distance in pixels between the target pixels reprojected with ``src_T_tgt``
+        and with ``targets`` (detached) on the detached depth, over the pixels valid under the
+        targets: the pose network's distillation loss."""
+        depth = depth_tgt.detach()
+        terms = []
+        for T, T_ref in zip(src_T_tgt, targets):
+            uv, _ = reproject(depth, T, K)
+            uv_ref, valid = reproject(depth, T_ref.detach(), K)
+            m = valid.to(uv.dtype)
+            dist = (uv - uv_ref).abs().sum(1, keepdim=True)
+            terms.append((dist * m).sum() / m.sum().clamp(min=1.0))
+        return torch.stack(terms).mean()
 
     # ------------------------------------------------------------------ training
     def compute(self, batch: Mapping[str, Any]) -> tuple[ObjectiveOutput, dict[str, Any]]:
@@ -232,6 +323,10 @@ class SelfSupervisedDepthTask(nn.Module):
                 loss=loss, terms={"silog": loss.detach(), "counted": mask.float().mean()}, mask=mask
             )
             return sup, {"depth": depths[0], "motions": none, "src_T_tgt": src_T_tgt}
+        network_poses, distill = src_T_tgt, None
+        if self.cfg.pose_alignment and self.cfg.pose_source == "network":
+            src_T_tgt = self.align(image_tgt, images_src, depths[0], K, network_poses)
+            distill = self.pose_distillation(depths[0], K, network_poses, src_T_tgt)
         motions: list[torch.Tensor | None] = [None] * len(images_src)
         if self.cfg.use_motion and self.motion_active:
             motions = [
@@ -241,7 +336,11 @@ class SelfSupervisedDepthTask(nn.Module):
                 for src, T in zip(images_src, src_T_tgt)
             ]
         out = self.objective(image_tgt, images_src, depths, disps, src_T_tgt, K, motions)
-        return out, {"depth": depths[0], "motions": motions, "src_T_tgt": src_T_tgt}
+        if distill is not None:
+            out.loss = out.loss + self.cfg.pose_distillation * distill
+            out.terms["pose_distillation"] = distill.detach()
+        extra = {"depth": depths[0], "motions": motions, "src_T_tgt": src_T_tgt}
+        return out, {**extra, "network_src_T_tgt": network_poses}
 
     def training_step(
         self, batch: Mapping[str, Any], step_info: StepInfo

@@ -1,0 +1,406 @@
+"""Direct photometric pose alignment: the ego-motion that best explains a source image, given
+the target's depth.
+
+:func:`align_pose` minimises a robust photometric error over the six parameters of
+``src_T_tgt`` with batched Levenberg-Marquardt on se(3), coarse to fine over an image pyramid,
+with analytic Jacobians (forward-compositional: the source image's gradients are resampled at
+the warped pixels). It is the direct image alignment of DSO / LSD-SLAM and of the inverse
+compositional family (Baker & Matthews 2004; Lv et al. 2019), as a differentiable batched layer.
+No peer library has one: Kornia has feature-based pose only.
+
+Convention:
+    - the warp of :func:`dyna_geom.warping.warp`: target pixel ``p`` with depth ``D_t(p)``
+      back-projects to ``X_t``, lands at ``X_s = R X_t + t`` and samples the source at
+      ``proj(K X_s)`` (bilinear, ``align_corners=False``, integer pixel centres);
+    - the update is a left increment ``src_T_tgt <- [Exp(phi) | rho] src_T_tgt`` with
+      ``xi = (rho, phi)``, translation first;
+    - the cost is the mean Huber penalty of the per-channel residual
+      ``I_s(proj(K X_s)) - I_t(p)`` over the pixels that are valid (in front of the source
+      camera, inside the source image, ``valid`` and ``weights > 0``), weighted by ``weights``.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+from dataclasses import dataclass
+
+import torch
+import torch.nn.functional as F
+from kornia.filters import spatial_gradient
+from kornia.geometry.conversions import axis_angle_to_rotation_matrix
+
+from dyna_geom._checks import (
+    check_bchw,
+    check_finite,
+    check_intrinsics,
+    check_pose,
+    check_same_batch,
+    check_same_hw,
+)
+from dyna_geom.geometry import _GRID_LIMIT, ALIGN_CORNERS, _rays, scale_intrinsics
+
+__all__ = ["AlignmentInfo", "align_pose"]
+
+_EPS = 1e-3  # smallest source depth in front of the camera (as warp)
+
+
+@dataclass
+class AlignmentInfo:
+    """What :func:`align_pose` did, per batch item.
+
+    Attributes:
+        cost: ``(B,)`` the final robust cost at the finest level.
+        initial_cost: ``(B,)`` the cost of the initial pose at the finest level.
+        iterations: ``(B,)`` int64, iterations spent on the item over all levels (accepted and
+            rejected steps; none after it converged).
+        converged: ``(B,)`` bool: the stopping rule fired at the finest level. False for an
+            item with too few valid or textured pixels (it keeps its initial pose).
+        valid_fraction: ``(B,)`` the fraction of target pixels used at the final pose.
+        history: one ``(iterations + 1, B)`` tensor per level, coarsest first: the cost of the
+            current (accepted) pose after each iteration; it never rises.
+    """
+
+    cost: torch.Tensor
+    initial_cost: torch.Tensor
+    iterations: torch.Tensor
+    converged: torch.Tensor
+    valid_fraction: torch.Tensor
+    history: list[torch.Tensor]
+
+
+@dataclass
+class _Level:
+    """One pyramid level, flattened: target values, source stack, rays and per-pixel weights."""
+
+    image_tgt: torch.Tensor  # (B, C, N)
+    stack_src: torch.Tensor  # (B, 3C, h, w): the source and its x and y gradients
+    points_tgt: torch.Tensor  # (B, 3, N)
+    weights: torch.Tensor  # (B, 1, N)
+    K: torch.Tensor  # (B, 3, 3)
+    N: torch.Tensor  # (3, 3) pixel -> grid normalisation
+    size: tuple[int, int]
+
+
+@dataclass
+class _Linearisation:
+    """The cost at one pose and what a Gauss-Newton step needs there."""
+
+    cost: torch.Tensor  # (B,)
+    hessian: torch.Tensor  # (B, 6, 6)
+    gradient: torch.Tensor  # (B, 6)
+    count: torch.Tensor  # (B,) weight mass of the valid pixels
+
+
+def _pyramid_level(
+    image_tgt: torch.Tensor,
+    image_src: torch.Tensor,
+    depth_tgt: torch.Tensor,
+    K: torch.Tensor,
+    weights: torch.Tensor,
+    level: int,
+) -> _Level:
+    H, W = image_tgt.shape[-2:]
+    h, w = max(H >> level, 1), max(W >> level, 1)
+
+    def down(x: torch.Tensor) -> torch.Tensor:
+        return x if (h, w) == (H, W) else F.interpolate(x, size=(h, w), mode="area")
+
+    tgt, src, wts = down(image_tgt), down(image_src), down(weights)
+    # a coarse pixel is valid only where all the fine pixels it covers are
+    wts = torch.where(down((weights > 0).to(weights.dtype)) > 0.999, wts, torch.zeros_like(wts))
+    depth = down(depth_tgt)
+    K_l = scale_intrinsics(K, w / W, h / H) if (h, w) != (H, W) else K
+    grads = spatial_gradient(src, mode="diff", normalized=True)  # (B, C, 2, h, w)
+    B, C = src.shape[:2]
+    stack = torch.cat((src, grads[:, :, 0], grads[:, :, 1]), 1)
+    points = _rays(K_l, h, w) * depth.reshape(B, 1, h * w)
+    norm = torch.tensor(
+        [[2.0 / w, 0.0, 1.0 / w - 1.0], [0.0, 2.0 / h, 1.0 / h - 1.0], [0.0, 0.0, 1.0]],
+        device=K.device,
+        dtype=K.dtype,
+    )
+    return _Level(tgt.reshape(B, C, h * w), stack, points, wts.reshape(B, 1, h * w), K_l, norm, (h, w))
+
+
+def _huber(r: torch.Tensor, delta: float) -> tuple[torch.Tensor, torch.Tensor]:
+    """Huber penalty and its IRLS weight ``rho'(r) / r`` of residuals ``r``."""
+    a = r.abs()
+    quadratic = a <= delta
+    penalty = torch.where(quadratic, 0.5 * r * r, delta * (a - 0.5 * delta))
+    weight = torch.where(quadratic, torch.ones_like(a), delta / a.clamp(min=1e-12))
+    return penalty, weight
+
+
+def _linearise(lv: _Level, src_T_tgt: torch.Tensor, delta: float) -> _Linearisation:
+    """Warp at ``src_T_tgt``; the robust cost, the IRLS Hessian ``J^T W J`` and ``J^T W r``."""
+    B, C, n = lv.image_tgt.shape
+    h, w = lv.size
+    X = torch.matmul(src_T_tgt[:, :3, :3], lv.points_tgt) + src_T_tgt[:, :3, 3:]  # (B, 3, N)
+    z = X[:, 2:3]
+    zc = z.clamp(min=_EPS)
+    p = torch.matmul(lv.K, X) / zc  # (B, 3, N); row 2 is z / zc
+    uv = p[:, :2]
+    grid = torch.matmul(lv.N[:2, :2], uv) + lv.N[:2, 2:]
+    inside = (z > _EPS) & (grid.abs() <= 1.0).all(1, keepdim=True)
+    grid = grid.clamp(-_GRID_LIMIT, _GRID_LIMIT).transpose(1, 2).reshape(B, h, w, 2)
+    sampled = F.grid_sample(
+        lv.stack_src, grid, mode="bilinear", padding_mode="border", align_corners=ALIGN_CORNERS
+    ).reshape(B, 3, C, n)
+    r = sampled[:, 0] - lv.image_tgt  # (B, C, N)
+    weight_px = lv.weights * inside.to(r.dtype)  # (B, 1, N)
+    penalty, irls = _huber(r, delta)
+    count = weight_px.sum((1, 2)) * C
+    norm = count.clamp(min=1e-12)
+    cost = (penalty * weight_px).sum((1, 2)) / norm
+    J = _jacobian(X, uv, zc, lv.K, sampled[:, 1], sampled[:, 2]).reshape(B, 6, C * n)
+    Wr = (irls * weight_px).reshape(B, 1, C * n)
+    hessian = torch.bmm(J * Wr, J.transpose(1, 2)) / norm[:, None, None]
+    gradient = torch.bmm(J, (Wr * r.reshape(B, 1, C * n)).transpose(1, 2))[..., 0] / norm[:, None]
+    return _Linearisation(cost, hessian, gradient, count)
+
+
+def _jacobian(
+    X: torch.Tensor, uv: torch.Tensor, z: torch.Tensor, K: torch.Tensor, gx: torch.Tensor, gy: torch.Tensor
+) -> torch.Tensor:
+    """``d I_s(proj(K X_s)) / d xi`` ``(B, 6, C, N)`` for the left increment ``xi = (rho, phi)``.
+
+    ``d uv / d X_s = (K[:2] - uv e_z^T) / z`` chained with the image gradients ``gx, gy``
+    ``(B, C, N)`` gives ``a = d I / d X_s``; ``d X_s / d xi = [I | -[X_s]x]``, so the rotation
+    block is ``X_s x a``.
+    """
+    row_u = (K[:, 0, :, None] - uv[:, :1] * _E_Z.to(uv)) / z  # (B, 3, N)
+    row_v = (K[:, 1, :, None] - uv[:, 1:] * _E_Z.to(uv)) / z
+    ax, ay, az = (gx * row_u[:, k : k + 1] + gy * row_v[:, k : k + 1] for k in range(3))
+    x, y, zz = X[:, 0:1], X[:, 1:2], X[:, 2:3]
+    return torch.stack((ax, ay, az, y * az - zz * ay, zz * ax - x * az, x * ay - y * ax), 1)
+
+
+_E_Z = torch.tensor([0.0, 0.0, 1.0]).view(1, 3, 1)
+
+
+def _increment(xi: torch.Tensor) -> torch.Tensor:
+    """``[Exp(phi) | rho]`` ``(B, 4, 4)`` of steps ``xi = (rho, phi)`` ``(B, 6)``."""
+    T = torch.eye(4, device=xi.device, dtype=xi.dtype).repeat(xi.shape[0], 1, 1)
+    T[:, :3, :3] = axis_angle_to_rotation_matrix(xi[:, 3:])
+    T[:, :3, 3] = xi[:, :3]
+    return T
+
+
+def _solve(lin: _Linearisation, damping: torch.Tensor) -> torch.Tensor:
+    """The Levenberg-Marquardt step ``-(H + lambda diag(H))^-1 g`` in float64."""
+    H = lin.hessian.double()
+    diag = torch.diagonal(H, dim1=1, dim2=2)
+    scale = diag.amax(1, keepdim=True).clamp(min=1e-30)
+    A = H + torch.diag_embed(damping.double()[:, None] * diag + 1e-9 * scale)
+    return -torch.linalg.solve(A, lin.gradient.double()).to(lin.gradient.dtype)
+
+
+def _where(mask: torch.Tensor, a: _Linearisation, b: _Linearisation) -> _Linearisation:
+    m1, m2 = mask, mask[:, None]
+    return _Linearisation(
+        torch.where(m1, a.cost, b.cost),
+        torch.where(m2[:, :, None], a.hessian, b.hessian),
+        torch.where(m2, a.gradient, b.gradient),
+        torch.where(m1, a.count, b.count),
+    )
+
+
+def _align_level(
+    lv: _Level,
+    pose: torch.Tensor,
+    active: torch.Tensor,
+    iterations: int,
+    delta: float,
+    step_tol: float,
+    cost_tol: float,
+    translation_scale: torch.Tensor,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[torch.Tensor]]:
+    """LM iterations at one level; returns the pose, the items that converged, the iterations
+    spent per item and the cost history."""
+    B = pose.shape[0]
+    lin = _linearise(lv, pose, delta)
+    damping = torch.full((B,), 1e-4, device=pose.device, dtype=pose.dtype)
+    done = ~active
+    spent = torch.zeros(B, dtype=torch.long, device=pose.device)
+    history = [lin.cost]
+    for _ in range(iterations):
+        xi = _solve(lin, damping)
+        candidate = torch.matmul(_increment(xi), pose)
+        trial = _linearise(lv, candidate, delta)
+        accept = (trial.cost < lin.cost) & (trial.count >= 0.5 * lin.count) & (trial.count > 0) & ~done
+        small = (xi[:, 3:].norm(dim=1) < step_tol) & (
+            xi[:, :3].norm(dim=1) < step_tol * translation_scale
+        )
+        flat = (lin.cost - trial.cost).abs() <= cost_tol * lin.cost.clamp(min=1e-12)
+        spent = spent + (~done).long()
+        pose = torch.where(accept[:, None, None], candidate, pose)
+        lin = _where(accept, trial, lin)
+        damping = torch.where(accept, damping * 0.3, damping * 8.0).clamp(1e-8, 1e8)
+        done = done | ((small | flat) & ~done) | (damping >= 1e8)
+        history.append(lin.cost)
+        if bool(done.all()):
+            break
+    return pose, done & active, spent, history
+
+
+def _check_inputs(
+    image_tgt: torch.Tensor,
+    image_src: torch.Tensor,
+    depth_tgt: torch.Tensor,
+    K: torch.Tensor,
+    src_T_tgt_init: torch.Tensor,
+    valid: torch.Tensor | None,
+    weights: torch.Tensor | None,
+) -> None:
+    check_bchw(image_tgt, "image_tgt")
+    check_bchw(image_src, "image_src", channels=image_tgt.shape[1])
+    check_bchw(depth_tgt, "depth_tgt", channels=1)
+    named = [("image_tgt", image_tgt), ("image_src", image_src), ("depth_tgt", depth_tgt)]
+    if valid is not None:
+        if not isinstance(valid, torch.Tensor) or valid.dim() != 4 or valid.shape[1] != 1:
+            raise ValueError(f"valid must be a (B, 1, H, W) tensor, got {getattr(valid, 'shape', valid)}")
+        named.append(("valid", valid))
+    if weights is not None:
+        check_bchw(weights, "weights", channels=1)
+        check_finite(weights, "weights")
+        named.append(("weights", weights))
+    check_same_batch(named)
+    check_same_hw(named)
+    B = image_tgt.shape[0]
+    check_intrinsics(K, "K", batch=B)
+    check_pose(src_T_tgt_init, "src_T_tgt_init", batch=B)
+    for name, t in named[:3]:
+        check_finite(t, name)
+
+
+def align_pose(
+    image_tgt: torch.Tensor,
+    image_src: torch.Tensor,
+    depth_tgt: torch.Tensor,
+    K: torch.Tensor,
+    src_T_tgt_init: torch.Tensor,
+    *,
+    valid: torch.Tensor | None = None,
+    weights: torch.Tensor | None = None,
+    levels: int = 3,
+    iterations: int | Sequence[int] = 10,
+    huber_delta: float = 0.05,
+    step_tol: float = 1e-5,
+    cost_tol: float = 1e-5,
+    min_pixels: int = 32,
+    differentiable: bool = False,
+) -> tuple[torch.Tensor, AlignmentInfo]:
+    """Align ``image_src`` to ``image_tgt`` through the target depth: refine ``src_T_tgt``.
+
+    Args:
+        image_tgt: ``(B, C, H, W)`` target image in [0, 1].
+        image_src: ``(B, C, H, W)`` source image of the same camera.
+        depth_tgt: ``(B, 1, H, W)`` target depth (any consistent scale: the translation comes
+            out in the same scale).
+        K: ``(B, 3, 3)`` pixel intrinsics at this resolution.
+        src_T_tgt_init: ``(B, 4, 4)`` starting pose (e.g. a pose network's output).
+        valid: optional ``(B, 1, H, W)`` bool: target pixels that may be used.
+        weights: optional ``(B, 1, H, W)`` non-negative per-pixel weights (e.g. an auto-mask or
+            a static-scene probability).
+        levels: pyramid levels (1 = full resolution only); level ``k`` is ``2^k`` times smaller
+            (area averaging).
+        iterations: LM iterations per level, one number for all or one per level (coarsest
+            first).
+        huber_delta: the Huber threshold of the per-channel residual (image units).
+        step_tol: stop an item when its step is below this (radians; translation in units of
+            the median depth).
+        cost_tol: ... or when the relative cost change of a step is below this.
+        min_pixels: an item needs at least this many valid pixels at the finest level.
+        differentiable: keep the autograd graph through the iterations (gradients with respect
+            to the images, depth, K and the initial pose); default: detached inputs, no graph.
+
+    Returns:
+        ``(src_T_tgt, info)``: the refined ``(B, 4, 4)`` pose and an :class:`AlignmentInfo`.
+
+    Convention:
+        Solved in float32 (float64 for float64 inputs), with autocast off. Inputs must be
+        finite (checked); the output is never NaN. An item with fewer than ``min_pixels`` valid
+        pixels or without texture (a Gauss-Newton Hessian of zero) keeps its initial pose and
+        is flagged ``converged=False``. Each level starts LM afresh (damping 1e-4); a step is
+        accepted only if it lowers the cost, so ``info.history`` never rises within a level.
+
+    Example:
+        >>> from dyna_geom.geometry import pose_from_axis_angle
+        >>> from dyna_geom.warping import warp
+        >>> g = torch.linspace(0, 6.28, 64)
+        >>> img = (0.5 + 0.25 * torch.sin(g)[None, :] * torch.cos(1.3 * g)[:, None]).expand(1, 3, 64, 64)
+        >>> K = torch.tensor([[[50.0, 0.0, 31.5], [0.0, 50.0, 31.5], [0.0, 0.0, 1.0]]])
+        >>> depth = torch.full((1, 1, 64, 64), 5.0)
+        >>> true = pose_from_axis_angle(torch.tensor([[0.0, 0.01, 0.0]]), torch.tensor([[0.05, 0.0, 0.1]]))
+        >>> src, _ = warp(img, depth, torch.linalg.inv(true), K)  # the source seen from the true pose
+        >>> pose, info = align_pose(img, src, depth, K, torch.eye(4)[None], iterations=20)
+        >>> bool((pose[0, :3, 3] - true[0, :3, 3]).abs().max() < 5e-3), bool(info.converged[0])
+        (True, True)
+    """
+    _check_inputs(image_tgt, image_src, depth_tgt, K, src_T_tgt_init, valid, weights)
+    if levels < 1:
+        raise ValueError(f"levels must be >= 1, got {levels}")
+    iters = [iterations] * levels if isinstance(iterations, int) else list(iterations)
+    if len(iters) != levels or min(iters) < 0:
+        raise ValueError(f"iterations must be >= 0, one per level ({levels}), got {iterations}")
+    with torch.autocast(image_tgt.device.type, enabled=False), torch.set_grad_enabled(
+        differentiable and torch.is_grad_enabled()
+    ):
+        return _align(
+            image_tgt, image_src, depth_tgt, K, src_T_tgt_init, valid, weights, iters,
+            huber_delta, step_tol, cost_tol, min_pixels,
+        )  # fmt: skip
+
+
+def _align(
+    image_tgt: torch.Tensor,
+    image_src: torch.Tensor,
+    depth_tgt: torch.Tensor,
+    K: torch.Tensor,
+    init: torch.Tensor,
+    valid: torch.Tensor | None,
+    weights: torch.Tensor | None,
+    iters: list[int],
+    delta: float,
+    step_tol: float,
+    cost_tol: float,
+    min_pixels: int,
+) -> tuple[torch.Tensor, AlignmentInfo]:
+    dtype = torch.float64 if depth_tgt.dtype == torch.float64 else torch.float32
+    image_tgt, image_src, depth_tgt, K, init = (
+        x.to(dtype) for x in (image_tgt, image_src, depth_tgt, K, init)
+    )
+    wts = torch.ones_like(depth_tgt) if weights is None else weights.to(dtype).clamp(min=0)
+    if valid is not None:
+        wts = wts * valid.to(dtype)
+    wts = wts * (depth_tgt > 0).to(dtype)
+    B = init.shape[0]
+    translation_scale = depth_tgt.flatten(1).median(1).values.clamp(min=1e-6)
+    finest = _pyramid_level(image_tgt, image_src, depth_tgt, K, wts, 0)
+    start = _linearise(finest, init, delta)
+    usable = ((wts > 0).flatten(1).sum(1) >= min_pixels) & (
+        torch.diagonal(start.hessian, dim1=1, dim2=2).sum(1) > 1e-12
+    )
+    pose, spent, history = init, torch.zeros(B, dtype=torch.long, device=init.device), []
+    converged = torch.zeros(B, dtype=torch.bool, device=init.device)
+    for k, n in zip(range(len(iters) - 1, -1, -1), iters):
+        lv = finest if k == 0 else _pyramid_level(image_tgt, image_src, depth_tgt, K, wts, k)
+        pose, converged, used, hist = _align_level(
+            lv, pose, usable, n, delta, step_tol, cost_tol, translation_scale
+        )
+        spent, history = spent + used, [*history, torch.stack(hist)]
+    final = _linearise(finest, pose, delta)
+    # a coarse level may have wandered: keep whichever of the start and the result is better
+    better = usable & (final.cost <= start.cost)
+    pose = torch.where(better[:, None, None], pose, init)
+    cost = torch.where(better, final.cost, start.cost)
+    count = torch.where(better, final.count, start.count)
+    info = AlignmentInfo(
+        cost=cost,
+        initial_cost=start.cost,
+        iterations=spent,
+        converged=converged & better,
+        valid_fraction=count / (image_tgt.shape[1] * image_tgt.shape[-2] * image_tgt.shape[-1]),
+        history=history,
+    )
+    return pose, info
