@@ -41,12 +41,14 @@ from dyna_geom.engine.config import (
     to_dict,
 )
 from dyna_geom.engine.depth_task import SelfSupervisedDepthTask
+from dyna_geom.engine.distributed import barrier
 from dyna_geom.engine.recipe import (
     RowPrior,
     build_dataset,
     evaluate_depth,
     evaluate_pose,
     format_results_table,
+    parameter_device,
     pose_test_dataset,
 )
 from dyna_geom.engine.trainer import Trainer, seed_everything
@@ -134,8 +136,13 @@ def load_task(
 
 
 def _table_rows(label: str, summary: dict[str, Any]) -> dict[str, dict[str, dict[str, float]]]:
-    """Overall and (where the data has a region mask) dynamic-object rows of one model."""
+    """The rows of one model: ``overall``; where the data has a region mask, ``static`` (the
+    pixels outside it) and ``dynamic`` (inside it), both averaged per image like ``overall``, and
+    ``dyn (px)``, the dynamic pixels weighted equally."""
     rows = {"overall": summary["metrics"]}
+    static = summary.get("static")
+    if static and static.get("num_images", 0):
+        rows["static"] = static["per_image"]
     region = summary.get("region")
     if region and region.get("num_images", 0):
         rows["dynamic"] = region["per_image"]
@@ -143,7 +150,41 @@ def _table_rows(label: str, summary: dict[str, Any]) -> dict[str, dict[str, dict
     return {label: rows}
 
 
+def _evaluate_task(
+    task: SelfSupervisedDepthTask, test_set: Any, pose_set: Any, cfg: Any, network: bool = True
+) -> tuple[dict[str, Any], dict[str, Any] | None, dict[str, Any] | None]:
+    """Depth summary, test-time pose figures and (``network``) pose-network figures of
+    ``task``, evaluated on the device its parameters are on. Without ``task.test_pose`` the two
+    pose results are one; with ``network=False`` the third is ``None``."""
+    task.eval()
+    device = parameter_device(task)
+    depth = evaluate_depth(
+        task.predict_batch, test_set, cfg.eval, device=device, progress=cfg.train.progress
+    ).summary()
+    pose = evaluate_pose(task, pose_set, cfg.eval, device=device)
+    if not network:
+        return depth, pose, None
+    if not hasattr(task, "test_pose"):
+        return depth, pose, pose
+    return depth, pose, evaluate_pose(task, pose_set, cfg.eval, device=device, pose="network")
+
+
+def _print_pose(label: str, pose: dict[str, Any] | None, network: dict[str, Any] | None) -> None:
+    """The ego-motion line of the pose used at test time and, where its figures differ (a task
+    whose ``test_pose`` refines the network's), the pose network's own line."""
+    if pose is not None:
+        print(pose_line(label, pose))
+    same = json.dumps(pose, sort_keys=True) == json.dumps(network, sort_keys=True)  # NaN-safe
+    if network is not None and not same:
+        print(pose_line(f"pose network alone{label.removeprefix('ego-motion')}", network))
+
+
 def cmd_train(spec: RecipeSpec, args: argparse.Namespace) -> int:
+    """Train; then, on rank 0 only, evaluate on the training device, print, write the results.
+
+    Under torchrun every rank trains; the other ranks skip the evaluations and return after
+    :meth:`Trainer.fit` (the untrained evaluation before it holds them at a barrier).
+    """
     cfg = _make_config(spec, args.preset, args.config, args.overrides)
     if args.run_dir is not None:
         cfg = replace(cfg, run_dir=args.run_dir)
@@ -163,62 +204,65 @@ def cmd_train(spec: RecipeSpec, args: argparse.Namespace) -> int:
     pose_set = None if test_set is None else pose_test_dataset(cfg.data, test_set)
     seed_everything(cfg.train.seed)
     task = spec.build_task(cfg)
+    trainer = Trainer(task, train_set, val_set, cfg.train, run_dir, config=cfg, preset=cfg.preset)
     results: dict[str, Any] = {"recipe": spec.name, "preset": cfg.preset, "versions": _versions()}
     table: dict[str, dict[str, dict[str, float]]] = {}
     if test_set is not None and args.resume is None:
-        task.eval()
-        before = evaluate_depth(
-            task.predict_batch, test_set, cfg.eval, progress=cfg.train.progress
-        ).summary()
-        table.update(_table_rows("untrained (same network)", before))
-        results["untrained"] = before
-        results["untrained_pose"] = evaluate_pose(task, pose_set, cfg.eval)
+        task.to(trainer.dist.device)  # fit moves it there too; evaluate where it will train
+        if trainer.is_main:
+            before, results["untrained_pose"], _ = _evaluate_task(
+                task, test_set, pose_set, cfg, network=False
+            )
+            table.update(_table_rows("untrained (same network)", before))
+            results["untrained"] = before
+        barrier()
     t0 = time.perf_counter()
-    fit = Trainer(task, train_set, val_set, cfg.train, run_dir, config=cfg, preset=cfg.preset).fit(
+    fit = trainer.fit(
         resume=args.resume, overwrite=args.overwrite, allow_config_change=args.allow_config_change
     )
     results["train"] = {"seconds": time.perf_counter() - t0, "steps": fit.step, "epochs": fit.epoch,
                         "nonfinite_skipped": fit.nonfinite_skipped, "final": str(fit.final_path)}  # fmt: skip
-    if test_set is None:
+    if test_set is None or not trainer.is_main:
         return 0
-    task.eval()
-    trained = evaluate_depth(
-        task.predict_batch, test_set, cfg.eval, progress=cfg.train.progress
-    ).summary()
+    trained, results["pose"], results["pose_network"] = _evaluate_task(
+        task, test_set, pose_set, cfg
+    )
     results["trained"] = trained
-    results["pose"] = evaluate_pose(task, pose_set, cfg.eval)
     prior = RowPrior().fit(train_set)
-    prior_summary = evaluate_depth(prior, test_set, cfg.eval).summary()
-    results["row_prior"] = prior_summary
+    results["row_prior"] = evaluate_depth(prior, test_set, cfg.eval).summary()
     table = {
         **_table_rows(f"{spec.name} (trained)", trained),
         **table,
-        **_table_rows("row prior", prior_summary),
+        **_table_rows("row prior", results["row_prior"]),
     }
     results["protocol"] = to_dict(cfg.eval)
     results["config"] = to_dict(cfg)
-    text = format_results_table(table)
-    print(f"\n{spec.name}: {len(test_set)} test frames, frames {cfg.data.test_frame_ids}, "  # type: ignore[arg-type]
+    _report_train(spec, cfg, results, format_results_table(table), len(test_set))  # type: ignore[arg-type]
+    return 0
+
+
+def _report_train(
+    spec: RecipeSpec,
+    cfg: Any,
+    results: dict[str, Any],
+    text: str,
+    num_test: int,
+) -> None:
+    """Print the results of :func:`cmd_train` and write ``results.json`` / ``results.txt``."""
+    print(f"\n{spec.name}: {num_test} test frames, frames {cfg.data.test_frame_ids}, "
           f"{results['train']['steps']} steps in {results['train']['seconds'] / 60:.1f} min")  # fmt: skip
     print(text)
-    ratio = trained.get("ratio")
+    ratio = results["trained"].get("ratio")
     if ratio:
         print(
             f"median scaling ratio (trained): median {ratio['median']:.3f}, std/median {ratio['std_over_median']:.3f}"
         )
-    if results["pose"] is not None:
-        print(pose_line("ego-motion (trained)", results["pose"]))
-    if (
-        torch.distributed.is_available()
-        and torch.distributed.is_initialized()
-        and torch.distributed.get_rank() != 0
-    ):
-        return 0
+    _print_pose("ego-motion (trained)", results["pose"], results["pose_network"])
+    run_dir = Path(cfg.run_dir)
     run_dir.mkdir(parents=True, exist_ok=True)
     (run_dir / "results.json").write_text(json.dumps(results, indent=2, default=float))
     (run_dir / "results.txt").write_text(text + "\n")
     print(f"results: {run_dir / 'results.json'}")
-    return 0
 
 
 def pose_line(label: str, pose: dict[str, Any]) -> str:
@@ -235,22 +279,18 @@ def pose_line(label: str, pose: dict[str, Any]) -> str:
 def cmd_evaluate(spec: RecipeSpec, args: argparse.Namespace) -> int:
     task, cfg = load_task(spec, args.checkpoint, args.overrides)
     dataset = build_dataset(cfg.data, args.split)
-    summary = evaluate_depth(
-        task.predict_batch, dataset, cfg.eval, progress=cfg.train.progress
-    ).summary()
+    pose_set = pose_test_dataset(cfg.data) if args.split == "test" else None
+    summary, pose, pose_network = _evaluate_task(task, dataset, pose_set, cfg)
     print(format_results_table(_table_rows(spec.name, summary)))
-    pose = (
-        evaluate_pose(task, pose_test_dataset(cfg.data), cfg.eval) if args.split == "test" else None
-    )
-    if pose is not None:
-        print(pose_line("ego-motion", pose))
+    _print_pose("ego-motion", pose, pose_network)
     out = (
         Path(args.output)
         if args.output
         else resolve_model_file(args.checkpoint).parent / f"eval_{args.split}.json"
     )
     out.write_text(json.dumps({"recipe": spec.name, "split": args.split, "metrics": summary,
-                               "pose": pose, "protocol": to_dict(cfg.eval), "config": to_dict(cfg),
+                               "pose": pose, "pose_network": pose_network,
+                               "protocol": to_dict(cfg.eval), "config": to_dict(cfg),
                                "versions": _versions()}, indent=2, default=float))  # fmt: skip
     print(f"results: {out}")
     return 0

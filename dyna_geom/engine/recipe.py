@@ -31,6 +31,7 @@ __all__ = [
     "EvalConfig",
     "build_dataset",
     "build_objective",
+    "parameter_device",
     "evaluate_depth",
     "evaluate_pose",
     "build_motion_net",
@@ -267,20 +268,51 @@ def _collated(dataset: Dataset[Any], batch_size: int) -> DataLoader[Any]:
     )
 
 
+def parameter_device(module: torch.nn.Module) -> torch.device:
+    """The device of ``module``'s first parameter (or buffer); CPU for a module without any.
+
+    Example:
+        >>> parameter_device(torch.nn.Linear(2, 2)), parameter_device(torch.nn.Identity())
+        (device(type='cpu'), device(type='cpu'))
+    """
+    for t in (*module.parameters(), *module.buffers()):
+        return t.device
+    return torch.device("cpu")
+
+
+def _predictor_device(predict: Callable[..., Any]) -> torch.device:
+    owner = getattr(predict, "__self__", predict)  # a bound method's module, or a module
+    return parameter_device(owner) if isinstance(owner, torch.nn.Module) else torch.device("cpu")
+
+
 @torch.no_grad()
 def evaluate_depth(
     predict: Callable[[Mapping[str, Any]], torch.Tensor],
     dataset: Dataset[Any],
     cfg: EvalConfig,
-    device: torch.device | str = "cpu",
+    device: torch.device | str | None = None,
     region_key: str | None = "dynamic_mask",
     progress: bool = False,
 ) -> DepthEvaluator:
     """Run ``predict(batch) -> depth (B, 1, H, W)`` over ``dataset`` and accumulate the metrics.
 
     Items need ``"depth"`` ground truth; ``region_key`` (if the items have it) adds the region
-    rows (dynamic objects).
+    rows (dynamic objects) and their complement (the static scene).
+
+    Args:
+        predict: the predictor, e.g. ``task.predict_batch``.
+        dataset: the test split.
+        cfg: the protocol.
+        device: where the batches go; ``None``: the device of the parameters of the module
+            ``predict`` is a method of (``task.predict_batch``: the task's device), CPU for any
+            other callable (e.g. :class:`RowPrior`).
+        region_key: the items' region mask, ``None`` for none.
+        progress: a progress bar.
+
+    Returns:
+        The :class:`~dyna_geom.metrics.DepthEvaluator` (metrics accumulated on the CPU).
     """
+    device = _predictor_device(predict) if device is None else device
     ev = DepthEvaluator(
         protocol=cfg.protocol, median_scaling=cfg.median_scaling, min_depth=cfg.min_depth,
         max_depth=cfg.max_depth,
@@ -291,17 +323,15 @@ def evaluate_depth(
 
         loader = tqdm(loader, desc="evaluate", leave=False)  # type: ignore[assignment]
     for batch in loader:
-        batch = {k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
         if "depth" not in batch:
             raise ValueError("evaluation needs ground truth: the dataset items have no 'depth'")
-        pred = predict(batch)
+        gt = batch["depth"]  # ground truth and masks stay on the CPU, where the metrics are
         region = batch.get(region_key) if region_key else None
-        gt = batch["depth"]
-        gt = [g.float().cpu() for g in gt] if isinstance(gt, list) else gt.float().cpu()
+        moved = {k: (v.to(device) if isinstance(v, torch.Tensor) else v) for k, v in batch.items()}
+        pred = predict(moved)
+        gt = [g.float() for g in gt] if isinstance(gt, list) else gt.float()
         if region is not None:
-            region = (
-                [r.cpu() > 0.5 for r in region] if isinstance(region, list) else region.cpu() > 0.5
-            )
+            region = [r > 0.5 for r in region] if isinstance(region, list) else region > 0.5
         ev.update(pred.float().cpu(), gt, region=region)
     return ev
 
@@ -329,13 +359,32 @@ def evaluate_pose(
     task: SelfSupervisedDepthTask,
     dataset: Dataset[Any] | None,
     cfg: EvalConfig,
-    device: torch.device | str = "cpu",
+    device: torch.device | str | None = None,
+    pose: Literal["test", "network"] = "test",
 ) -> dict[str, Any] | None:
-    """The pose network's ego-motion on ``dataset`` (from :func:`pose_test_dataset`) against
-    the true poses: :meth:`dyna_geom.metrics.PoseEvaluator.summary`'s figures for the
-    (target, previous frame) pairs. ``None`` without a dataset, without true poses
-    (``batch["pose"]``) or where the task does not use its pose network
-    (``task.pose_source="ground_truth"``).
+    """The ego-motion of ``task`` on ``dataset`` (from :func:`pose_test_dataset`) against the
+    true poses: :meth:`dyna_geom.metrics.PoseEvaluator.summary`'s figures for the (target,
+    previous frame) pairs.
+
+    Args:
+        task: the task.
+        dataset: the pairs; ``None`` for none.
+        cfg: the evaluation settings (batch size).
+        device: where the frames go; ``None``: the device of the task's parameters.
+        pose: ``"test"``: the pose the model uses at test time,
+            ``task.test_pose(image_tgt, image_src, K, -1)`` where the task has that method
+            (network pose, possibly refined), else the pose network's; ``"network"``: the pose
+            network alone, ``task.motion_net.pose(image_tgt, image_src,
+            source_before_target=True)``.
+
+    Returns:
+        The figures; ``None`` without a dataset, without true poses (``batch["pose"]``) or
+        where the task does not use its pose network (``task.pose_source="ground_truth"``).
+
+    Convention:
+        Everything runs under ``torch.no_grad``, ``test_pose`` included (an alignment with
+        analytic Jacobians needs no autograd; one that does turns it on itself). ``test_pose``
+        returns ``src_T_tgt`` ``(B, 4, 4)`` on the frames' device.
     """
     if dataset is None or task.cfg.pose_source != "network":
         return None
@@ -343,12 +392,18 @@ def evaluate_pose(
     if -1 not in ids:
         return None
     source = ids.index(-1) - 1  # index among the sources
+    device = parameter_device(task) if device is None else device
+    test_pose = getattr(task, "test_pose", None) if pose == "test" else None
     ev = PoseEvaluator()
     for batch in _collated(dataset, cfg.batch_size):
         if "pose" not in batch:
             return None
         images = batch["image"].to(device)
-        pred = task.motion_net.pose(images[:, 0], images[:, 1 + source], source_before_target=True)
+        image_tgt, image_src = images[:, 0], images[:, 1 + source]
+        if test_pose is not None:
+            pred = test_pose(image_tgt, image_src, batch["K"].to(device), -1)
+        else:
+            pred = task.motion_net.pose(image_tgt, image_src, source_before_target=True)
         ev.update(pred, batch["pose"][:, source])
     return ev.summary()
 

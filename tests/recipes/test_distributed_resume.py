@@ -5,7 +5,8 @@ batch coupling; these prove the real recipe through its command line:
 
 - ``torchrun --nproc_per_node 2`` (Gloo, CPU) of ``recipes/dyna_depthformer.py train --preset
   smoke``: both ranks end with bit-identical parameters, each rank saw a different shard and
-  together they consumed exactly the 1-process run's global batches, only rank 0 wrote files,
+  together they consumed exactly the 1-process run's global batches, only rank 0 evaluated
+  (on the device of the task's parameters) and wrote files,
   and the loss curve equals the 1-process run with the same global batch within 2 % (measured:
   <= 0.2 %). Not bit-exact by design: BatchNorm normalises over the per-rank batch (1 item per
   rank against 2 in one process; ``SyncBatchNorm`` is GPU-only in PyTorch) and the objective's
@@ -22,6 +23,7 @@ Run time: about 80 s on 2 CPU cores (two processes per torchrun).
 from __future__ import annotations
 
 import csv
+import json
 import os
 import signal
 import subprocess
@@ -38,7 +40,7 @@ ENV = dict(os.environ, OMP_NUM_THREADS="1", MKL_NUM_THREADS="1")
 TORCHRUN = [sys.executable, "-m", "torch.distributed.run", "--standalone", "--nproc_per_node", "2"]
 # augmentation off: it draws from the per-rank torch RNG, which differs by design between a
 # 2-process and a 1-process run; log every step to compare the loss curves.
-DDP_ARGS = ["train", "--preset", "smoke", "--no-eval", "train.batch_size=2", "train.max_steps=2",
+DDP_ARGS = ["train", "--preset", "smoke", "train.batch_size=2", "train.max_steps=2",
             "data.augment=false", "train.log_every=1"]  # fmt: skip
 
 # Instruments the recipe's own command line (run as __main__ exactly as `python recipes/...`):
@@ -73,8 +75,21 @@ def fit(self, *args, **kwargs):
     return result
 
 
+import dyna_geom.engine.cli as cli
+
+_evaluate_depth = cli.evaluate_depth
+
+
+def evaluate_depth(predict, *args, **kwargs):
+    os.makedirs(dump, exist_ok=True)
+    with open(os.path.join(dump, f"evaluated_rank{rank}.txt"), "a") as fh:
+        fh.write(f"{type(getattr(predict, '__self__', predict)).__name__} {kwargs.get('device')}\\n")
+    return _evaluate_depth(predict, *args, **kwargs)
+
+
 SelfSupervisedDepthTask.training_step = training_step
 Trainer.fit = fit
+cli.evaluate_depth = evaluate_depth
 sys.argv = [recipe, *(a.replace("{rank}", str(rank)) for a in argv)]
 runpy.run_path(recipe, run_name="__main__")
 """
@@ -129,11 +144,24 @@ def test_torchrun_two_processes_smoke(ddp_runs: Path) -> None:
         assert len(a) == len(b) == 1 and not set(a) & set(b)
         assert sorted(a + b) == sorted(s)
 
-    # only rank 0 wrote files: config, logs, checkpoint, final model (+ validation picture)
+    # only rank 0 evaluated (the untrained and the trained network on the device of their
+    # parameters, then the row prior) and wrote files: config, logs, checkpoint, final model,
+    # results (+ validation picture)
+    assert not (two / "dump" / "evaluated_rank1.txt").exists()
+    evaluated = (two / "dump" / "evaluated_rank0.txt").read_text().splitlines()
+    assert evaluated == ["SelfSupervisedDepthTask cpu"] * 2 + ["RowPrior None"], evaluated
     assert not (two / "run1").exists()
     files = _files(two / "run0")
-    assert {"config.yaml", "train.csv", "final.pt", "checkpoints/latest.pt"} <= files
+    assert {
+        "config.yaml",
+        "train.csv",
+        "final.pt",
+        "checkpoints/latest.pt",
+        "results.json",
+    } <= files
     assert files == _files(one / "run0")
+    results = json.loads((two / "run0" / "results.json").read_text())
+    assert all("static" in results[m] for m in ("trained", "untrained", "row_prior"))
 
     # the final model loads into the recipe's task (strictly: every key matches)
     from dyna_geom.engine.cli import load_task

@@ -13,6 +13,7 @@ import pytest
 import torch
 
 from dyna_geom.engine.config import ConfigError, apply_overrides
+from dyna_geom.engine.depth_task import SelfSupervisedDepthTask
 from dyna_geom.engine.recipe import build_dataset
 from dyna_geom.nn import CoarseDepthHead, DeformableSelfAttention, TemporalCrossAttention
 
@@ -60,14 +61,25 @@ def test_train_writes_run_folder_and_results(trained_run: tuple[ModuleType, Path
         assert set(m) >= {"abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3"}
         assert all(v == v for v in m.values())  # no NaN
         assert res[model]["region"]["num_images"] > 0  # dynamic-object rows exist
+        static = res[model]["static"]  # the pixels outside the moving objects
+        assert static["num_images"] == res[model]["num_images"]
+        assert static["num_pixels"] + res[model]["region"]["num_pixels"] == res[model]["num_pixels"]
+        assert all(v == v for v in static["per_image"].values())
+        assert set(static["per_image"]) == set(m) == set(static["pixel_weighted"])
     assert res["train"]["steps"] == 3
     for key in ("pose", "untrained_pose"):  # the pose network against the true poses
         pose = res[key]
         assert pose["num_pairs"] == res["trained"]["num_images"]
         assert 0.0 <= pose["rot_deg_median"] < 180.0 and pose["gt_rot_deg_median"] > 0.0
         assert -1.0 <= pose["speed_corr"] <= 1.0 and pose["gt_speed_spread"] > 0.0
+    if not hasattr(SelfSupervisedDepthTask, "test_pose"):  # the network's pose is the one used
+        assert res["pose_network"] == res["pose"]
     assert res["protocol"]["protocol"] == "none" and "versions" in res
-    assert "AbsRel" in (run / "results.txt").read_text()
+    table = (run / "results.txt").read_text()
+    assert "AbsRel" in table
+    for model in (f"{mod.SPEC.name} (trained)", "untrained (same network)", "row prior"):
+        regions = [line.split()[-8] for line in table.splitlines() if line.startswith(model)]
+        assert regions[:2] == ["overall", "static"] and "dynamic" in regions, regions
 
 
 @pytest.mark.slow
@@ -82,6 +94,43 @@ def test_evaluate_reloads_the_trained_model(
     assert ev["metrics"]["metrics"]["abs_rel"] == pytest.approx(trained["abs_rel"], rel=1e-6)
     pose = json.loads((run / "results.json").read_text())["pose"]
     assert ev["pose"]["speed_corr"] == pytest.approx(pose["speed_corr"], rel=1e-6, abs=1e-9)
+    assert ev["metrics"]["static"]["num_images"] == ev["metrics"]["num_images"]
+
+
+@pytest.mark.slow
+def test_evaluate_reports_test_time_pose_and_pose_network(
+    trained_run: tuple[ModuleType, Path],
+    tmp_path: Path,
+    monkeypatch: pytest.MonkeyPatch,
+    capsys: pytest.CaptureFixture[str],
+) -> None:
+    """A task with ``test_pose`` (here: the network's pose, shifted sideways) is scored on it;
+    the pose network alone is reported beside it."""
+    mod, run = trained_run
+    calls: list[tuple[tuple[int, ...], tuple[int, ...], int]] = []
+
+    def test_pose(self, image_tgt, image_src, K, offset):  # type: ignore[no-untyped-def]
+        calls.append((tuple(image_tgt.shape), tuple(K.shape), offset))
+        src_T_tgt = self.motion_net.pose(image_tgt, image_src, source_before_target=True)
+        return src_T_tgt + torch.tensor(
+            [[0.0, 0, 0, 0.3], [0, 0, 0, 0], [0, 0, 0, 0], [0, 0, 0, 0]]
+        )
+
+    monkeypatch.setattr(SelfSupervisedDepthTask, "test_pose", test_pose, raising=False)
+    out = tmp_path / "eval.json"
+    capsys.readouterr()
+    assert mod.main(mod.SPEC, ["evaluate", "--checkpoint", str(run), "--output", str(out)]) == 0
+    printed = capsys.readouterr().out
+    ev = json.loads(out.read_text())
+    network = json.loads((run / "results.json").read_text())["pose_network"]
+    assert calls and all(c[1][1:] == (3, 3) and c[2] == -1 for c in calls)
+    assert sum(c[0][0] for c in calls) == ev["pose"]["num_pairs"]
+    assert ev["pose_network"]["dir_deg_median"] == pytest.approx(
+        network["dir_deg_median"], rel=1e-6
+    )
+    assert ev["pose"]["dir_deg_median"] != pytest.approx(network["dir_deg_median"], rel=1e-3)
+    lines = [line for line in printed.splitlines() if "(t, t-1) pairs" in line]
+    assert [line.split(",")[0] for line in lines] == ["ego-motion", "pose network alone"]
 
 
 # ---------------------------------------------------------------- ablation switches
