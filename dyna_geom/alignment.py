@@ -37,7 +37,13 @@ from dyna_geom._checks import (
     check_same_batch,
     check_same_hw,
 )
-from dyna_geom.geometry import _GRID_LIMIT, ALIGN_CORNERS, _rays, scale_intrinsics
+from dyna_geom.geometry import (
+    _GRID_LIMIT,
+    ALIGN_CORNERS,
+    _homogeneous_pixels,
+    _rays,
+    scale_intrinsics,
+)
 
 __all__ = ["AlignmentInfo", "align_pose"]
 
@@ -73,7 +79,8 @@ class _Level:
     """One pyramid level, flattened: target values, source stack, rays and per-pixel weights."""
 
     image_tgt: torch.Tensor  # (B, C, N)
-    stack_src: torch.Tensor  # (B, 3C, h, w): the source and its x and y gradients
+    stack_src: torch.Tensor  # (B, 3C, h, w): the source and its x, y gradients (forward)
+    jacobian_tgt: torch.Tensor | None  # (B, 6, C*N): the target's Jacobian (inverse)
     points_tgt: torch.Tensor  # (B, 3, N)
     weights: torch.Tensor  # (B, 1, N)
     K: torch.Tensor  # (B, 3, 3)
@@ -98,6 +105,7 @@ def _pyramid_level(
     K: torch.Tensor,
     weights: torch.Tensor,
     level: int,
+    inverse: bool,
 ) -> _Level:
     H, W = image_tgt.shape[-2:]
     h, w = max(H >> level, 1), max(W >> level, 1)
@@ -110,16 +118,27 @@ def _pyramid_level(
     wts = torch.where(down((weights > 0).to(weights.dtype)) > 0.999, wts, torch.zeros_like(wts))
     depth = down(depth_tgt)
     K_l = scale_intrinsics(K, w / W, h / H) if (h, w) != (H, W) else K
-    grads = spatial_gradient(src, mode="diff", normalized=True)  # (B, C, 2, h, w)
     B, C = src.shape[:2]
-    stack = torch.cat((src, grads[:, :, 0], grads[:, :, 1]), 1)
     points = _rays(K_l, h, w) * depth.reshape(B, 1, h * w)
+    jacobian = None
+    if inverse:
+        g = spatial_gradient(tgt, mode="diff", normalized=True).reshape(B, C, 2, h * w)
+        uv = _homogeneous_pixels(h, w, K.device, K.dtype)[..., :2].transpose(1, 2)
+        z = points[:, 2:].clamp(min=_EPS)
+        jacobian = _jacobian(points, uv, z, K_l, g[:, :, 0], g[:, :, 1]).reshape(B, 6, C * h * w)
+        stack = src
+    else:
+        grads = spatial_gradient(src, mode="diff", normalized=True)  # (B, C, 2, h, w)
+        stack = torch.cat((src, grads[:, :, 0], grads[:, :, 1]), 1)
     norm = torch.tensor(
         [[2.0 / w, 0.0, 1.0 / w - 1.0], [0.0, 2.0 / h, 1.0 / h - 1.0], [0.0, 0.0, 1.0]],
         device=K.device,
         dtype=K.dtype,
     )
-    return _Level(tgt.reshape(B, C, h * w), stack, points, wts.reshape(B, 1, h * w), K_l, norm, (h, w))
+    return _Level(
+        tgt.reshape(B, C, h * w), stack, jacobian, points, wts.reshape(B, 1, h * w), K_l, norm,
+        (h, w),
+    )  # fmt: skip
 
 
 def _huber(r: torch.Tensor, delta: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -145,14 +164,17 @@ def _linearise(lv: _Level, src_T_tgt: torch.Tensor, delta: float) -> _Linearisat
     grid = grid.clamp(-_GRID_LIMIT, _GRID_LIMIT).transpose(1, 2).reshape(B, h, w, 2)
     sampled = F.grid_sample(
         lv.stack_src, grid, mode="bilinear", padding_mode="border", align_corners=ALIGN_CORNERS
-    ).reshape(B, 3, C, n)
+    ).reshape(B, -1, C, n)
     r = sampled[:, 0] - lv.image_tgt  # (B, C, N)
     weight_px = lv.weights * inside.to(r.dtype)  # (B, 1, N)
     penalty, irls = _huber(r, delta)
     count = weight_px.sum((1, 2)) * C
     norm = count.clamp(min=1e-12)
     cost = (penalty * weight_px).sum((1, 2)) / norm
-    J = _jacobian(X, uv, zc, lv.K, sampled[:, 1], sampled[:, 2]).reshape(B, 6, C * n)
+    if lv.jacobian_tgt is None:
+        J = _jacobian(X, uv, zc, lv.K, sampled[:, 1], sampled[:, 2]).reshape(B, 6, C * n)
+    else:
+        J = lv.jacobian_tgt
     Wr = (irls * weight_px).reshape(B, 1, C * n)
     hessian = torch.bmm(J * Wr, J.transpose(1, 2)) / norm[:, None, None]
     gradient = torch.bmm(J, (Wr * r.reshape(B, 1, C * n)).transpose(1, 2))[..., 0] / norm[:, None]
@@ -160,7 +182,12 @@ def _linearise(lv: _Level, src_T_tgt: torch.Tensor, delta: float) -> _Linearisat
 
 
 def _jacobian(
-    X: torch.Tensor, uv: torch.Tensor, z: torch.Tensor, K: torch.Tensor, gx: torch.Tensor, gy: torch.Tensor
+    X: torch.Tensor,
+    uv: torch.Tensor,
+    z: torch.Tensor,
+    K: torch.Tensor,
+    gx: torch.Tensor,
+    gy: torch.Tensor,
 ) -> torch.Tensor:
     """``d I_s(proj(K X_s)) / d xi`` ``(B, 6, C, N)`` for the left increment ``xi = (rho, phi)``.
 
@@ -186,13 +213,26 @@ def _increment(xi: torch.Tensor) -> torch.Tensor:
     return T
 
 
-def _solve(lin: _Linearisation, damping: torch.Tensor) -> torch.Tensor:
-    """The Levenberg-Marquardt step ``-(H + lambda diag(H))^-1 g`` in float64."""
-    H = lin.hessian.double()
+def _increment_inverse(xi: torch.Tensor) -> torch.Tensor:
+    """The inverse ``[R^T | -R^T rho]`` of :func:`_increment`."""
+    T = _increment(xi)
+    R_t = T[:, :3, :3].transpose(1, 2).clone()
+    # rho from xi, not from a view of T: autograd saves it, and T is written in place below
+    T[:, :3, 3] = -torch.matmul(R_t, xi[:, :3, None])[..., 0]
+    T[:, :3, :3] = R_t
+    return T
+
+
+def _solve(lin: _Linearisation, damping: torch.Tensor, free: torch.Tensor) -> torch.Tensor:
+    """The Levenberg-Marquardt step ``-(H + lambda diag(H))^-1 g`` in float64 over the free
+    parameters ``free`` ``(6,)`` bool (the others stay 0)."""
+    f = free.double()
+    H = lin.hessian.double() * f[:, None] * f[None, :]
     diag = torch.diagonal(H, dim1=1, dim2=2)
     scale = diag.amax(1, keepdim=True).clamp(min=1e-30)
-    A = H + torch.diag_embed(damping.double()[:, None] * diag + 1e-9 * scale)
-    return -torch.linalg.solve(A, lin.gradient.double()).to(lin.gradient.dtype)
+    A = H + torch.diag_embed(damping.double()[:, None] * diag + 1e-9 * scale + (1 - f))
+    step = -torch.linalg.solve(A, lin.gradient.double() * f)
+    return step.to(lin.gradient.dtype)
 
 
 def _where(mask: torch.Tensor, a: _Linearisation, b: _Linearisation) -> _Linearisation:
@@ -214,6 +254,7 @@ def _align_level(
     step_tol: float,
     cost_tol: float,
     translation_scale: torch.Tensor,
+    free: torch.Tensor,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[torch.Tensor]]:
     """LM iterations at one level; returns the pose, the items that converged, the iterations
     spent per item and the cost history."""
@@ -224,10 +265,15 @@ def _align_level(
     spent = torch.zeros(B, dtype=torch.long, device=pose.device)
     history = [lin.cost]
     for _ in range(iterations):
-        xi = _solve(lin, damping)
-        candidate = torch.matmul(_increment(xi), pose)
+        xi = _solve(lin, damping, free)
+        if lv.jacobian_tgt is None:  # forward compositional: src_T_tgt <- inc(xi) src_T_tgt
+            candidate = torch.matmul(_increment(xi), pose)
+        else:  # inverse compositional: src_T_tgt <- src_T_tgt inc(-xi)^-1
+            candidate = torch.matmul(pose, _increment_inverse(-xi))
         trial = _linearise(lv, candidate, delta)
-        accept = (trial.cost < lin.cost) & (trial.count >= 0.5 * lin.count) & (trial.count > 0) & ~done
+        accept = (
+            (trial.cost < lin.cost) & (trial.count >= 0.5 * lin.count) & (trial.count > 0) & ~done
+        )
         small = (xi[:, 3:].norm(dim=1) < step_tol) & (
             xi[:, :3].norm(dim=1) < step_tol * translation_scale
         )
@@ -258,7 +304,9 @@ def _check_inputs(
     named = [("image_tgt", image_tgt), ("image_src", image_src), ("depth_tgt", depth_tgt)]
     if valid is not None:
         if not isinstance(valid, torch.Tensor) or valid.dim() != 4 or valid.shape[1] != 1:
-            raise ValueError(f"valid must be a (B, 1, H, W) tensor, got {getattr(valid, 'shape', valid)}")
+            raise ValueError(
+                f"valid must be a (B, 1, H, W) tensor, got {getattr(valid, 'shape', valid)}"
+            )
         named.append(("valid", valid))
     if weights is not None:
         check_bchw(weights, "weights", channels=1)
@@ -288,6 +336,8 @@ def align_pose(
     step_tol: float = 1e-5,
     cost_tol: float = 1e-5,
     min_pixels: int = 32,
+    estimate_translation: bool = True,
+    method: str = "inverse",
     differentiable: bool = False,
 ) -> tuple[torch.Tensor, AlignmentInfo]:
     """Align ``image_src`` to ``image_tgt`` through the target depth: refine ``src_T_tgt``.
@@ -311,6 +361,12 @@ def align_pose(
             the median depth).
         cost_tol: ... or when the relative cost change of a step is below this.
         min_pixels: an item needs at least this many valid pixels at the finest level.
+        estimate_translation: ``False`` refines the rotation only (the increment's ``rho`` is
+            0, so the translation keeps its norm), e.g. while the depth is still too crude to
+            tell the translation.
+        method: ``"inverse"`` compositional (the Jacobian of the target image, computed once
+            per level; Baker & Matthews) or ``"forward"`` compositional (the source image's
+            gradients resampled at every iteration; exact for a depth attached to the target).
         differentiable: keep the autograd graph through the iterations (gradients with respect
             to the images, depth, K and the initial pose); default: detached inputs, no graph.
 
@@ -340,15 +396,18 @@ def align_pose(
     _check_inputs(image_tgt, image_src, depth_tgt, K, src_T_tgt_init, valid, weights)
     if levels < 1:
         raise ValueError(f"levels must be >= 1, got {levels}")
+    if method not in ("inverse", "forward"):
+        raise ValueError(f"method must be 'inverse' or 'forward', got {method!r}")
     iters = [iterations] * levels if isinstance(iterations, int) else list(iterations)
     if len(iters) != levels or min(iters) < 0:
         raise ValueError(f"iterations must be >= 0, one per level ({levels}), got {iterations}")
-    with torch.autocast(image_tgt.device.type, enabled=False), torch.set_grad_enabled(
-        differentiable and torch.is_grad_enabled()
+    with (
+        torch.autocast(image_tgt.device.type, enabled=False),
+        torch.set_grad_enabled(differentiable and torch.is_grad_enabled()),
     ):
         return _align(
             image_tgt, image_src, depth_tgt, K, src_T_tgt_init, valid, weights, iters,
-            huber_delta, step_tol, cost_tol, min_pixels,
+            huber_delta, step_tol, cost_tol, min_pixels, estimate_translation, method == "inverse",
         )  # fmt: skip
 
 
@@ -365,6 +424,8 @@ def _align(
     step_tol: float,
     cost_tol: float,
     min_pixels: int,
+    estimate_translation: bool,
+    inverse: bool,
 ) -> tuple[torch.Tensor, AlignmentInfo]:
     dtype = torch.float64 if depth_tgt.dtype == torch.float64 else torch.float32
     image_tgt, image_src, depth_tgt, K, init = (
@@ -375,8 +436,9 @@ def _align(
         wts = wts * valid.to(dtype)
     wts = wts * (depth_tgt > 0).to(dtype)
     B = init.shape[0]
+    free = torch.tensor([estimate_translation] * 3 + [True] * 3, device=init.device)
     translation_scale = depth_tgt.flatten(1).median(1).values.clamp(min=1e-6)
-    finest = _pyramid_level(image_tgt, image_src, depth_tgt, K, wts, 0)
+    finest = _pyramid_level(image_tgt, image_src, depth_tgt, K, wts, 0, inverse)
     start = _linearise(finest, init, delta)
     usable = ((wts > 0).flatten(1).sum(1) >= min_pixels) & (
         torch.diagonal(start.hessian, dim1=1, dim2=2).sum(1) > 1e-12
@@ -384,9 +446,13 @@ def _align(
     pose, spent, history = init, torch.zeros(B, dtype=torch.long, device=init.device), []
     converged = torch.zeros(B, dtype=torch.bool, device=init.device)
     for k, n in zip(range(len(iters) - 1, -1, -1), iters):
-        lv = finest if k == 0 else _pyramid_level(image_tgt, image_src, depth_tgt, K, wts, k)
+        lv = (
+            finest
+            if k == 0
+            else _pyramid_level(image_tgt, image_src, depth_tgt, K, wts, k, inverse)
+        )
         pose, converged, used, hist = _align_level(
-            lv, pose, usable, n, delta, step_tol, cost_tol, translation_scale
+            lv, pose, usable, n, delta, step_tol, cost_tol, translation_scale, free
         )
         spent, history = spent + used, [*history, torch.stack(hist)]
     final = _linearise(finest, pose, delta)

@@ -91,6 +91,13 @@ class TaskConfig:
         alignment_iterations: Levenberg-Marquardt iterations per pyramid level, coarsest
             first (its length is the number of levels).
         alignment_huber: the Huber threshold of the alignment's photometric residual.
+        alignment_rotation_steps: for this many first steps the training alignment refines
+            the rotation only (the translation stays the network's), while the depth is too
+            crude to tell the translation.
+        alignment_keep_scale: rescale the refined translations of a training batch so that
+            their mean norm is the pose network's (the relative speeds stay the alignment's):
+            this fixes the global scale, which the photometric loss cannot see once the pose
+            follows the depth.
         pose_distillation: weight of the distillation term: the mean distance in pixels
             between the target pixels reprojected with the network's pose and with the refined
             pose (on the detached depth; only the pose network gets its gradient).
@@ -113,6 +120,8 @@ class TaskConfig:
     test_alignment: bool = False
     alignment_iterations: tuple[int, ...] = (10, 10, 5)
     alignment_huber: float = 0.01
+    alignment_rotation_steps: int = 0
+    alignment_keep_scale: bool = True
     pose_distillation: float = 0.01
 
     def __post_init__(self) -> None:
@@ -178,6 +187,7 @@ class SelfSupervisedDepthTask(nn.Module):
         self.test_frame_ids = tuple(test_frame_ids)
         self.pose_frozen = False
         self.motion_active = cfg.use_motion and cfg.motion_start_step == 0
+        self.align_translation = cfg.alignment_rotation_steps == 0
 
     # ------------------------------------------------------------------ inference graph
     def poses(
@@ -245,6 +255,7 @@ class SelfSupervisedDepthTask(nn.Module):
         depth_tgt: torch.Tensor,
         K: torch.Tensor,
         src_T_tgt: Sequence[torch.Tensor],
+        estimate_translation: bool = True,
     ) -> list[torch.Tensor]:
         """The poses refined by :func:`~dyna_geom.alignment.align_pose` on ``depth_tgt``
         (detached), all sources in one batched solve on the grey images."""
@@ -255,9 +266,25 @@ class SelfSupervisedDepthTask(nn.Module):
         refined, _ = align_pose(
             gray_tgt, gray_src, depth_tgt.detach().repeat(S, 1, 1, 1), K.repeat(S, 1, 1),
             torch.cat([T.detach() for T in src_T_tgt]), levels=len(iters), iterations=iters,
-            huber_delta=self.cfg.alignment_huber,
+            huber_delta=self.cfg.alignment_huber, estimate_translation=estimate_translation,
         )  # fmt: skip
         return list(refined.split(B))
+
+    @staticmethod
+    def keep_scale(
+        refined: Sequence[torch.Tensor], reference: Sequence[torch.Tensor]
+    ) -> list[torch.Tensor]:
+        """``refined`` poses with their translations scaled so that their mean norm over all
+        items and sources equals that of ``reference`` (detached)."""
+        norm_ref = torch.stack([T[:, :3, 3].detach().norm(dim=1) for T in reference]).mean()
+        norm = torch.stack([T[:, :3, 3].norm(dim=1) for T in refined]).mean()
+        ratio = norm_ref / norm.clamp(min=1e-12)
+        out = []
+        for T in refined:
+            T = T.clone()
+            T[:, :3, 3] = T[:, :3, 3] * ratio
+            out.append(T)
+        return out
 
     def test_pose(
         self, image_tgt: torch.Tensor, image_src: torch.Tensor, K: torch.Tensor, offset: int = -1
@@ -325,7 +352,11 @@ class SelfSupervisedDepthTask(nn.Module):
             return sup, {"depth": depths[0], "motions": none, "src_T_tgt": src_T_tgt}
         network_poses, distill = src_T_tgt, None
         if self.cfg.pose_alignment and self.cfg.pose_source == "network":
-            src_T_tgt = self.align(image_tgt, images_src, depths[0], K, network_poses)
+            src_T_tgt = self.align(
+                image_tgt, images_src, depths[0], K, network_poses, self.align_translation
+            )
+            if self.cfg.alignment_keep_scale:
+                src_T_tgt = self.keep_scale(src_T_tgt, network_poses)
             distill = self.pose_distillation(depths[0], K, network_poses, src_T_tgt)
         motions: list[torch.Tensor | None] = [None] * len(images_src)
         if self.cfg.use_motion and self.motion_active:
@@ -347,6 +378,7 @@ class SelfSupervisedDepthTask(nn.Module):
     ) -> tuple[torch.Tensor, dict[str, float]]:
         step = step_info.step if step_info is not None else self.cfg.motion_start_step
         self.motion_active = self.cfg.use_motion and step >= self.cfg.motion_start_step
+        self.align_translation = step >= self.cfg.alignment_rotation_steps
         out, _ = self.compute(batch)
         terms = {k: float(v) for k, v in out.terms.items()}
         terms["loss"] = float(out.loss.detach())
