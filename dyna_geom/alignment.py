@@ -223,16 +223,37 @@ def _increment_inverse(xi: torch.Tensor) -> torch.Tensor:
     return T
 
 
-def _solve(lin: _Linearisation, damping: torch.Tensor, free: torch.Tensor) -> torch.Tensor:
-    """The Levenberg-Marquardt step ``-(H + lambda diag(H))^-1 g`` in float64 over the free
-    parameters ``free`` ``(6,)`` bool (the others stay 0)."""
-    f = free.double()
-    H = lin.hessian.double() * f[:, None] * f[None, :]
+def _solve(lin: _Linearisation, damping: torch.Tensor, basis: torch.Tensor) -> torch.Tensor:
+    """The Levenberg-Marquardt step ``-(H + lambda diag(H))^-1 g`` in float64, restricted to
+    the span of ``basis`` ``(B, 6, k)``: ``xi = basis eta``."""
+    Bm = basis.double()
+    H = Bm.transpose(1, 2) @ lin.hessian.double() @ Bm
+    g = (Bm.transpose(1, 2) @ lin.gradient.double()[..., None])[..., 0]
     diag = torch.diagonal(H, dim1=1, dim2=2)
     scale = diag.amax(1, keepdim=True).clamp(min=1e-30)
-    A = H + torch.diag_embed(damping.double()[:, None] * diag + 1e-9 * scale + (1 - f))
-    step = -torch.linalg.solve(A, lin.gradient.double() * f)
-    return step.to(lin.gradient.dtype)
+    A = H + torch.diag_embed(damping.double()[:, None] * diag + 1e-9 * scale)
+    eta = -torch.linalg.solve(A, g)
+    return (Bm @ eta[..., None])[..., 0].to(lin.gradient.dtype)
+
+
+def _basis(pose: torch.Tensor, translation: str, inverse: bool) -> torch.Tensor:
+    """The free directions ``(B, 6, k)`` of the increment: all six, the rotation only, or the
+    rotation and the translation along its current direction (``"speed"``)."""
+    B = pose.shape[0]
+    eye = torch.eye(6, device=pose.device, dtype=pose.dtype).expand(B, 6, 6)
+    if translation == "full":
+        return eye
+    if translation == "none":
+        return eye[:, :, 3:]
+    t = pose[:, :3, 3]
+    if inverse:  # the increment's rho lives in the target frame
+        t = torch.matmul(pose[:, :3, :3].transpose(1, 2), t[..., None])[..., 0]
+    norm = t.norm(dim=1, keepdim=True)
+    forward = torch.zeros_like(t)
+    forward[:, 2] = 1.0
+    direction = torch.where(norm > 1e-9, t / norm.clamp(min=1e-12), forward)
+    column = torch.cat((direction, torch.zeros_like(direction)), 1)[..., None]
+    return torch.cat((column, eye[:, :, 3:]), 2)
 
 
 def _where(mask: torch.Tensor, a: _Linearisation, b: _Linearisation) -> _Linearisation:
@@ -254,7 +275,7 @@ def _align_level(
     step_tol: float,
     cost_tol: float,
     translation_scale: torch.Tensor,
-    free: torch.Tensor,
+    translation: str,
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[torch.Tensor]]:
     """LM iterations at one level; returns the pose, the items that converged, the iterations
     spent per item and the cost history."""
@@ -265,7 +286,7 @@ def _align_level(
     spent = torch.zeros(B, dtype=torch.long, device=pose.device)
     history = [lin.cost]
     for _ in range(iterations):
-        xi = _solve(lin, damping, free)
+        xi = _solve(lin, damping, _basis(pose, translation, lv.jacobian_tgt is not None))
         if lv.jacobian_tgt is None:  # forward compositional: src_T_tgt <- inc(xi) src_T_tgt
             candidate = torch.matmul(_increment(xi), pose)
         else:  # inverse compositional: src_T_tgt <- src_T_tgt inc(-xi)^-1
@@ -336,7 +357,7 @@ def align_pose(
     step_tol: float = 1e-5,
     cost_tol: float = 1e-5,
     min_pixels: int = 32,
-    estimate_translation: bool = True,
+    translation: str = "full",
     method: str = "inverse",
     differentiable: bool = False,
 ) -> tuple[torch.Tensor, AlignmentInfo]:
@@ -361,9 +382,10 @@ def align_pose(
             the median depth).
         cost_tol: ... or when the relative cost change of a step is below this.
         min_pixels: an item needs at least this many valid pixels at the finest level.
-        estimate_translation: ``False`` refines the rotation only (the increment's ``rho`` is
-            0, so the translation keeps its norm), e.g. while the depth is still too crude to
-            tell the translation.
+        translation: what the translation may do: ``"full"`` (all six parameters),
+            ``"speed"`` (change its length along its current direction, and the rotation) or
+            ``"none"`` (refine the rotation only), e.g. while the depth is still too crude to
+            tell the translation's direction.
         method: ``"inverse"`` compositional (the Jacobian of the target image, computed once
             per level; Baker & Matthews) or ``"forward"`` compositional (the source image's
             gradients resampled at every iteration; exact for a depth attached to the target).
@@ -396,6 +418,8 @@ def align_pose(
     _check_inputs(image_tgt, image_src, depth_tgt, K, src_T_tgt_init, valid, weights)
     if levels < 1:
         raise ValueError(f"levels must be >= 1, got {levels}")
+    if translation not in ("full", "speed", "none"):
+        raise ValueError(f"translation must be 'full', 'speed' or 'none', got {translation!r}")
     if method not in ("inverse", "forward"):
         raise ValueError(f"method must be 'inverse' or 'forward', got {method!r}")
     iters = [iterations] * levels if isinstance(iterations, int) else list(iterations)
@@ -407,7 +431,7 @@ def align_pose(
     ):
         return _align(
             image_tgt, image_src, depth_tgt, K, src_T_tgt_init, valid, weights, iters,
-            huber_delta, step_tol, cost_tol, min_pixels, estimate_translation, method == "inverse",
+            huber_delta, step_tol, cost_tol, min_pixels, translation, method == "inverse",
         )  # fmt: skip
 
 
@@ -424,7 +448,7 @@ def _align(
     step_tol: float,
     cost_tol: float,
     min_pixels: int,
-    estimate_translation: bool,
+    translation: str,
     inverse: bool,
 ) -> tuple[torch.Tensor, AlignmentInfo]:
     dtype = torch.float64 if depth_tgt.dtype == torch.float64 else torch.float32
@@ -436,7 +460,6 @@ def _align(
         wts = wts * valid.to(dtype)
     wts = wts * (depth_tgt > 0).to(dtype)
     B = init.shape[0]
-    free = torch.tensor([estimate_translation] * 3 + [True] * 3, device=init.device)
     translation_scale = depth_tgt.flatten(1).median(1).values.clamp(min=1e-6)
     finest = _pyramid_level(image_tgt, image_src, depth_tgt, K, wts, 0, inverse)
     start = _linearise(finest, init, delta)
@@ -452,7 +475,7 @@ def _align(
             else _pyramid_level(image_tgt, image_src, depth_tgt, K, wts, k, inverse)
         )
         pose, converged, used, hist = _align_level(
-            lv, pose, usable, n, delta, step_tol, cost_tol, translation_scale, free
+            lv, pose, usable, n, delta, step_tol, cost_tol, translation_scale, translation
         )
         spent, history = spent + used, [*history, torch.stack(hist)]
     final = _linearise(finest, pose, delta)
@@ -461,11 +484,15 @@ def _align(
     pose = torch.where(better[:, None, None], pose, init)
     cost = torch.where(better, final.cost, start.cost)
     count = torch.where(better, final.count, start.count)
+    # the start ties with the result (the stopping rule's cost_tol, with a round-off floor;
+    # e.g. it was the optimum already): it keeps the result's convergence
+    floor = torch.finfo(start.cost.dtype).eps
+    tied = (final.cost - start.cost).abs() <= cost_tol * start.cost.clamp(min=floor)
     info = AlignmentInfo(
         cost=cost,
         initial_cost=start.cost,
         iterations=spent,
-        converged=converged & better,
+        converged=converged & (better | tied),
         valid_fraction=count / (image_tgt.shape[1] * image_tgt.shape[-2] * image_tgt.shape[-1]),
         history=history,
     )

@@ -91,11 +91,14 @@ class TaskConfig:
         alignment_iterations: Levenberg-Marquardt iterations per pyramid level, coarsest
             first (its length is the number of levels).
         alignment_huber: the Huber threshold of the alignment's photometric residual.
+        alignment_translation: what the alignment may change of the translation (see
+            :func:`~dyna_geom.alignment.align_pose`): ``"full"``, ``"speed"`` (its length
+            along the network's direction) or ``"none"``.
         alignment_rotation_steps: for this many first steps the training alignment refines
             the rotation only (the translation stays the network's), while the depth is too
             crude to tell the translation.
         alignment_keep_scale: rescale the refined translations of a training batch so that
-            their mean norm is the pose network's (the relative speeds stay the alignment's):
+            their median norm is the pose network's (the relative speeds stay the alignment's):
             this fixes the global scale, which the photometric loss cannot see once the pose
             follows the depth.
         pose_distillation: weight of the distillation term: the mean distance in pixels
@@ -120,6 +123,7 @@ class TaskConfig:
     test_alignment: bool = False
     alignment_iterations: tuple[int, ...] = (10, 10, 5)
     alignment_huber: float = 0.01
+    alignment_translation: Literal["full", "speed", "none"] = "full"
     alignment_rotation_steps: int = 0
     alignment_keep_scale: bool = True
     pose_distillation: float = 0.01
@@ -187,7 +191,7 @@ class SelfSupervisedDepthTask(nn.Module):
         self.test_frame_ids = tuple(test_frame_ids)
         self.pose_frozen = False
         self.motion_active = cfg.use_motion and cfg.motion_start_step == 0
-        self.align_translation = cfg.alignment_rotation_steps == 0
+        self.align_rotation_only = cfg.alignment_rotation_steps > 0
 
     # ------------------------------------------------------------------ inference graph
     def poses(
@@ -240,7 +244,9 @@ class SelfSupervisedDepthTask(nn.Module):
         size = tuple(image_tgt.shape[-2:])
         depth = self._to_depth(self.disparities(image_tgt, images_src, src_T_tgt, K)[0], size)
         if self.cfg.test_alignment and len(images_src) and self._depth_uses_sources:
-            refined = self.align(image_tgt, images_src, depth, K, src_T_tgt)
+            refined = self.align(
+                image_tgt, images_src, depth, K, src_T_tgt, self.cfg.alignment_translation
+            )
             depth = self._to_depth(self.disparities(image_tgt, images_src, refined, K)[0], size)
         return depth
 
@@ -255,7 +261,7 @@ class SelfSupervisedDepthTask(nn.Module):
         depth_tgt: torch.Tensor,
         K: torch.Tensor,
         src_T_tgt: Sequence[torch.Tensor],
-        estimate_translation: bool = True,
+        translation: str = "full",
     ) -> list[torch.Tensor]:
         """The poses refined by :func:`~dyna_geom.alignment.align_pose` on ``depth_tgt``
         (detached), all sources in one batched solve on the grey images."""
@@ -266,7 +272,7 @@ class SelfSupervisedDepthTask(nn.Module):
         refined, _ = align_pose(
             gray_tgt, gray_src, depth_tgt.detach().repeat(S, 1, 1, 1), K.repeat(S, 1, 1),
             torch.cat([T.detach() for T in src_T_tgt]), levels=len(iters), iterations=iters,
-            huber_delta=self.cfg.alignment_huber, estimate_translation=estimate_translation,
+            huber_delta=self.cfg.alignment_huber, translation=translation,
         )  # fmt: skip
         return list(refined.split(B))
 
@@ -274,10 +280,10 @@ class SelfSupervisedDepthTask(nn.Module):
     def keep_scale(
         refined: Sequence[torch.Tensor], reference: Sequence[torch.Tensor]
     ) -> list[torch.Tensor]:
-        """``refined`` poses with their translations scaled so that their mean norm over all
+        """``refined`` poses with their translations scaled so that their median norm over all
         items and sources equals that of ``reference`` (detached)."""
-        norm_ref = torch.stack([T[:, :3, 3].detach().norm(dim=1) for T in reference]).mean()
-        norm = torch.stack([T[:, :3, 3].norm(dim=1) for T in refined]).mean()
+        norm_ref = torch.cat([T[:, :3, 3].detach().norm(dim=1) for T in reference]).median()
+        norm = torch.cat([T[:, :3, 3].norm(dim=1) for T in refined]).median()
         ratio = norm_ref / norm.clamp(min=1e-12)
         out = []
         for T in refined:
@@ -296,7 +302,9 @@ class SelfSupervisedDepthTask(nn.Module):
             return src_T_tgt[0]
         disp = self.disparities(image_tgt, [image_src], src_T_tgt, K)[0]
         depth = self._to_depth(disp, tuple(image_tgt.shape[-2:]))
-        return self.align(image_tgt, [image_src], depth, K, src_T_tgt)[0]
+        return self.align(
+            image_tgt, [image_src], depth, K, src_T_tgt, self.cfg.alignment_translation
+        )[0]
 
     @staticmethod
     def pose_distillation(
@@ -353,8 +361,9 @@ class SelfSupervisedDepthTask(nn.Module):
         network_poses, distill = src_T_tgt, None
         if self.cfg.pose_alignment and self.cfg.pose_source == "network":
             src_T_tgt = self.align(
-                image_tgt, images_src, depths[0], K, network_poses, self.align_translation
-            )
+                image_tgt, images_src, depths[0], K, network_poses,
+                "none" if self.align_rotation_only else self.cfg.alignment_translation,
+            )  # fmt: skip
             if self.cfg.alignment_keep_scale:
                 src_T_tgt = self.keep_scale(src_T_tgt, network_poses)
             distill = self.pose_distillation(depths[0], K, network_poses, src_T_tgt)
@@ -378,7 +387,7 @@ class SelfSupervisedDepthTask(nn.Module):
     ) -> tuple[torch.Tensor, dict[str, float]]:
         step = step_info.step if step_info is not None else self.cfg.motion_start_step
         self.motion_active = self.cfg.use_motion and step >= self.cfg.motion_start_step
-        self.align_translation = step >= self.cfg.alignment_rotation_steps
+        self.align_rotation_only = step < self.cfg.alignment_rotation_steps
         out, _ = self.compute(batch)
         terms = {k: float(v) for k, v in out.terms.items()}
         terms["loss"] = float(out.loss.detach())
