@@ -30,6 +30,7 @@ nav:
   - Architecture: architecture.md
   - Using single layers: single-layers.md
   - Training on KITTI and Cityscapes: training.md
+  - Photometric pose alignment: alignment.md
   - Evaluation protocols: evaluation.md
   - Parity with the references: parity.md
   - API reference: api.md

@@ -1,6 +1,7 @@
 """The synthetic-scene study behind docs/results.md: Dyna-DepthFormer on several seeds, the
 Monodepth2 baseline and the motion-field ablation with the same budget, and the sanity ladder
-(the same network supervised with the true depth; self-supervised with the true poses).
+(the same network supervised with the true depth; self-supervised with the true poses, with
+aligned poses, with the pose network's alone).
 
 Each run is the recipe's own CLI (``train --preset cpu`` plus overrides), so every number in the
 page can be reproduced with one command. Runs whose ``results.json`` exists are not rerun.
@@ -28,7 +29,13 @@ RUNS: dict[str, tuple[str, list[str], str]] = {
     "dyna_s2": ("dyna_depthformer", ["train.seed=2"], "Dyna-DepthFormer, seed 2"),
     "dyna_nomotion_s0": ("dyna_depthformer", ["train.seed=0", "task.use_motion=false"],
                          "Dyna-DepthFormer without the motion field"),
+    "dyna_noalign_s0": ("dyna_depthformer", ["train.seed=0", "task.pose_alignment=false",
+                                             "task.test_alignment=false"],
+                        "Dyna-DepthFormer, the pose network alone (no alignment)"),
     "mono_s0": ("monodepth2", ["train.seed=0"], "Monodepth2 baseline (fully self-supervised)"),
+    "mono_noalign_s0": ("monodepth2", ["train.seed=0", "task.pose_alignment=false",
+                                       "task.test_alignment=false"],
+                        "baseline network, the pose network alone (no alignment)"),
     "mono_truepose_s0": ("monodepth2", ["train.seed=0", "task.pose_source=ground_truth"],
                          "baseline network, self-supervised with the true poses"),
     "mono_supervised_s0": ("monodepth2", ["train.seed=0", "task.supervision=depth"],
@@ -81,6 +88,16 @@ def _pose(res: dict[str, Any]) -> dict[str, Any] | None:
     return res.get("pose") or res.get("_pose_from_evaluate")
 
 
+def _region(summary: dict[str, Any], region: str) -> dict[str, float]:
+    """One row of a model's summary, each a per-image mean: ``overall`` (all pixels),
+    ``static`` (the pixels that are not moving objects) or ``dynamic`` (the moving objects)."""
+    if region == "overall":
+        return summary["metrics"]
+    if region == "static":
+        return summary["static"]["per_image"]
+    return summary["region"]["per_image"]
+
+
 def write_page(results: dict[str, dict[str, Any]], path: Path) -> None:
     head = "| model | AbsRel | SqRel | RMSE | RMSE_log | δ<1.25 | δ<1.25² | δ<1.25³ |\n|---|---|---|---|---|---|---|---|"
     lines = ["# Results on the synthetic dynamic scenes", "",
@@ -88,26 +105,24 @@ def write_page(results: dict[str, dict[str, Any]], path: Path) -> None:
              "(CPU preset, 2 cores; test split of 200 frames; median scaling; caps 1e-3..80 m).", ""]  # fmt: skip
     for region, title in (
         ("overall", "All pixels"),
+        ("static", "Static scene (the pixels that are not moving objects)"),
         ("dynamic", "Dynamic objects (per-image mean)"),
     ):
         lines += [f"## {title}", "", head]
         for name, res in results.items():
-            desc = RUNS[name][2]
-            m = (
-                res["trained"]["metrics"]
-                if region == "overall"
-                else res["trained"]["region"]["per_image"]
-            )
-            lines.append(_row(desc, m))
+            lines.append(_row(RUNS[name][2], _region(res["trained"], region)))
         first = next(iter(results.values()))
         for key, label in (
             ("untrained", "the same network before training"),
             ("row_prior", "row-only prior"),
         ):
-            m = first[key]["metrics"] if region == "overall" else first[key]["region"]["per_image"]
-            lines.append(_row(label, m))
+            lines.append(_row(label, _region(first[key], region)))
         lines.append("")
-    poses = {n: _pose(res) for n, res in results.items()}
+    poses: dict[str, dict[str, Any] | None] = {}
+    for n, res in results.items():
+        poses[n] = _pose(res)
+        if res.get("pose_network") is not None:
+            poses[f"{n}:network"] = res["pose_network"]
     if any(v is not None for v in poses.values()):
         lines += ["## Ego-motion of the pose network ((t, t-1) test pairs)", "",
                   "| model | rotation error (deg) | true rotation (deg) | direction error (deg) "
@@ -115,8 +130,10 @@ def write_page(results: dict[str, dict[str, Any]], path: Path) -> None:
                   "|---|---|---|---|---|---|---|"]  # fmt: skip
         for name, pose in poses.items():
             if pose is not None:
+                run, _, part = name.partition(":")
+                label = RUNS[run][2] + (", the pose network alone" if part else "")
                 lines.append(
-                    f"| {RUNS[name][2]} | {pose['rot_deg_median']:.2f} | "
+                    f"| {label} | {pose['rot_deg_median']:.2f} | "
                     f"{pose['gt_rot_deg_median']:.2f} | {pose['dir_deg_median']:.2f} | "
                     f"{pose['speed_corr']:.2f} | {pose['speed_ratio_spread']:.2f} | "
                     f"{pose['gt_speed_spread']:.2f} |"

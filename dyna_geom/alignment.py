@@ -466,7 +466,8 @@ def _align(
     usable = ((wts > 0).flatten(1).sum(1) >= min_pixels) & (
         torch.diagonal(start.hessian, dim1=1, dim2=2).sum(1) > 1e-12
     )
-    pose, spent, history = init, torch.zeros(B, dtype=torch.long, device=init.device), []
+    pose, spent = init, torch.zeros(B, dtype=torch.long, device=init.device)
+    history: list[torch.Tensor] = []
     converged = torch.zeros(B, dtype=torch.bool, device=init.device)
     for k, n in zip(range(len(iters) - 1, -1, -1), iters):
         lv = (

@@ -35,6 +35,7 @@ from dyna_geom.engine.recipe import (
     LossConfig,
     build_motion_net,
     build_objective,
+    cpu_alignment,
     cpu_budget,
     smoke_budget,
 )
@@ -282,6 +283,8 @@ def cpu() -> DynaDepthFormerConfig:
     (32), a half-width HR-Depth decoder, 64x224, 4 heads x 4 points on 64 channels at stride 16,
     one refinement iteration, Adam 5e-4 (x0.1 for the sixth epoch, the paper's 15-of-25 drop
     in miniature); the motion field joins after the first half of the steps (rigid warm-up);
+    photometric pose alignment refines the pose network's pose at every step and at test time
+    (:func:`~dyna_geom.engine.recipe.cpu_alignment`);
     the pose head starts from a forward-motion prior (translation (0, 0, -0.02)), without which
     a pose network trained from scratch settled on a sideways motion in our runs. The
     data/loop budget is shared with the baseline
@@ -298,7 +301,7 @@ def cpu() -> DynaDepthFormerConfig:
         data=data,
         task=TaskConfig(
             refine_iterations=1, lr=5e-4, lr_drop_epoch=5, freeze_pose_epoch=None,
-            motion_start_step=train.max_steps // 2,
+            motion_start_step=train.max_steps // 2, **cpu_alignment(train.max_steps),
         ),
         train=train,
         eval=ev,

@@ -32,6 +32,7 @@ from dyna_geom.engine.recipe import (
     LossConfig,
     build_motion_net,
     build_objective,
+    cpu_alignment,
     cpu_budget,
     smoke_budget,
 )
@@ -145,9 +146,10 @@ def paper() -> Monodepth2Config:
 
 @PRESETS.register("cpu")
 def cpu() -> Monodepth2Config:
-    """The same data, loop, step budget, widths and learning rate as Dyna-DepthFormer's ``cpu``
-    preset."""
+    """The same data, loop, step budget, widths, learning rate and pose alignment
+    (:func:`~dyna_geom.engine.recipe.cpu_alignment`) as Dyna-DepthFormer's ``cpu`` preset."""
     data, train, ev = cpu_budget()
+    assert train.max_steps is not None
     data.test_frame_ids = (0,)
     return Monodepth2Config(
         preset="cpu", run_dir="runs/monodepth2_cpu", data=data,
@@ -155,7 +157,8 @@ def cpu() -> Monodepth2Config:
             encoder_width=32, pose_width=32, decoder_channels=(8, 16, 32, 64, 128),
             pose_init_translation=(0.0, 0.0, -0.02),
         ),
-        task=_task(lr=5e-4, lr_drop_epoch=5, freeze_pose_epoch=None), train=train, eval=ev,
+        task=_task(lr=5e-4, lr_drop_epoch=5, freeze_pose_epoch=None, **cpu_alignment(train.max_steps)),
+        train=train, eval=ev,
     )  # fmt: skip
 
 

@@ -163,6 +163,20 @@ def cpu_budget() -> tuple[DataConfig, TrainerConfig, EvalConfig]:
     return data, train, EvalConfig(batch_size=8)
 
 
+def cpu_alignment(max_steps: int) -> dict[str, Any]:
+    """The photometric pose-alignment settings of both recipes' ``cpu`` presets (task fields,
+    see :class:`~dyna_geom.engine.depth_task.TaskConfig`): every training step refines the
+    pose network's pose by :func:`~dyna_geom.alignment.align_pose` on the current depth, the
+    rotation only for the first fifth of the steps, then the rotation and the speed along the
+    network's direction; test time refines it too. See docs/alignment.md."""
+    return {
+        "pose_alignment": True,
+        "test_alignment": True,
+        "alignment_translation": "speed",
+        "alignment_rotation_steps": max_steps // 5,
+    }
+
+
 def smoke_budget() -> tuple[DataConfig, TrainerConfig, EvalConfig]:
     """Tiny settings for tests (a few steps on 64x96 images, < 1 minute)."""
     data = DataConfig(height=64, width=96, train_length=8, val_length=2, test_length=4)
