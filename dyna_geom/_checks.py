@@ -3,23 +3,142 @@
 Every check raises ``ValueError`` naming the argument, what was expected and what it got.
 Kornia's ``KORNIA_CHECK_SHAPE`` does not tie letters across tensors, so the relations between
 tensors (batch sizes, spatial sizes) are checked explicitly here.
+
+Two kinds of check:
+
+- **structural** (type, dtype, shape, the relations between shapes): read only tensor metadata,
+  cost nothing on any device and always run;
+- **value** (NaN/Inf, singular intrinsics): read the data, and on an accelerator each one is a
+  host-device synchronisation. They run while :func:`checks_enabled` is true (the default) and
+  are skipped when :func:`set_checks` turns them off, or while tracing, compiling or exporting.
+  :func:`check_values` runs all the value checks of one call behind a single synchronisation.
 """
 
 from __future__ import annotations
 
+import os
+import warnings
 from collections.abc import Sequence
+from types import TracebackType
 
 import torch
 
 __all__ = [
+    "CHECKS_ENV",
+    "set_checks",
+    "checks_enabled",
     "check_tensor",
     "check_bchw",
     "check_same_batch",
     "check_same_hw",
     "check_finite",
     "check_intrinsics",
+    "check_intrinsics_shape",
     "check_pose",
+    "check_pose_shape",
+    "check_values",
 ]
+
+CHECKS_ENV = "DYNA_GEOM_CHECKS"
+"""Environment variable read once at import: ``0``/``false``/``off`` starts with value checks off."""
+
+_DET_MIN = 1e-12  # |det K| below this counts as singular
+
+
+def _checks_from_env() -> bool:
+    raw = os.environ.get(CHECKS_ENV, "1").strip().lower()
+    if raw in ("", "1", "true", "on", "yes"):
+        return True
+    if raw in ("0", "false", "off", "no"):
+        return False
+    warnings.warn(
+        f"{CHECKS_ENV}={raw!r} is not one of 0/1/true/false/on/off; value checks stay on",
+        stacklevel=2,
+    )
+    return True
+
+
+_enabled: bool = _checks_from_env()
+
+
+class _ChecksState:
+    """What :func:`set_checks` returns: already applied; as a context manager, restores on exit."""
+
+    def __init__(self, previous: bool) -> None:
+        self.previous = previous
+
+    def __enter__(self) -> None:
+        return None
+
+    def __exit__(
+        self,
+        exc_type: type[BaseException] | None,
+        exc: BaseException | None,
+        tb: TracebackType | None,
+    ) -> None:
+        global _enabled
+        _enabled = self.previous
+
+    def __repr__(self) -> str:
+        return f"set_checks({_enabled}) (previously {self.previous})"
+
+
+def set_checks(enabled: bool) -> _ChecksState:
+    """Turn the value checks of every dyna_geom entry point on or off.
+
+    Value checks read tensor data: non-finite depth, pose, motion or intrinsics, singular
+    intrinsics. Each one is a host-device synchronisation on an accelerator, so a training loop
+    that has validated its inputs may turn them off in its hot path. Structural checks (type,
+    dtype, shapes and the relations between them) cost nothing and always run.
+
+    Args:
+        enabled: ``True`` (the default at import) to run the value checks, ``False`` to skip
+            them. The process-wide default comes from the environment variable
+            ``DYNA_GEOM_CHECKS`` (``0``/``false``/``off`` or ``1``/``true``/``on``), read once
+            when dyna_geom is imported.
+
+    Returns:
+        an object that, used as a context manager, restores the previous setting on exit; the
+        new setting is applied at the call, so a plain call switches for the rest of the process.
+
+    Convention:
+        One process-wide flag (not per thread); subprocesses (data-loader workers, ``torchrun``
+        ranks) start from ``DYNA_GEOM_CHECKS``. With the checks off, a NaN or Inf input is not
+        reported: it propagates into the outputs (the layers still never *create* NaN from
+        finite inputs).
+
+    Example:
+        >>> from dyna_geom.warping import reproject  # set_checks is also dyna_geom.set_checks
+        >>> depth = torch.full((1, 1, 2, 3), float("nan"))
+        >>> K, T = torch.eye(3)[None], torch.eye(4)[None]
+        >>> with set_checks(False):  # no error, no host sync
+        ...     uv, valid = reproject(depth, T, K)
+        >>> bool(valid.any()), checks_enabled()
+        (False, True)
+    """
+    global _enabled
+    previous = _enabled
+    _enabled = bool(enabled)
+    return _ChecksState(previous)
+
+
+def checks_enabled() -> bool:
+    """Whether value checks run (see :func:`set_checks`).
+
+    Example:
+        >>> checks_enabled()  # also dyna_geom.checks_enabled()
+        True
+    """
+    return _enabled
+
+
+def _value_checks_active() -> bool:
+    """Value checks run: switched on, and not tracing, compiling or exporting."""
+    if not _enabled:
+        return False
+    return not (
+        torch.jit.is_tracing() or torch.compiler.is_compiling() or torch.onnx.is_in_onnx_export()
+    )
 
 
 def check_tensor(x: object, name: str) -> torch.Tensor:
@@ -62,36 +181,112 @@ def check_same_hw(tensors: Sequence[tuple[str, torch.Tensor]]) -> None:
 
 
 def check_finite(x: torch.Tensor, name: str) -> None:
-    """Raise if ``x`` holds NaN or Inf (skipped while tracing/compiling)."""
-    if torch.jit.is_tracing() or torch.compiler.is_compiling() or torch.onnx.is_in_onnx_export():
-        return
-    if not bool(torch.isfinite(x).all()):
-        bad = int((~torch.isfinite(x)).sum())
+    """Raise if ``x`` holds NaN or Inf (a value check: skipped when checks are off)."""
+    if _value_checks_active():
+        _raise_if_not_finite(x, name)
+
+
+def _raise_if_not_finite(x: torch.Tensor, name: str) -> None:
+    finite = torch.isfinite(x)
+    if not bool(finite.all()):
+        bad = int((~finite).sum())
         raise ValueError(f"{name} must be finite, got {bad} non-finite value(s)")
 
 
-def check_intrinsics(K: object, name: str = "K", batch: int | None = None) -> torch.Tensor:
-    """Raise unless ``K`` is ``(B, 3, 3)`` pixel intrinsics: finite, invertible, last row (0, 0, 1)."""
+def check_intrinsics_shape(K: object, name: str = "K", batch: int | None = None) -> torch.Tensor:
+    """Raise unless ``K`` is a float ``(B, 3, 3)`` tensor (``B == batch`` if given); structural."""
     t = check_tensor(K, name)
     if t.dim() != 3 or t.shape[-2:] != (3, 3):
         raise ValueError(f"{name} must have shape (B, 3, 3), got {tuple(t.shape)}")
     if batch is not None and t.shape[0] != batch:
         raise ValueError(f"{name} must have batch size {batch}, got {tuple(t.shape)}")
-    if torch.jit.is_tracing() or torch.compiler.is_compiling() or torch.onnx.is_in_onnx_export():
-        return t
-    check_finite(t, name)
-    det = torch.linalg.det(t.detach().double())
-    if bool((det.abs() < 1e-12).any()):
-        raise ValueError(f"{name} must be invertible, got a singular matrix (|det| < 1e-12)")
     return t
 
 
-def check_pose(T: object, name: str, batch: int | None = None) -> torch.Tensor:
-    """Raise unless ``T`` is a ``(B, 4, 4)`` finite transform."""
+def check_intrinsics(K: object, name: str = "K", batch: int | None = None) -> torch.Tensor:
+    """Raise unless ``K`` is ``(B, 3, 3)`` pixel intrinsics, finite and invertible.
+
+    The shape always; finiteness and invertibility (``|det K| >= 1e-12`` in float64) while value
+    checks are on.
+    """
+    t = check_intrinsics_shape(K, name, batch)
+    if _value_checks_active():
+        _raise_if_bad_intrinsics(t, name)
+    return t
+
+
+def _raise_if_bad_intrinsics(K: torch.Tensor, name: str) -> None:
+    _raise_if_not_finite(K, name)
+    det = torch.linalg.det(K.detach().double())
+    if bool((det.abs() < _DET_MIN).any()):
+        raise ValueError(f"{name} must be invertible, got a singular matrix (|det| < 1e-12)")
+
+
+def check_pose_shape(T: object, name: str, batch: int | None = None) -> torch.Tensor:
+    """Raise unless ``T`` is a float ``(B, 4, 4)`` tensor (``B == batch`` if given); structural."""
     t = check_tensor(T, name)
     if t.dim() != 3 or t.shape[-2:] != (4, 4):
         raise ValueError(f"{name} must have shape (B, 4, 4), got {tuple(t.shape)}")
     if batch is not None and t.shape[0] != batch:
         raise ValueError(f"{name} must have batch size {batch}, got {tuple(t.shape)}")
+    return t
+
+
+def check_pose(T: object, name: str, batch: int | None = None) -> torch.Tensor:
+    """Raise unless ``T`` is a ``(B, 4, 4)`` transform; finite while value checks are on."""
+    t = check_pose_shape(T, name, batch)
     check_finite(t, name)
     return t
+
+
+def _finite_sum(x: torch.Tensor) -> torch.Tensor:
+    """0-dim sum of ``x``: finite whenever every element is (unless the sum overflows).
+
+    One reduction that reads ``x`` once, where ``isfinite(x).all()`` writes and reads a mask.
+    Half-precision inputs are summed in float32 so that a large image does not overflow.
+    """
+    x = x.detach()
+    return x.sum(dtype=torch.float32 if x.dtype in (torch.float16, torch.bfloat16) else x.dtype)
+
+
+def _det_3x3(K: torch.Tensor) -> torch.Tensor:
+    """Closed-form determinant ``a . (b x c)`` of ``(B, 3, 3)`` matrices in float64 (no LAPACK)."""
+    K = K.detach().double()
+    b, c = K[:, 1], K[:, 2]
+    bc = b.roll(-1, -1) * c.roll(-2, -1) - b.roll(-2, -1) * c.roll(-1, -1)
+    return (K[:, 0] * bc).sum(-1)
+
+
+def check_values(
+    finite: Sequence[tuple[str, torch.Tensor | None]] = (),
+    intrinsics: Sequence[tuple[str, torch.Tensor]] = (),
+) -> None:
+    """The value checks of one call behind one host synchronisation.
+
+    Args:
+        finite: ``(name, tensor)`` pairs that must hold no NaN or Inf (``None`` tensors skipped).
+        intrinsics: ``(name, K)`` pairs that must be finite and invertible.
+
+    Raises the same ``ValueError`` as :func:`check_finite` / :func:`check_intrinsics` for the
+    first offending argument (the ``finite`` ones in order, then the intrinsics). A fast test
+    decides in one synchronisation: the sum of every tensor, plus ``sqrt(|det K| - 1e-12)`` for
+    every ``K`` (NaN when ``K`` is singular, non-finite when an entry is), must be finite. Only
+    when it is not are the exact checks run, so a sum of finite values that overflows raises
+    nothing. Skipped entirely when value checks are off.
+    """
+    if not _value_checks_active():
+        return
+    items = [(n, t) for n, t in finite if t is not None]
+    terms = [_finite_sum(t) for _, t in items]
+    terms += [torch.sqrt(_det_3x3(K).abs() - _DET_MIN).sum() for _, K in intrinsics]
+    if not terms:
+        return
+    total = terms[0]
+    for term in terms[1:]:
+        total = total + term
+    if bool(torch.isfinite(total)):
+        return
+    for n, t in items:
+        _raise_if_not_finite(t, n)
+    for n, K in intrinsics:
+        _raise_if_bad_intrinsics(K, n)

@@ -14,7 +14,10 @@ Convention (every function in this module):
     - poses ``a_T_b`` are ``(B, 4, 4)`` and map points in frame ``b`` into frame ``a``;
     - the eps and validity policy, written once: :func:`project` clamps ``z`` to ``eps`` **only
       for the divide**, and returns ``valid = (z > eps) & inside-the-image``; outputs are always
-      finite; the losses mask with ``valid``.
+      finite; the losses mask with ``valid``;
+    - validation: shapes, dtypes and the relations between arguments always; the value checks
+      (finite inputs, invertible ``K``) while :func:`dyna_geom.checks_enabled` is true (the
+      default; see :func:`dyna_geom.set_checks`), all of one call behind one host sync.
 """
 
 from __future__ import annotations
@@ -26,11 +29,12 @@ from kornia.geometry.linalg import transform_points as _kornia_transform_points
 
 from dyna_geom._checks import (
     check_bchw,
-    check_finite,
     check_intrinsics,
+    check_intrinsics_shape,
     check_pose,
     check_same_batch,
     check_tensor,
+    check_values,
 )
 
 __all__ = [
@@ -172,21 +176,79 @@ def sample_at_uv(
     )
 
 
-_UV1_CACHE: dict[tuple[int, int, str, torch.dtype], torch.Tensor] = {}
+_PIXEL_CACHE: dict[tuple[str, int, int, str, torch.dtype], torch.Tensor] = {}
+_PIXEL_CACHE_SIZE = 64
+
+
+def _cached_pixels(
+    kind: str, height: int, width: int, device: torch.device, dtype: torch.dtype
+) -> torch.Tensor:
+    """The constant pixel-coordinate tensor ``kind`` for one size, device and dtype.
+
+    Built once and kept (read-only; at most ``_PIXEL_CACHE_SIZE`` entries, the oldest dropped).
+    Built outside inference mode so that the cached tensor can take part in autograd later;
+    rebuilt (not cached) while ``torch.compile`` traces, where it becomes a graph constant.
+    """
+    compiling = torch.compiler.is_compiling()
+    key = (kind, height, width, str(torch.device(device)), dtype)
+    cached = None if compiling else _PIXEL_CACHE.get(key)
+    if cached is not None:
+        return cached
+    with torch.inference_mode(False):
+        if kind == "uv1":
+            uv = pixel_grid(height, width, device, dtype).flatten(2).transpose(1, 2)
+            cached = torch.cat((uv, torch.ones_like(uv[..., :1])), -1).contiguous()
+        elif kind == "u":
+            cached = torch.arange(width, device=device, dtype=dtype).view(1, 1, 1, width)
+        elif kind == "v":
+            cached = torch.arange(height, device=device, dtype=dtype).view(1, 1, height, 1)
+        else:  # "uv_to_grid": the 3x3 N with N [u v 1]^T = [grid 1]^T (align_corners=False)
+            sx, sy = 2.0 / width, 2.0 / height
+            rows = [[sx, 0.0, sx / 2 - 1.0], [0.0, sy, sy / 2 - 1.0], [0.0, 0.0, 1.0]]
+            cached = torch.tensor(rows, device=device, dtype=dtype)
+    if not compiling:
+        if len(_PIXEL_CACHE) >= _PIXEL_CACHE_SIZE:
+            del _PIXEL_CACHE[next(iter(_PIXEL_CACHE))]
+        _PIXEL_CACHE[key] = cached
+    return cached
 
 
 def _homogeneous_pixels(
     height: int, width: int, device: torch.device, dtype: torch.dtype
 ) -> torch.Tensor:
     """``[u, v, 1]`` of every pixel as ``(1, H*W, 3)``, cached per size/device/dtype (read-only)."""
-    key = (height, width, str(device), dtype)
-    cached = None if torch.compiler.is_compiling() else _UV1_CACHE.get(key)
-    if cached is None:
-        uv = pixel_grid(height, width, device, dtype).flatten(2).transpose(1, 2)
-        cached = torch.cat((uv, torch.ones_like(uv[..., :1])), -1).contiguous()
-        if not torch.compiler.is_compiling() and len(_UV1_CACHE) < 64:
-            _UV1_CACHE[key] = cached
-    return cached
+    return _cached_pixels("uv1", height, width, device, dtype)
+
+
+def _pixel_axes(
+    height: int, width: int, device: torch.device, dtype: torch.dtype
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """Column indices ``u`` as ``(1, 1, 1, W)`` and row indices ``v`` as ``(1, 1, H, 1)`` (cached)."""
+    return (
+        _cached_pixels("u", height, width, device, dtype),
+        _cached_pixels("v", height, width, device, dtype),
+    )
+
+
+def _uv_to_grid_matrix(
+    height: int, width: int, device: torch.device, dtype: torch.dtype
+) -> torch.Tensor:
+    """The ``(3, 3)`` matrix ``N`` of :func:`uv_to_grid` in homogeneous form (cached)."""
+    return _cached_pixels("uv_to_grid", height, width, device, dtype)
+
+
+def _pixel_rays(M: torch.Tensor, height: int, width: int) -> torch.Tensor:
+    """``M [u v 1]^T`` for every pixel, channels first: ``(B, 3, 3) -> (B, 3, H, W)``.
+
+    Separable: ``M[:, 0] u`` varies along the row and ``M[:, 1] v + M[:, 2]`` down the column,
+    so the dense result is one broadcast addition of a ``(B, 3, 1, W)`` and a ``(B, 3, H, 1)``
+    tensor (no ``(H*W, 3)`` grid is read, no 3-wide inner dimension).
+    """
+    B = M.shape[0]
+    u, v = _pixel_axes(height, width, M.device, M.dtype)
+    m = M.view(B, 3, 3, 1, 1)
+    column = torch.addcmul(m[:, :, 2], m[:, :, 1], v)  # (B, 3, H, 1)
+    return column + m[:, :, 0] * u  # (B, 3, H, W)
 
 
 def _inverse_3x3(M: torch.Tensor) -> torch.Tensor:
@@ -194,25 +256,23 @@ def _inverse_3x3(M: torch.Tensor) -> torch.Tensor:
 
     Written by hand instead of ``torch.linalg.inv``: no ONNX exporter converts ``linalg.inv``,
     and for 3x3 matrices the cross-product form is also faster than a batched LAPACK call.
+    The three cross products of the rows ``(a, b, c)`` are formed at once from rolled copies
+    (``x.roll(-1) * y.roll(-2) - x.roll(-2) * y.roll(-1)``: a dozen small ops, all exportable).
     Callers validate invertibility at the door (:func:`~dyna_geom._checks.check_intrinsics`).
     """
-    a, b, c = M[:, 0], M[:, 1], M[:, 2]
-    bc, ca, ab = _cross(b, c), _cross(c, a), _cross(a, b)
-    det = (a * bc).sum(-1, keepdim=True).unsqueeze(-1)
-    return torch.stack((bc, ca, ab), dim=-1) / det
+    adj = _cross(M.roll(-1, 1), M.roll(-2, 1))  # rows b x c, c x a, a x b
+    det = (M[:, :1] * adj[:, :1]).sum(-1, keepdim=True)  # a . (b x c), (B, 1, 1)
+    return adj.transpose(1, 2) / det
 
 
 def _cross(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
-    """Cross product of ``(B, 3)`` vectors with plain indexing (exports to any ONNX opset)."""
-    x0, x1, x2 = x[:, 0], x[:, 1], x[:, 2]
-    y0, y1, y2 = y[:, 0], y[:, 1], y[:, 2]
-    return torch.stack((x1 * y2 - x2 * y1, x2 * y0 - x0 * y2, x0 * y1 - x1 * y0), dim=-1)
+    """Cross product along the last dimension (size 3) with rolls (exports to any ONNX opset)."""
+    return x.roll(-1, -1) * y.roll(-2, -1) - x.roll(-2, -1) * y.roll(-1, -1)
 
 
 def _rays(K: torch.Tensor, height: int, width: int) -> torch.Tensor:
     """``K^-1 [u v 1]^T`` for every pixel: ``(B, 3, H*W)``."""
-    uv1 = _homogeneous_pixels(height, width, K.device, K.dtype)
-    return torch.matmul(uv1, _inverse_3x3(K).transpose(1, 2)).transpose(1, 2)
+    return _pixel_rays(_inverse_3x3(K), height, width).flatten(2)
 
 
 def backproject(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
@@ -226,8 +286,9 @@ def backproject(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
         ``(B, 3, H, W)`` points, channels ``(X, Y, Z)``; ``Z == depth``.
 
     Convention:
-        Depth is z-depth, not ray length. Validated: shapes, batch agreement, K invertible,
-        depth finite. Not validated: positivity (negative depth back-projects behind the camera
+        Depth is z-depth, not ray length. Validated: shapes, batch agreement; K invertible and
+        depth finite while value checks are on (:func:`dyna_geom.set_checks`). Not validated:
+        positivity (negative depth back-projects behind the camera
         and is flagged invalid by :func:`project`).
 
     Example:
@@ -236,10 +297,10 @@ def backproject(depth: torch.Tensor, K: torch.Tensor) -> torch.Tensor:
         tensor([ 2., -2.,  4.])
     """
     check_bchw(depth, "depth", channels=1)
-    check_intrinsics(K, "K", batch=depth.shape[0])
-    check_finite(depth, "depth")
-    B, _, H, W = depth.shape
-    return (_rays(K, H, W) * depth.reshape(B, 1, H * W)).view(B, 3, H, W)
+    check_intrinsics_shape(K, "K", batch=depth.shape[0])
+    check_values(finite=[("depth", depth)], intrinsics=[("K", K)])
+    H, W = depth.shape[-2:]
+    return _pixel_rays(_inverse_3x3(K), H, W) * depth
 
 
 def _divide(

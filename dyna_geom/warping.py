@@ -9,7 +9,9 @@ Convention:
     - one ``K`` serves both views (the same camera); it is per-sample ``(B, 3, 3)``;
     - eps/validity as in :mod:`dyna_geom.geometry`: ``z`` clamped to ``eps`` only for the
       divide; ``valid = (z_s > eps) & inside the source image``; outputs always finite;
-    - sampling is bilinear, ``grid_sample`` with ``align_corners=False``.
+    - sampling is bilinear, ``grid_sample`` with ``align_corners=False``;
+    - validation: shapes and relations always; finite inputs and invertible ``K`` while value
+      checks are on (:func:`dyna_geom.set_checks`), all of one call behind one host sync.
 """
 
 from __future__ import annotations
@@ -19,11 +21,11 @@ import torch.nn.functional as F
 
 from dyna_geom._checks import (
     check_bchw,
-    check_finite,
-    check_intrinsics,
-    check_pose,
+    check_intrinsics_shape,
+    check_pose_shape,
     check_same_batch,
     check_same_hw,
+    check_values,
 )
 from dyna_geom.geometry import (
     _GRID_LIMIT,
@@ -31,11 +33,50 @@ from dyna_geom.geometry import (
     _divide,
     _homogeneous_pixels,
     _inverse_3x3,
+    _pixel_axes,
+    _pixel_rays,
+    _uv_to_grid_matrix,
 )
 
 __all__ = ["reproject", "warp"]
 
 _EPS = 1e-3  # the default eps of reproject/project: smallest z in front of the camera
+# the smallest value above _EPS in each float dtype (as that dtype rounds _EPS): x >= it <=> x > eps
+_ABOVE_EPS = {
+    dtype: float(torch.nextafter(torch.tensor(_EPS, dtype=dtype), torch.tensor(1.0, dtype=dtype)))
+    for dtype in (torch.float16, torch.bfloat16, torch.float32, torch.float64)
+}
+
+
+def _validate(
+    depth_tgt: torch.Tensor,
+    src_T_tgt: torch.Tensor,
+    K: torch.Tensor,
+    motion: torch.Tensor | None,
+) -> None:
+    """Shapes and relations always; finiteness and invertible ``K`` in one value check."""
+    check_bchw(depth_tgt, "depth_tgt", channels=1)
+    B = depth_tgt.shape[0]
+    check_pose_shape(src_T_tgt, "src_T_tgt", batch=B)
+    check_intrinsics_shape(K, "K", batch=B)
+    if motion is not None:
+        check_bchw(motion, "motion", channels=3)
+        check_same_batch([("depth_tgt", depth_tgt), ("motion", motion)])
+        check_same_hw([("depth_tgt", depth_tgt), ("motion", motion)])
+    check_values(
+        finite=[("src_T_tgt", src_T_tgt), ("depth_tgt", depth_tgt), ("motion", motion)],
+        intrinsics=[("K", K)],
+    )
+
+
+def _camera_matrices(
+    src_T_tgt: torch.Tensor, K: torch.Tensor, dtype: torch.dtype, N: torch.Tensor | None
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+    """``P = N K``, ``M = P R K^-1`` ``(B, 3, 3)`` and ``b = P t`` ``(B, 3, 1)``, in ``dtype``."""
+    K = K.to(dtype)
+    P = K if N is None else torch.matmul(N, K)
+    Pt = torch.matmul(P, src_T_tgt[:, :3].to(dtype))  # [P R | P t]
+    return P, torch.matmul(Pt[..., :3], _inverse_3x3(K)), Pt[..., 3:]
 
 
 def _source_pixels(
@@ -45,32 +86,104 @@ def _source_pixels(
     motion: torch.Tensor | None,
     N: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """Validate, then ``P (R X_t + t + T_res)`` as ``(B, H*W, 3)`` with ``P = N K``.
+    """``P (R X_t + t + T_res)`` as ``(B, 3, H, W)`` with ``P = N K`` (plain autograd ops).
 
     One fused product per pixel: ``(P R K^-1) [p 1] D_t(p) + P t + P T_res(p)``. ``N``
-    (default identity) is an extra 3x3 applied after ``K``: the pixel -> grid normalisation
-    folds ``uv_to_grid`` into the same product (what :func:`warp` does).
+    (default identity) is an extra 3x3 applied after ``K`` (e.g. the pixel -> grid
+    normalisation). Callers validate first (:func:`_validate`).
     """
-    check_bchw(depth_tgt, "depth_tgt", channels=1)
     B, _, H, W = depth_tgt.shape
-    check_pose(src_T_tgt, "src_T_tgt", batch=B)
-    check_intrinsics(K, "K", batch=B)
-    check_finite(depth_tgt, "depth_tgt")
-    K = K.to(depth_tgt.dtype)
-    src_T_tgt = src_T_tgt.to(depth_tgt.dtype)
-    P = K if N is None else torch.matmul(N, K)
-    M = torch.matmul(torch.matmul(P, src_T_tgt[:, :3, :3]), _inverse_3x3(K))
-    uv1 = _homogeneous_pixels(H, W, depth_tgt.device, depth_tgt.dtype)
-    p = torch.matmul(uv1, M.transpose(1, 2)) * depth_tgt.reshape(B, H * W, 1)
-    p = p + torch.matmul(P, src_T_tgt[:, :3, 3:]).transpose(1, 2)
+    P, M, b = _camera_matrices(src_T_tgt, K, depth_tgt.dtype, N)
+    p = torch.addcmul(b.view(B, 3, 1, 1), _pixel_rays(M, H, W), depth_tgt)
     if motion is not None:
-        check_bchw(motion, "motion", channels=3)
-        check_same_batch([("depth_tgt", depth_tgt), ("motion", motion)])
-        check_same_hw([("depth_tgt", depth_tgt), ("motion", motion)])
-        check_finite(motion, "motion")
-        m = motion.reshape(B, 3, H * W).to(p.dtype).transpose(1, 2)
-        p = p + torch.matmul(m, P.transpose(1, 2))
+        m = motion.reshape(B, 3, H * W).to(p.dtype)
+        p = torch.baddbmm(p.view(B, 3, H * W), P, m).view(B, 3, H, W)
     return p
+
+
+class _SourceGrid(torch.autograd.Function):
+    """``depth, M, b (, P, motion) -> (grid (B, H, W, 2), valid (B, 1, H, W))``, fused.
+
+    Forward, in one ``(B, 3, H, W)`` buffer, every step in place where it can be (on CPU a
+    fresh buffer costs its page faults, more than the arithmetic): ``p = (M [u v 1]) D + b
+    (+ P T_res)``; ``zc = max(p_z, eps)`` over ``p_z``; ``valid = max(|p_x|, eps+) <= zc &
+    |p_y| <= zc`` with ``eps+`` the next float above ``eps``, i.e. exactly ``p_z > eps`` and
+    ``|p_xy / p_z| <= 1`` (no division, one scratch plane); then ``grid = p_xy / zc`` in place.
+    With ``clamp`` the grid is clamped to ``+-_GRID_LIMIT`` (needed for ``padding_mode="zeros"``
+    only: the sampler's border mode clips before any integer conversion). The grid is returned
+    as a channels-last view.
+
+    Backward, by hand with ``g = dL/dgrid``: ``dp_xy = g / zc``, ``dp_z = -(dp_x grid_x + dp_y
+    grid_y)`` where ``zc > eps`` (else 0: the clamp holds it), ``dD = sum_c dp_c (M [u v
+    1])_c`` (accumulated from the rays' row and column terms, never materialised), ``dM =
+    sum_pixels (dp D) [u v 1]^T``, ``db = sum dp``, ``dT_res = P^T dp``, ``dP = dp T_res^T``.
+    The grid clamp needs no mask: the sampler's gradient is already zero beyond the image.
+    """
+
+    @staticmethod
+    def forward(ctx, depth, M, b, P, motion, clamp):  # type: ignore[override]
+        B, _, H, W = depth.shape
+        p = _pixel_rays(M, H, W)
+        torch.addcmul(b.view(B, 3, 1, 1), p, depth, out=p)
+        if motion is not None:
+            p.view(B, 3, H * W).baddbmm_(P, motion.reshape(B, 3, H * W))
+        grid, zc = p[:, :2], p[:, 2:]
+        zc.clamp_(min=_EPS)  # p_z is not needed again: zc >= eps+ <=> p_z > eps
+        m = torch.abs(grid[:, :1]).clamp_(min=_ABOVE_EPS[p.dtype])
+        valid = m <= zc
+        valid &= torch.abs(grid[:, 1:], out=m) <= zc
+        grid.div_(zc)
+        if clamp:
+            grid.clamp_(-_GRID_LIMIT, _GRID_LIMIT)
+        ctx.save_for_backward(depth, M, zc, grid, P, motion)
+        ctx.mark_non_differentiable(valid)
+        return grid.permute(0, 2, 3, 1), valid
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, g_grid, _g_valid):  # type: ignore[override]
+        depth, M, zc, grid, P, motion = ctx.saved_tensors
+        need_d, need_M, need_b, need_P, need_m, _ = ctx.needs_input_grad
+        B, _, H, W = depth.shape
+        gp = zc.new_empty((B, 3, H, W))
+        torch.div(g_grid.permute(0, 3, 1, 2), zc, out=gp[:, :2])
+        gz = torch.mul(gp[:, :1], grid[:, :1], out=gp[:, 2:])
+        gz.addcmul_(gp[:, 1:2], grid[:, 1:2]).mul_(zc > _EPS).neg_()
+        flat = gp.view(B, 3, H * W)
+        g_d = g_M = g_b = g_P = g_m = None
+        if need_b:
+            g_b = flat.sum(2, keepdim=True)
+        if need_m:
+            g_m = torch.matmul(P.transpose(1, 2), flat).view(B, 3, H, W)
+        if need_P and motion is not None:  # P enters only through the motion term
+            g_P = torch.matmul(flat, motion.reshape(B, 3, H * W).transpose(1, 2))
+        if need_d:
+            g_d = _rays_dot(M, gp)
+        if need_M:
+            uv1 = _homogeneous_pixels(H, W, depth.device, depth.dtype)[0]
+            g_M = torch.matmul(gp.mul_(depth).view(B, 3, H * W), uv1)
+        return g_d, g_M, g_b, g_P, g_m, None
+
+
+def _rays_dot(M: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
+    """``sum_c x_c (M [u v 1])_c`` ``(B, 1, H, W)`` for ``x`` ``(B, 3, H, W)``, without the rays.
+
+    The rays are ``M[:, c, 0] u + (M[:, c, 1] v + M[:, c, 2])`` (see
+    :func:`~dyna_geom.geometry._pixel_rays`): six multiply-adds of ``x``'s planes with a row and
+    a column vector into one output plane.
+    """
+    B, _, H, W = x.shape
+    u, v = _pixel_axes(H, W, M.device, M.dtype)
+    m = M.view(B, 3, 3, 1, 1)
+    column = m[:, :, 0] * u  # (B, 3, 1, W)
+    row = torch.addcmul(m[:, :, 2], m[:, :, 1], v)  # (B, 3, H, 1)
+    out = torch.mul(x[:, :1], column[:, :1])
+    out.addcmul_(x[:, :1], row[:, :1])
+    for c in (1, 2):
+        out.addcmul_(x[:, c : c + 1], column[:, c : c + 1]).addcmul_(
+            x[:, c : c + 1], row[:, c : c + 1]
+        )
+    return out
 
 
 def reproject(
@@ -98,8 +211,10 @@ def reproject(
     Convention:
         Computed in one fused step, ``p_s = (K R K^-1 [p 1]) D_t(p) + K t + K T_res(p)``,
         algebraically identical to backproject -> transform -> project but with one 3x3
-        product per pixel instead of three. Validated: shapes, batch agreement, K invertible,
-        pose and depth and motion finite.
+        product per pixel instead of three (and the rays ``K R K^-1 [p 1]`` from one row and one
+        column vector). Validated: shapes and batch agreement always; K invertible and pose,
+        depth and motion finite while value checks are on (:func:`dyna_geom.set_checks`), in
+        one host sync.
 
     Example:
         >>> K = torch.tensor([[[1.0, 0.0, 1.5], [0.0, 1.0, 1.0], [0.0, 0.0, 1.0]]])
@@ -111,10 +226,11 @@ def reproject(
         >>> valid[0, 0, 0]
         tensor([ True,  True,  True, False])
     """
-    p = _source_pixels(depth_tgt, src_T_tgt, K, motion)
+    _validate(depth_tgt, src_T_tgt, K, motion)
     B, _, H, W = depth_tgt.shape
-    uv, valid = _divide(p.transpose(1, 2), H, W, eps)
-    return uv.reshape(B, 2, H, W), valid.reshape(B, 1, H, W)
+    p = _source_pixels(depth_tgt, src_T_tgt, K, motion)
+    uv, valid = _divide(p.view(B, 3, H * W), H, W, eps)
+    return uv.view(B, 2, H, W), valid.view(B, 1, H, W)
 
 
 def warp(
@@ -141,8 +257,18 @@ def warp(
 
     Convention:
         Bilinear ``grid_sample`` with ``align_corners=False``. Invalid pixels hold finite
-        values (border or zero padding); mask them in the loss with ``valid``.
-        Differentiable in the image, depth, pose and motion.
+        values (border or zero padding, or the sample at a meaningless position behind the
+        camera); mask them in the loss with ``valid``. Differentiable in the image, depth, pose,
+        intrinsics and motion. Validated as :func:`reproject`.
+
+        Fast path: the pixel -> grid normalisation ``N`` is folded into the projection
+        (``P = N K``), so the sampling grid comes straight out of one fused projection: the
+        rays, one multiply-add with the depth (and one batched product with the motion), the
+        clamped divide and ``valid`` as one comparison, in one buffer, with a hand-written
+        backward. Values and gradients equal those of backproject -> transform -> project ->
+        :func:`~dyna_geom.geometry.sample_at_uv` to float rounding wherever the source point
+        is in front of the camera (tested); behind it both give finite, meaningless samples
+        that differ. The pixel grid is cached per size, device and dtype.
 
     .. note::
         Agrees with ``kornia.geometry.depth.warp_frame_depth`` (which samples with
@@ -162,19 +288,18 @@ def warp(
     check_same_hw([("image_src", image_src), ("depth_tgt", depth_tgt)])
     if padding_mode not in ("border", "zeros"):
         raise ValueError(f"padding_mode must be 'border' or 'zeros', got {padding_mode!r}")
+    _validate(depth_tgt, src_T_tgt, K, motion)
     B, _, H, W = depth_tgt.shape
-    # pixel -> grid normalisation (align_corners=False), folded into the projection
-    N = torch.tensor(
-        [[2.0 / W, 0.0, 1.0 / W - 1.0], [0.0, 2.0 / H, 1.0 / H - 1.0], [0.0, 0.0, 1.0]],
-        device=depth_tgt.device,
-        dtype=depth_tgt.dtype,
-    )
-    p = _source_pixels(depth_tgt, src_T_tgt, K, motion, N=N)
-    z = p[..., 2:]
-    grid = p[..., :2] / z.clamp(min=_EPS)
-    valid = (z[..., 0] > _EPS) & (grid.abs() <= 1.0).all(-1)
-    grid = grid.clamp(-_GRID_LIMIT, _GRID_LIMIT).view(B, H, W, 2).to(image_src.dtype)
+    N = _uv_to_grid_matrix(H, W, depth_tgt.device, depth_tgt.dtype)
+    P, M, b = _camera_matrices(src_T_tgt, K, depth_tgt.dtype, N)
+    if motion is not None:
+        motion = motion.to(depth_tgt.dtype)
+    grid, valid = _SourceGrid.apply(depth_tgt, M, b, P, motion, padding_mode == "zeros")
     out = F.grid_sample(
-        image_src, grid, mode="bilinear", padding_mode=padding_mode, align_corners=ALIGN_CORNERS
+        image_src,
+        grid.to(image_src.dtype),
+        mode="bilinear",
+        padding_mode=padding_mode,
+        align_corners=ALIGN_CORNERS,
     )
-    return out, valid.view(B, 1, H, W)
+    return out, valid

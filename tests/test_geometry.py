@@ -303,3 +303,68 @@ def test_closed_form_inverse_matches_linalg() -> None:
     torch.testing.assert_close(
         _inverse_3x3(K) @ K, torch.eye(3, dtype=torch.float64).expand(4, 3, 3)
     )
+
+
+# ---------------------------------------------------------------- cached pixel grids (fast path)
+def test_cached_pixel_grids_equal_fresh_grids(dtype) -> None:
+    """The cached ``[u v 1]`` grid, the cached axes and ``N`` equal ones built from scratch."""
+    from dyna_geom.geometry import (
+        _homogeneous_pixels,
+        _pixel_axes,
+        _uv_to_grid_matrix,
+    )
+
+    H, W, cpu = 5, 7, torch.device("cpu")
+    uv = pixel_grid(H, W, dtype=dtype).flatten(2).transpose(1, 2)
+    fresh = torch.cat((uv, torch.ones_like(uv[..., :1])), -1)
+    cached = _homogeneous_pixels(H, W, cpu, dtype)
+    assert cached.dtype == dtype and torch.equal(cached, fresh)
+    assert _homogeneous_pixels(H, W, cpu, dtype) is cached  # built once
+    u, v = _pixel_axes(H, W, cpu, dtype)
+    assert torch.equal(u.flatten(), torch.arange(W, dtype=dtype))
+    assert torch.equal(v.flatten(), torch.arange(H, dtype=dtype))
+    other = torch.float64 if dtype == torch.float32 else torch.float32
+    assert _homogeneous_pixels(H, W, cpu, other).dtype == other  # one entry per dtype
+    N = _uv_to_grid_matrix(H, W, cpu, dtype)
+    uv_img = pixel_grid(H, W, dtype=dtype) + 0.3
+    grid = torch.einsum("ij,bjhw->bihw", N, torch.cat((uv_img, torch.ones_like(uv_img[:, :1])), 1))
+    torch.testing.assert_close(grid[:, :2].permute(0, 2, 3, 1), uv_to_grid(uv_img, H, W))
+
+
+def test_pixel_rays_equal_matrix_times_homogeneous_pixels() -> None:
+    """The separable rays ``M[:, 0] u + (M[:, 1] v + M[:, 2])`` equal ``M @ [u v 1]``."""
+    from dyna_geom.geometry import _homogeneous_pixels, _pixel_rays
+
+    B, H, W = 3, 4, 6
+    M = torch.randn(B, 3, 3, dtype=torch.float64)
+    ref = torch.matmul(M, _homogeneous_pixels(H, W, M.device, M.dtype).transpose(1, 2))
+    torch.testing.assert_close(_pixel_rays(M, H, W), ref.view(B, 3, H, W), rtol=0, atol=1e-12)
+
+
+def test_grid_cached_under_inference_mode_works_with_autograd_later() -> None:
+    """A grid first built inside ``torch.inference_mode`` is a normal tensor: training after
+    evaluation can still save it for backward."""
+    H, W = 11, 13  # a size no other test uses, so the first build happens here
+    K, depth = make_K(1, H, W), make_depth(1, H, W)
+    with torch.inference_mode():
+        backproject(depth, K)
+    d = depth.clone().requires_grad_(True)
+    Kg = K.clone().requires_grad_(True)
+    backproject(d, Kg).sum().backward()
+    assert d.grad is not None and Kg.grad is not None
+
+
+def test_backproject_value_checks_follow_the_switch() -> None:
+    import dyna_geom
+
+    K, depth = make_K(1, 3, 4), make_depth(1, 3, 4)
+    bad = depth.clone()
+    bad[0, 0, 1, 1] = float("nan")
+    with pytest.raises(ValueError, match="depth must be finite, got 1 non-finite"):
+        backproject(bad, K)
+    with pytest.raises(ValueError, match="K must be invertible"):
+        backproject(depth, torch.zeros_like(K))
+    with dyna_geom.set_checks(False):
+        assert torch.isnan(backproject(bad, K)).any()
+        with pytest.raises(ValueError, match=r"K must have shape \(B, 3, 3\)"):
+            backproject(depth, K[:, :2])  # shapes are always checked

@@ -344,3 +344,255 @@ def test_errors_name_argument_and_shape() -> None:
     with pytest.raises(ValueError, match="padding_mode"):
         warp(img, depth, T, K, padding_mode="reflection")
     _ = sample_at_uv  # re-exported helper is covered in test_geometry
+
+
+# ---------------------------------------------------------------- the fast path vs the plain path
+def _reference_warp(image_src, depth_tgt, src_T_tgt, K, motion, padding_mode):
+    """The plain path, public functions and autograd only: backproject -> transform -> add the
+    motion -> project (pixels) -> sample_at_uv (uv_to_grid, clamp, grid_sample). Also returns
+    ``z_s > eps``: behind the camera the two paths give different (meaningless) coordinates, as
+    the fast one folds the pixel -> grid step into the projection before the clamped divide."""
+    points_src = transform_points(src_T_tgt, backproject(depth_tgt, K))
+    if motion is not None:
+        points_src = points_src + motion
+    uv, valid = project(points_src, K)
+    front = points_src[:, 2:] > 1e-3
+    return sample_at_uv(image_src, uv, padding_mode=padding_mode), valid, front
+
+
+def _hard_inputs(B, H, W, dtype, seed=0):
+    """Generic inputs where some target points land behind the source camera (z < eps) and
+    some outside the source image, so every branch of the fused backward is exercised."""
+    g = torch.Generator().manual_seed(seed)
+    depth = torch.where(torch.rand(B, 1, H, W, generator=g) < 0.3, 1.3, 6.0).to(dtype)
+    depth = depth + 0.2 * torch.rand(B, 1, H, W, generator=g, dtype=dtype)
+    aa = 0.05 * torch.randn(B, 3, generator=g, dtype=dtype)
+    t = torch.tensor([[0.4, -0.2, -2.0]], dtype=dtype).expand(B, 3)
+    motion = 0.05 * torch.randn(B, 3, H, W, generator=g, dtype=dtype)
+    return make_image(B, 3, H, W, dtype, seed=seed), depth, aa, t, motion, make_K(B, H, W, dtype)
+
+
+@pytest.mark.parametrize("padding_mode", ["border", "zeros"])
+@pytest.mark.parametrize("with_motion", [False, True])
+def test_fast_warp_equals_plain_path_values_and_gradients(padding_mode, with_motion, dtype) -> None:
+    """Provenance: the same maths through public functions and autograd (no fused projection,
+    no folded normalisation, no hand-written backward). Tolerance: float rounding (1e-10 f64;
+    2e-4 f32, where the grids are computed in a different order)."""
+    B, H, W = 2, 9, 11
+    img, depth, aa, t, motion, K = _hard_inputs(B, H, W, dtype)
+    K = K.requires_grad_(True)
+    leaves = [img.requires_grad_(True), depth.requires_grad_(True), aa.requires_grad_(True)]
+    leaves += [t.clone().requires_grad_(True), K]
+    if with_motion:
+        leaves.append(motion.requires_grad_(True))
+    m = motion if with_motion else None
+    tol = 1e-10 if dtype == torch.float64 else 2e-4
+    pose = pose_from_axis_angle(aa, leaves[3])
+    out_r, valid_r, front = _reference_warp(img, depth, pose, K, m, padding_mode)
+    out, valid = warp(img, depth, pose, K, m, padding_mode)
+    assert 0.1 < front.float().mean() < 0.9 and bool((front & ~valid_r).any())  # all branches
+    w = torch.rand(B, 3, H, W, dtype=dtype) * front  # a generic upstream gradient, in front
+    grads = torch.autograd.grad((out * w).sum(), leaves, retain_graph=True)
+    grads_r = torch.autograd.grad((out_r * w).sum(), leaves)
+    if dtype == torch.float64:
+        assert torch.equal(valid, valid_r)
+    else:  # float32: at most a pixel that sits within rounding of the image edge
+        assert (valid != valid_r).sum() <= 1
+    f = front.expand_as(out)
+    torch.testing.assert_close(out[f], out_r[f], rtol=0, atol=tol)
+    for name, g, g_r in zip(("image", "depth", "axis_angle", "t", "K", "motion"), grads, grads_r):
+        scale = max(1.0, float(g_r.abs().max()))
+        torch.testing.assert_close(g, g_r, rtol=0, atol=tol * scale, msg=name)
+
+
+def test_fast_warp_gradcheck_with_points_behind_the_camera() -> None:
+    """gradcheck (float64) of every input, K included, where some points are behind the source
+    camera and some outside the image (both padding modes)."""
+    B, H, W = 1, 4, 5
+    img, depth, aa, t, motion, K = _hard_inputs(B, H, W, torch.float64, seed=1)
+    args = [x.clone().requires_grad_(True) for x in (img, depth, aa, t, motion, K)]
+    for padding_mode in ("border", "zeros"):
+
+        def f(img, depth, aa, t, motion, K, padding_mode=padding_mode):
+            return warp(img, depth, pose_from_axis_angle(aa, t), K, motion, padding_mode)[0]
+
+        assert torch.autograd.gradcheck(f, args)
+
+
+def test_warp_valid_pins_the_front_and_image_edges_exactly() -> None:
+    """``valid`` is ``z > eps`` exactly (z == eps is invalid) and the image extent
+    ``[-0.5, W - 0.5]``: identity rotation, unit camera, so ``z_s`` is the depth itself and
+    ``u_s = u + t_x``."""
+    H, W = 1, 3
+    K = _K(1.0, 1.0, 1.0, 0.0)
+    img = torch.rand(1, 1, H, W, dtype=torch.float64)
+    eps = torch.tensor(1e-3, dtype=torch.float64)
+    above = torch.nextafter(eps, torch.tensor(1.0, dtype=torch.float64))
+    for d, expect in ((eps, False), (above, True), (torch.tensor(-1.0), False)):
+        depth = d.to(torch.float64).expand(1, 1, H, W)
+        assert warp(img, depth, _translation(0.0), K)[1].flatten().tolist() == [expect] * W
+    ones = torch.ones(1, 1, H, W, dtype=torch.float64)
+    for tx, expect in ((0.5 - 1e-9, [True] * 3), (0.5 + 1e-9, [True, True, False])):
+        assert warp(img, ones, _translation(tx), K)[1].flatten().tolist() == expect
+    for tx, expect in ((-0.5 + 1e-9, [True] * 3), (-0.5 - 1e-9, [False, True, True])):
+        assert warp(img, ones, _translation(tx), K)[1].flatten().tolist() == expect
+
+
+def test_warp_under_no_grad_and_inference_mode() -> None:
+    B, H, W = 2, 5, 6
+    args = (make_image(B, 3, H, W), make_depth(B, H, W), make_pose(B), make_K(B, H, W))
+    ref, valid_ref = warp(*args)
+    with torch.no_grad():
+        out, valid = warp(*args)
+    with torch.inference_mode():
+        out_i, valid_i = warp(*args)
+    assert torch.equal(out, ref) and torch.equal(out_i, ref)
+    assert torch.equal(valid, valid_ref) and torch.equal(valid_i, valid_ref)
+
+
+# ---------------------------------------------------------------- value checks: the switch
+class _HostSyncCounter:
+    """Counts ``bool(tensor)`` / ``tensor.item()`` / ``int``/``float`` conversions: on an
+    accelerator each is a host-device synchronisation."""
+
+    def __init__(self, monkeypatch: pytest.MonkeyPatch) -> None:
+        self.count = 0
+        for name in ("__bool__", "item", "__int__", "__float__"):
+            original = getattr(torch.Tensor, name)
+
+            def counted(t, *a, _original=original, **k):
+                self.count += 1
+                return _original(t, *a, **k)
+
+            monkeypatch.setattr(torch.Tensor, name, counted)
+
+
+def test_checks_are_on_by_default_in_the_tests() -> None:
+    import dyna_geom
+
+    assert dyna_geom.checks_enabled()
+
+
+def test_value_checks_off_nan_passes_without_error_or_host_sync(monkeypatch) -> None:
+    import dyna_geom
+
+    B, H, W = 2, 4, 5
+    img, depth, T, K = make_image(B, 3, H, W), make_depth(B, H, W), make_pose(B), make_K(B, H, W)
+    depth[1, 0, 2, 2] = float("nan")
+    motion = torch.zeros(B, 3, H, W, dtype=torch.float64)
+    motion[0, 1, 0, 0] = float("inf")
+    T[0, 0, 3] = float("nan")
+    sync = _HostSyncCounter(monkeypatch)
+    with dyna_geom.set_checks(False):
+        out, valid = warp(img, depth, T, K, motion)
+        uv, valid_uv = reproject(depth, T, K, motion)
+    assert sync.count == 0
+    monkeypatch.undo()
+    assert out.shape == (B, 3, H, W) and not bool(valid[1, 0, 2, 2]) and not bool(valid[0].any())
+    assert not bool(valid_uv[1, 0, 2, 2])
+
+
+def test_value_checks_on_one_host_sync_per_call(monkeypatch) -> None:
+    B, H, W = 2, 4, 5
+    args = (make_image(B, 3, H, W), make_depth(B, H, W), make_pose(B), make_K(B, H, W))
+    motion = torch.zeros(B, 3, H, W, dtype=torch.float64)
+    sync = _HostSyncCounter(monkeypatch)
+    warp(*args, motion=motion)
+    assert sync.count == 1  # depth, pose, motion and K behind one synchronisation
+    reproject(*args[1:], motion=motion)
+    assert sync.count == 2
+
+
+def test_value_checks_on_clear_errors() -> None:
+    B, H, W = 2, 4, 5
+    img, depth, T, K = make_image(B, 3, H, W), make_depth(B, H, W), make_pose(B), make_K(B, H, W)
+    bad = depth.clone()
+    bad[0, 0, 1, 1] = float("nan")
+    with pytest.raises(ValueError, match="depth_tgt must be finite, got 1 non-finite value"):
+        warp(img, bad, T, K)
+    T_bad = T.clone()
+    T_bad[1, 2, 3] = float("inf")
+    with pytest.raises(ValueError, match="src_T_tgt must be finite"):
+        reproject(depth, T_bad, K)
+    motion = torch.zeros(B, 3, H, W, dtype=torch.float64)
+    motion[1, 0, 0, 0] = float("-inf")
+    with pytest.raises(ValueError, match="motion must be finite"):
+        warp(img, depth, T, K, motion)
+    K_nan = K.clone()
+    K_nan[0, 0, 0] = float("nan")
+    with pytest.raises(ValueError, match="K must be finite"):
+        warp(img, depth, T, K_nan)
+    K_sing = K.clone()
+    K_sing[1, 1] = K_sing[1, 0]  # rank 2
+    with pytest.raises(ValueError, match="K must be invertible"):
+        warp(img, depth, T, K_sing)
+
+
+def test_value_checks_an_overflowing_sum_is_not_an_error() -> None:
+    """The fast test sums the depth; a sum that overflows float32 falls back to the exact check,
+    which passes (every value is finite)."""
+    B, H, W = 1, 4, 5
+    depth = torch.full((B, 1, H, W), 3e38)
+    out, valid = warp(
+        make_image(B, 3, H, W, torch.float32),
+        depth,
+        make_pose(B, torch.float32),
+        make_K(B, H, W, torch.float32),
+    )
+    assert bool(torch.isfinite(out).all())
+
+
+def test_value_checks_off_structural_checks_stay_on() -> None:
+    import dyna_geom
+
+    B, H, W = 2, 4, 5
+    img, depth, T, K = make_image(B, 3, H, W), make_depth(B, H, W), make_pose(B), make_K(B, H, W)
+    with dyna_geom.set_checks(False):
+        with pytest.raises(ValueError, match=r"depth_tgt must have shape \(B, 1, H, W\)"):
+            warp(img, depth.expand(B, 2, H, W), T, K)
+        with pytest.raises(ValueError, match="batch sizes differ"):
+            warp(img[:1], depth, T, K)
+        with pytest.raises(ValueError, match=r"K must have shape \(B, 3, 3\)"):
+            reproject(depth, T, K[:, :2])
+        with pytest.raises(ValueError, match="src_T_tgt must have batch size 2"):
+            reproject(depth, T[:1], K)
+        with pytest.raises(ValueError, match="floating-point"):
+            warp(img, depth.long(), T, K)
+        with pytest.raises(ValueError, match="spatial sizes differ"):
+            warp(img, depth, T, K, motion=torch.zeros(B, 3, H, 4, dtype=torch.float64))
+        # value errors are skipped: a singular K gives finite garbage, not an exception
+        warp(img, depth, T, torch.zeros_like(K))
+
+
+def test_set_checks_is_a_switch_and_a_context_manager() -> None:
+    import dyna_geom
+
+    assert dyna_geom.checks_enabled()
+    with dyna_geom.set_checks(False):
+        assert not dyna_geom.checks_enabled()
+        with dyna_geom.set_checks(True):
+            assert dyna_geom.checks_enabled()
+        assert not dyna_geom.checks_enabled()
+    assert dyna_geom.checks_enabled()
+    dyna_geom.set_checks(False)  # a plain call switches (the conftest fixture restores)
+    assert not dyna_geom.checks_enabled()
+    dyna_geom.set_checks(True)
+    assert dyna_geom.checks_enabled()
+
+
+def test_checks_environment_variable(monkeypatch) -> None:
+    import subprocess
+    import sys
+
+    from dyna_geom import _checks
+
+    for raw, expect in (("0", False), ("off", False), ("False", False), ("1", True), ("", True)):
+        monkeypatch.setenv("DYNA_GEOM_CHECKS", raw)
+        assert _checks._checks_from_env() is expect
+    monkeypatch.setenv("DYNA_GEOM_CHECKS", "maybe")
+    with pytest.warns(UserWarning, match="DYNA_GEOM_CHECKS='maybe'"):
+        assert _checks._checks_from_env() is True
+    code = "import dyna_geom; print(dyna_geom.checks_enabled())"
+    env = {**__import__("os").environ, "DYNA_GEOM_CHECKS": "0"}
+    run = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
+    assert run.returncode == 0 and run.stdout.strip() == "False", run.stderr
