@@ -11,10 +11,16 @@ Convention:
       divide; ``valid = (z_s > eps) & inside the source image``; outputs always finite;
     - sampling is bilinear, ``grid_sample`` with ``align_corners=False``;
     - validation: shapes and relations always; finite inputs and invertible ``K`` while value
-      checks are on (:func:`dyna_geom.set_checks`), all of one call behind one host sync.
+      checks are on (:func:`dyna_geom.set_checks`), all of one call behind one host sync;
+    - dtype: the projection runs in the depth's dtype, under ``torch.autocast`` too (bfloat16
+      carries 8 mantissa bits: about a pixel of error at 640 columns); ``grid_sample`` follows
+      the autocast policy as any other op.
 """
 
 from __future__ import annotations
+
+import contextlib
+from typing import Any
 
 import torch
 import torch.nn.functional as F
@@ -67,6 +73,14 @@ def _validate(
         finite=[("src_T_tgt", src_T_tgt), ("depth_tgt", depth_tgt), ("motion", motion)],
         intrinsics=[("K", K)],
     )
+
+
+def _no_autocast(x: torch.Tensor) -> contextlib.AbstractContextManager[Any]:
+    """Autocast off (where it is on) so that the projection runs in ``x``'s dtype."""
+    device = x.device.type
+    if torch.is_autocast_enabled(device):
+        return torch.autocast(device, enabled=False)
+    return contextlib.nullcontext()
 
 
 def _camera_matrices(
@@ -142,27 +156,36 @@ class _SourceGrid(torch.autograd.Function):
     @staticmethod
     @torch.autograd.function.once_differentiable
     def backward(ctx, g_grid, _g_valid):  # type: ignore[override]
-        depth, M, zc, grid, P, motion = ctx.saved_tensors
-        need_d, need_M, need_b, need_P, need_m, _ = ctx.needs_input_grad
-        B, _, H, W = depth.shape
-        gp = zc.new_empty((B, 3, H, W))
-        torch.div(g_grid.permute(0, 3, 1, 2), zc, out=gp[:, :2])
-        gz = torch.mul(gp[:, :1], grid[:, :1], out=gp[:, 2:])
-        gz.addcmul_(gp[:, 1:2], grid[:, 1:2]).mul_(zc > _EPS).neg_()
-        flat = gp.view(B, 3, H * W)
-        g_d = g_M = g_b = g_P = g_m = None
-        if need_b:
-            g_b = flat.sum(2, keepdim=True)
-        if need_m:
-            g_m = torch.matmul(P.transpose(1, 2), flat).view(B, 3, H, W)
-        if need_P and motion is not None:  # P enters only through the motion term
-            g_P = torch.matmul(flat, motion.reshape(B, 3, H * W).transpose(1, 2))
-        if need_d:
-            g_d = _rays_dot(M, gp)
-        if need_M:
-            uv1 = _homogeneous_pixels(H, W, depth.device, depth.dtype)[0]
-            g_M = torch.matmul(gp.mul_(depth).view(B, 3, H * W), uv1)
-        return g_d, g_M, g_b, g_P, g_m, None
+        device = g_grid.device.type
+        if torch.is_autocast_enabled(device):  # a backward called under autocast: stay in dtype
+            with torch.autocast(device, enabled=False):
+                return _source_grid_backward(ctx, g_grid)
+        return _source_grid_backward(ctx, g_grid)
+
+
+def _source_grid_backward(ctx: Any, g_grid: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
+    """The hand-written backward of :class:`_SourceGrid` (see its docstring)."""
+    depth, M, zc, grid, P, motion = ctx.saved_tensors
+    need_d, need_M, need_b, need_P, need_m, _ = ctx.needs_input_grad
+    B, _, H, W = depth.shape
+    gp = zc.new_empty((B, 3, H, W))
+    torch.div(g_grid.permute(0, 3, 1, 2), zc, out=gp[:, :2])
+    gz = torch.mul(gp[:, :1], grid[:, :1], out=gp[:, 2:])
+    gz.addcmul_(gp[:, 1:2], grid[:, 1:2]).mul_(zc > _EPS).neg_()
+    flat = gp.view(B, 3, H * W)
+    g_d = g_M = g_b = g_P = g_m = None
+    if need_b:
+        g_b = flat.sum(2, keepdim=True)
+    if need_m:
+        g_m = torch.matmul(P.transpose(1, 2), flat).view(B, 3, H, W)
+    if need_P and motion is not None:  # P enters only through the motion term
+        g_P = torch.matmul(flat, motion.reshape(B, 3, H * W).transpose(1, 2))
+    if need_d:
+        g_d = _rays_dot(M, gp)
+    if need_M:
+        uv1 = _homogeneous_pixels(H, W, depth.device, depth.dtype)[0]
+        g_M = torch.matmul(gp.mul_(depth).view(B, 3, H * W), uv1)
+    return g_d, g_M, g_b, g_P, g_m, None
 
 
 def _rays_dot(M: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
@@ -228,8 +251,9 @@ def reproject(
     """
     _validate(depth_tgt, src_T_tgt, K, motion)
     B, _, H, W = depth_tgt.shape
-    p = _source_pixels(depth_tgt, src_T_tgt, K, motion)
-    uv, valid = _divide(p.view(B, 3, H * W), H, W, eps)
+    with _no_autocast(depth_tgt):
+        p = _source_pixels(depth_tgt, src_T_tgt, K, motion)
+        uv, valid = _divide(p.view(B, 3, H * W), H, W, eps)
     return uv.view(B, 2, H, W), valid.view(B, 1, H, W)
 
 
@@ -290,11 +314,12 @@ def warp(
         raise ValueError(f"padding_mode must be 'border' or 'zeros', got {padding_mode!r}")
     _validate(depth_tgt, src_T_tgt, K, motion)
     B, _, H, W = depth_tgt.shape
-    N = _uv_to_grid_matrix(H, W, depth_tgt.device, depth_tgt.dtype)
-    P, M, b = _camera_matrices(src_T_tgt, K, depth_tgt.dtype, N)
-    if motion is not None:
-        motion = motion.to(depth_tgt.dtype)
-    grid, valid = _SourceGrid.apply(depth_tgt, M, b, P, motion, padding_mode == "zeros")
+    with _no_autocast(depth_tgt):
+        N = _uv_to_grid_matrix(H, W, depth_tgt.device, depth_tgt.dtype)
+        P, M, b = _camera_matrices(src_T_tgt, K, depth_tgt.dtype, N)
+        if motion is not None:
+            motion = motion.to(depth_tgt.dtype)
+        grid, valid = _SourceGrid.apply(depth_tgt, M, b, P, motion, padding_mode == "zeros")
     out = F.grid_sample(
         image_src,
         grid.to(image_src.dtype),

@@ -596,3 +596,24 @@ def test_checks_environment_variable(monkeypatch) -> None:
     env = {**__import__("os").environ, "DYNA_GEOM_CHECKS": "0"}
     run = subprocess.run([sys.executable, "-c", code], env=env, capture_output=True, text=True)
     assert run.returncode == 0 and run.stdout.strip() == "False", run.stderr
+
+
+def test_projection_keeps_the_depth_dtype_under_autocast() -> None:
+    """Under CPU autocast (bfloat16) the projection still runs in float32: the same grid, the
+    same valid mask, finite float32 gradients (forward and a backward called under autocast)."""
+    B, H, W = 2, 6, 8
+    img, depth = make_image(B, 3, H, W, torch.float32), make_depth(B, H, W, torch.float32)
+    T, K = make_pose(B, torch.float32), make_K(B, H, W, torch.float32)
+    ref, valid_ref = warp(img, depth, T, K)
+    uv_ref, _ = reproject(depth, T, K)
+    d = depth.clone().requires_grad_(True)
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        out, valid = warp(img, d, T, K)
+        uv, _ = reproject(depth, T, K)
+        out.float().sum().backward()
+    assert torch.equal(valid, valid_ref) and uv.dtype == torch.float32
+    torch.testing.assert_close(uv, uv_ref, rtol=0, atol=0)
+    torch.testing.assert_close(out.float(), ref, rtol=0, atol=1e-2)  # the sampling may be bf16
+    assert (
+        d.grad is not None and d.grad.dtype == torch.float32 and bool(torch.isfinite(d.grad).all())
+    )
