@@ -47,7 +47,10 @@ ROOT = HERE.parent
 DEFAULT_OUTPUT = ROOT / "docs" / "benchmarks.md"
 
 # the order benchmarks appear in the page (others follow alphabetically)
-ORDER = ["warping", "losses", "attention", "data", "models"]
+ORDER = ["warping", "losses", "attention", "alignment", "data", "models"]
+
+# section titles where the key alone does not say what is measured
+TITLES = {"alignment": "Pose alignment"}
 
 # keys rendered as the standard columns (everything else is an extra column)
 _STANDARD = {
@@ -322,7 +325,7 @@ def render_page(
     if skipped:
         out += [f"Not run this time (`--only`): {', '.join(skipped)}.", ""]
     for res in results:
-        out += [f"## {res.key}", ""]
+        out += [f"## {TITLES.get(res.key, res.key)}", ""]
         first = res.doc.split("\n\n")[0].replace("\n", " ").strip() if res.doc else ""
         if first:
             out += [f"*bench_{res.key}.py*: {first}", ""]
