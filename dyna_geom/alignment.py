@@ -379,13 +379,15 @@ def align_pose(
             first).
         huber_delta: the Huber threshold of the per-channel residual (image units).
         step_tol: stop an item when its step is below this (radians; translation in units of
-            the median depth).
+            the median of the positive depths).
         cost_tol: ... or when the relative cost change of a step is below this.
         min_pixels: an item needs at least this many valid pixels at the finest level.
         translation: what the translation may do: ``"full"`` (all six parameters),
             ``"speed"`` (change its length along its current direction, and the rotation) or
             ``"none"`` (refine the rotation only), e.g. while the depth is still too crude to
-            tell the translation's direction.
+            tell the translation's direction. ``"none"`` keeps the translation's length; with
+            ``method="forward"`` the left increment also turns the translation with the
+            rotation (by the rotation's angle), with ``"inverse"`` its direction is kept.
         method: ``"inverse"`` compositional (the Jacobian of the target image, computed once
             per level; Baker & Matthews) or ``"forward"`` compositional (the source image's
             gradients resampled at every iteration; exact for a depth attached to the target).
@@ -418,6 +420,11 @@ def align_pose(
     _check_inputs(image_tgt, image_src, depth_tgt, K, src_T_tgt_init, valid, weights)
     if levels < 1:
         raise ValueError(f"levels must be >= 1, got {levels}")
+    if not (huber_delta > 0 and step_tol >= 0 and cost_tol >= 0):
+        raise ValueError(
+            f"huber_delta must be > 0 and step_tol, cost_tol >= 0, got {huber_delta}, "
+            f"{step_tol}, {cost_tol}"
+        )
     if translation not in ("full", "speed", "none"):
         raise ValueError(f"translation must be 'full', 'speed' or 'none', got {translation!r}")
     if method not in ("inverse", "forward"):
@@ -460,7 +467,8 @@ def _align(
         wts = wts * valid.to(dtype)
     wts = wts * (depth_tgt > 0).to(dtype)
     B = init.shape[0]
-    translation_scale = depth_tgt.flatten(1).median(1).values.clamp(min=1e-6)
+    positive = torch.where(depth_tgt > 0, depth_tgt, torch.full_like(depth_tgt, float("nan")))
+    translation_scale = positive.flatten(1).nanmedian(1).values.nan_to_num(1.0).clamp(min=1e-6)
     finest = _pyramid_level(image_tgt, image_src, depth_tgt, K, wts, 0, inverse)
     start = _linearise(finest, init, delta)
     usable = ((wts > 0).flatten(1).sum(1) >= min_pixels) & (
