@@ -249,14 +249,6 @@ def _finite_sum(x: torch.Tensor) -> torch.Tensor:
     return x.sum(dtype=torch.float32 if x.dtype in (torch.float16, torch.bfloat16) else x.dtype)
 
 
-def _det_3x3(K: torch.Tensor) -> torch.Tensor:
-    """Closed-form determinant ``a . (b x c)`` of ``(B, 3, 3)`` matrices in float64 (no LAPACK)."""
-    K = K.detach().double()
-    b, c = K[:, 1], K[:, 2]
-    bc = b.roll(-1, -1) * c.roll(-2, -1) - b.roll(-2, -1) * c.roll(-1, -1)
-    return (K[:, 0] * bc).sum(-1)
-
-
 def check_values(
     finite: Sequence[tuple[str, torch.Tensor | None]] = (),
     intrinsics: Sequence[tuple[str, torch.Tensor]] = (),
@@ -278,7 +270,9 @@ def check_values(
         return
     items = [(n, t) for n, t in finite if t is not None]
     terms = [_finite_sum(t) for _, t in items]
-    terms += [torch.sqrt(_det_3x3(K).abs() - _DET_MIN).sum() for _, K in intrinsics]
+    for _, K in intrinsics:  # NaN where |det K| < 1e-12, non-finite where an entry is
+        det = torch.linalg.det(K.detach().double())
+        terms.append(torch.sqrt(det.abs() - _DET_MIN).sum())
     if not terms:
         return
     total = terms[0]

@@ -252,14 +252,19 @@ def _pixel_rays(M: torch.Tensor, height: int, width: int) -> torch.Tensor:
 
 
 def _inverse_3x3(M: torch.Tensor) -> torch.Tensor:
-    """Closed-form inverse of ``(B, 3, 3)`` matrices: the adjugate over the determinant.
+    """Inverse of ``(B, 3, 3)`` matrices, exportable: the adjugate over the determinant.
 
-    Written by hand instead of ``torch.linalg.inv``: no ONNX exporter converts ``linalg.inv``,
-    and for 3x3 matrices the cross-product form is also faster than a batched LAPACK call.
-    The three cross products of the rows ``(a, b, c)`` are formed at once from rolled copies
-    (``x.roll(-1) * y.roll(-2) - x.roll(-2) * y.roll(-1)``: a dozen small ops, all exportable).
-    Callers validate invertibility at the door (:func:`~dyna_geom._checks.check_intrinsics`).
+    Eager, one batched LAPACK call (``torch.linalg.inv_ex``, which neither raises nor syncs on
+    a singular matrix). While tracing, compiling or exporting, the closed form instead: no ONNX
+    exporter converts ``linalg.inv``. The three cross products of the rows ``(a, b, c)`` are
+    formed at once from rolled copies (``x.roll(-1) * y.roll(-2) - x.roll(-2) * y.roll(-1)``:
+    a dozen small ops, all exportable). Callers validate invertibility at the door
+    (:func:`~dyna_geom._checks.check_intrinsics`).
     """
+    if not (
+        torch.jit.is_tracing() or torch.compiler.is_compiling() or torch.onnx.is_in_onnx_export()
+    ):
+        return torch.linalg.inv_ex(M)[0]
     adj = _cross(M.roll(-1, 1), M.roll(-2, 1))  # rows b x c, c x a, a x b
     det = (M[:, :1] * adj[:, :1]).sum(-1, keepdim=True)  # a . (b x c), (B, 1, 1)
     return adj.transpose(1, 2) / det

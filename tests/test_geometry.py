@@ -294,9 +294,14 @@ def test_errors_name_the_argument() -> None:
         transform_points(make_pose(2), torch.zeros(2, 4, 3, 3, dtype=torch.float64))
 
 
-def test_closed_form_inverse_matches_linalg() -> None:
+@pytest.mark.parametrize("closed_form", [False, True])
+def test_closed_form_inverse_matches_linalg(closed_form, monkeypatch) -> None:
+    """Both branches of ``_inverse_3x3``: eager (LAPACK) and, as while compiling or exporting,
+    the closed-form adjugate."""
     from dyna_geom.geometry import _inverse_3x3
 
+    if closed_form:
+        monkeypatch.setattr(torch.compiler, "is_compiling", lambda: True)
     M = torch.randn(6, 3, 3, dtype=torch.float64) + 3 * torch.eye(3, dtype=torch.float64)
     torch.testing.assert_close(_inverse_3x3(M), torch.linalg.inv(M), rtol=1e-10, atol=1e-12)
     K = make_K(4, 96, 320)

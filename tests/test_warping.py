@@ -560,7 +560,7 @@ def test_value_checks_off_structural_checks_stay_on() -> None:
             warp(img, depth.long(), T, K)
         with pytest.raises(ValueError, match="spatial sizes differ"):
             warp(img, depth, T, K, motion=torch.zeros(B, 3, H, 4, dtype=torch.float64))
-        # value errors are skipped: a singular K gives finite garbage, not an exception
+        # value errors are skipped: a singular K gives garbage, not an exception
         warp(img, depth, T, torch.zeros_like(K))
 
 
