@@ -84,16 +84,20 @@ def _padded_moments(x: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, tor
 
 
 def _ssim_terms(sums: torch.Tensor) -> tuple[torch.Tensor, ...]:
-    """(A, Bn, Cd, D, ssim) from the window sums (see the comment above)."""
+    """(A, Bn, Cd, D, ssim) from the window sums (see the comment above).
+
+    ``Bn`` and ``D`` are formed in place over ``sxy`` and ``sxx`` and the product ``Cd D`` over
+    ``syy`` (none of the three is needed again), so only three image-sized buffers are new.
+    """
     mx, my, sxx, syy, sxy = sums.unbind(0)
     prod = mx * my
     sq = mx * mx
     sq.addcmul_(my, my)
-    a = torch.mul(prod, 2.0).add_(_K1)
-    bn = torch.add(sxy, prod, alpha=-1.0 / 9.0).mul_(2.0).add_(_K2)
-    d = torch.add(sxx, syy).add_(sq, alpha=-1.0 / 9.0).add_(_K2)
+    bn = sxy.add_(prod, alpha=-1.0 / 9.0).mul_(2.0).add_(_K2)
+    a = prod.mul_(2.0).add_(_K1)
+    d = sxx.add_(syy).add_(sq, alpha=-1.0 / 9.0).add_(_K2)
     cd = sq.add_(_K1)
-    ssim = torch.mul(a, bn).div_(torch.mul(cd, d))
+    ssim = torch.mul(a, bn).div_(torch.mul(cd, d, out=syy))
     return a, bn, cd, d, ssim
 
 
@@ -117,11 +121,12 @@ def _dssim_backward(
     a, bn, cd, d, ssim = terms
     n = 2 + int(need_x) + int(need_y)  # [d sxx (x2), d sxy, d mx?, d my?]
     g_sums = g_s2.new_empty((n,) + tuple(g_s2.shape))
-    q = torch.mul(cd, d).reciprocal_().mul_(g_s2)
+    q = torch.mul(cd, d)
+    torch.div(g_s2, q, out=q)
     g_ab = torch.mul(q, bn)  # 2 dA
     torch.mul(q, a, out=g_sums[1])  # 2 dBn = d sxy
     g_ab.add_(g_sums[1], alpha=-1.0 / 9.0)  # 2 (dA - dBn/9)
-    gs_s = q.copy_(g_s2).mul_(ssim)  # 2 g S (reuses q's buffer)
+    gs_s = torch.mul(g_s2, ssim, out=q)  # 2 g S (reuses q's buffer)
     t_d = torch.div(gs_s, d, out=g_sums[0])  # -2 dD
     ng_cd = gs_s.div_(cd).add_(t_d, alpha=-1.0 / 9.0)  # -2 (dCd - dD/9)
     k = 2
@@ -158,10 +163,11 @@ class _PhotometricFn(torch.autograd.Function):
         a, bn, cd, d, ssim = _ssim_terms(sums)
         ctx.alpha = alpha
         if ctx.needs_input_grad[0] or ctx.needs_input_grad[1]:
-            # the clamp's pass-through mask (torch.clamp's inclusive rule on 0.5 - 0.5 S)
-            inside = (ssim >= -1.0) & (ssim <= 1.0)
+            # the clamp's pass-through mask: torch.clamp's inclusive rule on 0.5 - 0.5 S; the
+            # spent Cd D buffer (sums[3]) is the scratch here and then holds the loss's DSSIM
+            inside = torch.abs(ssim, out=sums[3]) <= 1.0
             ctx.save_for_backward(x, y, xy_pad, sums[0], sums[1], a, bn, cd, d, ssim, inside)
-            ds = ssim.mul(-0.5)
+            ds = torch.mul(ssim, -0.5, out=sums[3]) if alpha is not None else ssim.mul(-0.5)
         else:  # no backward: nothing to keep, work in place
             ds = ssim.mul_(-0.5)
         ds = ds.add_(0.5).clamp_(0.0, 1.0)
