@@ -9,8 +9,8 @@ The task protocol (:class:`TrainingTask`; the optional hooks are looked up with 
 
     class MyTask(nn.Module):
         # required
-        def training_step(self, batch, step_info: StepInfo) -> tuple[Tensor, dict[str, float]]:
-            ...  # the scalar loss to minimise, and named loss terms to log (floats)
+        def training_step(self, batch, step_info: StepInfo) -> tuple[Tensor, dict[str, float | Tensor]]:
+            ...  # the scalar loss to minimise, and named loss terms to log (floats or 0-d tensors)
         def configure_optimizers(self, cfg: TrainerConfig) -> tuple[Optimizer, LRScheduler | None]:
             ...
         # optional
@@ -27,7 +27,7 @@ Example (a complete task)::
             self.net = nn.Conv2d(3, 1, 3, padding=1)
         def training_step(self, batch, step_info):
             loss = F.mse_loss(self.net(batch["image"]), batch["target"])
-            return loss, {"mse": loss.item()}
+            return loss, {"mse": loss.detach()}
         def configure_optimizers(self, cfg):
             return torch.optim.Adam(self.parameters(), lr=1e-3), None
 
@@ -54,7 +54,24 @@ Convention:
       augmentation, derive the item's randomness from its index (worker RNGs are seeded per
       epoch, not per item).
     - Validation and pictures run under ``torch.no_grad`` in eval mode and restore every RNG
-      state afterwards, so validation frequency never changes training.
+      state afterwards, so validation frequency never changes training. They run on the
+      training device with the training precision and memory format (the hooks below).
+    - **Precision** (``precision``, :mod:`.precision`): the task's ``training_step`` (forward
+      and loss) runs under :func:`~dyna_geom.engine.precision.autocast_context`, the backward and
+      the optimiser step outside it; ``validation_step``, ``evaluate`` and ``make_picture`` run
+      under the same autocast. ``"16-mixed"`` scales the loss with a ``torch.amp.GradScaler``
+      (CUDA only), whose state is checkpointed; a step whose scaled gradients overflow is skipped
+      by the scaler (it lowers the scale), not counted as non-finite: under ``"16-mixed"`` only
+      the loss is checked. ``channels_last`` converts the task's 4-D parameters and every
+      floating-point batch tensor of >= 4 dims (:func:`~dyna_geom.engine.precision.channels_last`).
+      ``compile`` compiles the task's networks in place (``module.compile()``: state-dict keys
+      unchanged): each child module that defines its own ``forward``, else its children.
+    - **Host syncs**: loss terms may be 0-d tensors (detached by the engine); they, the loss and
+      the gradient norm are kept on the device and read (one transfer per device) only at log
+      rows and checkpoints. One read per step remains: whether the step's loss (and, with
+      clipping outside ``"16-mixed"``, gradient norm) is finite, which decides whether the
+      optimiser steps (``GradScaler.step`` adds its own under ``"16-mixed"``; DDP's reduction of
+      the flag adds one more). A task whose terms are Python floats syncs once per term itself.
     - Only rank 0 writes files: ``config.yaml``, ``train.csv``, ``val.csv``, ``tb/`` (when
       TensorBoard is installed), ``pictures/step_XXXXXXX.png``, ``checkpoints/``, ``final.pt``
       (``{"meta", "config", "model", "epoch", "step"}``). Resuming on several nodes needs the
@@ -104,6 +121,13 @@ from .distributed import (
     per_rank_batch,
 )
 from .logging import RunLogger
+from .precision import (
+    PRECISIONS,
+    autocast_context,
+    channels_last,
+    check_precision,
+    make_grad_scaler,
+)
 from .sampler import ResumableSampler
 from .visualize import save_png
 
@@ -149,6 +173,11 @@ class TrainerConfig:
         sync_batchnorm: convert BatchNorm to SyncBatchNorm when running on several ranks.
         progress: show a tqdm bar on rank 0.
         tensorboard: also log to TensorBoard when it is installed.
+        precision: ``"32"`` (float32), ``"bf16"`` (bfloat16 autocast, CPU and CUDA) or
+            ``"16-mixed"`` (float16 autocast with a gradient scaler, CUDA only); see
+            :mod:`.precision`.
+        channels_last: model and image batches in the ``torch.channels_last`` memory format.
+        compile: compile the task's networks with ``torch.compile`` (in place, same state dict).
     """
 
     epochs: int = 1
@@ -176,6 +205,9 @@ class TrainerConfig:
     sync_batchnorm: bool = False
     progress: bool = True
     tensorboard: bool = True
+    precision: Literal["32", "bf16", "16-mixed"] = "32"
+    channels_last: bool = False
+    compile: bool = False
 
     def __post_init__(self) -> None:
         positive = [
@@ -201,6 +233,9 @@ class TrainerConfig:
             raise ValueError(
                 f"train.scheduler_interval must be 'epoch' or 'step', got {self.scheduler_interval!r}"
             )
+        if self.precision not in PRECISIONS:
+            choices = ", ".join(map(repr, PRECISIONS))
+            raise ValueError(f"train.precision must be one of {choices}, got {self.precision!r}")
 
 
 @dataclass(frozen=True)
@@ -221,7 +256,7 @@ class TrainingTask(Protocol):
 
     def training_step(
         self, batch: Any, step_info: StepInfo
-    ) -> tuple[torch.Tensor, Mapping[str, float]]: ...
+    ) -> tuple[torch.Tensor, Mapping[str, float | torch.Tensor]]: ...
 
     def configure_optimizers(
         self, cfg: TrainerConfig
@@ -290,6 +325,17 @@ def _preserved_rng() -> Iterator[None]:
         restore_rng_state(state)
 
 
+def _compile_networks(module: nn.Module) -> None:
+    """``torch.compile`` in place (``Module.compile``: the state-dict keys stay the same) every
+    child of ``module`` that defines its own ``forward``; children without one (a container of
+    networks called through methods) are searched the same way."""
+    for child in module.children():
+        if type(child).forward is not nn.Module.forward:
+            child.compile()
+        else:
+            _compile_networks(child)
+
+
 class _StepWrapper(nn.Module):
     """Routes ``forward`` to ``task.training_step`` so DDP sees the training computation."""
 
@@ -301,21 +347,59 @@ class _StepWrapper(nn.Module):
         return self.task.training_step(batch, step_info)
 
 
+def _host_floats(values: list[float | torch.Tensor]) -> list[float]:
+    """``values`` as Python floats, reading the tensors of each device in one transfer."""
+    out: list[float] = [v if not isinstance(v, torch.Tensor) else 0.0 for v in values]
+    by_device: dict[torch.device, list[int]] = {}
+    for i, v in enumerate(values):
+        if isinstance(v, torch.Tensor):
+            by_device.setdefault(v.device, []).append(i)
+    for idx in by_device.values():
+        stacked = torch.stack([values[i].detach().reshape(()).double() for i in idx])  # type: ignore[union-attr]
+        for i, f in zip(idx, stacked.tolist()):
+            out[i] = f
+    return out
+
+
+def _term_value(name: str, value: Any) -> float | torch.Tensor:
+    """A loss term as the engine keeps it: a float, or a detached one-element tensor (no sync)."""
+    if isinstance(value, torch.Tensor):
+        if value.numel() != 1:
+            raise TypeError(
+                f"training_step's term {name!r} must be a float or a 0-d tensor, got a tensor "
+                f"of shape {tuple(value.shape)}"
+            )
+        return value.detach()
+    return float(value)
+
+
 class _Window:
-    """Rank-local running sums of the logged scalars between two log rows."""
+    """Rank-local running sums of the logged scalars between two log rows.
+
+    :meth:`add` keeps tensors as they are (no host sync); :meth:`flush` reads them all at once.
+    """
 
     def __init__(self) -> None:
         self.sums: dict[str, float] = {}
         self.count = 0
         self.steps = 0
         self.t0 = time.perf_counter()
+        self._pending: list[Mapping[str, float | torch.Tensor]] = []
 
-    def add(self, scalars: Mapping[str, float]) -> None:
-        for k, v in scalars.items():
-            self.sums[k] = self.sums.get(k, 0.0) + float(v)
+    def add(self, scalars: Mapping[str, float | torch.Tensor]) -> None:
+        self._pending.append(dict(scalars))
         self.count += 1
 
+    def flush(self) -> None:
+        """Add the pending steps to :attr:`sums`, in step order (as if added one by one)."""
+        keys = [k for scalars in self._pending for k in scalars]
+        values = _host_floats([v for scalars in self._pending for v in scalars.values()])
+        for k, v in zip(keys, values):
+            self.sums[k] = self.sums.get(k, 0.0) + v
+        self._pending = []
+
     def state(self) -> dict[str, Any]:
+        self.flush()
         return {"sums": dict(self.sums), "count": self.count, "steps": self.steps}
 
     def load(self, state: Mapping[str, Any]) -> None:
@@ -378,6 +462,11 @@ class Trainer:
         self.preset = preset
         self.collate_fn = collate_fn
         self.dist: DistInfo = init_distributed(self.cfg.device)
+        check_precision(self.cfg.precision, self.dist.device.type)
+        self._scaler: torch.amp.GradScaler | None = None
+        self._params: list[nn.Parameter] = []
+        self._nonfinite_total = 0
+        self._nonfinite_consecutive = 0
         self.per_rank_batch = per_rank_batch(
             self.cfg.batch_size, self.dist.world_size, "train.batch_size"
         )
@@ -434,6 +523,90 @@ class Trainer:
     def _grad_signature(self) -> tuple[bool, ...]:
         return tuple(p.requires_grad for p in self.task.parameters())
 
+    # ------------------------------------------------------------------ precision and devices
+    def _autocast(self) -> contextlib.AbstractContextManager[Any]:
+        return autocast_context(self.cfg.precision, self.dist.device.type)
+
+    def _to_device(self, batch: Any) -> Any:
+        """A batch on the training device, in the training memory format."""
+        batch = move_to_device(batch, self.dist.device)
+        return channels_last(batch) if self.cfg.channels_last else batch
+
+    def _prepare_task(self) -> None:
+        """Device, SyncBatchNorm, memory format, compilation, gradient scaler."""
+        cfg = self.cfg
+        self.task.to(self.dist.device)
+        self.task = maybe_sync_batchnorm(self.task, cfg.sync_batchnorm)
+        if cfg.channels_last:
+            self.task.to(memory_format=torch.channels_last)
+        if cfg.compile:
+            _compile_networks(self.task)
+        self._scaler = make_grad_scaler(cfg.precision, self.dist.device.type)
+
+    # ------------------------------------------------------------------ one step
+    def _train_step(self, model: nn.Module, batch: Any, info: StepInfo) -> dict[str, Any]:
+        """Forward (under autocast), backward, clipping, optimiser and per-step scheduler step.
+
+        Returns the step's scalars (tensors stay on the device); counts a skipped step in the
+        non-finite counters and adds a taken one to the log window. The only host sync is the
+        finiteness flag (see the module convention).
+        """
+        cfg, optimizer, scaler = self.cfg, self._optimizer, self._scaler
+        batch = self._to_device(batch)
+        with self._autocast():
+            loss, terms = model(batch, info)
+        if not isinstance(loss, torch.Tensor) or loss.dim() != 0:
+            raise TypeError(
+                "training_step must return (scalar loss tensor, dict of floats or 0-d tensors), "
+                f"got loss {type(loss).__name__} {tuple(getattr(loss, 'shape', ()))}"
+            )
+        scalars: dict[str, Any] = {"loss": loss.detach()}
+        scalars.update({k: _term_value(k, v) for k, v in terms.items()})
+        optimizer.zero_grad(set_to_none=True)
+        finite = torch.isfinite(loss.detach())
+        if loss.requires_grad:  # also for a non-finite loss: DDP's reducer needs every backward
+            (scaler.scale(loss) if scaler is not None else loss).backward()
+        if cfg.grad_clip_norm is not None and scaler is None:
+            norm = torch.nn.utils.clip_grad_norm_(self._params, cfg.grad_clip_norm)
+            finite = finite & torch.isfinite(norm)  # grads are synchronised: same on all ranks
+            scalars["grad_norm"] = norm.detach()
+        if not self._all_ranks_finite(finite):
+            optimizer.zero_grad(set_to_none=True)
+            self._nonfinite_total += 1
+            self._nonfinite_consecutive += 1
+            return scalars
+        if scaler is not None:
+            if cfg.grad_clip_norm is not None:
+                scaler.unscale_(optimizer)
+                norm = torch.nn.utils.clip_grad_norm_(self._params, cfg.grad_clip_norm)
+                scalars["grad_norm"] = norm.detach()
+            scaler.step(optimizer)  # skips the step itself if the unscaled gradients overflow
+            scaler.update()
+        else:
+            optimizer.step()
+        self._nonfinite_consecutive = 0
+        if self._scheduler is not None and cfg.scheduler_interval == "step":
+            self._scheduler.step()
+        self._window.add(scalars)
+        return scalars
+
+    def _all_ranks_finite(self, finite: torch.Tensor) -> bool:
+        """The step's one host sync: ``finite`` read on the host (and AND-reduced over ranks)."""
+        flag = bool(finite)
+        return all_ranks_true(flag) if self.dist.world_size > 1 else flag
+
+    def _check_nonfinite_stop(self, scalars: Mapping[str, Any], epoch: int, step: int) -> None:
+        if self._nonfinite_consecutive < self.cfg.max_consecutive_nonfinite:
+            return
+        values = _host_floats(list(scalars.values()))
+        bad = [k for k, v in zip(scalars, values) if not math.isfinite(v)]
+        raise NonFiniteLossError(
+            f"stopping: {self._nonfinite_consecutive} consecutive non-finite losses "
+            f"(epoch {epoch}, step {step}; non-finite: {', '.join(bad) or 'gradient norm'}; "
+            f"{self._nonfinite_total} skipped in all); lower the learning rate, set "
+            "train.grad_clip_norm, or check the data"
+        )
+
     # ------------------------------------------------------------------ checkpoints
     def _save(self, path: pathlib.Path, *, epoch: int, step: int, batch_in_epoch: int) -> None:
         """Collective: every rank contributes its RNG state; rank 0 writes."""
@@ -458,13 +631,15 @@ class Trainer:
                 },
                 "rank_states": rank_states,
             }
+            if self._scaler is not None:
+                state["grad_scaler"] = self._scaler.state_dict()
             save_checkpoint(path, state, keep_previous=self.cfg.keep_previous)
         self._last_ckpt_step = step
 
     def _check_same_config(self, path: pathlib.Path, state: Mapping[str, Any]) -> None:
         if state.get("meta", {}).get("config_fingerprint") == self.fingerprint:
             return
-        stored = state.get("config") or {}
+        stored = self._with_trainer_defaults(state.get("config") or {})
         if stored:
             diff = [
                 line
@@ -481,6 +656,27 @@ class Trainer:
             "resume with the same config or pass allow_config_change=True"
         )
 
+    def _with_trainer_defaults(self, stored: Mapping[str, Any]) -> dict[str, Any]:
+        """``stored`` (a checkpoint's config) with the :class:`TrainerConfig` fields it lacks
+        (added after it was written) set to their defaults, wherever the current config holds
+        a :class:`TrainerConfig`; so an older checkpoint resumes under the default behaviour."""
+        defaults = to_dict(TrainerConfig())
+
+        def fill(data: Any, cfg: Any) -> Any:
+            if not isinstance(data, Mapping):
+                return data
+            out = dict(data)
+            if isinstance(cfg, TrainerConfig):
+                for name, value in defaults.items():
+                    out.setdefault(name, value)
+            elif dataclasses.is_dataclass(cfg):
+                for f in dataclasses.fields(cfg):
+                    if f.name in out:
+                        out[f.name] = fill(out[f.name], getattr(cfg, f.name))
+            return out
+
+        return fill(stored, self.config) if stored else {}
+
     def _load(self, path: pathlib.Path, allow_config_change: bool) -> dict[str, Any]:
         expected = {"preset": self.preset} if self.preset is not None else None
         state = load_checkpoint(path, expected, map_location=self.dist.device)
@@ -490,6 +686,8 @@ class Trainer:
         self._optimizer.load_state_dict(state["optimizer"])
         if self._scheduler is not None and state.get("scheduler") is not None:
             self._scheduler.load_state_dict(state["scheduler"])
+        if self._scaler is not None and state.get("grad_scaler"):
+            self._scaler.load_state_dict(state["grad_scaler"])
         self._sampler.load_state_dict(state["sampler"])
         counters = state.get("counters", {})
         self._nonfinite_total = int(counters.get("nonfinite_total", 0))
@@ -531,7 +729,7 @@ class Trainer:
         task = self.task
         metrics: dict[str, float] = {}
         was_training = task.training
-        with _preserved_rng(), torch.no_grad():
+        with _preserved_rng(), torch.no_grad(), self._autocast():
             task.eval()
             try:
                 if hasattr(task, "validation_step"):
@@ -565,7 +763,7 @@ class Trainer:
         sums: dict[str, float] = {}
         counts: dict[str, int] = {}
         for batch in loader:
-            batch = move_to_device(batch, self.dist.device)
+            batch = self._to_device(batch)
             items = _batch_len(batch)
             for k, v in self.task.validation_step(batch).items():
                 sums[k] = sums.get(k, 0.0) + float(v) * items
@@ -583,7 +781,7 @@ class Trainer:
         count = min(self.cfg.picture_items, len(self.val_set))  # type: ignore[arg-type]
         items = [self.val_set[i] for i in range(count)]
         collate = self.collate_fn or torch.utils.data.default_collate
-        batch = move_to_device(collate(items), self.dist.device)
+        batch = self._to_device(collate(items))
         picture = self.task.make_picture(batch)
         picture = np.asarray(picture)
         if picture.ndim != 3 or picture.shape[2] != 3 or picture.dtype != np.uint8:
@@ -632,8 +830,7 @@ class Trainer:
                 "resume='latest' to continue it, overwrite=True to start again, or use a new run_dir"
             )
 
-        self.task.to(self.dist.device)
-        self.task = maybe_sync_batchnorm(self.task, cfg.sync_batchnorm)
+        self._prepare_task()
         optimizer, scheduler = self.task.configure_optimizers(cfg)
         if not isinstance(optimizer, torch.optim.Optimizer):
             raise TypeError(
@@ -681,7 +878,7 @@ class Trainer:
         self.task.train()
         train_metrics: dict[str, float] = {}
         val_metrics: dict[str, float] = {}
-        params = [p for p in self.task.parameters()]
+        self._params = list(self.task.parameters())
         stop = cfg.max_steps is not None and step >= cfg.max_steps
         try:
             while epoch < cfg.epochs and not stop:
@@ -705,38 +902,7 @@ class Trainer:
                         self.dist.rank,
                         self.dist.world_size,
                     )
-                    batch = move_to_device(batch, self.dist.device)
-                    loss, terms = model(batch, info)
-                    if not isinstance(loss, torch.Tensor) or loss.dim() != 0:
-                        raise TypeError(
-                            "training_step must return (scalar loss tensor, dict of floats), got loss "
-                            f"{type(loss).__name__} {tuple(getattr(loss, 'shape', ()))}"
-                        )
-                    scalars = {"loss": float(loss.detach())}
-                    scalars.update({k: float(v) for k, v in terms.items()})
-                    ok = all_ranks_true(math.isfinite(scalars["loss"]))
-                    optimizer.zero_grad(set_to_none=True)
-                    if ok:
-                        loss.backward()
-                        if cfg.grad_clip_norm is not None:
-                            norm = torch.nn.utils.clip_grad_norm_(params, cfg.grad_clip_norm)
-                            ok = bool(
-                                torch.isfinite(norm)
-                            )  # grads are synchronised: same on all ranks
-                            scalars["grad_norm"] = float(norm)
-                    elif self.dist.world_size > 1:
-                        # Keep DDP's reducer consistent: a backward on every rank, result discarded.
-                        (loss * 0.0).nan_to_num(0.0, 0.0, 0.0).backward()
-                    if ok:
-                        optimizer.step()
-                        self._nonfinite_consecutive = 0
-                        if scheduler is not None and cfg.scheduler_interval == "step":
-                            scheduler.step()
-                        self._window.add(scalars)
-                    else:
-                        optimizer.zero_grad(set_to_none=True)
-                        self._nonfinite_total += 1
-                        self._nonfinite_consecutive += 1
+                    scalars = self._train_step(model, batch, info)
                     step += 1
                     batch_in_epoch += 1
                     self._window.steps += 1
@@ -744,14 +910,7 @@ class Trainer:
                         bar.update(1)
                     if step % cfg.log_every == 0:
                         train_metrics = self._log_train(step, epoch, bar)
-                    if self._nonfinite_consecutive >= cfg.max_consecutive_nonfinite:
-                        bad = [k for k, v in scalars.items() if not math.isfinite(v)]
-                        raise NonFiniteLossError(
-                            f"stopping: {self._nonfinite_consecutive} consecutive non-finite losses "
-                            f"(epoch {epoch}, step {step}; non-finite: {', '.join(bad) or 'gradient norm'}; "
-                            f"{self._nonfinite_total} skipped in all); lower the learning rate, set "
-                            "train.grad_clip_norm, or check the data"
-                        )
+                    self._check_nonfinite_stop(scalars, epoch, step)
                     if cfg.val_every_steps and step % cfg.val_every_steps == 0:
                         val_metrics = self.validate(step, epoch) or val_metrics
                     if cfg.ckpt_every_steps and step % cfg.ckpt_every_steps == 0:
@@ -832,6 +991,7 @@ class Trainer:
     def _log_train(self, step: int, epoch: int, bar: Any) -> dict[str, float]:
         """Collective: average the window over ranks, log it on rank 0, reset it."""
         window = self._window
+        window.flush()
         elapsed = max(time.perf_counter() - window.t0, 1e-9)
         gathered = all_gather_object((window.sums, window.count))
         sums: dict[str, float] = {}
@@ -844,6 +1004,8 @@ class Trainer:
         metrics["lr"] = float(self._optimizer.param_groups[0]["lr"])
         metrics["img_per_s"] = window.steps * self.cfg.batch_size / elapsed
         metrics["nonfinite_skipped"] = float(self._nonfinite_total)
+        if self._scaler is not None:
+            metrics["grad_scale"] = float(self._scaler.get_scale())
         if self.is_main and self._logger is not None:
             self._logger.log("train", step, epoch, metrics)
         if bar is not None:

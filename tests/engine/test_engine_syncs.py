@@ -1,0 +1,135 @@
+"""Host syncs of the training loop: one per step (the finiteness flag) between log rows.
+
+On CPU every host read of a tensor's value (``bool``, ``float``, ``int``, ``item``, ``tolist``)
+is counted with a wrapper and attributed to the function that made it (reads inside torch
+itself, i.e. Adam's CPU step counter, are no device syncs and are left out); on CUDA the steps
+run under ``torch.cuda.set_sync_debug_mode("error")`` except for the documented flag.
+"""
+
+from __future__ import annotations
+
+import contextlib
+import pathlib
+import sys
+from collections.abc import Iterator
+from typing import Any
+
+import pytest
+import torch
+import torch.nn.functional as F
+from torch import nn
+
+from dyna_geom.engine import Trainer, TrainerConfig
+from dyna_geom.engine import trainer as trainer_module
+
+from .engine_toy import ToyDataset
+
+TRAINER_FILE = pathlib.Path(trainer_module.__file__).resolve()
+TORCH_DIR = pathlib.Path(torch.__file__).resolve().parent
+READS = ("__bool__", "__float__", "__int__", "item", "tolist")
+
+
+class SyncFree(nn.Module):
+    """A task that reads nothing on the host: its terms are 0-d tensors."""
+
+    def __init__(self) -> None:
+        super().__init__()
+        self.net = nn.Sequential(nn.Conv2d(3, 8, 3, padding=1), nn.ReLU(), nn.Conv2d(8, 1, 1))
+        self.steps_begun = 0
+
+    def training_step(self, batch, step_info):  # type: ignore[no-untyped-def]
+        self.steps_begun += 1
+        pred = self.net(batch["image"])
+        loss = F.mse_loss(pred, batch["target"])
+        return loss, {"mse": loss.detach(), "pred_mean": pred.detach().mean()}
+
+    def configure_optimizers(self, cfg):  # type: ignore[no-untyped-def]
+        return torch.optim.Adam(self.parameters(), lr=1e-3), None
+
+
+@contextlib.contextmanager
+def counting_reads(task: SyncFree) -> Iterator[list[tuple[int, str, str]]]:
+    """Record ``(steps begun, file, function)`` of every host read of a tensor value."""
+    events: list[tuple[int, str, str]] = []
+    originals = {name: getattr(torch.Tensor, name) for name in READS}
+
+    def wrap(name: str) -> Any:
+        original = originals[name]
+
+        def counted(self, *args, **kwargs):  # type: ignore[no-untyped-def]
+            frame = sys._getframe(1)
+            events.append((task.steps_begun, frame.f_code.co_filename, frame.f_code.co_name))
+            return original(self, *args, **kwargs)
+
+        return counted
+
+    for name in READS:
+        setattr(torch.Tensor, name, wrap(name))
+    try:
+        yield events
+    finally:
+        for name, original in originals.items():
+            setattr(torch.Tensor, name, original)
+
+
+@pytest.mark.parametrize("clip", [None, 1.0])
+def test_one_host_read_per_step_between_log_rows(
+    tmp_path: pathlib.Path, clip: float | None
+) -> None:
+    torch.manual_seed(0)
+    task = SyncFree()
+    cfg = TrainerConfig(
+        epochs=1, max_steps=8, batch_size=4, log_every=4, grad_clip_norm=clip, progress=False,
+        tensorboard=False, picture=False, val_every_epochs=0, ckpt_every_epochs=0, device="cpu",
+    )  # fmt: skip
+    trainer = Trainer(task, ToyDataset(32), None, cfg, tmp_path)
+    with counting_reads(task) as events:
+        result = trainer.fit()
+    assert result.step == 8 and result.train_metrics["mse"] > 0
+    for step in range(1, 8):  # reads made during step `step` (and before step + 1 begins)
+        reads = [(pathlib.Path(f).resolve(), fn) for k, f, fn in events if k == step]
+        # torch's own: Adam reads its step counter, a CPU tensor by design (no device sync)
+        torch_reads = [(f, fn) for f, fn in reads if TORCH_DIR in f.parents]
+        assert all(TORCH_DIR / "optim" in f.parents for f, _ in torch_reads), torch_reads
+        sites = [(f, fn) for f, fn in reads if TORCH_DIR not in f.parents]
+        expected = [(TRAINER_FILE, "_all_ranks_finite")]
+        if step == 4:  # the log row: the whole window read in one transfer
+            expected.append((TRAINER_FILE, "_host_floats"))
+        assert sites == expected, (step, sites)
+
+
+@pytest.mark.skipif(not torch.cuda.is_available(), reason="needs CUDA")
+def test_no_cuda_sync_but_the_finiteness_flag(
+    tmp_path: pathlib.Path, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    flag_reads = []
+    step_impl = Trainer._train_step
+    flag_impl = Trainer._all_ranks_finite
+
+    def strict_step(self, *args, **kwargs):  # type: ignore[no-untyped-def]
+        torch.cuda.set_sync_debug_mode("error")
+        try:
+            return step_impl(self, *args, **kwargs)
+        finally:
+            torch.cuda.set_sync_debug_mode("default")
+
+    def allowed_flag(self, finite):  # type: ignore[no-untyped-def]
+        torch.cuda.set_sync_debug_mode("default")
+        try:
+            flag_reads.append(1)
+            return flag_impl(self, finite)
+        finally:
+            torch.cuda.set_sync_debug_mode("error")
+
+    monkeypatch.setattr(Trainer, "_train_step", strict_step)
+    monkeypatch.setattr(Trainer, "_all_ranks_finite", allowed_flag)
+    torch.manual_seed(0)
+    for precision in ("32", "bf16"):
+        cfg = TrainerConfig(
+            epochs=1, max_steps=6, batch_size=4, log_every=3, grad_clip_norm=1.0, progress=False,
+            tensorboard=False, picture=False, val_every_epochs=0, ckpt_every_epochs=0,
+            device="cuda", precision=precision,
+        )  # fmt: skip
+        result = Trainer(SyncFree(), ToyDataset(32), None, cfg, tmp_path / precision).fit()
+        assert result.step == 6
+    assert len(flag_reads) == 12
