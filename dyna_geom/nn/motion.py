@@ -9,11 +9,15 @@ head gives the residual per-pixel translation ``T_res`` (``X_s = R X_t + t + T_r
 
 from __future__ import annotations
 
+import contextlib
 import os
+from collections.abc import Iterator
 
 import torch
 import torch.nn.functional as F
 from torch import nn
+from torch.nn.modules.batchnorm import _BatchNorm
+from torch.utils.checkpoint import checkpoint
 
 from dyna_geom._checks import check_bchw, check_same_batch, check_same_hw
 from dyna_geom.geometry import pose_from_axis_angle
@@ -123,6 +127,11 @@ class MotionNet(nn.Module):
             ``(0, 0, -v)`` for a camera driving forward: points of the earlier frame come
             closer); default zero (Monodepth2). Trained from scratch, the pose network can
             otherwise settle on a lateral motion and drag the depth into a wrong basin.
+        checkpoint_refinement: gradient-checkpoint every refinement pass of :meth:`refine`
+            (``torch.utils.checkpoint``, non-reentrant): a pass keeps only its output field and
+            warp for the backward and recomputes its activations there. The loss and the
+            gradients are the same as without it; it costs one more forward of each pass.
+            An attribute of the same name, settable after construction.
 
     Convention:
         Poses are ``src_T_tgt`` (target-frame points into the source frame) built with
@@ -138,6 +147,7 @@ class MotionNet(nn.Module):
         >>> img_t, img_s = torch.rand(1, 3, 64, 96), torch.rand(1, 3, 64, 96)
         >>> net.pose(img_t, img_s).shape, net.motion_field(img_t, img_s).abs().max().item()
         (torch.Size([1, 4, 4]), 0.0)
+        >>> net.checkpoint_refinement = True  # memory-lean refinement from now on
     """
 
     def __init__(
@@ -149,8 +159,10 @@ class MotionNet(nn.Module):
         width: int = 64,
         init_translation: tuple[float, float, float] = (0.0, 0.0, 0.0),
         translation_scale: float | None = None,
+        checkpoint_refinement: bool = False,
     ) -> None:
         super().__init__()
+        self.checkpoint_refinement = checkpoint_refinement
         self.encoder = ResNetEncoder(num_layers, num_input_images=2, weights=weights, width=width)
         self.pose_head = PoseHead(
             self.encoder.num_channels[-1], scale=pose_scale, translation_scale=translation_scale
@@ -203,6 +215,12 @@ class MotionNet(nn.Module):
         ``T_res = 0``; ``I_{s->t} = warp(I_s, D_t, src_T_tgt, K)``; then ``iterations`` times:
         ``T_res <- T_res + motion_field(I_t, I_{s->t})`` and re-warp with ``motion=T_res``.
 
+        With :attr:`checkpoint_refinement` (and gradients enabled) each pass -- motion field and
+        re-warp -- is gradient-checkpointed: the same values and gradients, with the pass's
+        activations recomputed during the backward. The recomputation normalises with the same
+        batch statistics without updating the BatchNorm running statistics again, so the
+        buffers also end as without checkpointing.
+
         Returns:
             ``(motion (B, 3, H, W), image_src_in_tgt (B, 3, H, W), valid (B, 1, H, W))``;
             with ``iterations=0`` the motion is zero and the warp is the rigid one.
@@ -212,7 +230,62 @@ class MotionNet(nn.Module):
         self._check_pair(image_tgt, image_src)
         motion = torch.zeros_like(image_tgt[:, :3])
         warped, valid = warp(image_src, depth_tgt, src_T_tgt, K)
+        lean = self.checkpoint_refinement and torch.is_grad_enabled()
         for _ in range(iterations):
-            motion = motion + self.motion_field(image_tgt, warped)
-            warped, valid = warp(image_src, depth_tgt, src_T_tgt, K, motion=motion)
+            inputs = (image_tgt, image_src, depth_tgt, src_T_tgt, K, motion, warped)
+            if lean:
+                motion, warped, valid = self._checkpointed_pass(*inputs)
+            else:
+                motion, warped, valid = self._refine_pass(*inputs)
         return motion, warped, valid
+
+    def _refine_pass(
+        self,
+        image_tgt: torch.Tensor,
+        image_src: torch.Tensor,
+        depth_tgt: torch.Tensor,
+        src_T_tgt: torch.Tensor,
+        K: torch.Tensor,
+        motion: torch.Tensor,
+        warped: torch.Tensor,
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """One refinement iteration: add the field of ``(I_t, I_{s->t})``, re-warp."""
+        motion = motion + self.motion_field(image_tgt, warped)
+        warped, valid = warp(image_src, depth_tgt, src_T_tgt, K, motion=motion)
+        return motion, warped, valid
+
+    def _checkpointed_pass(
+        self, *inputs: torch.Tensor
+    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+        """:meth:`_refine_pass` under non-reentrant checkpointing (RNG states preserved)."""
+        recomputing = False
+
+        def run(*args: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
+            frozen = _running_stats_frozen(self) if recomputing else contextlib.nullcontext()
+            with frozen:
+                return self._refine_pass(*args)
+
+        out = checkpoint(run, *inputs, use_reentrant=False)
+        recomputing = True  # every later call of ``run`` is the backward's recomputation
+        return out  # type: ignore[no-any-return]
+
+
+@contextlib.contextmanager
+def _running_stats_frozen(module: nn.Module) -> Iterator[None]:
+    """BatchNorm layers in training mode normalise with the batch statistics (as they do
+    anyway) but leave ``running_mean``/``running_var``/``num_batches_tracked`` unchanged:
+    momentum 0 (``running <- 1 * running + 0 * batch``, exact for finite statistics) and the
+    counter restored. The running buffers are still passed, so autograd saves the same
+    tensors as in the first run (which the checkpoint verifies)."""
+    layers = [m for m in module.modules() if isinstance(m, _BatchNorm) and m.track_running_stats]
+    saved = [(m.momentum, m.num_batches_tracked) for m in layers]
+    for m in layers:
+        m.momentum = 0.0
+        if m.num_batches_tracked is not None:
+            m.num_batches_tracked = m.num_batches_tracked.clone()
+    try:
+        yield
+    finally:
+        for m, (momentum, count) in zip(layers, saved):
+            m.momentum = momentum
+            m.num_batches_tracked = count
