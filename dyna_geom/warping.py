@@ -118,11 +118,12 @@ def _source_pixels(
 class _SourceGrid(torch.autograd.Function):
     """``depth, M, b (, P, motion) -> (grid (B, H, W, 2), valid (B, 1, H, W))``, fused.
 
-    Forward, in one ``(B, 3, H, W)`` buffer, every step in place where it can be (on CPU a
-    fresh buffer costs its page faults, more than the arithmetic): ``p = (M [u v 1]) D + b
-    (+ P T_res)``; ``zc = max(p_z, eps)`` over ``p_z``; ``valid = max(|p_x|, eps+) <= zc &
-    |p_y| <= zc`` with ``eps+`` the next float above ``eps``, i.e. exactly ``p_z > eps`` and
-    ``|p_xy / p_z| <= 1`` (no division, one scratch plane); then ``grid = p_xy / zc`` in place.
+    Forward, in one ``(B, 3, H, W)`` buffer, every step in place where it can be (few fresh
+    buffers, few passes): ``p = (M [u v 1]) D + b
+    (+ P T_res)``; ``zc = max(p_z, eps)`` over ``p_z``; ``valid = max(|p_x|, |p_y|, eps+) <=
+    zc`` with ``eps+`` the next float above ``eps``, i.e. exactly ``p_z > eps`` and
+    ``|p_xy / p_z| <= 1`` (no division; four passes and one comparison); then ``grid = p_xy /
+    zc`` in place.
     With ``clamp`` the grid is clamped to ``+-_GRID_LIMIT`` (needed for ``padding_mode="zeros"``
     only: the sampler's border mode clips before any integer conversion). The grid is returned
     as a channels-last view.
@@ -143,9 +144,9 @@ class _SourceGrid(torch.autograd.Function):
             p.view(B, 3, H * W).baddbmm_(P, motion.reshape(B, 3, H * W))
         grid, zc = p[:, :2], p[:, 2:]
         zc.clamp_(min=_EPS)  # p_z is not needed again: zc >= eps+ <=> p_z > eps
-        m = torch.abs(grid[:, :1]).clamp_(min=_ABOVE_EPS[p.dtype])
+        a = torch.abs(grid)
+        m = torch.maximum(a[:, :1], a[:, 1:], out=a[:, :1]).clamp_(min=_ABOVE_EPS[p.dtype])
         valid = m <= zc
-        valid &= torch.abs(grid[:, 1:], out=m) <= zc
         grid.div_(zc)
         if clamp:
             grid.clamp_(-_GRID_LIMIT, _GRID_LIMIT)
