@@ -6,10 +6,12 @@ interleaved in one process and reports the ratio; nothing here is a pass/fail th
 
 from __future__ import annotations
 
+import contextlib
+import os
 import platform
 import statistics
 import time
-from collections.abc import Callable
+from collections.abc import Callable, Iterator
 from typing import Any
 
 import torch
@@ -77,6 +79,30 @@ def compare(
             }
         )
     return rows
+
+
+def default_threads() -> int:
+    """The thread count torch picks by default on this machine: one per usable core."""
+    try:
+        return len(os.sched_getaffinity(0))
+    except AttributeError:  # not on Linux
+        return os.cpu_count() or 1
+
+
+def thread_counts() -> list[int]:
+    """The thread counts a CPU benchmark reports: the machine's default, then 1 (if different)."""
+    return sorted({default_threads(), 1}, reverse=True)
+
+
+@contextlib.contextmanager
+def num_threads(n: int) -> Iterator[None]:
+    """``torch.set_num_threads(n)`` for a block, restoring the previous count."""
+    previous = torch.get_num_threads()
+    torch.set_num_threads(n)
+    try:
+        yield
+    finally:
+        torch.set_num_threads(previous)
 
 
 def machine_info() -> dict[str, str]:

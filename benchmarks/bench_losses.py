@@ -2,7 +2,8 @@
 
 - ``photometric_error`` (fused DSSIM + L1, hand-written backward) against the classic two-pass
   formulation: monodepth2's ``SSIM`` layer (five padded ``AvgPool2d`` moments) plus a separate
-  L1, combined as ``0.85 * ssim.mean(1) + 0.15 * l1.mean(1)``; forward and forward+backward.
+  L1, combined as ``0.85 * ssim.mean(1) + 0.15 * l1.mean(1)``; forward and forward+backward, at
+  the machine's default thread count and at 1 thread.
 - ``edge_aware_smoothness`` against ``kornia.losses.inverse_depth_smoothness_loss`` and a literal
   monodepth2 ``get_smooth_loss`` (with its mean-normalised disparity).
 
@@ -22,14 +23,19 @@ import argparse
 import functools
 import json
 import statistics
+import sys
 import time
 from collections.abc import Callable
+from pathlib import Path
 from typing import Any
 
 import torch
 from torch import nn
 
-from dyna_geom.losses import edge_aware_smoothness, photometric_error
+sys.path.insert(0, str(Path(__file__).parent))
+from _timing import num_threads, thread_counts  # noqa: E402
+
+from dyna_geom.losses import edge_aware_smoothness, photometric_error  # noqa: E402
 
 #: Why a row may show a ratio below 1 (read by benchmarks/run_all.py).
 SLOW_EXPLANATIONS: dict[str, str] = {
@@ -134,16 +140,11 @@ def _fwd_bwd(fn: Callable[..., torch.Tensor], *args: torch.Tensor) -> Callable[[
     return run
 
 
-def run(quick: bool = False) -> list[dict[str, Any]]:
-    """Run every case; returns one row per case (``ours_ms``, ``ref_ms``, ``ratio``, spreads)."""
-    repeats = 5 if quick else 15
-    B, H, W = (2, 96, 320) if quick else (4, 192, 640)
-    g = torch.Generator().manual_seed(0)
-    pred = torch.rand(B, 3, H, W, generator=g)
-    target = torch.rand(B, 3, H, W, generator=g)
-    rows = []
-    shape = f"B={B} 3x{H}x{W}"
-
+def _photometric_rows(
+    pred: torch.Tensor, target: torch.Tensor, repeats: int, shape: str
+) -> list[dict[str, Any]]:
+    """photometric_error vs the two-pass reference, forward and forward+backward."""
+    ref_name = "monodepth2 SSIM + L1"
     with torch.no_grad():
         diff = float(
             (photometric_error(pred, target) - two_pass_photometric(pred, target)).abs().max()
@@ -153,8 +154,7 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
             lambda: two_pass_photometric(pred, target),
             repeats,
         )
-    rows.append(_row(f"photometric_error fwd {shape}", t_o, t_r, "monodepth2 SSIM + L1", diff))
-
+    rows = [_row(f"photometric_error fwd {shape}", t_o, t_r, ref_name, diff)]
     pred_g = pred.clone().requires_grad_(True)
     ga = torch.autograd.grad(photometric_error(pred_g, target).sum(), pred_g)[0]
     gb = torch.autograd.grad(two_pass_photometric(pred_g, target).sum(), pred_g)[0]
@@ -163,16 +163,23 @@ def run(quick: bool = False) -> list[dict[str, Any]]:
         _fwd_bwd(lambda p: two_pass_photometric(p, target), pred_g),
         repeats,
     )
-    rows.append(
-        _row(
-            f"photometric_error fwd+bwd {shape}",
-            t_o,
-            t_r,
-            "monodepth2 SSIM + L1",
-            float((ga - gb).abs().max()),
-        )
-    )
+    diff = float((ga - gb).abs().max())
+    rows.append(_row(f"photometric_error fwd+bwd {shape}", t_o, t_r, ref_name, diff))
+    return rows
 
+
+def run(quick: bool = False) -> list[dict[str, Any]]:
+    """Run every case; returns one row per case (``ours_ms``, ``ref_ms``, ``ratio``, spreads)."""
+    repeats = 5 if quick else 15
+    B, H, W = (2, 96, 320) if quick else (4, 192, 640)
+    g = torch.Generator().manual_seed(0)
+    pred = torch.rand(B, 3, H, W, generator=g)
+    target = torch.rand(B, 3, H, W, generator=g)
+    rows = []
+    for threads in thread_counts():
+        with num_threads(threads):
+            unit = "thread" if threads == 1 else "threads"
+            rows += _photometric_rows(pred, target, repeats, f"({threads} {unit}) B={B} 3x{H}x{W}")
     disp = (0.1 + torch.rand(B, 1, H, W, generator=g)).requires_grad_(True)
     image = target
     import kornia
@@ -222,7 +229,13 @@ def _print(rows: list[dict[str, Any]]) -> None:
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__.splitlines()[0])
     ap.add_argument("--quick", action="store_true", help="small inputs, few repeats")
-    ap.add_argument("--threads", type=int, default=1, help="torch.set_num_threads (default 1)")
+    ap.add_argument(
+        "--threads",
+        type=int,
+        default=1,
+        help="torch.set_num_threads for the smoothness rows (default 1; the photometric rows "
+        "run at the machine's default thread count and at 1)",
+    )
     ap.add_argument("--json", type=str, default=None, help="write the rows to this file")
     args = ap.parse_args()
     torch.set_num_threads(args.threads)
