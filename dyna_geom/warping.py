@@ -145,7 +145,7 @@ class _SourceGrid(torch.autograd.Function):
         grid, zc = p[:, :2], p[:, 2:]
         zc.clamp_(min=_EPS)  # p_z is not needed again: zc >= eps+ <=> p_z > eps
         a = torch.abs(grid)
-        m = torch.maximum(a[:, :1], a[:, 1:], out=a[:, :1]).clamp_(min=_ABOVE_EPS[p.dtype])
+        m = a[:, :1].clamp_(min=a[:, 1:]).clamp_(min=_ABOVE_EPS[p.dtype])  # max(|x|, |y|, eps+)
         valid = m <= zc
         grid.div_(zc)
         if clamp:
