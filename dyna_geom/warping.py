@@ -7,8 +7,10 @@ Convention:
       residual motion field ``T_res`` ``(B, 3, H, W)`` (a per-pixel translation in the
       **source** camera frame, the paper's object motion); ``uv_s = proj(K X_s)``;
     - one ``K`` serves both views (the same camera); it is per-sample ``(B, 3, 3)``;
-    - eps/validity as in :mod:`dyna_geom.geometry`: ``z`` clamped to ``eps`` only for the
-      divide; ``valid = (z_s > eps) & inside the source image``; outputs always finite;
+    - eps/validity as in :mod:`dyna_geom.geometry`: ``valid = (z_s > eps) & inside the source
+      image``; outputs always finite. :func:`reproject` clamps ``z`` to ``eps`` only for the
+      divide; :func:`warp`'s sampling grid divides by ``-eps`` there instead (as finite, and
+      as meaningless: those pixels are invalid);
     - sampling is bilinear, ``grid_sample`` with ``align_corners=False``;
     - validation: shapes and relations always; finite inputs and invertible ``K`` while value
       checks are on (:func:`dyna_geom.set_checks`), all of one call behind one host sync;
@@ -47,11 +49,6 @@ from dyna_geom.geometry import (
 __all__ = ["reproject", "warp"]
 
 _EPS = 1e-3  # the default eps of reproject/project: smallest z in front of the camera
-# the smallest value above _EPS in each float dtype (as that dtype rounds _EPS): x >= it <=> x > eps
-_ABOVE_EPS = {
-    dtype: float(torch.nextafter(torch.tensor(_EPS, dtype=dtype), torch.tensor(1.0, dtype=dtype)))
-    for dtype in (torch.float16, torch.bfloat16, torch.float32, torch.float64)
-}
 
 
 def _validate(
@@ -119,17 +116,16 @@ class _SourceGrid(torch.autograd.Function):
     """``depth, M, b (, P, motion) -> (grid (B, H, W, 2), valid (B, 1, H, W))``, fused.
 
     Forward, in one ``(B, 3, H, W)`` buffer, every step in place where it can be (few fresh
-    buffers, few passes): ``p = (M [u v 1]) D + b
-    (+ P T_res)``; ``zc = max(p_z, eps)`` over ``p_z``; ``valid = max(|p_x|, |p_y|, eps+) <=
-    zc`` with ``eps+`` the next float above ``eps``, i.e. exactly ``p_z > eps`` and
-    ``|p_xy / p_z| <= 1`` (no division; four passes and one comparison); then ``grid = p_xy /
-    zc`` in place.
-    With ``clamp`` the grid is clamped to ``+-_GRID_LIMIT`` (needed for ``padding_mode="zeros"``
-    only: the sampler's border mode clips before any integer conversion). The grid is returned
-    as a channels-last view.
+    buffers, few passes): ``p = (M [u v 1]) D + b (+ P T_res)``; the divisor ``zc = p_z`` where
+    ``p_z > eps`` and ``-eps`` elsewhere (one pass over ``p_z``); ``valid = max(|p_x|, |p_y|)
+    <= zc``, i.e. exactly ``p_z > eps`` and ``|p_xy / p_z| <= 1`` (no division, false wherever
+    ``zc < 0``); then ``grid = p_xy / zc`` in place: finite everywhere, meaningless where
+    invalid. With ``clamp`` the grid is clamped to ``+-_GRID_LIMIT`` (needed for
+    ``padding_mode="zeros"`` only: the sampler's border mode clips before any integer
+    conversion). The grid is returned as a channels-last view.
 
     Backward, by hand with ``g = dL/dgrid``: ``dp_xy = g / zc``, ``dp_z = -(dp_x grid_x + dp_y
-    grid_y)`` where ``zc > eps`` (else 0: the clamp holds it), ``dD = sum_c dp_c (M [u v
+    grid_y)`` where ``zc > eps`` (else 0: ``zc`` is the constant ``-eps`` there), ``dD = sum_c dp_c (M [u v
     1])_c`` (accumulated from the rays' row and column terms, never materialised), ``dM =
     sum_pixels (dp D) [u v 1]^T``, ``db = sum dp``, ``dT_res = P^T dp``, ``dP = dp T_res^T``.
     The grid clamp needs no mask: the sampler's gradient is already zero beyond the image.
@@ -143,10 +139,11 @@ class _SourceGrid(torch.autograd.Function):
         if motion is not None:
             p.view(B, 3, H * W).baddbmm_(P, motion.reshape(B, 3, H * W))
         grid, zc = p[:, :2], p[:, 2:]
-        zc.clamp_(min=_EPS)  # p_z is not needed again: zc >= eps+ <=> p_z > eps
+        # the divisor: p_z in front of the camera (p_z > eps), -eps behind it; so max|p_xy| <=
+        # zc holds exactly where p_z > eps and |p_xy / p_z| <= 1 (never where zc = -eps)
+        F.threshold_(zc, _EPS, -_EPS)
         a = torch.abs(grid)
-        m = a[:, :1].clamp_(min=a[:, 1:]).clamp_(min=_ABOVE_EPS[p.dtype])  # max(|x|, |y|, eps+)
-        valid = m <= zc
+        valid = a[:, :1].clamp_(min=a[:, 1:]) <= zc
         grid.div_(zc)
         if clamp:
             grid.clamp_(-_GRID_LIMIT, _GRID_LIMIT)
@@ -289,7 +286,7 @@ def warp(
         Fast path: the pixel -> grid normalisation ``N`` is folded into the projection
         (``P = N K``), so the sampling grid comes straight out of one fused projection: the
         rays, one multiply-add with the depth (and one batched product with the motion), the
-        clamped divide and ``valid`` as one comparison, in one buffer, with a hand-written
+        divide and ``valid`` as one comparison, in one buffer, with a hand-written
         backward. Values and gradients equal those of backproject -> transform -> project ->
         :func:`~dyna_geom.geometry.sample_at_uv` to float rounding wherever the source point
         is in front of the camera (tested); behind it both give finite, meaningless samples

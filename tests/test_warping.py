@@ -350,8 +350,8 @@ def test_errors_name_argument_and_shape() -> None:
 def _reference_warp(image_src, depth_tgt, src_T_tgt, K, motion, padding_mode):
     """The plain path, public functions and autograd only: backproject -> transform -> add the
     motion -> project (pixels) -> sample_at_uv (uv_to_grid, clamp, grid_sample). Also returns
-    ``z_s > eps``: behind the camera the two paths give different (meaningless) coordinates, as
-    the fast one folds the pixel -> grid step into the projection before the clamped divide."""
+    ``z_s > eps``: behind the camera the two paths give different (meaningless) coordinates: the
+    fast one folds the pixel -> grid step into the projection and divides by -eps there."""
     points_src = transform_points(src_T_tgt, backproject(depth_tgt, K))
     if motion is not None:
         points_src = points_src + motion
