@@ -33,12 +33,12 @@ from dyna_geom.warping import warp  # noqa: E402
 MONODEPTH2 = "monodepth2 BackprojectDepth/Project3D (grid precomputed)"
 
 SLOW_EXPLANATIONS = {
-    "thread": "the reference computes no validity mask and runs no value checks; ours spends 4 "
-    "of its 9 full-image passes on the mask and, with the checks on, one reduction on them (the "
+    "thread": "the reference computes no validity mask and runs no value checks; ours spends 3 "
+    "of its 8 full-image passes on the mask and, with the checks on, one reduction on them (the "
     "checks-off rows). With one thread per core on a 2-core machine whose other core is busy, "
     "every parallel op also waits for the descheduled thread, so the time follows the number of "
-    "parallel ops, about the same for both (ours 10 with the checks, 9 without, the reference "
-    "11), and the ratio drifts to 1; the 1-thread rows, pinned to one core, show the work.",
+    "parallel ops rather than the work: ours 9 with the checks (8 without), the reference 11, "
+    "and the ratio drifts towards 1; the 1-thread rows show the work.",
     "warp forward (torch.compile)": "inductor does not call ATen's grid_sampler_2d on CPU: it "
     "decomposes it (torch._inductor.decomposition.grid_sampler_2d, bilinear, not expanding the "
     "grid on CPU) into a generated C++ loop over (batch, channel, pixel) that recomputes the "
