@@ -264,6 +264,8 @@ def _inverse_3x3(M: torch.Tensor) -> torch.Tensor:
     if not (
         torch.jit.is_tracing() or torch.compiler.is_compiling() or torch.onnx.is_in_onnx_export()
     ):
+        if M.dtype in (torch.float16, torch.bfloat16):  # LAPACK has no half kernels
+            return torch.linalg.inv_ex(M.float())[0].to(M.dtype)
         return torch.linalg.inv_ex(M)[0]
     adj = _cross(M.roll(-1, 1), M.roll(-2, 1))  # rows b x c, c x a, a x b
     det = (M[:, :1] * adj[:, :1]).sum(-1, keepdim=True)  # a . (b x c), (B, 1, 1)

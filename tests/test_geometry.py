@@ -373,3 +373,13 @@ def test_backproject_value_checks_follow_the_switch() -> None:
         assert torch.isnan(backproject(bad, K)).any()
         with pytest.raises(ValueError, match=r"K must have shape \(B, 3, 3\)"):
             backproject(depth, K[:, :2])  # shapes are always checked
+
+
+def test_backproject_under_bf16_autocast_is_finite() -> None:
+    """K in bfloat16 (as scale_intrinsics returns it under autocast) still inverts."""
+    from dyna_geom.geometry import _inverse_3x3
+
+    K = torch.tensor([[[100.0, 0.0, 50.0], [0.0, 100.0, 30.0], [0.0, 0.0, 1.0]]])
+    inv = _inverse_3x3(K.bfloat16())
+    assert inv.dtype == torch.bfloat16
+    torch.testing.assert_close(inv.float(), torch.linalg.inv(K), rtol=1e-2, atol=1e-4)

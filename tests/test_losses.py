@@ -667,3 +667,15 @@ def test_photometric_torch_compile_matches_eager() -> None:
     (ga,) = torch.autograd.grad(a.sum(), x)
     (gb,) = torch.autograd.grad(b.sum(), x)
     torch.testing.assert_close(ga, gb, rtol=1e-5, atol=1e-6)
+
+
+def test_photometric_error_is_layout_independent() -> None:
+    """channels_last inputs give the NCHW result (the fused DSSIM pads into an NCHW buffer)."""
+    from dyna_geom.losses import photometric_error
+
+    torch.manual_seed(0)
+    x, y = torch.rand(2, 3, 16, 20), torch.rand(2, 3, 16, 20)
+    cl = torch.channels_last
+    expected = photometric_error(x, y)
+    got = photometric_error(x.to(memory_format=cl), y.to(memory_format=cl))
+    torch.testing.assert_close(got, expected, rtol=0, atol=1e-6)

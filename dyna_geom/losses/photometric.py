@@ -75,6 +75,7 @@ def _padded_moments(x: torch.Tensor, y: torch.Tensor) -> tuple[torch.Tensor, tor
     with pointwise products, so the products are formed on the padded images.
     """
     b, c, h, w = x.shape
+    x, y = x.contiguous(), y.contiguous()  # the .out pad below assumes NCHW (channels_last too)
     stack = x.new_empty((5, b, c, h + 2, w + 2))
     torch.ops.aten.reflection_pad2d.out(x, [1, 1, 1, 1], out=stack[0])
     torch.ops.aten.reflection_pad2d.out(y, [1, 1, 1, 1], out=stack[1])
