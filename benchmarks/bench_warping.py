@@ -195,7 +195,7 @@ def _against_monodepth2(B: int, H: int, W: int, repeats: int) -> list[dict[str, 
 def run(quick: bool = False) -> list[dict[str, Any]]:
     B, H, W = (4, 192, 640)
     repeats = 7 if quick else 21
-    rows = _against_monodepth2(B, H, W, repeats)
+    rows = _against_monodepth2(B, H, W, 2 * repeats - 1)  # the headline rows: more repeats
     args = _inputs(B, H, W)
     compiled = torch.compile(lambda i, d, t, k: warp(i, d, t, k)[0])
     refs_fns = {
