@@ -249,6 +249,12 @@ def _finite_sum(x: torch.Tensor) -> torch.Tensor:
     return x.sum(dtype=torch.float32 if x.dtype in (torch.float16, torch.bfloat16) else x.dtype)
 
 
+def _det_3x3(K: torch.Tensor) -> torch.Tensor:
+    """``det K = a . (b x c)`` of ``(B, 3, 3)`` matrices with rows ``a, b, c``, in float64."""
+    K = K.detach().double()
+    return (K[:, 0] * torch.linalg.cross(K[:, 1], K[:, 2], dim=-1)).sum(-1)
+
+
 def check_values(
     finite: Sequence[tuple[str, torch.Tensor | None]] = (),
     intrinsics: Sequence[tuple[str, torch.Tensor]] = (),
@@ -271,8 +277,7 @@ def check_values(
     items = [(n, t) for n, t in finite if t is not None]
     terms = [_finite_sum(t) for _, t in items]
     for _, K in intrinsics:  # NaN where |det K| < 1e-12, non-finite where an entry is
-        det = torch.linalg.det(K.detach().double())
-        terms.append(torch.sqrt(det.abs() - _DET_MIN).sum())
+        terms.append(torch.sqrt(_det_3x3(K).abs() - _DET_MIN).sum())
     if not terms:
         return
     total = terms[0]
