@@ -85,9 +85,9 @@ def _camera_matrices(
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``P = N K``, ``M = P R K^-1`` ``(B, 3, 3)`` and ``b = P t`` ``(B, 3, 1)``, in ``dtype``."""
     K = K.to(dtype)
-    P = K if N is None else torch.matmul(N, K)
-    Pt = torch.matmul(P, src_T_tgt[:, :3].to(dtype))  # [P R | P t]
-    return P, torch.matmul(Pt[..., :3], _inverse_3x3(K)), Pt[..., 3:]
+    P = K if N is None else torch.bmm(N.expand_as(K), K)
+    Pt = torch.bmm(P, src_T_tgt[:, :3].to(dtype))  # [P R | P t]
+    return P, torch.bmm(Pt[..., :3], _inverse_3x3(K)), Pt[..., 3:]
 
 
 def _source_pixels(
