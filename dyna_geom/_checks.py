@@ -27,6 +27,7 @@ __all__ = [
     "CHECKS_ENV",
     "set_checks",
     "checks_enabled",
+    "value_checks_active",
     "check_tensor",
     "check_bchw",
     "check_same_batch",
@@ -132,7 +133,7 @@ def checks_enabled() -> bool:
     return _enabled
 
 
-def _value_checks_active() -> bool:
+def value_checks_active() -> bool:
     """Value checks run: switched on, and not tracing, compiling or exporting."""
     if not _enabled:
         return False
@@ -182,7 +183,7 @@ def check_same_hw(tensors: Sequence[tuple[str, torch.Tensor]]) -> None:
 
 def check_finite(x: torch.Tensor, name: str) -> None:
     """Raise if ``x`` holds NaN or Inf (a value check: skipped when checks are off)."""
-    if _value_checks_active():
+    if value_checks_active():
         _raise_if_not_finite(x, name)
 
 
@@ -210,7 +211,7 @@ def check_intrinsics(K: object, name: str = "K", batch: int | None = None) -> to
     checks are on.
     """
     t = check_intrinsics_shape(K, name, batch)
-    if _value_checks_active():
+    if value_checks_active():
         _raise_if_bad_intrinsics(t, name)
     return t
 
@@ -258,24 +259,32 @@ def _det_3x3(K: torch.Tensor) -> torch.Tensor:
 def check_values(
     finite: Sequence[tuple[str, torch.Tensor | None]] = (),
     intrinsics: Sequence[tuple[str, torch.Tensor]] = (),
+    probe: torch.Tensor | None = None,
+    probed: Sequence[tuple[str, torch.Tensor | None]] = (),
 ) -> None:
     """The value checks of one call behind one host synchronisation.
 
     Args:
         finite: ``(name, tensor)`` pairs that must hold no NaN or Inf (``None`` tensors skipped).
         intrinsics: ``(name, K)`` pairs that must be finite and invertible.
+        probe: optional 0-dim tensor the caller has already computed from the ``probed``
+            tensors, non-finite wherever one of them holds NaN or Inf (e.g. the sum of a product
+            of them): their fast test rides on it instead of reading them again.
+        probed: ``(name, tensor)`` pairs that ``probe`` covers; checked exactly on failure.
 
     Raises the same ``ValueError`` as :func:`check_finite` / :func:`check_intrinsics` for the
-    first offending argument (the ``finite`` ones in order, then the intrinsics). A fast test
-    decides in one synchronisation: the sum of every tensor, plus ``sqrt(|det K| - 1e-12)`` for
-    every ``K`` (NaN when ``K`` is singular, non-finite when an entry is), must be finite. Only
-    when it is not are the exact checks run, so a sum of finite values that overflows raises
-    nothing. Skipped entirely when value checks are off.
+    first offending argument (``finite``, then ``probed``, then ``intrinsics``). A fast test
+    decides in one synchronisation: the sum of every ``finite`` tensor, plus the probe, plus
+    ``sqrt(|det K| - 1e-12)`` for every ``K`` (NaN when ``K`` is singular, non-finite when an
+    entry is), must be finite. Only when it is not are the exact checks run, so a sum of finite
+    values that overflows raises nothing. Skipped entirely when value checks are off.
     """
-    if not _value_checks_active():
+    if not value_checks_active():
         return
     items = [(n, t) for n, t in finite if t is not None]
     terms = [_finite_sum(t) for _, t in items]
+    if probe is not None:
+        terms.append(probe)
     for _, K in intrinsics:  # NaN where |det K| < 1e-12, non-finite where an entry is
         terms.append(torch.sqrt(_det_3x3(K).abs() - _DET_MIN).sum())
     if not terms:
@@ -285,7 +294,7 @@ def check_values(
         total = total + term
     if bool(torch.isfinite(total)):
         return
-    for n, t in items:
+    for n, t in [*items, *((n, t) for n, t in probed if t is not None)]:
         _raise_if_not_finite(t, n)
     for n, K in intrinsics:
         _raise_if_bad_intrinsics(K, n)

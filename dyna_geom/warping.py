@@ -34,6 +34,7 @@ from dyna_geom._checks import (
     check_same_batch,
     check_same_hw,
     check_values,
+    value_checks_active,
 )
 from dyna_geom.geometry import (
     _GRID_LIMIT,
@@ -51,13 +52,13 @@ __all__ = ["reproject", "warp"]
 _EPS = 1e-3  # the default eps of reproject/project: smallest z in front of the camera
 
 
-def _validate(
+def _check_shapes(
     depth_tgt: torch.Tensor,
     src_T_tgt: torch.Tensor,
     K: torch.Tensor,
     motion: torch.Tensor | None,
 ) -> None:
-    """Shapes and relations always; finiteness and invertible ``K`` in one value check."""
+    """The structural checks: shapes, dtypes and the relations between the arguments."""
     check_bchw(depth_tgt, "depth_tgt", channels=1)
     B = depth_tgt.shape[0]
     check_pose_shape(src_T_tgt, "src_T_tgt", batch=B)
@@ -66,6 +67,16 @@ def _validate(
         check_bchw(motion, "motion", channels=3)
         check_same_batch([("depth_tgt", depth_tgt), ("motion", motion)])
         check_same_hw([("depth_tgt", depth_tgt), ("motion", motion)])
+
+
+def _validate(
+    depth_tgt: torch.Tensor,
+    src_T_tgt: torch.Tensor,
+    K: torch.Tensor,
+    motion: torch.Tensor | None,
+) -> None:
+    """Shapes and relations always; finiteness and invertible ``K`` in one value check."""
+    _check_shapes(depth_tgt, src_T_tgt, K, motion)
     check_values(
         finite=[("src_T_tgt", src_T_tgt), ("depth_tgt", depth_tgt), ("motion", motion)],
         intrinsics=[("K", K)],
@@ -84,9 +95,10 @@ def _camera_matrices(
     src_T_tgt: torch.Tensor, K: torch.Tensor, dtype: torch.dtype, N: torch.Tensor | None
 ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
     """``P = N K``, ``M = P R K^-1`` ``(B, 3, 3)`` and ``b = P t`` ``(B, 3, 1)``, in ``dtype``."""
-    K = K.to(dtype)
+    K = K if K.dtype == dtype else K.to(dtype)
+    Rt = src_T_tgt[:, :3] if src_T_tgt.dtype == dtype else src_T_tgt[:, :3].to(dtype)
     P = K if N is None else torch.bmm(N.expand_as(K), K)
-    Pt = torch.bmm(P, src_T_tgt[:, :3].to(dtype))  # [P R | P t]
+    Pt = torch.bmm(P, Rt)  # [P R | P t]
     return P, torch.bmm(Pt[..., :3], _inverse_3x3(K)), Pt[..., 3:]
 
 
@@ -132,7 +144,7 @@ class _SourceGrid(torch.autograd.Function):
     """
 
     @staticmethod
-    def forward(ctx, depth, M, b, P, motion, clamp):  # type: ignore[override]
+    def forward(ctx, depth, M, b, P, motion, clamp, probe):  # type: ignore[override]
         B, _, H, W = depth.shape
         p = _pixel_rays(M, H, W)
         torch.addcmul(b.view(B, 3, 1, 1), p, depth, out=p)
@@ -143,17 +155,20 @@ class _SourceGrid(torch.autograd.Function):
         # zc holds exactly where p_z > eps and |p_xy / p_z| <= 1 (never where zc = -eps)
         F.threshold_(zc, _EPS, -_EPS)
         a = torch.abs(grid)
-        valid = a[:, :1].clamp_(min=a[:, 1:]) <= zc
+        m = a[:, :1].clamp_(min=a[:, 1:])  # max(|p_x|, |p_y|)
+        valid = m <= zc
+        # the value checks' probe: NaN or Inf in the depth or motion reaches m (even 0 * Inf)
+        total = m.sum() if probe else None
         grid.div_(zc)
         if clamp:
             grid.clamp_(-_GRID_LIMIT, _GRID_LIMIT)
         ctx.save_for_backward(depth, M, zc, grid, P, motion)
         ctx.mark_non_differentiable(valid)
-        return grid.permute(0, 2, 3, 1), valid
+        return grid.permute(0, 2, 3, 1), valid, total
 
     @staticmethod
     @torch.autograd.function.once_differentiable
-    def backward(ctx, g_grid, _g_valid):  # type: ignore[override]
+    def backward(ctx, g_grid, _g_valid, _g_probe):  # type: ignore[override]
         device = g_grid.device.type
         if torch.is_autocast_enabled(device):  # a backward called under autocast: stay in dtype
             with torch.autocast(device, enabled=False):
@@ -164,7 +179,7 @@ class _SourceGrid(torch.autograd.Function):
 def _source_grid_backward(ctx: Any, g_grid: torch.Tensor) -> tuple[torch.Tensor | None, ...]:
     """The hand-written backward of :class:`_SourceGrid` (see its docstring)."""
     depth, M, zc, grid, P, motion = ctx.saved_tensors
-    need_d, need_M, need_b, need_P, need_m, _ = ctx.needs_input_grad
+    need_d, need_M, need_b, need_P, need_m = ctx.needs_input_grad[:5]
     B, _, H, W = depth.shape
     gp = zc.new_empty((B, 3, H, W))
     torch.div(g_grid.permute(0, 3, 1, 2), zc, out=gp[:, :2])
@@ -183,7 +198,7 @@ def _source_grid_backward(ctx: Any, g_grid: torch.Tensor) -> tuple[torch.Tensor 
     if need_M:
         uv1 = _homogeneous_pixels(H, W, depth.device, depth.dtype)[0]
         g_M = torch.matmul(gp.mul_(depth).view(B, 3, H * W), uv1)
-    return g_d, g_M, g_b, g_P, g_m, None
+    return g_d, g_M, g_b, g_P, g_m, None, None
 
 
 def _rays_dot(M: torch.Tensor, x: torch.Tensor) -> torch.Tensor:
@@ -310,17 +325,26 @@ def warp(
     check_same_hw([("image_src", image_src), ("depth_tgt", depth_tgt)])
     if padding_mode not in ("border", "zeros"):
         raise ValueError(f"padding_mode must be 'border' or 'zeros', got {padding_mode!r}")
-    _validate(depth_tgt, src_T_tgt, K, motion)
+    _check_shapes(depth_tgt, src_T_tgt, K, motion)
+    checking = value_checks_active()
     B, _, H, W = depth_tgt.shape
     with _no_autocast(depth_tgt):
         N = _uv_to_grid_matrix(H, W, depth_tgt.device, depth_tgt.dtype)
         P, M, b = _camera_matrices(src_T_tgt, K, depth_tgt.dtype, N)
-        if motion is not None:
-            motion = motion.to(depth_tgt.dtype)
-        grid, valid = _SourceGrid.apply(depth_tgt, M, b, P, motion, padding_mode == "zeros")
+        m = motion if motion is None or motion.dtype == depth_tgt.dtype else motion.to(P.dtype)
+        grid, valid, probe = _SourceGrid.apply(
+            depth_tgt, M, b, P, m, padding_mode == "zeros", checking
+        )
+    if checking:  # one host sync: the depth and motion ride on the projection's probe
+        check_values(
+            finite=[("src_T_tgt", src_T_tgt)],
+            intrinsics=[("K", K)],
+            probe=probe,
+            probed=[("depth_tgt", depth_tgt), ("motion", motion)],
+        )
     out = F.grid_sample(
         image_src,
-        grid.to(image_src.dtype),
+        grid if grid.dtype == image_src.dtype else grid.to(image_src.dtype),
         mode="bilinear",
         padding_mode=padding_mode,
         align_corners=ALIGN_CORNERS,
