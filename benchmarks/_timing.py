@@ -40,21 +40,28 @@ def compare(
     refs: dict[str, Callable[[], Any]],
     repeats: int = 10,
     warmup: int = 2,
+    paired: bool = False,
 ) -> list[dict[str, Any]]:
-    """Time ``ours`` and each reference interleaved (round-robin), one row per reference.
+    """Time ``ours`` and each reference interleaved, one row per reference.
 
-    Each row: ``name, reference, ours_ms, ours_spread_ms, ref_ms, ref_spread_ms, speedup``
-    with ``speedup = ref_ms / ours_ms`` (> 1: ours is faster).
+    Each repeat runs every function once, in turn, the order reversed every other repeat (so
+    that neither always runs right after the other). Each row: ``name, reference, ours_ms,
+    ours_spread_ms, ref_ms, ref_spread_ms, speedup`` with ``speedup = ref_ms / ours_ms`` (> 1:
+    ours is faster); with ``paired``, also ``speedup_paired``: the median over the repeats of
+    ``ref / ours`` within a repeat, which a slow phase of a shared machine moves less.
     """
     fns = {"ours": ours, **refs}
     for fn in fns.values():
         for _ in range(warmup):
             fn()
     samples: dict[str, list[float]] = {k: [] for k in fns}
-    for _ in range(repeats):
-        for k, fn in fns.items():
+    order = list(fns)
+    for i in range(repeats):
+        for k in order if i % 2 == 0 else order[::-1]:
+            if torch.cuda.is_available():
+                torch.cuda.synchronize()
             t0 = time.perf_counter()
-            fn()
+            fns[k]()
             if torch.cuda.is_available():
                 torch.cuda.synchronize()
             samples[k].append((time.perf_counter() - t0) * 1e3)
@@ -67,17 +74,19 @@ def compare(
     rows = []
     for k in refs:
         r_med, r_spr = stats(samples[k])
-        rows.append(
-            {
-                "name": name,
-                "reference": k,
-                "ours_ms": o_med,
-                "ours_spread_ms": o_spr,
-                "ref_ms": r_med,
-                "ref_spread_ms": r_spr,
-                "speedup": r_med / o_med,
-            }
-        )
+        row = {
+            "name": name,
+            "reference": k,
+            "ours_ms": o_med,
+            "ours_spread_ms": o_spr,
+            "ref_ms": r_med,
+            "ref_spread_ms": r_spr,
+            "speedup": r_med / o_med,
+        }
+        if paired:
+            ratios = [r / o for r, o in zip(samples[k], samples["ours"])]
+            row["speedup_paired"] = statistics.median(ratios)
+        rows.append(row)
     return rows
 
 

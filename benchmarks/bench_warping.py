@@ -6,7 +6,9 @@ transform -> project -> grid_sample formulation, eager and (ours) under ``torch.
 Forward and forward+backward (gradients for the depth and the pose, as in training; the
 source image needs none). "ours" runs with the value checks on (the default); one row per
 thread count shows it with ``dyna_geom.set_checks(False)``. The outputs are checked to agree
-on the valid pixels before timing (``max_abs_diff``).
+on the valid pixels before timing (``max_abs_diff``); ``speedup_paired`` is the median of the
+per-repeat ratios (the two run back to back in each repeat), steadier than the ratio of the
+medians on a shared machine.
 
 Run: ``python benchmarks/bench_warping.py [--quick]``.
 """
@@ -186,7 +188,8 @@ def _against_monodepth2(B: int, H: int, W: int, repeats: int) -> list[dict[str, 
                 refs = {MONODEPTH2: _caller(md2, args, grad)}
                 for checks in (True, False):
                     name = case if checks else case.replace("eager", "eager, checks off")
-                    for r in compare(name, _caller(_ours(checks), args, grad), refs, repeats):
+                    ours = _caller(_ours(checks), args, grad)
+                    for r in compare(name, ours, refs, repeats, paired=True):
                         r.update(threads=threads, max_abs_diff=diff)
                         rows.append(r)
     return rows
