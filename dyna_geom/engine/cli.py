@@ -25,23 +25,19 @@ import os
 import platform
 import sys
 import time
-from collections.abc import Callable, Sequence
-from dataclasses import dataclass, replace
+from collections.abc import Sequence
+from dataclasses import replace
 from pathlib import Path
 from typing import Any
 
 import torch
 
-from dyna_geom.engine.checkpoint import CheckpointError, load_checkpoint
-from dyna_geom.engine.config import (
-    ConfigError,
-    PresetRegistry,
-    apply_overrides,
-    from_dict,
-    to_dict,
-)
+from dyna_geom.engine import inference
+from dyna_geom.engine.checkpoint import CheckpointError
+from dyna_geom.engine.config import ConfigError, apply_overrides, from_yaml, to_dict
 from dyna_geom.engine.depth_task import SelfSupervisedDepthTask
 from dyna_geom.engine.distributed import barrier
+from dyna_geom.engine.loader import RecipeSpec, load_task, resolve_model_file
 from dyna_geom.engine.recipe import (
     RowPrior,
     build_dataset,
@@ -53,27 +49,9 @@ from dyna_geom.engine.recipe import (
 )
 from dyna_geom.engine.trainer import Trainer, seed_everything
 
+# RecipeSpec, load_task and resolve_model_file live in dyna_geom.engine.loader (which both this
+# module and dyna_geom.engine.inference import) and stay importable from here.
 __all__ = ["RecipeSpec", "main", "load_task", "resolve_model_file"]
-
-
-@dataclass
-class RecipeSpec:
-    """What a recipe hands to :func:`main`.
-
-    Attributes:
-        name: the recipe's name (run folders, messages).
-        config_cls: its top-level config dataclass, with fields ``preset``, ``run_dir``,
-            ``model``, ``data``, ``task``, ``loss``, ``train`` (a ``TrainerConfig``) and ``eval``.
-        presets: its preset registry.
-        default_preset: the preset of the main job.
-        build_task: ``cfg -> SelfSupervisedDepthTask``.
-    """
-
-    name: str
-    config_cls: type
-    presets: PresetRegistry
-    default_preset: str
-    build_task: Callable[[Any], SelfSupervisedDepthTask]
 
 
 def _versions() -> dict[str, str]:
@@ -90,49 +68,11 @@ def _make_config(
     spec: RecipeSpec, preset: str, config: str | None, overrides: Sequence[str]
 ) -> Any:
     if config is not None:
-        from dyna_geom.engine.config import from_yaml
-
         cfg: Any = from_yaml(spec.config_cls, config)
     else:
         cfg = spec.presets.get(preset)
     cfg = apply_overrides(cfg, list(overrides))
     return cfg
-
-
-def resolve_model_file(checkpoint: str) -> Path:
-    """A run folder (its ``final.pt``, else ``checkpoints/latest.pt``) or a file path."""
-    p = Path(checkpoint)
-    if p.is_dir():
-        for cand in (p / "final.pt", p / "checkpoints" / "latest.pt"):
-            if cand.is_file():
-                return cand
-        raise FileNotFoundError(f"checkpoint: no final.pt or checkpoints/latest.pt in {p}")
-    if not p.is_file():
-        raise FileNotFoundError(f"checkpoint not found: {p}")
-    return p
-
-
-def load_task(
-    spec: RecipeSpec, checkpoint: str, overrides: Sequence[str] = ()
-) -> tuple[SelfSupervisedDepthTask, Any]:
-    """Rebuild the task from the config stored in a checkpoint and load its weights."""
-    path = resolve_model_file(checkpoint)
-    try:  # verified read: a corrupt or truncated file is refused, naming the path
-        state = load_checkpoint(path, weights_only=False)
-    except CheckpointError as err:
-        raise ValueError(str(err)) from None
-    if not isinstance(state, dict) or "model" not in state or "config" not in state:
-        raise ValueError(f"checkpoint {path} is not a {spec.name} model file (no 'model'/'config')")
-    cfg: Any = apply_overrides(from_dict(spec.config_cls, state["config"]), list(overrides))
-    task = spec.build_task(cfg)
-    missing, unexpected = task.load_state_dict(state["model"], strict=False)
-    if missing or unexpected:
-        raise ValueError(
-            f"checkpoint {path} does not match the {spec.name} model of its config: "
-            f"{len(missing)} missing and {len(unexpected)} unexpected keys (e.g. {(missing + unexpected)[:3]})"
-        )
-    task.eval()
-    return task, cfg
 
 
 def _table_rows(label: str, summary: dict[str, Any]) -> dict[str, dict[str, dict[str, float]]]:
@@ -321,12 +261,7 @@ def _parser(spec: RecipeSpec) -> argparse.ArgumentParser:
     e.add_argument("--split", default="test", choices=("val", "test"))
     e.add_argument("--output", default=None, help="results JSON path")
     e.add_argument("overrides", nargs="*")
-    try:
-        from dyna_geom.engine import inference
-
-        inference.add_subcommands(sub)
-    except ImportError:  # pragma: no cover - inference module optional while it lands
-        pass
+    inference.add_subcommands(sub)
     return p
 
 
@@ -341,8 +276,6 @@ def main(spec: RecipeSpec, argv: Sequence[str] | None = None) -> int:
             return cmd_train(spec, args)
         if args.command == "evaluate":
             return cmd_evaluate(spec, args)
-        from dyna_geom.engine import inference
-
         return inference.run_subcommand(spec, args)
     except (ConfigError, CheckpointError, ValueError, FileNotFoundError) as err:
         _print_error_line(f"error: {err}")

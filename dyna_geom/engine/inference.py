@@ -79,6 +79,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from dyna_geom.engine.loader import RecipeSpec, load_task
 from dyna_geom.engine.visualize import colorize_depth, save_png
 from dyna_geom.geometry import intrinsics_from_normalized, scale_intrinsics
 
@@ -664,11 +665,9 @@ def _camera(args: argparse.Namespace) -> CameraModel:
     return CameraModel()
 
 
-def run_subcommand(spec: Any, args: argparse.Namespace) -> int:
+def run_subcommand(spec: RecipeSpec, args: argparse.Namespace) -> int:
     """Run ``predict`` or ``export``; returns the exit code (errors raise ``ValueError`` /
     ``FileNotFoundError``, which the CLI prints as one line with exit code 2)."""
-    from dyna_geom.engine.cli import load_task
-
     if args.command == "predict":
         camera = _camera(args)  # validate the cheap arguments before loading the model
         if not Path(args.input).exists():

@@ -1,0 +1,83 @@
+"""What a recipe is and how a trained one is loaded back: :class:`RecipeSpec`, :func:`load_task`.
+
+The command line (:mod:`dyna_geom.engine.cli`: ``train``, ``evaluate``) and the use of a trained
+model (:mod:`dyna_geom.engine.inference`: ``predict``, ``export``) both import from here; this
+module imports neither of them.
+
+Example:
+    >>> import tempfile
+    >>> from pathlib import Path
+    >>> run = Path(tempfile.mkdtemp())
+    >>> (run / "final.pt").touch()
+    >>> resolve_model_file(str(run)) == run / "final.pt"
+    True
+"""
+
+from __future__ import annotations
+
+from collections.abc import Callable, Sequence
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any
+
+from dyna_geom.engine.checkpoint import CheckpointError, load_checkpoint
+from dyna_geom.engine.config import PresetRegistry, apply_overrides, from_dict
+from dyna_geom.engine.depth_task import SelfSupervisedDepthTask
+
+__all__ = ["RecipeSpec", "load_task", "resolve_model_file"]
+
+
+@dataclass
+class RecipeSpec:
+    """What a recipe hands to :func:`~dyna_geom.engine.cli.main`.
+
+    Attributes:
+        name: the recipe's name (run folders, messages).
+        config_cls: its top-level config dataclass, with fields ``preset``, ``run_dir``,
+            ``model``, ``data``, ``task``, ``loss``, ``train`` (a ``TrainerConfig``) and ``eval``.
+        presets: its preset registry.
+        default_preset: the preset of the main job.
+        build_task: ``cfg -> SelfSupervisedDepthTask``.
+    """
+
+    name: str
+    config_cls: type
+    presets: PresetRegistry
+    default_preset: str
+    build_task: Callable[[Any], SelfSupervisedDepthTask]
+
+
+def resolve_model_file(checkpoint: str) -> Path:
+    """A run folder (its ``final.pt``, else ``checkpoints/latest.pt``) or a file path."""
+    p = Path(checkpoint)
+    if p.is_dir():
+        for cand in (p / "final.pt", p / "checkpoints" / "latest.pt"):
+            if cand.is_file():
+                return cand
+        raise FileNotFoundError(f"checkpoint: no final.pt or checkpoints/latest.pt in {p}")
+    if not p.is_file():
+        raise FileNotFoundError(f"checkpoint not found: {p}")
+    return p
+
+
+def load_task(
+    spec: RecipeSpec, checkpoint: str, overrides: Sequence[str] = ()
+) -> tuple[SelfSupervisedDepthTask, Any]:
+    """Rebuild the task from the config stored in a checkpoint and load its weights."""
+    path = resolve_model_file(checkpoint)
+    try:  # verified read: a corrupt or truncated file is refused, naming the path
+        state = load_checkpoint(path, weights_only=False)
+    except CheckpointError as err:
+        raise ValueError(str(err)) from None
+    if not isinstance(state, dict) or "model" not in state or "config" not in state:
+        raise ValueError(f"checkpoint {path} is not a {spec.name} model file (no 'model'/'config')")
+    cfg: Any = apply_overrides(from_dict(spec.config_cls, state["config"]), list(overrides))
+    task = spec.build_task(cfg)
+    missing, unexpected = task.load_state_dict(state["model"], strict=False)
+    if missing or unexpected:
+        raise ValueError(
+            f"checkpoint {path} does not match the {spec.name} model of its config: "
+            f"{len(missing)} missing and {len(unexpected)} unexpected keys (e.g. {(missing + unexpected)[:3]})"
+        )
+    task.eval()
+    return task, cfg
