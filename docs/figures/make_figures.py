@@ -71,7 +71,7 @@ def _path(
 
 
 def dataflow_svg() -> str:
-    """The data flow of one training step of Dyna-DepthFormer (DESIGN.md)."""
+    """The data flow of one training step of Dyna-DepthFormer (``docs/architecture.md``)."""
     W, H = 920, 800
     L, LW = 50, 400  # left lane: depth network
     R, RW = 500, 380  # right lane: pose and motion

@@ -13,7 +13,8 @@ hit wins), vectorised in NumPy on one thread; textures (scikit-image's bundled i
 so a surface point keeps its intensity across frames (brightness constancy), with one Lambertian
 sun, ambient level, exposure and colour cast per scene (the same in every frame of an item).
 
-Ground truth of an item (DESIGN.md's format; ``S = len(frame_ids)``, target first):
+Ground truth of an item (the item format of ``docs/conventions.md``, "Datasets";
+``S = len(frame_ids)``, target first):
 
 - ``"image"`` ``(S, 3, H, W)`` float32 in [0, 1] (quantised to 8 bit, like a real camera),
 - ``"K"`` ``(3, 3)``: ``fx = 0.58 W``, ``fy = 1.92 H``, ``cx = (W - 1) / 2``, ``cy = (H - 1) / 2``
@@ -88,7 +89,7 @@ def synthetic_intrinsics(height: int, width: int) -> np.ndarray:
     """The synthetic camera's ``(3, 3)`` pixel intrinsics at ``height x width``.
 
     ``fx = 0.58 W``, ``fy = 1.92 H``, principal point at the image centre ``((W-1)/2, (H-1)/2)``
-    (integer pixel centres, DESIGN.md).
+    (integer pixel centres, ``docs/conventions.md``).
 
     Example:
         >>> synthetic_intrinsics(96, 320)[:2]
@@ -675,8 +676,8 @@ class SyntheticScenes(Dataset):
 
     Convention:
         World and camera axes: x right, y down, z forward. Depth is z-depth, 0 on sky. The
-        motion is in each source camera's frame (DESIGN.md's ``T_res``). Images are quantised
-        to 8 bit, so cached and uncached items are identical.
+        motion is in each source camera's frame (``T_res`` of ``docs/conventions.md``). Images
+        are quantised to 8 bit, so cached and uncached items are identical.
 
     Example:
         >>> ds = SyntheticScenes("val", height=64, width=128, length=2)

@@ -13,10 +13,11 @@ warping identities that hold for the raw item still hold for the augmented one:
   per-pixel colour map applied identically to every frame, so brightness constancy survives.
 
 Convention:
-    Items are DESIGN.md dicts: ``"image"`` ``(S, 3, H, W)``, ``"K"`` ``(3, 3)``, optional
-    ``"depth"``, ``"depth_src"``, ``"dynamic_mask"``, ``"instance"`` ``(..., H, W)``,
-    ``"motion"`` ``(S-1, 3, H, W)``, ``"pose"`` ``(S-1, 4, 4)``. Functions return a new dict and
-    never modify their input. Keys they do not know are passed through unchanged.
+    Items are the dicts of ``docs/conventions.md`` ("Datasets"): ``"image"`` ``(S, 3, H, W)``,
+    ``"K"`` ``(3, 3)``, optional ``"depth"``, ``"depth_src"``, ``"dynamic_mask"``,
+    ``"instance"`` ``(..., H, W)``, ``"motion"`` ``(S-1, 3, H, W)``, ``"pose"`` ``(S-1, 4, 4)``.
+    Functions return a new dict and never modify their input. Keys they do not know are passed
+    through unchanged.
 """
 
 from __future__ import annotations
