@@ -34,19 +34,8 @@ Splits are fixed by disjoint scene-id ranges: train ``[0, 10**6)``, val ``[10**6
 ``[2 10**6, 3 10**6)``; an item is a pure function of ``(seed, scene id)``. The test split (200
 items by default) is the benchmark and is never used for training.
 
-Statistics (measured on the first 100 val items at 96x320 with the defaults; the statistics
-test pins ranges around them): dynamic pixels per target frame 8.9 % on average (5th-95th
-percentile 0.6-28 %), at least one dynamic pixel in every frame; moving objects are 43 %
-co-moving, 32 % oncoming, 24 % crossing; valid depth spans 1.9-69 m (99 % of valid pixels within
-2.4-66 m; the backdrop closes the street at 50-68 m); sky covers 0-29 % of an image (5 % on
-average). Self-check on the first 30 test items (both sources): mean photometric error of the
-true-geometry warp on visible pixels 0.0035 (worst item 0.0083, median error <= 0.003); on
-visible dynamic pixels dropping the motion raises the error 20x (median; at least 4x).
-
-Speed (``benchmarks/bench_data.py``, one thread, a shared 2-core machine): about 130 frames per
-CPU-second at 96x320 (80 frames/s by wall clock under load) and 28 at 192x640; ``cache=True``
-keeps rendered items in memory (8-bit images, about 0.4 MB per 96x320 item of three frames) so
-later epochs cost only the tensor conversion (over 1500 frames/s).
+The scenes' statistics (dynamic pixels, object kinds, depth range) and rendering speed are on
+``docs/training.md``, "The built-in synthetic scenes".
 """
 
 from __future__ import annotations

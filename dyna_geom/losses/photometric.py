@@ -44,10 +44,7 @@ def _check_pair(x: torch.Tensor, y: torch.Tensor, nx: str, ny: str) -> None:
 def _box3x3_sum(a: torch.Tensor) -> torch.Tensor:
     """Sum over every 3x3 window of ``a`` (no padding): ``(..., H+2, W+2) -> (..., H, W)``.
 
-    Separable (three shifted views per axis, two allocations, four additions). On CPU (one
-    thread, ``(4, 15, 194, 642)`` float32) this took ~23 ms against ~68 ms for
-    ``F.avg_pool2d(a, 3, 1)``, ~31 ms for a depthwise ``conv2d`` and ~120 ms for
-    ``kornia.filters.box_blur``.
+    Separable: three shifted views per axis, two allocations, four additions.
     """
     h = torch.add(a[..., :, :-2], a[..., :, 1:-1])
     h.add_(a[..., :, 2:])
@@ -222,24 +219,17 @@ def dssim(x: torch.Tensor, y: torch.Tensor) -> torch.Tensor:
           device; ``H, W >= 2``. The result is per channel; average over ``C`` yourself or use
           :func:`photometric_error`.
         - Symmetric in ``x`` and ``y``; ``dssim(x, x) == 0`` up to rounding; values in [0, 1].
-        - Fast path: one separable box-sum over the stacked moments ``[x, y, x^2, y^2, xy]``
-          (one padding call, one filter pass) instead of five padded ``AvgPool2d`` calls, and a
-          hand-written backward. It matches the five-pool formulation to ~3e-6 in float32 on
-          textured images (tested to 1e-5) and to 1e-12 in float64. On smooth images (variances
-          near ``C2``) both float32 formulations lose accuracy to cancellation in
-          ``E[x^2] - mu^2``: measured against float64, the five-pool layer is off by up to ~5e-5
-          and this one by up to ~2.5e-5 (so the two differ by up to ~5e-5 there); use float64
-          if that matters.
+        - Computed with one separable box sum over the stacked moments
+          ``[x, y, x^2, y^2, xy]`` and a hand-written backward; equal to monodepth2's five-pool
+          ``SSIM`` layer to 1e-5 in float32 on textured images and 1e-12 in float64. On smooth
+          images (variances near ``C2``) float32 loses accuracy to cancellation in
+          ``E[x^2] - mu^2`` (up to a few 1e-5; ``docs/parity.md``); use float64 if that
+          matters.
 
     .. note::
         3x3 box window as in monodepth2 (and most self-supervised depth code), not Kornia's
-        Gaussian-window ``kornia.losses.ssim_loss``: with ``window_size=3`` the two differ by up
-        to 8.9e-2 per pixel (median 1.4e-2) on uniform-noise 4x3x192x640 images, up to 8.4e-2
-        between an image and its 1-px shift, and up to 2.0e-2 on smooth (Gaussian-blurred)
-        images (float32, seed 0; ``tests/test_losses.py`` pins the max to (1e-2, 1e-1)).
-        Kornia's box filter (``kornia.filters.box_blur``, reflect border) gives the same window
-        but runs a 2-D convolution that was ~5x slower than the separable sum used here on CPU,
-        so the window is built from shifted views instead.
+        Gaussian-window ``kornia.losses.ssim_loss``: with ``window_size=3`` the two differ by
+        1e-2 to 1e-1 per pixel on textured images (``docs/parity.md``).
 
     Args:
         x: first image.

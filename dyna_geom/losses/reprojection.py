@@ -88,17 +88,15 @@ def min_reprojection(
     Convention:
         - ``valid``: a source whose warp is invalid at ``p`` (behind the camera, outside the
           image) can never win the minimum there; a pixel valid in no source leaves the loss
-          (mask False). Without masking, border-padded out-of-image samples can win the minimum
-          and drive near-road depth to the minimum (observed on street scenes).
+          (mask False).
         - ``identity`` (auto-masking): a pixel counts only where the best reprojection error is
           lower than every identity error plus :data:`AUTOMASK_TIE_BREAK` (1e-5), a
           deterministic version of monodepth2's ``identity + 1e-5 * randn`` (no unseeded
           noise). Exact ties *count*: a warp that equals the identity (e.g. infinite depth
-          under forward motion) ties with it, and masking ties would give such pixels zero
-          loss and zero gradient, a trap we saw training fall into (the road "flew away" to
-          infinite depth). A source unchanged from the target (static camera) has identity
-          error 0 and is masked wherever the warp is off by more than the margin. The identity
-          errors are not restricted by ``valid`` (an un-warped source has no validity).
+          under forward motion) keeps its loss and gradient. A source unchanged from the
+          target (static camera) has identity error 0 and is masked wherever the warp is off
+          by more than the margin. The identity errors are not restricted by ``valid`` (an
+          un-warped source has no validity). Why both rules: ``docs/parity.md``, "Losses".
         - Returns ``loss`` equal to the minimum where ``mask`` and exactly 0 elsewhere (finite
           everywhere, zero gradient outside the mask). ``loss.mean()`` reproduces monodepth2's
           reduction up to the identity errors it averages in (which carry no gradient);

@@ -22,10 +22,8 @@ def normalize_motion(motion: torch.Tensor, reference: torch.Tensor | None = None
 
         \hat T = T / \sqrt{C \cdot \operatorname{mean}_{c,h,w}(R^2) + 10^{-12}}
 
-    i.e. by the root-mean-square over pixels of the vector norm of ``R``: depth_and_motion_learning's
-    ``normalize_motion_map(res_motion_map, motion_map)`` (google-research,
-    ``depth_and_motion_learning/losses/regularizers.py``), where ``R`` is the *total* motion
-    (residual + background translation). Not stop-gradient, as there.
+    i.e. by the root-mean-square over pixels of the vector norm of ``R`` (with gradient, no
+    stop-gradient). Li et al. 2020 pass the *total* motion (residual + ego translation) as ``R``.
 
     Args:
         motion: field to normalise.
@@ -49,11 +47,7 @@ def normalize_motion(motion: torch.Tensor, reference: torch.Tensor | None = None
 def group_sparsity(
     motion: torch.Tensor, normalize: bool = False, reference: torch.Tensor | None = None
 ) -> torch.Tensor:
-    r"""L1/2 group-sparsity penalty of a motion field (the paper's :math:`L_{sp}`).
-
-    Li et al. 2020, "Unsupervised monocular depth learning in dynamic scenes" (cited by the
-    paper); their code is depth_and_motion_learning's ``sqrt_sparsity`` (google-research,
-    ``depth_and_motion_learning/losses/regularizers.py``):
+    r"""L1/2 group-sparsity penalty of a motion field (the paper's :math:`L_{sp}`, Li et al. 2020).
 
     .. math::
 
@@ -66,12 +60,11 @@ def group_sparsity(
 
     Convention:
         - ``a`` is stop-gradient (``detach``), per batch item and channel.
-        - ``epsilon = 1e-24`` (theirs; raised to the dtype's smallest normal where that is
-          larger): an all-zero channel gives ``a = 0``, value 0 and zero gradient, never NaN.
+        - ``epsilon = 1e-24``, or the dtype's smallest normal where that is larger: an all-zero
+          channel gives ``a = 0``, value 0 and zero gradient, never NaN.
         - ``normalize=True`` first divides the field by :func:`normalize_motion` of ``reference``
-          (theirs passes the total motion, residual + ego translation; default: ``motion``
-          itself), which makes the penalty invariant to the motion's scale.
-        - The value of the zero field is 0, the minimum (the penalty is >= 0).
+          (default: ``motion`` itself), which makes the penalty invariant to the motion's scale.
+        - The penalty is >= 0; the zero field gives 0.
 
     Args:
         motion: residual motion field.

@@ -32,14 +32,14 @@ class PoseHead(nn.Module):
     """monodepth2's ``PoseDecoder`` for one frame pair: 1x1 squeeze, three convs, global mean.
 
     Output ``(axis_angle (B, 3), translation (B, 3))``, scaled by ``scale`` (monodepth2: 0.01
-    for both) and, if given, the translation by ``translation_scale`` instead.
+    for both) and, if given, the translation by ``translation_scale`` instead (see
+    ``docs/training.md``, "The pose network's scales and prior").
 
-    Why a separate translation scale: with Adam a parameter moves by about the learning rate
-    per step, so an output scaled by ``s`` moves by about ``s * lr`` per step in its own units.
-    Rotations between frames are ~0.01 rad but translations are metres, so one scale cannot
-    suit both. (In our from-scratch CPU runs neither 0.01 nor 0.1 made the pose network learn
-    the per-pair speed within 750-1500 steps -- its output stayed near its initial value; see
-    ``docs/results.md`` -- so this is a knob for experiments, not a cure.)
+    Args:
+        in_channels: channels of the encoder's last feature map.
+        hidden: channels of the squeeze and the three convolutions.
+        scale: scale of both outputs, > 0.
+        translation_scale: scale of the translation output, > 0 (default: ``scale``).
     """
 
     def __init__(
@@ -120,13 +120,13 @@ class MotionNet(nn.Module):
             pair, as monodepth2).
         pose_scale: scale of the pose head's output (monodepth2: 0.01).
         translation_scale: scale of its translation output (default: ``pose_scale``; see
-            :class:`PoseHead` for why training from scratch wants a larger one).
+            :class:`PoseHead`).
         motion_scale: scale of the motion head's output (default 0.01, like the pose head).
         width: the encoder's base width (see :class:`~dyna_geom.nn.ResNetEncoder`).
         init_translation: initial translation of the pose head (a motion prior, e.g.
             ``(0, 0, -v)`` for a camera driving forward: points of the earlier frame come
-            closer); default zero (Monodepth2). Trained from scratch, the pose network can
-            otherwise settle on a lateral motion and drag the depth into a wrong basin.
+            closer); default zero (Monodepth2). See ``docs/training.md``, "The pose network's
+            scales and prior".
         checkpoint_refinement: gradient-checkpoint every refinement pass of :meth:`refine`
             (``torch.utils.checkpoint``, non-reentrant): a pass keeps only its output field and
             warp for the backward and recomputes its activations there. The loss and the
