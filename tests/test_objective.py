@@ -1,12 +1,25 @@
-"""The composed objective: right on true geometry, never a zero-loss degenerate state, errors."""
+"""The composed objective: right on true geometry, never a zero-loss degenerate state, errors;
+the scale averaging and the term weights against a hand computation from the public layers."""
 
 from __future__ import annotations
 
+from dataclasses import replace
+
 import pytest
 import torch
+import torch.nn.functional as F
 
 from dyna_geom.data import SyntheticScenes
+from dyna_geom.losses import (
+    edge_aware_smoothness,
+    group_sparsity,
+    masked_mean,
+    min_reprojection,
+    motion_smoothness,
+    photometric_error,
+)
 from dyna_geom.objective import LossWeights, SelfSupervisedObjective, self_supervised_objective
+from dyna_geom.warping import warp
 
 
 @pytest.fixture(scope="module")
@@ -101,3 +114,104 @@ def test_errors(item) -> None:
         self_supervised_objective(**{**args, "disps": []})
     with pytest.raises(ValueError, match="one entry per source"):
         self_supervised_objective(**args, motions=[None])
+
+
+# ---------------------------------------------------------------- against a hand computation
+_TERMS = ("photometric", "depth_smoothness", "motion_smoothness", "sparsity")
+
+
+def _multiscale_args(item: dict[str, torch.Tensor]) -> dict:
+    """Three scales whose depths differ (so their photometric terms differ), disparities at
+    their own resolutions, and a different motion field for each source; float64."""
+    g = torch.Generator().manual_seed(0)
+    depth = _true_depth(item).double()
+    depths = [depth, depth * 1.25, depth * 0.8]
+    disps = [1.0 / d if s == 0 else F.avg_pool2d(1.0 / d, 2**s) for s, d in enumerate(depths)]
+    return dict(
+        image_tgt=item["image"][:, 0].double(),
+        images_src=[item["image"][:, 1].double(), item["image"][:, 2].double()],
+        depths=depths,
+        disps=disps,
+        src_T_tgt=[item["pose"][:, 0].double(), item["pose"][:, 1].double()],
+        K=item["K"].double(),
+        motions=[
+            item["motion"][:, 0].double() + 0.05 * torch.randn(2, 3, 64, 96, generator=g).double(),
+            0.1 * torch.randn(2, 3, 64, 96, generator=g).double(),
+        ],
+    )
+
+
+def _by_hand(
+    args: dict,
+) -> tuple[list[torch.Tensor], list[torch.Tensor], torch.Tensor, torch.Tensor]:
+    """Per-scale photometric and depth-smoothness terms, and the source-averaged motion terms,
+    written out from the public layers as the objective's docstring describes them."""
+    tgt, srcs, motions = args["image_tgt"], args["images_src"], args["motions"]
+    identity = torch.cat([photometric_error(src, tgt) for src in srcs], 1)
+    photo, smooth = [], []
+    for s, (depth, disp) in enumerate(zip(args["depths"], args["disps"])):
+        pairs = [
+            warp(src, depth, T, args["K"], motion=m)
+            for src, T, m in zip(srcs, args["src_T_tgt"], motions)
+        ]
+        error = torch.cat([photometric_error(w, tgt) for w, _ in pairs], 1)
+        valid = torch.cat([v for _, v in pairs], 1)
+        per_pixel, mask = min_reprojection(error, identity, valid)
+        # a pixel valid in no source falls back to the unmasked minimum (documented)
+        seen = valid.any(1, keepdim=True)
+        fallback, fallback_mask = min_reprojection(error, identity)
+        per_pixel = torch.where(seen, per_pixel, fallback)
+        mask = torch.where(seen, mask, fallback_mask)
+        photo.append(masked_mean(per_pixel, mask))
+        guide = (
+            tgt
+            if s == 0
+            else F.interpolate(tgt, size=disp.shape[-2:], mode="bilinear", align_corners=False)
+        )
+        smooth.append(edge_aware_smoothness(disp, guide) / 2**s)
+    L_st = torch.stack([motion_smoothness(m, args["depths"][0]) for m in motions]).mean()
+    L_sp = torch.stack([group_sparsity(m) for m in motions]).mean()
+    return photo, smooth, L_st, L_sp
+
+
+def test_multiscale_terms_are_the_mean_of_the_per_scale_losses(item) -> None:
+    args = _multiscale_args(item)
+    photo, smooth, L_st, L_sp = _by_hand(args)
+    # the scales really differ, so a sum, scale 0 alone or a wrong divisor would show
+    assert len({round(float(p), 6) for p in photo}) == 3
+    assert len({round(float(d), 9) for d in smooth}) == 3
+    weights = LossWeights(
+        photometric=1.0, motion_smoothness=0.3, depth_smoothness=0.2, sparsity=0.7
+    )
+    out = self_supervised_objective(**args, weights=weights)
+    exact = dict(rtol=1e-12, atol=1e-15)
+    torch.testing.assert_close(out.terms["photometric"], torch.stack(photo).mean(), **exact)
+    torch.testing.assert_close(out.terms["depth_smoothness"], torch.stack(smooth).mean(), **exact)
+    torch.testing.assert_close(out.terms["motion_smoothness"], L_st, **exact)
+    torch.testing.assert_close(out.terms["sparsity"], L_sp, **exact)
+    expected = (
+        1.0 * torch.stack(photo).mean() + 0.2 * torch.stack(smooth).mean() + 0.3 * L_st + 0.7 * L_sp
+    )
+    torch.testing.assert_close(out.loss.detach(), expected, **exact)
+    # the module gives the same
+    module = SelfSupervisedObjective(weights=weights)(**args)
+    torch.testing.assert_close(module.loss, out.loss, **exact)
+
+
+@pytest.mark.parametrize("name", _TERMS)
+def test_doubling_a_weight_adds_that_term_and_zero_removes_it(item, name: str) -> None:
+    args = _multiscale_args(item)
+    base = LossWeights()
+    out = self_supervised_objective(**args, weights=base)
+    weighted = getattr(base, name) * out.terms[name]
+    assert weighted > 0  # every term is present, so removing one changes the loss
+    doubled = self_supervised_objective(
+        **args, weights=replace(base, **{name: 2 * getattr(base, name)})
+    )
+    torch.testing.assert_close(doubled.loss - out.loss, weighted, rtol=1e-9, atol=1e-15)
+    for other in _TERMS:  # the terms themselves do not depend on the weights
+        torch.testing.assert_close(doubled.terms[other], out.terms[other], rtol=0, atol=0)
+    removed = self_supervised_objective(**args, weights=replace(base, **{name: 0.0}))
+    rest = sum(getattr(base, t) * out.terms[t] for t in _TERMS if t != name)
+    torch.testing.assert_close(removed.loss, rest, rtol=1e-12, atol=1e-15)
+    torch.testing.assert_close(out.loss - removed.loss, weighted, rtol=1e-9, atol=1e-15)
