@@ -21,6 +21,7 @@ Convention:
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 from dataclasses import dataclass
 
@@ -310,6 +311,47 @@ def _align_level(
     return pose, done & active, spent, history
 
 
+def _repeat_level(lv: _Level, n: int) -> _Level:
+    """``lv`` with its batch repeated ``n`` times (item ``b`` of copy ``j`` at ``j * B + b``)."""
+
+    def rep(x: torch.Tensor) -> torch.Tensor:
+        return x.repeat(n, *([1] * (x.dim() - 1)))
+
+    jac = None if lv.jacobian_tgt is None else rep(lv.jacobian_tgt)
+    return _Level(
+        rep(lv.image_tgt), rep(lv.stack_src), jac, rep(lv.points_tgt), rep(lv.weights),
+        rep(lv.K), lv.N, lv.size,
+    )  # fmt: skip
+
+
+def _align_hypotheses(
+    lv: _Level,
+    init: torch.Tensor,
+    scales: Sequence[float],
+    active: torch.Tensor,
+    iterations: int,
+    delta: float,
+    step_tol: float,
+    cost_tol: float,
+    translation_scale: torch.Tensor,
+    translation: str,
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[torch.Tensor]]:
+    """:func:`_align_level` started from every translation length ``scale * |t_init|`` in one
+    batched solve; per item, the hypothesis with the lowest final cost (its pose, convergence
+    and history; the iterations of all hypotheses)."""
+    n, B = len(scales), init.shape[0]
+    factor = torch.tensor(scales, device=init.device, dtype=init.dtype).repeat_interleave(B)
+    starts = init.repeat(n, 1, 1)
+    starts = torch.cat((starts[:, :3, :3], starts[:, :3, 3:] * factor[:, None, None]), 2)
+    starts = torch.cat((starts, init[:, 3:].repeat(n, 1, 1)), 1)
+    pose, done, spent, history = _align_level(
+        _repeat_level(lv, n), starts, active.repeat(n), iterations, delta, step_tol, cost_tol,
+        translation_scale.repeat(n), translation,
+    )  # fmt: skip
+    pick = history[-1].view(n, B).argmin(0) * B + torch.arange(B, device=init.device)
+    return pose[pick], done[pick], spent.view(n, B).sum(0), [h[pick] for h in history]
+
+
 def _check_inputs(
     image_tgt: torch.Tensor,
     image_src: torch.Tensor,
@@ -358,6 +400,7 @@ def align_pose(
     cost_tol: float = 1e-5,
     min_pixels: int = 32,
     translation: str = "full",
+    translation_hypotheses: Sequence[float] | None = None,
     method: str = "inverse",
     differentiable: bool = False,
 ) -> tuple[torch.Tensor, AlignmentInfo]:
@@ -388,6 +431,11 @@ def align_pose(
             tell the translation's direction. ``"none"`` keeps the translation's length; with
             ``method="forward"`` the left increment also turns the translation with the
             rotation (by the rotation's angle), with ``"inverse"`` its direction is kept.
+        translation_hypotheses: optional factors of the initial translation's length, e.g.
+            ``(0.5, 1, 2, 4)``: the coarsest level is solved from each scaled start in one
+            batched solve, and every item goes on from the hypothesis with the lowest cost
+            there. For a start whose speed may be far off (the cost's basin along the
+            translation's length is narrow); ``None``: the initial pose only.
         method: ``"inverse"`` compositional (the Jacobian of the target image, computed once
             per level; Baker & Matthews) or ``"forward"`` compositional (the source image's
             gradients resampled at every iteration; exact for a depth attached to the target).
@@ -429,6 +477,14 @@ def align_pose(
         raise ValueError(f"translation must be 'full', 'speed' or 'none', got {translation!r}")
     if method not in ("inverse", "forward"):
         raise ValueError(f"method must be 'inverse' or 'forward', got {method!r}")
+    hypotheses = None if translation_hypotheses is None else list(translation_hypotheses)
+    if hypotheses is not None and (
+        not hypotheses or not all(math.isfinite(f) and f > 0 for f in hypotheses)
+    ):
+        raise ValueError(
+            "translation_hypotheses must be a non-empty sequence of finite factors > 0, "
+            f"got {translation_hypotheses!r}"
+        )
     iters = [iterations] * levels if isinstance(iterations, int) else list(iterations)
     if len(iters) != levels or min(iters) < 0:
         raise ValueError(f"iterations must be >= 0, one per level ({levels}), got {iterations}")
@@ -438,7 +494,8 @@ def align_pose(
     ):
         return _align(
             image_tgt, image_src, depth_tgt, K, src_T_tgt_init, valid, weights, iters,
-            huber_delta, step_tol, cost_tol, min_pixels, translation, method == "inverse",
+            huber_delta, step_tol, cost_tol, min_pixels, translation, hypotheses,
+            method == "inverse",
         )  # fmt: skip
 
 
@@ -456,6 +513,7 @@ def _align(
     cost_tol: float,
     min_pixels: int,
     translation: str,
+    hypotheses: list[float] | None,
     inverse: bool,
 ) -> tuple[torch.Tensor, AlignmentInfo]:
     dtype = torch.float64 if depth_tgt.dtype == torch.float64 else torch.float32
@@ -483,9 +541,11 @@ def _align(
             if k == 0
             else _pyramid_level(image_tgt, image_src, depth_tgt, K, wts, k, inverse)
         )
-        pose, converged, used, hist = _align_level(
-            lv, pose, usable, n, delta, step_tol, cost_tol, translation_scale, translation
-        )
+        args = (usable, n, delta, step_tol, cost_tol, translation_scale, translation)
+        if hypotheses is not None and k == len(iters) - 1:
+            pose, converged, used, hist = _align_hypotheses(lv, pose, hypotheses, *args)
+        else:
+            pose, converged, used, hist = _align_level(lv, pose, *args)
         spent, history = spent + used, [*history, torch.stack(hist)]
     final = _linearise(finest, pose, delta)
     # a coarse level may have wandered: keep whichever of the start and the result is better

@@ -13,6 +13,7 @@ tests mask out with an exact visibility test).
 from __future__ import annotations
 
 import math
+from typing import Any
 
 import pytest
 import torch
@@ -348,6 +349,56 @@ def test_synthetic_scenes_true_depth(synthetic_pairs: dict[str, torch.Tensor], m
     assert float(pose_errors(pose80, true)["rot_deg"].median()) < 0.3
 
 
+def _speed_error(pose: torch.Tensor, true: torch.Tensor) -> torch.Tensor:
+    """``| |t_pred| / |t_gt| - 1 |`` per item."""
+    return (pose[:, :3, 3].norm(dim=1) / true[:, :3, 3].norm(dim=1) - 1).abs()
+
+
+def test_translation_hypotheses_recover_a_far_speed(
+    synthetic_pairs: dict[str, torch.Tensor],
+) -> None:
+    """The speed from 30 % of the true translation (identity rotation), ``"speed"`` mode, the
+    recipes' settings (grey images, ``huber_delta=0.01``, ``iterations=(10, 10, 5)``), true
+    depth with the sky at 80 m and the static mask. Measured on these 12 pairs: without
+    hypotheses 10 of 12 speeds end within 10 % and two stay 39 % and 47 % short; with
+    ``(0.5, 1, 2, 4)`` 11 of 12 within 10 % and the worst 11 %, median rotation error 0.05
+    deg. Asserted: all within 15 %, >= 11 within 10 %, median rotation < 0.15 deg."""
+    p = synthetic_pairs
+    true = p["pose"]
+    init = torch.eye(4).repeat(true.shape[0], 1, 1)
+    init[:, :3, 3] = 0.3 * true[:, :3, 3]
+    far = torch.where(p["depth_tgt"] > 0, p["depth_tgt"], torch.full_like(p["depth_tgt"], 80.0))
+    grey_tgt, grey_src = p["image_tgt"].mean(1, keepdim=True), p["image_src"].mean(1, keepdim=True)
+    args = (grey_tgt, grey_src, far, p["K"], init)
+    kw: dict[str, Any] = {
+        "weights": p["static"], "translation": "speed", "levels": 3,
+        "iterations": (10, 10, 5), "huber_delta": 0.01,
+    }  # fmt: skip
+    plain, _ = align_pose(*args, **kw)
+    multi, info = align_pose(*args, translation_hypotheses=(0.5, 1, 2, 4), **kw)
+    err, err_plain = _speed_error(multi, true), _speed_error(plain, true)
+    assert float(err_plain.max()) > 0.3  # the failure the hypotheses are for
+    assert float(err.max()) < 0.15, err
+    assert int((err < 0.1).sum()) >= 11, err
+    assert float(pose_errors(multi, true)["rot_deg"].median()) < 0.15
+    assert bool((info.cost <= info.initial_cost).all())
+    for h in info.history:  # the chosen hypothesis' history never rises
+        assert bool((h[1:] <= h[:-1] + 1e-7).all())
+
+
+@pytest.mark.parametrize("method", METHODS)
+def test_one_unit_hypothesis_is_the_plain_solve(method: str) -> None:
+    true = _pose([0.0, 0.02, 0.0], [0.1, 0.0, 0.3])
+    s = _scene("slanted", true)
+    init = _rough_start(true)
+    args = (s["image_tgt"], s["image_src"], s["depth_tgt"], s["K"], init)
+    plain, info_plain = align_pose(*args, method=method)
+    one, info_one = align_pose(*args, method=method, translation_hypotheses=(1.0,))
+    torch.testing.assert_close(one, plain, rtol=0, atol=0)
+    torch.testing.assert_close(info_one.cost, info_plain.cost, rtol=0, atol=0)
+    assert torch.equal(info_one.iterations, info_plain.iterations)
+
+
 # ---------------------------------------------------------------- identity, cost, history
 @pytest.mark.parametrize("method", METHODS)
 def test_identical_images_return_identity(method: str, dtype: torch.dtype) -> None:
@@ -514,6 +565,9 @@ def test_bad_input_names_the_argument(name: str, value: torch.Tensor, match: str
         ({"iterations": [10, 10]}, "iterations"),
         ({"levels": 2, "iterations": [5, -1]}, "iterations"),
         ({"method": "gauss-newton"}, "method"),
+        ({"translation_hypotheses": ()}, "translation_hypotheses"),
+        ({"translation_hypotheses": (1.0, 0.0)}, "translation_hypotheses"),
+        ({"translation_hypotheses": (1.0, float("inf"))}, "translation_hypotheses"),
     ],
 )
 def test_bad_options_name_the_argument(kw: dict[str, object], match: str) -> None:

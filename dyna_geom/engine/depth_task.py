@@ -29,7 +29,7 @@ Convention:
 
 from __future__ import annotations
 
-from collections.abc import Mapping, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
 
@@ -101,6 +101,14 @@ class TaskConfig:
             their median norm is the pose network's (the relative speeds stay the alignment's):
             this fixes the global scale, which the photometric loss cannot see once the pose
             follows the depth.
+        alignment_hypotheses: factors of the network's translation length from which the
+            alignment's coarsest level starts, the best kept per item (``translation_hypotheses``
+            of :func:`~dyna_geom.alignment.align_pose`); empty: the network's pose only.
+        alignment_direction_grad: what the training alignment does not refine stays the pose
+            network's, with its gradient: in ``"speed"`` mode the translation's direction, in
+            ``"none"`` mode the whole translation (detached otherwise), so the photometric loss
+            trains it as in Monodepth2 while the refined rotation and speed come from the
+            solver. Off: the network's pose learns only by ``pose_distillation``.
         pose_distillation: weight of the distillation term: the mean distance in pixels
             between the target pixels reprojected with the network's pose and with the refined
             pose (on the detached depth; only the pose network gets its gradient).
@@ -126,6 +134,8 @@ class TaskConfig:
     alignment_translation: Literal["full", "speed", "none"] = "full"
     alignment_rotation_steps: int = 0
     alignment_keep_scale: bool = True
+    alignment_hypotheses: tuple[float, ...] = ()
+    alignment_direction_grad: bool = False
     pose_distillation: float = 0.01
 
     def __post_init__(self) -> None:
@@ -144,6 +154,10 @@ class TaskConfig:
                 f"task.alignment_iterations must be a non-empty list of counts >= 0, got {iters}"
             )
         self.alignment_iterations = iters
+        hyp = tuple(float(f) for f in self.alignment_hypotheses)
+        if not all(f > 0 and f < float("inf") for f in hyp):
+            raise ValueError(f"task.alignment_hypotheses must be factors > 0, got {hyp}")
+        self.alignment_hypotheses = hyp
         if self.alignment_huber <= 0 or self.pose_distillation < 0:
             raise ValueError(
                 f"task.alignment_huber must be > 0 and task.pose_distillation >= 0, got "
@@ -171,6 +185,9 @@ class SelfSupervisedDepthTask(nn.Module):
         frame_ids: the training frames, target first (e.g. ``(0, -1, 1)``): the sign of each
             source's offset tells the pose network the temporal order of the pair.
         test_frame_ids: the frames of evaluation batches (e.g. ``(0, -1)``).
+        evaluator: makes the :class:`~dyna_geom.metrics.DepthEvaluator` of the validation
+            metrics (the recipes pass their ``EvalConfig``'s, see
+            :func:`~dyna_geom.engine.recipe.build_evaluator`).
     """
 
     def __init__(
@@ -181,6 +198,7 @@ class SelfSupervisedDepthTask(nn.Module):
         cfg: TaskConfig,
         frame_ids: Sequence[int] = (0, -1, 1),
         test_frame_ids: Sequence[int] = (0, -1),
+        evaluator: Callable[[], DepthEvaluator] = DepthEvaluator,
     ) -> None:
         super().__init__()
         self.depth_net = depth_net
@@ -189,6 +207,7 @@ class SelfSupervisedDepthTask(nn.Module):
         self.cfg = cfg
         self.frame_ids = tuple(frame_ids)
         self.test_frame_ids = tuple(test_frame_ids)
+        self.evaluator = evaluator
         self.pose_frozen = False
         self.motion_active = cfg.use_motion and cfg.motion_start_step == 0
         self.align_rotation_only = cfg.alignment_rotation_steps > 0
@@ -273,24 +292,41 @@ class SelfSupervisedDepthTask(nn.Module):
             gray_tgt, gray_src, depth_tgt.detach().repeat(S, 1, 1, 1), K.repeat(S, 1, 1),
             torch.cat([T.detach() for T in src_T_tgt]), levels=len(iters), iterations=iters,
             huber_delta=self.cfg.alignment_huber, translation=translation,
+            translation_hypotheses=self.cfg.alignment_hypotheses or None,
         )  # fmt: skip
         return list(refined.split(B))
+
+    @staticmethod
+    def attach_unrefined(
+        refined: torch.Tensor, network: torch.Tensor, translation: str
+    ) -> torch.Tensor:
+        """``refined`` ``(B, 4, 4)`` with the translation's parts that an alignment in mode
+        ``translation`` kept taken from ``network`` with its gradient: the direction
+        (``"speed"``: ``|t_refined| * t_net / |t_net|``) or the whole translation
+        (``"none"``); ``"full"`` returns ``refined``."""
+        if translation == "full":
+            return refined
+        t_net = network[:, :3, 3:]
+        if translation == "speed":
+            length = refined[:, :3, 3:].detach().norm(dim=1, keepdim=True)
+            t_net = t_net / t_net.norm(dim=1, keepdim=True).clamp(min=1e-12) * length
+        top = torch.cat((refined[:, :3, :3].detach(), t_net), 2)
+        return torch.cat((top, refined[:, 3:].detach()), 1)
 
     @staticmethod
     def keep_scale(
         refined: Sequence[torch.Tensor], reference: Sequence[torch.Tensor]
     ) -> list[torch.Tensor]:
         """``refined`` poses with their translations scaled so that their median norm over all
-        items and sources equals that of ``reference`` (detached)."""
+        items and sources equals that of ``reference`` (the factor is detached; a gradient of
+        ``refined`` passes through)."""
         norm_ref = torch.cat([T[:, :3, 3].detach().norm(dim=1) for T in reference]).median()
-        norm = torch.cat([T[:, :3, 3].norm(dim=1) for T in refined]).median()
+        norm = torch.cat([T[:, :3, 3].detach().norm(dim=1) for T in refined]).median()
         ratio = norm_ref / norm.clamp(min=1e-12)
-        out = []
-        for T in refined:
-            T = T.clone()
-            T[:, :3, 3] = T[:, :3, 3] * ratio
-            out.append(T)
-        return out
+        return [
+            torch.cat((torch.cat((T[:, :3, :3], T[:, :3, 3:] * ratio), 2), T[:, 3:]), 1)
+            for T in refined
+        ]
 
     def test_pose(
         self, image_tgt: torch.Tensor, image_src: torch.Tensor, K: torch.Tensor, offset: int = -1
@@ -360,10 +396,13 @@ class SelfSupervisedDepthTask(nn.Module):
             return sup, {"depth": depths[0], "motions": none, "src_T_tgt": src_T_tgt}
         network_poses, distill = src_T_tgt, None
         if self.cfg.pose_alignment and self.cfg.pose_source == "network":
-            src_T_tgt = self.align(
-                image_tgt, images_src, depths[0], K, network_poses,
-                "none" if self.align_rotation_only else self.cfg.alignment_translation,
-            )  # fmt: skip
+            mode = "none" if self.align_rotation_only else self.cfg.alignment_translation
+            src_T_tgt = self.align(image_tgt, images_src, depths[0], K, network_poses, mode)
+            if self.cfg.alignment_direction_grad:
+                src_T_tgt = [
+                    self.attach_unrefined(T, T_net, mode)
+                    for T, T_net in zip(src_T_tgt, network_poses)
+                ]
             if self.cfg.alignment_keep_scale:
                 src_T_tgt = self.keep_scale(src_T_tgt, network_poses)
             distill = self.pose_distillation(depths[0], K, network_poses, src_T_tgt)
@@ -384,13 +423,15 @@ class SelfSupervisedDepthTask(nn.Module):
 
     def training_step(
         self, batch: Mapping[str, Any], step_info: StepInfo
-    ) -> tuple[torch.Tensor, dict[str, float]]:
+    ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
+        """One training step: the loss and its terms as detached 0-d tensors (the trainer
+        reads them on the host only at its log rows)."""
         step = step_info.step if step_info is not None else self.cfg.motion_start_step
         self.motion_active = self.cfg.use_motion and step >= self.cfg.motion_start_step
         self.align_rotation_only = step < self.cfg.alignment_rotation_steps
         out, _ = self.compute(batch)
-        terms = {k: float(v) for k, v in out.terms.items()}
-        terms["loss"] = float(out.loss.detach())
+        terms = {k: torch.as_tensor(v).detach() for k, v in out.terms.items()}
+        terms["loss"] = out.loss.detach()
         return out.loss, terms
 
     def configure_optimizers(
@@ -423,7 +464,7 @@ class SelfSupervisedDepthTask(nn.Module):
         if "photometric" in out.terms:
             metrics["val_photometric"] = float(out.terms["photometric"])
         if "depth" in batch:
-            ev = DepthEvaluator(min_depth=1e-3, max_depth=80.0)
+            ev = self.evaluator()
             ev.update(extra["depth"], batch["depth"])
             metrics.update({f"val_{k}": v for k, v in ev.metrics().items()})
         return metrics

@@ -141,6 +141,52 @@ def test_test_pose_is_the_network_pose_unless_test_alignment() -> None:
     assert torch.isfinite(refined).all() and torch.isfinite(depth).all() and depth.shape[1] == 1
 
 
+@pytest.mark.parametrize("mode", ["speed", "none"])
+def test_direction_grad_trains_what_the_alignment_kept(mode: str) -> None:
+    """``alignment_direction_grad``: the photometric loss reaches the pose network through
+    the translation's direction (``"speed"``) or the whole translation (``"none"``); the
+    rotation and the speed stay the solver's."""
+    torch.manual_seed(0)
+    steps = "5" if mode == "none" else "0"
+    cfg = apply_overrides(
+        MONO.smoke(),
+        [*ALIGN, "task.alignment_translation=speed", f"task.alignment_rotation_steps={steps}",
+         "task.alignment_direction_grad=true", "task.pose_distillation=0.0"],
+    )  # fmt: skip
+    task = MONO.build_task(cfg)
+    batch = _batch(cfg)
+    task.align_rotation_only = mode == "none"
+    out, extra = task.compute(batch)
+    for used, net in zip(extra["src_T_tgt"], extra["network_src_T_tgt"]):
+        assert used.requires_grad
+        net = net.detach()
+        t, t_net = used[:, :3, 3].detach(), net[:, :3, 3]
+        cos = torch.nn.functional.cosine_similarity(t, t_net, dim=1)
+        torch.testing.assert_close(cos, torch.ones_like(cos))
+        if mode == "none":
+            torch.testing.assert_close(t, t_net)
+    out.loss.backward()
+    grads = [p.grad for p in task.motion_net.pose_head.parameters() if p.grad is not None]
+    assert grads and sum(float(g.abs().sum()) for g in grads) > 0
+
+
+def test_attach_unrefined_takes_the_direction_and_keeps_the_rest() -> None:
+    net = pose_from_axis_angle(torch.tensor([[0.0, 0.01, 0.0]]), torch.tensor([[0.0, 0.6, 0.8]]))
+    net.requires_grad_(True)
+    refined = pose_from_axis_angle(
+        torch.tensor([[0.02, 0.0, 0.0]]), torch.tensor([[0.0, 0.0, 2.0]])
+    )
+    out = SelfSupervisedDepthTask.attach_unrefined(refined, net, "speed")
+    torch.testing.assert_close(out[:, :3, 3].detach(), torch.tensor([[0.0, 1.2, 1.6]]))
+    torch.testing.assert_close(out[:, :3, :3].detach(), refined[:, :3, :3])
+    torch.testing.assert_close(out[:, 3].detach(), torch.tensor([[0.0, 0.0, 0.0, 1.0]]))
+    out[:, :3, 3].sum().backward()
+    assert net.grad is not None and float(net.grad[:, :3, :3].abs().sum()) == 0.0
+    assert SelfSupervisedDepthTask.attach_unrefined(refined, net, "full") is refined
+    whole = SelfSupervisedDepthTask.attach_unrefined(refined, net, "none")
+    torch.testing.assert_close(whole[:, :3, 3].detach(), net[:, :3, 3].detach())
+
+
 @pytest.mark.parametrize(
     "kwargs, match",
     [
@@ -148,6 +194,7 @@ def test_test_pose_is_the_network_pose_unless_test_alignment() -> None:
         ({"alignment_iterations": (3, -1)}, "alignment_iterations"),
         ({"alignment_huber": 0.0}, "alignment_huber"),
         ({"pose_distillation": -1.0}, "pose_distillation"),
+        ({"alignment_hypotheses": (1.0, 0.0)}, "alignment_hypotheses"),
     ],
 )
 def test_bad_alignment_settings_name_the_key(kwargs: dict[str, Any], match: str) -> None:
