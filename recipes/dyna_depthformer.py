@@ -19,6 +19,7 @@ table) or ``python recipes/dyna_depthformer.py --help``; presets: ``cpu`` (defau
 
 from __future__ import annotations
 
+import functools
 import sys
 from dataclasses import dataclass, field
 from typing import Any
@@ -33,6 +34,7 @@ from dyna_geom.engine.recipe import (
     DataConfig,
     EvalConfig,
     LossConfig,
+    build_evaluator,
     build_motion_net,
     build_objective,
     cpu_alignment,
@@ -222,7 +224,13 @@ def build_task(cfg: DynaDepthFormerConfig) -> SelfSupervisedDepthTask:
     motion_net = build_motion_net(cfg.model)
     objective = build_objective(cfg.loss, cfg.task.use_motion)
     return SelfSupervisedDepthTask(
-        depth_net, motion_net, objective, cfg.task, cfg.data.frame_ids, cfg.data.test_frame_ids
+        depth_net,
+        motion_net,
+        objective,
+        cfg.task,
+        cfg.data.frame_ids,
+        cfg.data.test_frame_ids,
+        evaluator=functools.partial(build_evaluator, cfg.eval),
     )
 
 

@@ -16,6 +16,7 @@ scenes), ``smoke``.
 
 from __future__ import annotations
 
+import functools
 import sys
 from dataclasses import dataclass, field
 from typing import Any
@@ -30,6 +31,7 @@ from dyna_geom.engine.recipe import (
     DataConfig,
     EvalConfig,
     LossConfig,
+    build_evaluator,
     build_motion_net,
     build_objective,
     cpu_alignment,
@@ -121,6 +123,7 @@ def build_task(cfg: Monodepth2Config) -> SelfSupervisedDepthTask:
     return SelfSupervisedDepthTask(
         SingleFrameDepthNet(cfg.model, cfg.task.min_depth, cfg.task.max_depth), motion_net, build_objective(cfg.loss, use_motion=False),
         cfg.task, cfg.data.frame_ids, cfg.data.test_frame_ids,
+        evaluator=functools.partial(build_evaluator, cfg.eval),
     )  # fmt: skip
 
 

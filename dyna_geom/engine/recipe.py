@@ -145,6 +145,20 @@ class EvalConfig:
     batch_size: int = 8
 
 
+def build_evaluator(cfg: EvalConfig) -> DepthEvaluator:
+    """A fresh :class:`~dyna_geom.metrics.DepthEvaluator` of the protocol ``cfg`` (test
+    evaluation and the task's validation metrics both use it).
+
+    Example:
+        >>> build_evaluator(EvalConfig(max_depth=50.0)).max_depth
+        50.0
+    """
+    return DepthEvaluator(
+        protocol=cfg.protocol, median_scaling=cfg.median_scaling, min_depth=cfg.min_depth,
+        max_depth=cfg.max_depth,
+    )  # fmt: skip
+
+
 def cpu_budget() -> tuple[DataConfig, TrainerConfig, EvalConfig]:
     """Data, loop and evaluation settings of the CPU main job, shared by both recipes so that
     the baseline and Dyna-DepthFormer get the same budget (2 cores, <= 20 minutes).
@@ -327,10 +341,7 @@ def evaluate_depth(
         The :class:`~dyna_geom.metrics.DepthEvaluator` (metrics accumulated on the CPU).
     """
     device = _predictor_device(predict) if device is None else device
-    ev = DepthEvaluator(
-        protocol=cfg.protocol, median_scaling=cfg.median_scaling, min_depth=cfg.min_depth,
-        max_depth=cfg.max_depth,
-    )  # fmt: skip
+    ev = build_evaluator(cfg)
     loader = _collated(dataset, cfg.batch_size)
     if progress:
         from tqdm.auto import tqdm

@@ -302,3 +302,22 @@ def test_existing_run_folder_is_refused_before_work(
     (tmp_path / "checkpoints" / "latest.pt").write_bytes(b"x")
     assert DYNA.main(DYNA.SPEC, ["train", "--preset", "smoke", "--run-dir", str(tmp_path)]) == 2
     assert "--resume latest" in capsys.readouterr().err
+
+
+@pytest.mark.parametrize("recipe", [MONO, DYNA], ids=["monodepth2", "dyna_depthformer"])
+def test_validation_metrics_follow_the_eval_config(recipe: ModuleType) -> None:
+    """The task's validation metrics use the recipe's ``EvalConfig`` (one definition of the
+    range): capping predictions at 2 m changes them."""
+    torch.manual_seed(0)
+    cfg = recipe.smoke()
+    capped = apply_overrides(cfg, ["eval.max_depth=2.0", "eval.median_scaling=false"])
+    batch = _batch(cfg)
+    task = recipe.build_task(cfg).eval()
+    ev = task.evaluator()
+    assert (ev.min_depth, ev.max_depth) == (cfg.eval.min_depth, cfg.eval.max_depth)
+    with torch.no_grad():
+        base = task.validation_step(batch)
+        task.evaluator = recipe.build_task(capped).evaluator
+        assert task.evaluator().max_depth == 2.0
+        other = task.validation_step(batch)
+    assert base["val_abs_rel"] != other["val_abs_rel"]
