@@ -51,6 +51,23 @@ ORDER = ["warping", "losses", "attention", "alignment", "data", "models"]
 
 # section titles where the key alone does not say what is measured
 TITLES = {"alignment": "Pose alignment"}
+#: The page's section on the prepared GPU script (kept when the page is regenerated).
+GPU_CHECK = [
+    "## GPU check (prepared)",
+    "",
+    "`benchmarks/device_check.py` is the one script a session runs when it is lent a GPU (at",
+    "most 5 minutes; the command for the device tool is `python benchmarks/device_check.py",
+    "--device cuda`, which writes `$OUT/device_check.json` and prints a table). It measures the",
+    "CUDA float32 vs CPU float64 parity of `warp`, `photometric_error` (forward and gradients),",
+    "`TemporalCrossAttention`, `DeformableSelfAttention` and `align_pose`, with TF32 off and a",
+    "stated tolerance per tensor (max abs error and tolerance, PASS/FAIL); then the `paper`",
+    "preset's training step (B4 3x192x640), Monodepth2 baseline vs full Dyna-DepthFormer, in",
+    "float32 and under bf16 autocast: step time and peak memory",
+    "(`torch.cuda.max_memory_allocated`). `python benchmarks/device_check.py --device cpu",
+    "--quick` runs the same code path on the CPU (`tests/test_device_check.py`). No GPU has",
+    "been lent to a session yet, so there are no numbers here.",
+    "",
+]
 
 # keys rendered as the standard columns (everything else is an extra column)
 _STANDARD = {
@@ -359,6 +376,7 @@ def render_page(
             out += ["```text", res.error, "```", ""]
         else:
             out += [render_table(res.rows), ""]
+    out += GPU_CHECK
     out += ["## Slower than the reference", ""]
     slow = slow_rows(results + cuda_results)
     if slow:
