@@ -136,6 +136,7 @@ __all__ = [
     "StepInfo",
     "TrainingTask",
     "FitResult",
+    "TrainState",
     "NonFiniteLossError",
     "Trainer",
     "seed_everything",
@@ -408,6 +409,103 @@ class _Window:
         self.steps = int(state.get("steps", 0))
 
 
+@dataclass
+class TrainState:
+    """Where :meth:`Trainer.fit` stands; a checkpoint's loop entries are its serialised form.
+
+    :meth:`checkpoint_entries` gives the entries a checkpoint stores (``epoch``, ``step``,
+    ``batch_in_epoch``, ``sampler``, ``counters``, ``rank_states``) and :meth:`from_checkpoint`
+    reads them back. The last four attributes describe the running :meth:`Trainer.fit` call
+    and are not saved.
+
+    Attributes:
+        epoch: the epoch in progress (0-based); the next one as soon as an epoch is complete.
+        step: batches consumed since the start of training (optimiser steps and skipped ones).
+        batch_in_epoch: batches of ``epoch`` consumed.
+        nonfinite_total: batches skipped because their loss or gradient norm was non-finite.
+        nonfinite_consecutive: how many of the latest batches in a row were skipped.
+        window: this rank's running sums of the logged scalars since the last log row.
+        last_ckpt_step: ``step`` at the last checkpoint written or resumed from (-1: none).
+        last_val_step: ``step`` at the last validation (-1: none).
+        train_metrics: the last training log row.
+        val_metrics: the last non-empty validation metrics.
+    """
+
+    epoch: int = 0
+    step: int = 0
+    batch_in_epoch: int = 0
+    nonfinite_total: int = 0
+    nonfinite_consecutive: int = 0
+    window: _Window = field(default_factory=_Window)
+    last_ckpt_step: int = -1
+    last_val_step: int = -1
+    train_metrics: dict[str, float] = field(default_factory=dict)
+    val_metrics: dict[str, float] = field(default_factory=dict)
+
+    def rank_entry(self) -> dict[str, Any]:
+        """This rank's entry of ``rank_states``: the process's RNG states as they are now and
+        the log window (flushed: one host read per device)."""
+        return {"rng": capture_rng_state(), "window": self.window.state()}
+
+    def checkpoint_entries(
+        self, sampler: ResumableSampler, per_rank_batch: int, rank_states: list[Any]
+    ) -> dict[str, Any]:
+        """The checkpoint entries of the loop's position, counters and per-rank states.
+
+        Args:
+            sampler: the training sampler, whose settings are stored with this position.
+            per_rank_batch: items per rank in a batch (the sampler's ``start`` is
+                ``batch_in_epoch * per_rank_batch``).
+            rank_states: every rank's :meth:`rank_entry`, in rank order.
+
+        Returns:
+            ``{"epoch", "step", "batch_in_epoch", "sampler", "counters", "rank_states"}``;
+            ``counters`` holds ``nonfinite_total`` and ``nonfinite_consecutive``.
+        """
+        sampler_state = sampler.state_dict()
+        sampler_state.update(epoch=self.epoch, start=self.batch_in_epoch * per_rank_batch)
+        return {
+            "epoch": self.epoch,
+            "step": self.step,
+            "batch_in_epoch": self.batch_in_epoch,
+            "sampler": sampler_state,
+            "counters": {
+                "nonfinite_total": self.nonfinite_total,
+                "nonfinite_consecutive": self.nonfinite_consecutive,
+            },
+            "rank_states": rank_states,
+        }
+
+    @classmethod
+    def from_checkpoint(
+        cls, state: Mapping[str, Any], rank_state: Mapping[str, Any] | None
+    ) -> TrainState:
+        """The state a checkpoint was written in, with ``last_ckpt_step`` at its step.
+
+        Args:
+            state: a loaded checkpoint with the entries of :meth:`checkpoint_entries`
+                (missing ``counters`` read as zeros).
+            rank_state: this rank's entry of ``rank_states``, whose log window is restored, or
+                ``None`` for an empty window. The RNG states are the caller's to restore.
+
+        Returns:
+            The restored :class:`TrainState`.
+        """
+        counters = state.get("counters", {})
+        step = int(state["step"])
+        restored = cls(
+            epoch=int(state["epoch"]),
+            step=step,
+            batch_in_epoch=int(state["batch_in_epoch"]),
+            nonfinite_total=int(counters.get("nonfinite_total", 0)),
+            nonfinite_consecutive=int(counters.get("nonfinite_consecutive", 0)),
+            last_ckpt_step=step,
+        )
+        if rank_state is not None:
+            restored.window.load(rank_state.get("window", {}))
+        return restored
+
+
 class Trainer:
     """Train ``task`` on ``train_set``; see the module docstring for the protocol and files.
 
@@ -465,8 +563,8 @@ class Trainer:
         check_precision(self.cfg.precision, self.dist.device.type)
         self._scaler: torch.amp.GradScaler | None = None
         self._params: list[nn.Parameter] = []
-        self._nonfinite_total = 0
-        self._nonfinite_consecutive = 0
+        self._state = TrainState()
+        self._steps_per_epoch = 0
         self.per_rank_batch = per_rank_batch(
             self.cfg.batch_size, self.dist.world_size, "train.batch_size"
         )
@@ -545,13 +643,17 @@ class Trainer:
 
     # ------------------------------------------------------------------ one step
     def _train_step(self, model: nn.Module, batch: Any, info: StepInfo) -> dict[str, Any]:
-        """Forward (under autocast), backward, clipping, optimiser and per-step scheduler step.
+        """One batch: forward and loss (under autocast), then :meth:`_optimizer_step`.
 
-        Returns the step's scalars (tensors stay on the device); counts a skipped step in the
-        non-finite counters and adds a taken one to the log window. The only host sync is the
-        finiteness flag (see the module convention).
+        Args:
+            model: the task behind its :class:`_StepWrapper` (in DDP on several ranks).
+            batch: the batch as the loader yields it (moved to the device here).
+            info: where the step sits.
+
+        Returns:
+            The step's scalars (``loss``, the task's terms, ``grad_norm`` with clipping; tensors
+            stay on the device), added to the log window when the optimiser stepped.
         """
-        cfg, optimizer, scaler = self.cfg, self._optimizer, self._scaler
         batch = self._to_device(batch)
         with self._autocast():
             loss, terms = model(batch, info)
@@ -562,6 +664,30 @@ class Trainer:
             )
         scalars: dict[str, Any] = {"loss": loss.detach()}
         scalars.update({k: _term_value(k, v) for k, v in terms.items()})
+        if self._optimizer_step(loss, scalars):
+            self._state.window.add(scalars)
+        return scalars
+
+    def _optimizer_step(self, loss: torch.Tensor, scalars: dict[str, Any]) -> bool:
+        """Backward, clipping, the finiteness decision, the optimiser and scheduler steps.
+
+        The backward runs whenever ``loss`` requires grad, also for a non-finite loss, so
+        that DDP's reducer sees every rank's backward. Outside ``"16-mixed"`` the gradient
+        norm is clipped before the decision and must be finite too; under ``"16-mixed"`` the
+        loss is scaled, the gradients are unscaled and clipped after it, and
+        ``GradScaler.step`` skips an overflowing step itself. A skipped step counts in the
+        state's non-finite counters; a taken one resets the consecutive count and steps a
+        per-step scheduler. The one host sync is :meth:`_all_ranks_finite`.
+
+        Args:
+            loss: the step's scalar loss (not detached).
+            scalars: the step's scalars; the gradient norm is added as ``grad_norm``.
+
+        Returns:
+            Whether the loss (and gradient norm) was finite on every rank, i.e. the
+            optimiser stepped (or, under ``"16-mixed"``, the scaler was asked to).
+        """
+        cfg, optimizer, scaler, state = self.cfg, self._optimizer, self._scaler, self._state
         optimizer.zero_grad(set_to_none=True)
         finite = torch.isfinite(loss.detach())
         if loss.requires_grad:  # also for a non-finite loss: DDP's reducer needs every backward
@@ -572,9 +698,9 @@ class Trainer:
             scalars["grad_norm"] = norm.detach()
         if not self._all_ranks_finite(finite):
             optimizer.zero_grad(set_to_none=True)
-            self._nonfinite_total += 1
-            self._nonfinite_consecutive += 1
-            return scalars
+            state.nonfinite_total += 1
+            state.nonfinite_consecutive += 1
+            return False
         if scaler is not None:
             if cfg.grad_clip_norm is not None:
                 scaler.unscale_(optimizer)
@@ -584,57 +710,51 @@ class Trainer:
             scaler.update()
         else:
             optimizer.step()
-        self._nonfinite_consecutive = 0
+        state.nonfinite_consecutive = 0
         if self._scheduler is not None and cfg.scheduler_interval == "step":
             self._scheduler.step()
-        self._window.add(scalars)
-        return scalars
+        return True
 
     def _all_ranks_finite(self, finite: torch.Tensor) -> bool:
         """The step's one host sync: ``finite`` read on the host (and AND-reduced over ranks)."""
         flag = bool(finite)
         return all_ranks_true(flag) if self.dist.world_size > 1 else flag
 
-    def _check_nonfinite_stop(self, scalars: Mapping[str, Any], epoch: int, step: int) -> None:
-        if self._nonfinite_consecutive < self.cfg.max_consecutive_nonfinite:
+    def _check_nonfinite_stop(self, scalars: Mapping[str, Any]) -> None:
+        """Raise :class:`NonFiniteLossError` after ``max_consecutive_nonfinite`` skipped steps
+        in a row, naming the non-finite scalars of the last one."""
+        state = self._state
+        if state.nonfinite_consecutive < self.cfg.max_consecutive_nonfinite:
             return
         values = _host_floats(list(scalars.values()))
         bad = [k for k, v in zip(scalars, values) if not math.isfinite(v)]
         raise NonFiniteLossError(
-            f"stopping: {self._nonfinite_consecutive} consecutive non-finite losses "
-            f"(epoch {epoch}, step {step}; non-finite: {', '.join(bad) or 'gradient norm'}; "
-            f"{self._nonfinite_total} skipped in all); lower the learning rate, set "
-            "train.grad_clip_norm, or check the data"
+            f"stopping: {state.nonfinite_consecutive} consecutive non-finite losses "
+            f"(epoch {state.epoch}, step {state.step}; non-finite: "
+            f"{', '.join(bad) or 'gradient norm'}; {state.nonfinite_total} skipped in all); "
+            "lower the learning rate, set train.grad_clip_norm, or check the data"
         )
 
     # ------------------------------------------------------------------ checkpoints
-    def _save(self, path: pathlib.Path, *, epoch: int, step: int, batch_in_epoch: int) -> None:
-        """Collective: every rank contributes its RNG state; rank 0 writes."""
-        rank_state = {"rng": capture_rng_state(), "window": self._window.state()}
-        rank_states = all_gather_object(rank_state)
+    def _save(self, path: pathlib.Path) -> None:
+        """Collective: write the current :class:`TrainState` with the model, optimiser,
+        scheduler and scaler states to ``path``. Every rank contributes its RNG states and
+        log window; rank 0 writes."""
+        state = self._state
+        rank_states = all_gather_object(state.rank_entry())
         if self.is_main:
-            sampler_state = self._sampler.state_dict()
-            sampler_state.update(epoch=epoch, start=batch_in_epoch * self.per_rank_batch)
-            state = {
+            checkpoint = {
                 "meta": self._meta(),
                 "config": self._config_dict(),
                 "model": self.task.state_dict(),
                 "optimizer": self._optimizer.state_dict(),
                 "scheduler": self._scheduler.state_dict() if self._scheduler is not None else None,
-                "epoch": epoch,
-                "step": step,
-                "batch_in_epoch": batch_in_epoch,
-                "sampler": sampler_state,
-                "counters": {
-                    "nonfinite_total": self._nonfinite_total,
-                    "nonfinite_consecutive": self._nonfinite_consecutive,
-                },
-                "rank_states": rank_states,
+                **state.checkpoint_entries(self._sampler, self.per_rank_batch, rank_states),
             }
             if self._scaler is not None:
-                state["grad_scaler"] = self._scaler.state_dict()
-            save_checkpoint(path, state, keep_previous=self.cfg.keep_previous)
-        self._last_ckpt_step = step
+                checkpoint["grad_scaler"] = self._scaler.state_dict()
+            save_checkpoint(path, checkpoint, keep_previous=self.cfg.keep_previous)
+        state.last_ckpt_step = state.step
 
     def _check_same_config(self, path: pathlib.Path, state: Mapping[str, Any]) -> None:
         if state.get("meta", {}).get("config_fingerprint") == self.fingerprint:
@@ -677,7 +797,13 @@ class Trainer:
 
         return fill(stored, self.config) if stored else {}
 
-    def _load(self, path: pathlib.Path, allow_config_change: bool) -> dict[str, Any]:
+    def _load(self, path: pathlib.Path, allow_config_change: bool) -> TrainState:
+        """Restore the model, optimiser, scheduler, scaler, sampler and this rank's RNG states
+        from the checkpoint at ``path``; returns the :class:`TrainState` it was written in.
+
+        A checkpoint written by another number of ranks resumes with re-seeded RNGs and an
+        empty log window (with a warning: not bit-exact).
+        """
         expected = {"preset": self.preset} if self.preset is not None else None
         state = load_checkpoint(path, expected, map_location=self.dist.device)
         if not allow_config_change:
@@ -689,21 +815,19 @@ class Trainer:
         if self._scaler is not None and state.get("grad_scaler"):
             self._scaler.load_state_dict(state["grad_scaler"])
         self._sampler.load_state_dict(state["sampler"])
-        counters = state.get("counters", {})
-        self._nonfinite_total = int(counters.get("nonfinite_total", 0))
-        self._nonfinite_consecutive = int(counters.get("nonfinite_consecutive", 0))
         rank_states = state.get("rank_states", [])
+        rank_state = None
         if len(rank_states) == self.dist.world_size:
-            restore_rng_state(rank_states[self.dist.rank]["rng"])
-            self._window.load(rank_states[self.dist.rank].get("window", {}))
+            rank_state = rank_states[self.dist.rank]
+            restore_rng_state(rank_state["rng"])
         else:
             warnings.warn(
                 f"checkpoint {path} was written by {len(rank_states)} ranks, resuming on "
                 f"{self.dist.world_size}: RNG states re-seeded, the run will not be bit-exact",
-                stacklevel=2,
+                stacklevel=4,
             )
             seed_everything(self.cfg.seed + self.dist.rank + int(state["step"]))
-        return state
+        return TrainState.from_checkpoint(state, rank_state)
 
     # ------------------------------------------------------------------ data
     def _train_loader(self, epoch: int) -> DataLoader[Any]:
@@ -746,7 +870,7 @@ class Trainer:
                 task.train(was_training)
         if self.is_main and self._logger is not None and metrics:
             self._logger.log("val", step, epoch, metrics)
-        self._last_val_step = step
+        self._state.last_val_step = step
         return metrics
 
     def _validation_loop(self) -> dict[str, float]:
@@ -815,21 +939,51 @@ class Trainer:
             CheckpointError: nothing to resume, a corrupt checkpoint, or another preset/config.
             NonFiniteLossError: ``max_consecutive_nonfinite`` non-finite steps in a row.
         """
-        cfg = self.cfg
-        if cfg.deterministic:
+        if self.cfg.deterministic:
             os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
             torch.use_deterministic_algorithms(True)
-        resume_path: pathlib.Path | None = None
+        resume_path = self._resume_path(resume, overwrite)
+        self._setup(resume_path, allow_config_change)
+        try:
+            self._train_loop()
+            final_path = self._finish()
+        finally:
+            if self._logger is not None:
+                self._logger.close()
+                self._logger = None
+        state = self._state
+        return FitResult(
+            step=state.step,
+            epoch=state.epoch,
+            nonfinite_skipped=state.nonfinite_total,
+            train_metrics=state.train_metrics,
+            val_metrics=state.val_metrics,
+            final_path=final_path if self.is_main else None,
+            checkpoint_path=self.checkpoint_path if self.is_main else None,
+            resumed_from=resume_path,
+        )
+
+    def _resume_path(
+        self, resume: str | os.PathLike[str] | None, overwrite: bool
+    ) -> pathlib.Path | None:
+        """The checkpoint :meth:`fit` continues (``resume`` as documented there), or ``None``
+        for a fresh run; refuses a fresh run over a checkpoint unless ``overwrite``."""
         if resume is not None and str(resume) == "auto":
             resume = "latest" if self.checkpoint_path.is_file() else None
         if resume is not None:
-            resume_path = resolve_checkpoint(resume, self.run_dir)
-        elif self.checkpoint_path.is_file() and not overwrite:
+            return resolve_checkpoint(resume, self.run_dir)
+        if self.checkpoint_path.is_file() and not overwrite:
             raise CheckpointError(
                 f"{self.run_dir} already holds a checkpoint ({self.checkpoint_path}); pass "
                 "resume='latest' to continue it, overwrite=True to start again, or use a new run_dir"
             )
+        return None
 
+    def _setup(self, resume_path: pathlib.Path | None, allow_config_change: bool) -> None:
+        """Everything before the first batch: the prepared task, the optimiser and scheduler,
+        the sampler, the :class:`TrainState` (restored from ``resume_path``, else fresh with
+        seeded RNGs) and, on rank 0, the run folder, ``config.yaml`` and the logger."""
+        cfg = self.cfg
         self._prepare_task()
         optimizer, scheduler = self.task.configure_optimizers(cfg)
         if not isinstance(optimizer, torch.optim.Optimizer):
@@ -846,134 +1000,129 @@ class Trainer:
             seed=cfg.seed,
             drop_last=cfg.drop_last,
         )
-        steps_per_epoch = self._sampler.num_samples // self.per_rank_batch
-        self._window = _Window()
-        self._nonfinite_total = 0
-        self._nonfinite_consecutive = 0
-        self._last_ckpt_step = -1
-        self._last_val_step = -1
-
-        epoch, step, batch_in_epoch = 0, 0, 0
+        self._steps_per_epoch = self._sampler.num_samples // self.per_rank_batch
         if resume_path is not None:
-            state = self._load(resume_path, allow_config_change)
-            epoch, step, batch_in_epoch = (
-                int(state["epoch"]),
-                int(state["step"]),
-                int(state["batch_in_epoch"]),
-            )
-            self._last_ckpt_step = step
-            del state
+            self._state = self._load(resume_path, allow_config_change)
         else:
+            self._state = TrainState()
             seed_everything(cfg.seed + self.dist.rank)
-
         if self.is_main:
             self.run_dir.mkdir(parents=True, exist_ok=True)
             if dataclasses.is_dataclass(self.config) and not isinstance(self.config, type):
                 to_yaml(self.config, self.run_dir / "config.yaml")
-            self._logger = RunLogger(self.run_dir, tensorboard=cfg.tensorboard, purge_step=step)
+            self._logger = RunLogger(
+                self.run_dir, tensorboard=cfg.tensorboard, purge_step=self._state.step
+            )
         barrier()
 
+    def _max_steps_reached(self) -> bool:
+        return self.cfg.max_steps is not None and self._state.step >= self.cfg.max_steps
+
+    def _train_loop(self) -> None:
+        """Epochs until ``epochs`` or ``max_steps``: ``on_epoch_start`` (re-wrapping DDP when it
+        changes which parameters require gradients), the epoch's batches, the epoch's end."""
+        state = self._state
         model = self._make_ddp()
         signature = self._grad_signature()
         self.task.train()
-        train_metrics: dict[str, float] = {}
-        val_metrics: dict[str, float] = {}
         self._params = list(self.task.parameters())
-        stop = cfg.max_steps is not None and step >= cfg.max_steps
-        try:
-            while epoch < cfg.epochs and not stop:
-                if hasattr(self.task, "on_epoch_start"):
-                    self.task.on_epoch_start(epoch)
-                    new_signature = self._grad_signature()
-                    if new_signature != signature and self.dist.world_size > 1:
-                        del model  # drop the old reducer's autograd hooks before re-wrapping
-                        gc.collect()
-                        model = self._make_ddp()
-                    signature = new_signature
-                self._sampler.set_epoch(epoch, start=batch_in_epoch * self.per_rank_batch)
-                loader = self._train_loader(epoch)
-                bar = self._progress(epoch, steps_per_epoch, batch_in_epoch)
-                for batch in loader:
-                    info = StepInfo(
-                        epoch,
-                        step,
-                        batch_in_epoch,
-                        steps_per_epoch,
-                        self.dist.rank,
-                        self.dist.world_size,
-                    )
-                    scalars = self._train_step(model, batch, info)
-                    step += 1
-                    batch_in_epoch += 1
-                    self._window.steps += 1
-                    if bar is not None:
-                        bar.update(1)
-                    if step % cfg.log_every == 0:
-                        train_metrics = self._log_train(step, epoch, bar)
-                    self._check_nonfinite_stop(scalars, epoch, step)
-                    if cfg.val_every_steps and step % cfg.val_every_steps == 0:
-                        val_metrics = self.validate(step, epoch) or val_metrics
-                    if cfg.ckpt_every_steps and step % cfg.ckpt_every_steps == 0:
-                        self._save(
-                            self.checkpoint_path,
-                            epoch=epoch,
-                            step=step,
-                            batch_in_epoch=batch_in_epoch,
-                        )
-                    if cfg.max_steps is not None and step >= cfg.max_steps:
-                        stop = True
-                        break
-                if bar is not None:
-                    bar.close()
-                if batch_in_epoch >= steps_per_epoch:  # the epoch is complete
-                    if scheduler is not None and cfg.scheduler_interval == "epoch":
-                        scheduler.step()
-                    if (
-                        cfg.val_every_epochs
-                        and (epoch + 1) % cfg.val_every_epochs == 0
-                        and self._last_val_step != step
-                    ):
-                        val_metrics = self.validate(step, epoch) or val_metrics
-                    epoch, batch_in_epoch = epoch + 1, 0
-                    if cfg.ckpt_every_epochs and epoch % cfg.ckpt_every_epochs == 0:
-                        self._save(self.checkpoint_path, epoch=epoch, step=step, batch_in_epoch=0)
-            if self._window.steps:
-                train_metrics = self._log_train(step, max(epoch - (batch_in_epoch == 0), 0), None)
-            if self.val_set is not None and self._last_val_step != step:
-                val_metrics = (
-                    self.validate(step, max(epoch - (batch_in_epoch == 0), 0)) or val_metrics
-                )
-            if self._last_ckpt_step != step:
-                self._save(
-                    self.checkpoint_path, epoch=epoch, step=step, batch_in_epoch=batch_in_epoch
-                )
-            final_path = self.run_dir / "final.pt"
-            if self.is_main:
-                save_checkpoint(
-                    final_path,
-                    {
-                        "meta": self._meta(),
-                        "config": self._config_dict(),
-                        "model": self.task.state_dict(),
-                        "epoch": epoch,
-                        "step": step,
-                    },
-                )
-            barrier()
-        finally:
-            if self._logger is not None:
-                self._logger.close()
-                self._logger = None
-        return FitResult(
-            step=step,
-            epoch=epoch,
-            nonfinite_skipped=self._nonfinite_total,
-            train_metrics=train_metrics,
-            val_metrics=val_metrics,
-            final_path=final_path if self.is_main else None,
-            checkpoint_path=self.checkpoint_path if self.is_main else None,
-            resumed_from=resume_path,
-        )
+        while state.epoch < self.cfg.epochs and not self._max_steps_reached():
+            if hasattr(self.task, "on_epoch_start"):
+                self.task.on_epoch_start(state.epoch)
+                new_signature = self._grad_signature()
+                if new_signature != signature and self.dist.world_size > 1:
+                    del model  # drop the old reducer's autograd hooks before re-wrapping
+                    gc.collect()
+                    model = self._make_ddp()
+                signature = new_signature
+            self._run_epoch(model)
+            if state.batch_in_epoch >= self._steps_per_epoch:  # the epoch is complete
+                self._after_epoch()
+
+    def _run_epoch(self, model: nn.Module) -> None:
+        """The batches of epoch ``state.epoch`` from ``state.batch_in_epoch`` on, until the
+        epoch ends or ``max_steps`` is reached; :meth:`_after_step` after each."""
+        state = self._state
+        self._sampler.set_epoch(state.epoch, start=state.batch_in_epoch * self.per_rank_batch)
+        loader = self._train_loader(state.epoch)
+        bar = self._progress(state.epoch, self._steps_per_epoch, state.batch_in_epoch)
+        for batch in loader:
+            info = StepInfo(
+                state.epoch,
+                state.step,
+                state.batch_in_epoch,
+                self._steps_per_epoch,
+                self.dist.rank,
+                self.dist.world_size,
+            )
+            scalars = self._train_step(model, batch, info)
+            state.step += 1
+            state.batch_in_epoch += 1
+            state.window.steps += 1
+            if bar is not None:
+                bar.update(1)
+            self._after_step(scalars, bar)
+            if self._max_steps_reached():
+                break
+        if bar is not None:
+            bar.close()
+
+    # ------------------------------------------------------------------ periodic hooks
+    def _after_step(self, scalars: Mapping[str, Any], bar: Any) -> None:
+        """The hooks due after a batch, in order: the log row every ``log_every`` steps, the
+        non-finite stop, validation every ``val_every_steps`` and a checkpoint every
+        ``ckpt_every_steps``."""
+        cfg, state = self.cfg, self._state
+        if state.step % cfg.log_every == 0:
+            state.train_metrics = self._log_train(state.epoch, bar)
+        self._check_nonfinite_stop(scalars)
+        if cfg.val_every_steps and state.step % cfg.val_every_steps == 0:
+            state.val_metrics = self.validate(state.step, state.epoch) or state.val_metrics
+        if cfg.ckpt_every_steps and state.step % cfg.ckpt_every_steps == 0:
+            self._save(self.checkpoint_path)
+
+    def _after_epoch(self) -> None:
+        """The hooks due when an epoch is complete, in order: a per-epoch scheduler step,
+        validation every ``val_every_epochs`` (unless this step was just validated), the move
+        to the next epoch and a checkpoint every ``ckpt_every_epochs``."""
+        cfg, state = self.cfg, self._state
+        if self._scheduler is not None and cfg.scheduler_interval == "epoch":
+            self._scheduler.step()
+        if (
+            cfg.val_every_epochs
+            and (state.epoch + 1) % cfg.val_every_epochs == 0
+            and state.last_val_step != state.step
+        ):
+            state.val_metrics = self.validate(state.step, state.epoch) or state.val_metrics
+        state.epoch, state.batch_in_epoch = state.epoch + 1, 0
+        if cfg.ckpt_every_epochs and state.epoch % cfg.ckpt_every_epochs == 0:
+            self._save(self.checkpoint_path)
+
+    def _finish(self) -> pathlib.Path:
+        """The hooks due at the end, each unless already done at this step: the last log row,
+        validation and checkpoint; then rank 0 writes ``final.pt``. Returns its path."""
+        state = self._state
+        last_epoch = max(state.epoch - (state.batch_in_epoch == 0), 0)  # of the last batch
+        if state.window.steps:
+            state.train_metrics = self._log_train(last_epoch, None)
+        if self.val_set is not None and state.last_val_step != state.step:
+            state.val_metrics = self.validate(state.step, last_epoch) or state.val_metrics
+        if state.last_ckpt_step != state.step:
+            self._save(self.checkpoint_path)
+        final_path = self.run_dir / "final.pt"
+        if self.is_main:
+            save_checkpoint(
+                final_path,
+                {
+                    "meta": self._meta(),
+                    "config": self._config_dict(),
+                    "model": self.task.state_dict(),
+                    "epoch": state.epoch,
+                    "step": state.step,
+                },
+            )
+        barrier()
+        return final_path
 
     def _progress(self, epoch: int, total: int, initial: int) -> Any:
         if not (self.is_main and self.cfg.progress):
@@ -988,9 +1137,16 @@ class Trainer:
             leave=False,
         )
 
-    def _log_train(self, step: int, epoch: int, bar: Any) -> dict[str, float]:
-        """Collective: average the window over ranks, log it on rank 0, reset it."""
-        window = self._window
+    def _log_train(self, epoch: int, bar: Any) -> dict[str, float]:
+        """Collective: average the state's log window over ranks, log it on rank 0 at the
+        current step (labelled ``epoch``), show it on ``bar``, reset the window.
+
+        Returns:
+            The logged row: the window's means, ``lr``, ``img_per_s``, ``nonfinite_skipped``
+            and, under ``"16-mixed"``, ``grad_scale``.
+        """
+        state = self._state
+        window = state.window
         window.flush()
         elapsed = max(time.perf_counter() - window.t0, 1e-9)
         gathered = all_gather_object((window.sums, window.count))
@@ -1003,15 +1159,15 @@ class Trainer:
         metrics = {k: v / max(count, 1) for k, v in sums.items()}
         metrics["lr"] = float(self._optimizer.param_groups[0]["lr"])
         metrics["img_per_s"] = window.steps * self.cfg.batch_size / elapsed
-        metrics["nonfinite_skipped"] = float(self._nonfinite_total)
+        metrics["nonfinite_skipped"] = float(state.nonfinite_total)
         if self._scaler is not None:
             metrics["grad_scale"] = float(self._scaler.get_scale())
         if self.is_main and self._logger is not None:
-            self._logger.log("train", step, epoch, metrics)
+            self._logger.log("train", state.step, epoch, metrics)
         if bar is not None:
             shown = {
                 k: f"{v:.4g}" for k, v in metrics.items() if k not in ("lr", "nonfinite_skipped")
             }
             bar.set_postfix(shown, refresh=True)
-        self._window = _Window()
+        state.window = _Window()
         return metrics
