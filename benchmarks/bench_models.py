@@ -24,7 +24,7 @@ the peak of the running sum of every allocation and free recorded by ``torch.pro
 allocator's caching are not included; ``tracemalloc`` does not see torch allocations).
 
 Inference: batch 1, the recipe's inference graph
-(:class:`dyna_geom.engine.inference.InferenceGraph`: ``(image_tgt, image_prev, K) ->
+(:class:`dyna_geom.selfsup.export.InferenceGraph`: ``(image_tgt, image_prev, K) ->
 task(image_tgt, [image_prev], K)``; the single-frame baseline uses ``image_tgt`` only), at the
 ``cpu`` preset resolution and at 192x640 (``paper`` preset), quick mode included (3 repeats),
 in ``torch.no_grad``: eager (vs the baseline's eager, with ``conv_share`` = the share of eager
@@ -63,9 +63,10 @@ sys.path.insert(0, str(Path(__file__).parent))
 from _timing import machine_info  # noqa: E402
 
 from dyna_geom.engine.config import apply_overrides  # noqa: E402
-from dyna_geom.engine.inference import InferenceGraph, is_multi_frame  # noqa: E402
-from dyna_geom.engine.recipe import build_dataset  # noqa: E402
 from dyna_geom.engine.trainer import StepInfo  # noqa: E402
+from dyna_geom.selfsup.builders import build_dataset  # noqa: E402
+from dyna_geom.selfsup.export import InferenceGraph  # noqa: E402
+from dyna_geom.selfsup.predict import is_multi_frame  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 BASELINE = "Monodepth2 baseline"

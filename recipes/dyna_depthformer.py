@@ -27,20 +27,7 @@ from typing import Any
 import torch
 from torch import nn
 
-from dyna_geom.engine.cli import RecipeSpec, main
 from dyna_geom.engine.config import PresetRegistry
-from dyna_geom.engine.depth_task import SelfSupervisedDepthTask, TaskConfig
-from dyna_geom.engine.recipe import (
-    DataConfig,
-    EvalConfig,
-    LossConfig,
-    build_evaluator,
-    build_motion_net,
-    build_objective,
-    cpu_alignment,
-    cpu_budget,
-    smoke_budget,
-)
 from dyna_geom.engine.trainer import TrainerConfig
 from dyna_geom.geometry import scale_intrinsics
 from dyna_geom.nn import (
@@ -51,6 +38,17 @@ from dyna_geom.nn import (
     TemporalCrossAttention,
     depth_to_sigmoid,
 )
+from dyna_geom.selfsup.builders import build_evaluator, build_motion_net, build_objective
+from dyna_geom.selfsup.cli import RecipeSpec, main
+from dyna_geom.selfsup.configs import (
+    DataConfig,
+    EvalConfig,
+    LossConfig,
+    cpu_alignment,
+    cpu_budget,
+    smoke_budget,
+)
+from dyna_geom.selfsup.task import SelfSupervisedDepthTask, TaskConfig
 
 
 @dataclass
@@ -142,7 +140,7 @@ class DynaDepthNet(nn.Module):
     """The depth network of Dyna-DepthFormer (section III-B), wiring only.
 
     ``forward(image_tgt, images_src, src_T_tgt, K)`` follows the depth-network protocol of
-    :mod:`dyna_geom.engine.depth_task`; with both attentions off it is the baseline
+    :mod:`dyna_geom.selfsup.task`; with both attentions off it is the baseline
     encoder-decoder and uses no source frame.
     """
 
@@ -292,11 +290,11 @@ def cpu() -> DynaDepthFormerConfig:
     one refinement iteration, Adam 5e-4 (x0.1 for the sixth epoch, the paper's 15-of-25 drop
     in miniature); the motion field joins after the first half of the steps (rigid warm-up);
     photometric pose alignment refines the pose network's pose at every step and at test time
-    (:func:`~dyna_geom.engine.recipe.cpu_alignment`);
+    (:func:`~dyna_geom.selfsup.configs.cpu_alignment`);
     the pose head starts from a forward-motion prior (translation (0, 0, -0.02)), without which
     a pose network trained from scratch settled on a sideways motion in our runs. The
     data/loop budget is shared with the baseline
-    (:func:`~dyna_geom.engine.recipe.cpu_budget`)."""
+    (:func:`~dyna_geom.selfsup.configs.cpu_budget`)."""
     data, train, ev = cpu_budget()
     assert train.max_steps is not None
     return DynaDepthFormerConfig(

@@ -24,22 +24,20 @@ from typing import Any
 import torch
 from torch import nn
 
-from dyna_geom.engine.cli import RecipeSpec, main
 from dyna_geom.engine.config import PresetRegistry
-from dyna_geom.engine.depth_task import SelfSupervisedDepthTask, TaskConfig
-from dyna_geom.engine.recipe import (
+from dyna_geom.engine.trainer import TrainerConfig
+from dyna_geom.nn import HRDepthDecoder, ResNetEncoder, depth_to_sigmoid
+from dyna_geom.selfsup.builders import build_evaluator, build_motion_net, build_objective
+from dyna_geom.selfsup.cli import RecipeSpec, main
+from dyna_geom.selfsup.configs import (
     DataConfig,
     EvalConfig,
     LossConfig,
-    build_evaluator,
-    build_motion_net,
-    build_objective,
     cpu_alignment,
     cpu_budget,
     smoke_budget,
 )
-from dyna_geom.engine.trainer import TrainerConfig
-from dyna_geom.nn import HRDepthDecoder, ResNetEncoder, depth_to_sigmoid
+from dyna_geom.selfsup.task import SelfSupervisedDepthTask, TaskConfig
 
 
 @dataclass
@@ -150,7 +148,7 @@ def paper() -> Monodepth2Config:
 @PRESETS.register("cpu")
 def cpu() -> Monodepth2Config:
     """The same data, loop, step budget, widths, learning rate and pose alignment
-    (:func:`~dyna_geom.engine.recipe.cpu_alignment`) as Dyna-DepthFormer's ``cpu`` preset."""
+    (:func:`~dyna_geom.selfsup.configs.cpu_alignment`) as Dyna-DepthFormer's ``cpu`` preset."""
     data, train, ev = cpu_budget()
     assert train.max_steps is not None
     data.test_frame_ids = (0,)

@@ -1,6 +1,9 @@
-"""The training/evaluation engine both recipes share: loop, DDP, checkpoints, logs, pictures.
+"""The generic training loop: DDP, checkpoints, logs, pictures; it knows nothing of depth.
 
-Written once so that no recipe carries its own loop. A recipe provides
+Written once so that no recipe carries its own loop. It imports no domain module (``nn``,
+``objective``, ``losses``, ``metrics``, ``data``, the geometry, :mod:`dyna_geom.selfsup`): it
+knows tasks through the :class:`TrainingTask` protocol. A user (the depth application
+:mod:`dyna_geom.selfsup`, or a test's toy task) provides
 
 - a config: dataclasses (with a :class:`TrainerConfig` nested, e.g. as ``cfg.train``), presets
   registered with :func:`register_preset`, overrides applied with :func:`apply_overrides`;

@@ -32,25 +32,27 @@ from typing import Any
 
 import torch
 
-from dyna_geom.engine import inference
 from dyna_geom.engine.checkpoint import CheckpointError
 from dyna_geom.engine.config import ConfigError, apply_overrides, from_yaml, to_dict
-from dyna_geom.engine.depth_task import SelfSupervisedDepthTask
 from dyna_geom.engine.distributed import barrier
-from dyna_geom.engine.loader import RecipeSpec, load_task, resolve_model_file
-from dyna_geom.engine.recipe import (
+from dyna_geom.engine.trainer import Trainer, seed_everything
+from dyna_geom.selfsup.builders import build_dataset
+from dyna_geom.selfsup.evaluation import (
     RowPrior,
-    build_dataset,
     evaluate_depth,
     evaluate_pose,
     format_results_table,
     parameter_device,
     pose_test_dataset,
 )
-from dyna_geom.engine.trainer import Trainer, seed_everything
+from dyna_geom.selfsup.export import export_onnx
+from dyna_geom.selfsup.loader import RecipeSpec, load_task, resolve_model_file
+from dyna_geom.selfsup.predict import CameraModel, parse_intrinsics, parse_normalized_intrinsics
+from dyna_geom.selfsup.predict import predict as predict_depth
+from dyna_geom.selfsup.task import SelfSupervisedDepthTask
 
-# RecipeSpec, load_task and resolve_model_file live in dyna_geom.engine.loader (which both this
-# module and dyna_geom.engine.inference import) and stay importable from here.
+# RecipeSpec, load_task and resolve_model_file live in dyna_geom.selfsup.loader and stay
+# importable from here (the recipes import RecipeSpec from this module).
 __all__ = ["RecipeSpec", "main", "load_task", "resolve_model_file"]
 
 
@@ -206,7 +208,7 @@ def _report_train(
 
 
 def pose_line(label: str, pose: dict[str, Any]) -> str:
-    """One line of :func:`~dyna_geom.engine.recipe.evaluate_pose`'s figures."""
+    """One line of :func:`~dyna_geom.selfsup.evaluation.evaluate_pose`'s figures."""
     return (
         f"{label}, {pose['num_pairs']} (t, t-1) pairs: rotation error {pose['rot_deg_median']:.2f} deg "
         f"(true rotations {pose['gt_rot_deg_median']:.2f} deg), translation direction "
@@ -261,8 +263,112 @@ def _parser(spec: RecipeSpec) -> argparse.ArgumentParser:
     e.add_argument("--split", default="test", choices=("val", "test"))
     e.add_argument("--output", default=None, help="results JSON path")
     e.add_argument("overrides", nargs="*")
-    inference.add_subcommands(sub)
+    _add_use_commands(sub)
     return p
+
+
+_PREDICT_HELP = """Depth for an image, a folder of images (a sequence, sorted by name) or a video.
+
+Writes <name>.npy (float32 depth at the input's original resolution) and <name>.png (colour
+map) per frame, <stem>_depth.mp4 (input | depth) for a video, and predict.json. Frames are
+resized to the model's training size; the intrinsics are scaled exactly with them. A
+multi-frame model gets the previous frame as its source; the first frame is its own previous
+frame (--first-frame repeat) or has no output (skip). Without --intrinsics or
+--normalized-intrinsics the camera is fx = 0.58 W, fy = 1.92 H, centred (synthetic / KITTI-like).
+"""
+
+_EXPORT_HELP = """ONNX of the inference graph (pose network inside), checked with onnxruntime.
+
+Inputs image_tgt, image_prev (1, 3, H, W) RGB in [0, 1] at the training size and K (1, 3, 3)
+pixel intrinsics at H x W (a single-frame model: image_tgt only); output depth (1, 1, H, W).
+<output>.json documents the graph, the expected intrinsics and the measured errors.
+"""
+
+
+def _add_use_commands(subparsers: Any) -> None:
+    """Add ``predict`` and ``export`` to the recipe's sub-command parser."""
+    raw = argparse.RawDescriptionHelpFormatter
+    p = subparsers.add_parser("predict", help="depth for an image, a folder or a video",
+                              description=_PREDICT_HELP, formatter_class=raw)  # fmt: skip
+    p.add_argument("--checkpoint", required=True, help="a run folder or a model/checkpoint file")
+    p.add_argument("--input", required=True, help="an image, a folder of images or a video")
+    p.add_argument("--output", required=True, help="output folder")
+    cam = p.add_mutually_exclusive_group()
+    cam.add_argument("--intrinsics", default=None,
+                     help="pixel K at the input's size: 'fx,fy,cx,cy' or a .txt/.npy 3x3 file")  # fmt: skip
+    cam.add_argument("--normalized-intrinsics", default=None,
+                     help="KITTI-style normalised 'fx,fy,cx,cy' (default 0.58,1.92,0.5,0.5)")  # fmt: skip
+    p.add_argument("--batch-size", type=int, default=4, help="frames per forward pass (4)")
+    p.add_argument("--first-frame", choices=("repeat", "skip"), default="repeat",
+                   help="frame 0 of a sequence: its own previous frame (default), or no output")  # fmt: skip
+    p.add_argument("--device", default="auto", help="auto (CUDA if available), cpu or cuda")
+    p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument("overrides", nargs="*", help="config overrides key=value")
+    e = subparsers.add_parser("export", help="ONNX of the inference graph, checked with onnxruntime",
+                              description=_EXPORT_HELP, formatter_class=raw)  # fmt: skip
+    e.add_argument("--checkpoint", required=True, help="a run folder or a model/checkpoint file")
+    e.add_argument("--output", required=True, help="the .onnx file")
+    e.add_argument("--opset", type=int, default=18,
+                   help="ONNX opset, >= 16 (18: the dynamo exporter's own; others: legacy exporter)")  # fmt: skip
+    e.add_argument("--exporter", choices=("dynamo", "legacy"), default="dynamo",
+                   help="torch.onnx.export(dynamo=True) (default) or the TorchScript exporter")  # fmt: skip
+    e.add_argument("overrides", nargs="*", help="config overrides key=value")
+
+
+def _camera(args: argparse.Namespace) -> CameraModel:
+    if args.intrinsics is not None:
+        return CameraModel(pixel_K=parse_intrinsics(args.intrinsics),
+                           source=f"pixel intrinsics {args.intrinsics}")  # fmt: skip
+    if args.normalized_intrinsics is not None:
+        return CameraModel(normalized_K=parse_normalized_intrinsics(args.normalized_intrinsics),
+                           source=f"normalised intrinsics {args.normalized_intrinsics}")  # fmt: skip
+    return CameraModel()
+
+
+def cmd_predict(spec: RecipeSpec, args: argparse.Namespace) -> int:
+    """``predict``: depth maps of ``--input`` in ``--output`` (errors raise ``ValueError`` /
+    ``FileNotFoundError``, which :func:`main` prints as one line with exit code 2)."""
+    camera = _camera(args)  # validate the cheap arguments before loading the model
+    if not Path(args.input).exists():
+        raise FileNotFoundError(f"--input not found: {args.input}")
+    task, cfg = load_task(spec, args.checkpoint, args.overrides)
+    network_hw = (int(cfg.data.height), int(cfg.data.width))
+    summary = predict_depth(
+        task,
+        network_hw,
+        args.input,
+        args.output,
+        camera,
+        args.batch_size,
+        args.first_frame,
+        args.device,
+        progress=not args.no_progress,
+    )
+    extra = f", video {summary.video}" if summary.video else ""
+    skipped = f" ({len(summary.skipped)} skipped: first frame)" if summary.skipped else ""
+    print(
+        f"predict: {len(summary.names)} depth maps{skipped} in {summary.output}{extra} "
+        f"({summary.seconds:.1f} s)"
+    )
+    return 0
+
+
+def cmd_export(spec: RecipeSpec, args: argparse.Namespace) -> int:
+    """``export``: the ONNX graph, checked with onnxruntime; exit code 1 if the check fails."""
+    task, cfg = load_task(spec, args.checkpoint, args.overrides)
+    doc = export_onnx(task, cfg, args.output, args.opset, args.exporter)
+    for label in ("random", "real (synthetic scene)"):
+        c = doc["verification"][label]
+        verdict = "ok" if c["passed"] else "FAILED"
+        print(
+            f"onnxruntime vs PyTorch, {label} input: max abs error {c['max_abs_error']:.3g} "
+            f"(max depth {c['max_abs_depth']:.3g}) {verdict}"
+        )
+    print(
+        f"export: {args.output} (opset {doc['opset']}, {doc['exporter']} exporter), "
+        f"documented in {args.output}.json"
+    )
+    return 0 if doc["passed"] else 1
 
 
 def main(spec: RecipeSpec, argv: Sequence[str] | None = None) -> int:
@@ -276,7 +382,9 @@ def main(spec: RecipeSpec, argv: Sequence[str] | None = None) -> int:
             return cmd_train(spec, args)
         if args.command == "evaluate":
             return cmd_evaluate(spec, args)
-        return inference.run_subcommand(spec, args)
+        if args.command == "predict":
+            return cmd_predict(spec, args)
+        return cmd_export(spec, args)
     except (ConfigError, CheckpointError, ValueError, FileNotFoundError) as err:
         _print_error_line(f"error: {err}")
         return 2

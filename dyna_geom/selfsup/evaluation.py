@@ -1,285 +1,40 @@
-"""What both recipes share besides the loop: data, loss and evaluation settings, dataset
-construction, the evaluation runner, the row-prior reference and the results table.
+"""Evaluation of a trained task: depth and ego-motion on the test split, the row-prior
+reference and the results table.
 
-A recipe (``recipes/dyna_depthformer.py``, ``recipes/monodepth2.py``) defines its model config
-and ``build_task(cfg)``; everything else comes from here and from :mod:`dyna_geom.engine.cli`.
+Example:
+    >>> print(format_results_table({"model": {"overall": {"abs_rel": 0.1}}}).splitlines()[0][:48])
+    model                        region       AbsRel
 """
 
 from __future__ import annotations
 
 from collections.abc import Callable, Mapping
-from dataclasses import dataclass
-from pathlib import Path
-from typing import TYPE_CHECKING, Any, Literal, Protocol
+from dataclasses import replace
+from typing import TYPE_CHECKING, Any, Literal
 
 import torch
-from torch.utils.data import DataLoader, Dataset
+from torch.utils.data import DataLoader, Dataset, default_collate
 
-from dyna_geom.engine.trainer import TrainerConfig
 from dyna_geom.metrics import DepthEvaluator, PoseEvaluator
-from dyna_geom.nn import MotionNet
-from dyna_geom.objective import LossWeights, SelfSupervisedObjective
+from dyna_geom.selfsup.builders import build_dataset, build_evaluator
+from dyna_geom.selfsup.configs import DataConfig, EvalConfig
 
 if TYPE_CHECKING:
-    from dyna_geom.engine.depth_task import SelfSupervisedDepthTask
+    from dyna_geom.selfsup.task import SelfSupervisedDepthTask
 
 __all__ = [
-    "cpu_budget",
-    "smoke_budget",
-    "DataConfig",
-    "LossConfig",
-    "EvalConfig",
-    "build_dataset",
-    "build_objective",
     "parameter_device",
     "evaluate_depth",
     "evaluate_pose",
-    "build_motion_net",
     "pose_test_dataset",
     "RowPrior",
     "format_results_table",
 ]
 
 
-@dataclass
-class DataConfig:
-    """Which data to train and evaluate on.
-
-    Attributes:
-        dataset: ``"synthetic"`` (built in, the default), ``"kitti"`` or ``"cityscapes"``.
-        root: dataset folder (KITTI raw / Cityscapes); unused for the synthetic scenes.
-        height, width: network input size, multiples of 32.
-        frame_ids: training frames, target first (paper: ``(0, -1, 1)``).
-        test_frame_ids: frames at test time (paper: ``(0, -1)``; ``(0, -1, 1)`` optional).
-        train_split, val_split, test_split: split files (KITTI: ``folder frame side`` lines;
-            Cityscapes: split names); ignored for the synthetic scenes.
-        train_length, val_length, test_length: synthetic split sizes.
-        seed: the synthetic world's seed.
-        augment: frame-consistent flip + colour jitter during training.
-        cache: keep rendered synthetic items in memory.
-        gt: KITTI ground truth for evaluation: ``"velodyne"`` (eigen) or ``"improved"``
-            (eigen_benchmark).
-    """
-
-    dataset: Literal["synthetic", "kitti", "cityscapes"] = "synthetic"
-    root: str | None = None
-    height: int = 192
-    width: int = 640
-    frame_ids: tuple[int, ...] = (0, -1, 1)
-    test_frame_ids: tuple[int, ...] = (0, -1)
-    train_split: str | None = None
-    val_split: str | None = None
-    test_split: str | None = None
-    train_length: int = 2000
-    val_length: int = 100
-    test_length: int = 200
-    seed: int = 0
-    augment: bool = True
-    cache: bool = True
-    gt: Literal["velodyne", "improved"] = "velodyne"
-
-    def __post_init__(self) -> None:
-        if self.height % 32 or self.width % 32 or self.height <= 0 or self.width <= 0:
-            raise ValueError(
-                f"data.height and data.width must be positive multiples of 32, got "
-                f"{self.height}x{self.width}"
-            )
-        for name in ("frame_ids", "test_frame_ids"):
-            ids = tuple(getattr(self, name))
-            if not ids or ids[0] != 0 or len(set(ids)) != len(ids):
-                raise ValueError(f"data.{name} must start with 0 and be distinct, got {ids}")
-        if len(self.frame_ids) < 2:
-            raise ValueError(
-                f"data.frame_ids needs at least one source frame, got {self.frame_ids}"
-            )
-
-    def check_paths(self) -> None:
-        """Raise (one line) unless the dataset's files can be found: run before any work."""
-        if self.dataset == "synthetic":
-            return
-        if self.root is None:
-            raise ValueError(f"data.root is required for data.dataset={self.dataset!r}")
-        if not Path(self.root).is_dir():
-            raise ValueError(f"data.root {self.root!r} does not exist or is not a folder")
-
-
-@dataclass
-class LossConfig:
-    """The objective (paper section III-D); defaults are the paper's.
-
-    Attributes:
-        photometric, motion_smoothness, depth_smoothness, sparsity: the weights
-            ``{1, 0.01, 0.001, 0.01}``.
-        automask: Monodepth2's auto-mask (the "Mask" ablation of Table IV).
-        validity: mask samples outside the source image / behind the camera.
-        alpha: SSIM weight of the photometric error (0.85).
-        smoothness: ``"monodepth2"`` or the paper's ``"squared"`` form.
-    """
-
-    photometric: float = 1.0
-    motion_smoothness: float = 0.01
-    depth_smoothness: float = 0.001
-    sparsity: float = 0.01
-    automask: bool = True
-    validity: bool = True
-    alpha: float = 0.85
-    smoothness: Literal["monodepth2", "squared"] = "monodepth2"
-
-
-@dataclass
-class EvalConfig:
-    """The evaluation protocol (see :class:`~dyna_geom.metrics.DepthEvaluator`).
-
-    Attributes:
-        protocol: ``"none"`` (synthetic: every valid pixel), ``"eigen"``, ``"eigen_benchmark"``
-            or ``"cityscapes"``.
-        median_scaling: per-image median scaling (self-supervised monocular models).
-        min_depth, max_depth: the GT range and prediction caps (1e-3, 80).
-        batch_size: evaluation batch size.
-    """
-
-    protocol: Literal["none", "eigen", "eigen_benchmark", "cityscapes"] = "none"
-    median_scaling: bool = True
-    min_depth: float = 1e-3
-    max_depth: float = 80.0
-    batch_size: int = 8
-
-
-def build_evaluator(cfg: EvalConfig) -> DepthEvaluator:
-    """A fresh :class:`~dyna_geom.metrics.DepthEvaluator` of the protocol ``cfg`` (test
-    evaluation and the task's validation metrics both use it).
-
-    Example:
-        >>> build_evaluator(EvalConfig(max_depth=50.0)).max_depth
-        50.0
-    """
-    return DepthEvaluator(
-        protocol=cfg.protocol, median_scaling=cfg.median_scaling, min_depth=cfg.min_depth,
-        max_depth=cfg.max_depth,
-    )  # fmt: skip
-
-
-def cpu_budget() -> tuple[DataConfig, TrainerConfig, EvalConfig]:
-    """Data, loop and evaluation settings of the CPU main job, shared by both recipes so that
-    the baseline and Dyna-DepthFormer get the same budget (2 cores, <= 20 minutes).
-
-    64x224 frames, 1000 cached training clips (rendered once, ~30 s), no augmentation (the
-    procedural world is already varied; the jitter cost more than a training step), batch 4,
-    1500 steps of Adam with clipping at norm 10.
-    """
-    data = DataConfig(
-        height=64, width=224, train_length=1000, val_length=16, test_length=200, augment=False
-    )
-    train = TrainerConfig(
-        epochs=100, max_steps=1500, batch_size=4, grad_clip_norm=10.0, val_every_steps=500,
-        val_every_epochs=0, ckpt_every_steps=250, ckpt_every_epochs=0, picture_items=2,
-    )  # fmt: skip
-    return data, train, EvalConfig(batch_size=8)
-
-
-def cpu_alignment(max_steps: int) -> dict[str, Any]:
-    """The photometric pose-alignment settings of both recipes' ``cpu`` presets (task fields,
-    see :class:`~dyna_geom.engine.depth_task.TaskConfig`): every training step refines the
-    pose network's pose by :func:`~dyna_geom.alignment.align_pose` on the current depth, the
-    rotation only for the first fifth of the steps, then the rotation and the speed along the
-    network's direction; test time refines it too. See docs/alignment.md."""
-    return {
-        "pose_alignment": True,
-        "test_alignment": True,
-        "alignment_translation": "speed",
-        "alignment_rotation_steps": max_steps // 5,
-    }
-
-
-def smoke_budget() -> tuple[DataConfig, TrainerConfig, EvalConfig]:
-    """Tiny settings for tests (a few steps on 64x96 images, < 1 minute)."""
-    data = DataConfig(height=64, width=96, train_length=8, val_length=2, test_length=4)
-    train = TrainerConfig(
-        epochs=1, max_steps=3, batch_size=2, val_every_steps=None, val_every_epochs=1,
-        ckpt_every_epochs=1, progress=False, picture_items=1,
-    )  # fmt: skip
-    return data, train, EvalConfig(batch_size=2)
-
-
-def build_dataset(data: DataConfig, split: Literal["train", "val", "test"]) -> Dataset[Any]:
-    """The dataset of ``split`` with the frames of that split (test: ``test_frame_ids``)."""
-    data.check_paths()
-    frame_ids = data.test_frame_ids if split == "test" else data.frame_ids
-    augment = data.augment and split == "train"
-    if data.dataset == "synthetic":
-        from dyna_geom.data import SyntheticScenes
-
-        length = {"train": data.train_length, "val": data.val_length, "test": data.test_length}[
-            split
-        ]
-        return SyntheticScenes(
-            split, height=data.height, width=data.width, frame_ids=frame_ids, seed=data.seed,
-            length=length, augment=augment, cache=data.cache,
-        )  # fmt: skip
-    split_spec = {"train": data.train_split, "val": data.val_split, "test": data.test_split}[split]
-    if split_spec is None:
-        raise ValueError(f"data.{split}_split is required for data.dataset={data.dataset!r}")
-    root = str(data.root)
-    if data.dataset == "kitti":
-        from dyna_geom.data import KITTIRaw
-
-        return KITTIRaw(
-            root, split_spec, height=data.height, width=data.width, frame_ids=frame_ids,
-            gt=data.gt if split == "test" else None, augment=augment,
-            # test: native-resolution GT (the protocol resizes the prediction to it) and no
-            # dropped frames (a missing neighbour repeats the target, counted by the loader)
-            native_gt=split == "test", missing_frame_policy="repeat" if split == "test" else "skip",
-        )  # fmt: skip
-    from dyna_geom.data import CityscapesSequences
-
-    return CityscapesSequences(
-        root, split_spec, height=data.height, width=data.width, frame_ids=frame_ids,
-        augment=augment,
-    )  # fmt: skip
-
-
-def build_objective(loss: LossConfig, use_motion: bool) -> SelfSupervisedObjective:
-    """The objective of :mod:`dyna_geom.objective` from a :class:`LossConfig`."""
-    weights = LossWeights(
-        photometric=loss.photometric,
-        motion_smoothness=loss.motion_smoothness if use_motion else 0.0,
-        depth_smoothness=loss.depth_smoothness,
-        sparsity=loss.sparsity if use_motion else 0.0,
-    )
-    return SelfSupervisedObjective(
-        weights, use_automask=loss.automask, use_validity=loss.validity, alpha=loss.alpha,
-        smoothness=loss.smoothness,
-    )  # fmt: skip
-
-
-class MotionNetFields(Protocol):
-    """The model-config fields both recipes' ``ModelConfig`` share for the motion network."""
-
-    pose_layers: int
-    pose_weights: str | None
-    pose_width: int
-    pose_scale: float
-    pose_init_translation: tuple[float, float, float]
-    pose_translation_scale: float | None
-
-
-def build_motion_net(m: MotionNetFields) -> MotionNet:
-    """The pose (and motion-field) network from a recipe's model config."""
-    return MotionNet(
-        m.pose_layers,
-        weights=m.pose_weights,
-        width=m.pose_width,
-        pose_scale=m.pose_scale,
-        init_translation=m.pose_init_translation,
-        translation_scale=m.pose_translation_scale,
-    )
-
-
 def _collate_ragged(items: list[dict[str, Any]]) -> dict[str, Any]:
     """Default collation, except that tensors whose shapes differ between items (native-size
     KITTI ground truth) stay a list."""
-    from torch.utils.data import default_collate
-
     out: dict[str, Any] = {}
     for key in items[0]:
         values = [it[key] for it in items]
@@ -369,8 +124,6 @@ def pose_test_dataset(
     have them). Frames ``(0, -1)`` -- the test-time pair of Dyna-DepthFormer -- also for a
     single-frame recipe, whose own test split has no source frame. ``test_set`` (the split
     already built with ``data.test_frame_ids``) is reused when those frames include ``-1``."""
-    from dataclasses import replace
-
     if data.dataset != "synthetic":
         return None
     ids = tuple(data.test_frame_ids)

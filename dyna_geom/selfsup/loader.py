@@ -1,8 +1,7 @@
 """What a recipe is and how a trained one is loaded back: :class:`RecipeSpec`, :func:`load_task`.
 
-The command line (:mod:`dyna_geom.engine.cli`: ``train``, ``evaluate``) and the use of a trained
-model (:mod:`dyna_geom.engine.inference`: ``predict``, ``export``) both import from here; this
-module imports neither of them.
+The command line (:mod:`dyna_geom.selfsup.cli`) imports it; it imports nothing of the command
+line, of :mod:`~dyna_geom.selfsup.predict` or of :mod:`~dyna_geom.selfsup.export`.
 
 Example:
     >>> import tempfile
@@ -22,14 +21,14 @@ from typing import Any
 
 from dyna_geom.engine.checkpoint import CheckpointError, load_checkpoint
 from dyna_geom.engine.config import PresetRegistry, apply_overrides, from_dict
-from dyna_geom.engine.depth_task import SelfSupervisedDepthTask
+from dyna_geom.selfsup.task import SelfSupervisedDepthTask
 
 __all__ = ["RecipeSpec", "load_task", "resolve_model_file"]
 
 
 @dataclass
 class RecipeSpec:
-    """What a recipe hands to :func:`~dyna_geom.engine.cli.main`.
+    """What a recipe hands to :func:`~dyna_geom.selfsup.cli.main`.
 
     Attributes:
         name: the recipe's name (run folders, messages).

@@ -1,13 +1,11 @@
-"""Using a trained model: ``predict`` (an image, a folder, a video) and ``export`` (ONNX).
+"""Depth from a trained model for an image, a folder of images or a video: ``predict``.
 
-Both are sub-commands of the recipes' shared command line (:mod:`dyna_geom.engine.cli`)::
+A sub-command of the recipes' shared command line (:mod:`dyna_geom.selfsup.cli`)::
 
     python recipes/<recipe>.py predict --checkpoint RUN_DIR|final.pt --input IMG|DIR|VIDEO --output DIR
         [--intrinsics "fx,fy,cx,cy" | --intrinsics K.txt|K.npy | --normalized-intrinsics "fx,fy,cx,cy"]
         [--batch-size N] [--first-frame repeat|skip] [--device auto|cpu|cuda] [--no-progress]
         [key=value ...]
-    python recipes/<recipe>.py export --checkpoint RUN_DIR|final.pt --output model.onnx
-        [--opset 18] [--exporter dynamo|legacy] [key=value ...]
 
 Convention:
     - **Network size.** Every image is resized to the model's training size
@@ -42,15 +40,6 @@ Convention:
       ``uses_sources = False``) gets no source and every frame is predicted (the policy is moot).
     - **Batches.** ``--batch-size`` (target, source) pairs run together; a video is batched
       while streaming.
-    - **ONNX graph** (:class:`InferenceGraph`): inputs ``image_tgt`` and ``image_prev``
-      ``(1, 3, H, W)`` float32 RGB in [0, 1] at the network size, ``K`` ``(1, 3, 3)`` float32
-      pixel intrinsics **at H x W** (scale them with the rule above); output ``depth``
-      ``(1, 1, H, W)``. The pose network runs inside. A single-frame model exports
-      ``image_tgt`` only. The export is checked with onnxruntime against PyTorch on random and
-      real (synthetic-scene) inputs; ``<output>.json`` documents the graph and the errors.
-      The default exporter is ``torch.onnx.export(..., dynamo=True)`` at opset 18 (its native
-      opset); another opset, or a failure, falls back to the TorchScript exporter (opset 16+:
-      ``grid_sample`` of the deformable attention). Batch size 1, static shapes.
 
 Example:
     >>> parse_intrinsics("100,110,47.5,31.5").tolist()
@@ -63,11 +52,9 @@ Example:
 
 from __future__ import annotations
 
-import argparse
 import json
 import math
 import time
-import warnings
 from collections.abc import Iterator
 from dataclasses import dataclass, field
 from pathlib import Path
@@ -79,7 +66,6 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
-from dyna_geom.engine.loader import RecipeSpec, load_task
 from dyna_geom.engine.visualize import colorize_depth, save_png
 from dyna_geom.geometry import intrinsics_from_normalized, scale_intrinsics
 
@@ -88,14 +74,11 @@ __all__ = [
     "IMAGE_SUFFIXES",
     "VIDEO_SUFFIXES",
     "CameraModel",
-    "InferenceGraph",
+    "PredictSummary",
     "parse_intrinsics",
     "parse_normalized_intrinsics",
     "is_multi_frame",
     "predict",
-    "export_onnx",
-    "add_subcommands",
-    "run_subcommand",
 ]
 
 #: The default camera: normalised ``(fx/W, fy/H, cx/W, cy/H)`` of the synthetic scenes and of
@@ -296,48 +279,6 @@ def is_multi_frame(task: nn.Module) -> bool:
     return len(tuple(getattr(task, "test_frame_ids", (0,)))) > 1
 
 
-class InferenceGraph(nn.Module):
-    """The exported inference graph: ``(image_tgt, image_prev, K) -> depth``.
-
-    Args:
-        task: a trained :class:`~dyna_geom.engine.depth_task.SelfSupervisedDepthTask`.
-        multi_frame: use ``image_prev`` as the source frame (offset ``-1``); ``False``: the
-            graph takes ``image_tgt`` only (a single-frame model; ``K`` is then the default
-            camera at the network size, unused by such networks).
-
-    Shape:
-        - image_tgt, image_prev: ``(B, 3, H, W)`` in [0, 1].
-        - K: ``(B, 3, 3)`` pixel intrinsics at ``H x W``.
-        - Output: ``(B, 1, H, W)`` depth.
-    """
-
-    def __init__(self, task: nn.Module, multi_frame: bool, network_hw: tuple[int, int]) -> None:
-        super().__init__()
-        self.task = task
-        self.multi_frame = multi_frame
-        self.register_buffer(
-            "default_K", CameraModel().at(network_hw, network_hw), persistent=False
-        )
-
-    def forward(
-        self,
-        image_tgt: torch.Tensor,
-        image_prev: torch.Tensor | None = None,
-        K: torch.Tensor | None = None,
-    ) -> torch.Tensor:
-        if K is None:
-            default_K: torch.Tensor = self.default_K  # type: ignore[assignment]
-            K = default_K.expand(image_tgt.shape[0], 3, 3)
-        if self.multi_frame:
-            if image_prev is None:
-                raise ValueError("image_prev is required by a multi-frame model")
-            return self.task(image_tgt, [image_prev], K, offsets=[-1])
-        return self.task(image_tgt, [], K)
-
-    def extra_repr(self) -> str:
-        return f"multi_frame={self.multi_frame}"
-
-
 def _device(name: str) -> torch.device:
     if name == "auto":
         return torch.device("cuda" if torch.cuda.is_available() else "cpu")
@@ -475,220 +416,3 @@ def predict(
     }  # fmt: skip
     (out_dir / "predict.json").write_text(json.dumps(record, indent=2))
     return PredictSummary(names, skipped, out_dir, video_path, multi, seconds)
-
-
-# ---------------------------------------------------------------------------- export
-def _synthetic_pair(cfg: Any, network_hw: tuple[int, int]) -> tuple[torch.Tensor, ...]:
-    from dyna_geom.data import SyntheticScenes
-
-    H, W = network_hw
-    seed = int(getattr(getattr(cfg, "data", None), "seed", 0))
-    item = SyntheticScenes("test", height=H, width=W, frame_ids=(0, -1), seed=seed, length=1)[0]
-    return item["image"][0:1], item["image"][1:2], item["K"][None]
-
-
-def export_onnx(
-    task: nn.Module,
-    cfg: Any,
-    output: str,
-    opset: int = 18,
-    exporter: Literal["dynamo", "legacy"] = "dynamo",
-    rtol: float = 1e-3,
-    atol: float = 1e-5,
-) -> dict[str, Any]:
-    """Export the inference graph to ONNX and check it with onnxruntime against PyTorch.
-
-    Args:
-        task: a trained task (moved to the CPU, eval mode).
-        cfg: its recipe config (``cfg.data.height/width``; the synthetic seed for the real input).
-        output: the ``.onnx`` path; ``<output>.json`` documents the model.
-        opset: ONNX opset (16+: ``grid_sample``). The dynamo exporter's own opset is 18; if it
-            cannot deliver the requested one the legacy (TorchScript) exporter is used.
-        exporter: ``"dynamo"`` (``torch.onnx.export(..., dynamo=True)``) or ``"legacy"``.
-        rtol, atol: the check passes if ``max |onnx - torch| <= atol + rtol * max |depth|`` on
-            both inputs.
-
-    Returns:
-        The documentation dict (also written as JSON), with ``"passed"``.
-    """
-    if opset < 16:
-        raise ValueError(
-            f"--opset must be >= 16 (grid_sample of the deformable attention), got {opset}"
-        )
-    import onnx
-    import onnxruntime as ort
-
-    H, W = int(cfg.data.height), int(cfg.data.width)
-    task = task.cpu().eval()
-    multi = is_multi_frame(task)
-    graph = InferenceGraph(task, multi, (H, W)).eval()
-    out = Path(output)
-    out.parent.mkdir(parents=True, exist_ok=True)
-    gen = torch.Generator().manual_seed(0)
-    rand = (torch.rand(1, 3, H, W, generator=gen), torch.rand(1, 3, H, W, generator=gen),
-            CameraModel().at((H, W), (H, W)))  # fmt: skip
-    real = _synthetic_pair(cfg, (H, W))
-    names = ["image_tgt", "image_prev", "K"] if multi else ["image_tgt"]
-    args = rand if multi else rand[:1]
-    large = sum(p.numel() * p.element_size() for p in task.parameters()) > 1.5 * 2**30
-    used, notes = exporter, []
-    t0 = time.perf_counter()
-    with warnings.catch_warnings():  # the exporters' tracer/deprecation chatter
-        warnings.simplefilter("ignore")
-        if exporter == "dynamo":
-            try:
-                torch.onnx.export(graph, args, str(out), input_names=names, output_names=["depth"],
-                                  opset_version=opset, dynamo=True, external_data=large,
-                                  verbose=False)  # fmt: skip
-                got = max(o.version for o in onnx.load(str(out), load_external_data=False).opset_import
-                          if o.domain in ("", "ai.onnx"))  # fmt: skip
-                if got != opset:
-                    notes.append(
-                        f"dynamo exporter produced opset {got}, not {opset}: legacy exporter used"
-                    )
-                    used = "legacy"
-            except Exception as err:  # noqa: BLE001 - fall back to the other exporter
-                notes.append(
-                    f"dynamo exporter failed ({type(err).__name__}: {str(err)[:200]}): legacy used"
-                )
-                used = "legacy"
-        if used == "legacy":
-            for extra in (out.with_name(out.name + ".data"),):
-                extra.unlink(missing_ok=True)
-            torch.onnx.export(graph, args, str(out), input_names=names, output_names=["depth"],
-                              opset_version=opset, dynamo=False, do_constant_folding=True)  # fmt: skip
-    export_s = time.perf_counter() - t0
-    model = onnx.load(str(out))
-    onnx.checker.check_model(str(out))
-    opset_got = max(o.version for o in model.opset_import if o.domain in ("", "ai.onnx"))
-    session = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
-    checks: dict[str, dict[str, float]] = {}
-    passed = True
-    for label, inputs in (("random", rand), ("real (synthetic scene)", real)):
-        feed = dict(zip(names, (t.numpy() for t in inputs)))
-        with torch.no_grad():
-            ref = graph(*inputs[: len(names)]).numpy()
-        got_depth = session.run(["depth"], feed)[0]
-        max_err = float(np.abs(got_depth - ref).max())
-        scale = float(np.abs(ref).max())
-        ok = bool(np.isfinite(got_depth).all()) and max_err <= atol + rtol * scale
-        passed &= ok
-        checks[label] = {"max_abs_error": max_err, "max_abs_depth": scale, "passed": ok}
-    described = {
-        "image_tgt": f"(1, 3, {H}, {W}) float32 RGB in [0, 1], the target frame at the network size",
-        "image_prev": f"(1, 3, {H}, {W}) float32 RGB in [0, 1], the previous frame (source, offset -1); "
-        "for the first frame of a sequence pass image_tgt again",
-        "K": f"(1, 3, 3) float32 pixel intrinsics at {H} x {W}, integer pixel centres "
-        "(resize rule: fx' = s fx, cx' = (cx + 0.5) s - 0.5)",
-    }
-    doc: dict[str, Any] = {
-        "model": out.name,
-        "exporter": used,
-        "opset": opset_got,
-        "inputs": [{"name": n, "description": described[n]} for n in names],
-        "outputs": [{"name": "depth", "description": f"(1, 1, {H}, {W}) float32 depth, the model's "
-                     "units (self-supervised: up to scale; median-scale for metric use)"}],
-        "network_size": [H, W],
-        "multi_frame": multi,
-        "pose_network_inside": multi,
-        "expected_intrinsics": "pixel K at the network size; default camera fx=0.58 W, "
-        "fy=1.92 H, cx=(W-1)/2, cy=(H-1)/2 (the synthetic scenes / KITTI-like)",
-        "default_K": CameraModel().at((H, W), (H, W))[0].tolist(),
-        "verification": {"tolerance": f"max abs error <= {atol} + {rtol} * max |depth|",
-                         **checks},
-        "passed": passed,
-        "export_seconds": export_s,
-        "notes": notes,
-        "versions": {"torch": str(torch.__version__), "onnx": onnx.__version__,
-                     "onnxruntime": ort.__version__},
-    }  # fmt: skip
-    out.with_name(out.name + ".json").write_text(json.dumps(doc, indent=2))
-    return doc
-
-
-# ---------------------------------------------------------------------------- CLI
-_PREDICT_HELP = """Depth for an image, a folder of images (a sequence, sorted by name) or a video.
-
-Writes <name>.npy (float32 depth at the input's original resolution) and <name>.png (colour
-map) per frame, <stem>_depth.mp4 (input | depth) for a video, and predict.json. Frames are
-resized to the model's training size; the intrinsics are scaled exactly with them. A
-multi-frame model gets the previous frame as its source; the first frame is its own previous
-frame (--first-frame repeat) or has no output (skip). Without --intrinsics or
---normalized-intrinsics the camera is fx = 0.58 W, fy = 1.92 H, centred (synthetic / KITTI-like).
-"""
-
-_EXPORT_HELP = """ONNX of the inference graph (pose network inside), checked with onnxruntime.
-
-Inputs image_tgt, image_prev (1, 3, H, W) RGB in [0, 1] at the training size and K (1, 3, 3)
-pixel intrinsics at H x W (a single-frame model: image_tgt only); output depth (1, 1, H, W).
-<output>.json documents the graph, the expected intrinsics and the measured errors.
-"""
-
-
-def add_subcommands(subparsers: Any) -> None:
-    """Add ``predict`` and ``export`` to the recipe's sub-command parser."""
-    raw = argparse.RawDescriptionHelpFormatter
-    p = subparsers.add_parser("predict", help="depth for an image, a folder or a video",
-                              description=_PREDICT_HELP, formatter_class=raw)  # fmt: skip
-    p.add_argument("--checkpoint", required=True, help="a run folder or a model/checkpoint file")
-    p.add_argument("--input", required=True, help="an image, a folder of images or a video")
-    p.add_argument("--output", required=True, help="output folder")
-    cam = p.add_mutually_exclusive_group()
-    cam.add_argument("--intrinsics", default=None,
-                     help="pixel K at the input's size: 'fx,fy,cx,cy' or a .txt/.npy 3x3 file")  # fmt: skip
-    cam.add_argument("--normalized-intrinsics", default=None,
-                     help="KITTI-style normalised 'fx,fy,cx,cy' (default 0.58,1.92,0.5,0.5)")  # fmt: skip
-    p.add_argument("--batch-size", type=int, default=4, help="frames per forward pass (4)")
-    p.add_argument("--first-frame", choices=("repeat", "skip"), default="repeat",
-                   help="frame 0 of a sequence: its own previous frame (default), or no output")  # fmt: skip
-    p.add_argument("--device", default="auto", help="auto (CUDA if available), cpu or cuda")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("overrides", nargs="*", help="config overrides key=value")
-    e = subparsers.add_parser("export", help="ONNX of the inference graph, checked with onnxruntime",
-                              description=_EXPORT_HELP, formatter_class=raw)  # fmt: skip
-    e.add_argument("--checkpoint", required=True, help="a run folder or a model/checkpoint file")
-    e.add_argument("--output", required=True, help="the .onnx file")
-    e.add_argument("--opset", type=int, default=18,
-                   help="ONNX opset, >= 16 (18: the dynamo exporter's own; others: legacy exporter)")  # fmt: skip
-    e.add_argument("--exporter", choices=("dynamo", "legacy"), default="dynamo",
-                   help="torch.onnx.export(dynamo=True) (default) or the TorchScript exporter")  # fmt: skip
-    e.add_argument("overrides", nargs="*", help="config overrides key=value")
-
-
-def _camera(args: argparse.Namespace) -> CameraModel:
-    if args.intrinsics is not None:
-        return CameraModel(pixel_K=parse_intrinsics(args.intrinsics),
-                           source=f"pixel intrinsics {args.intrinsics}")  # fmt: skip
-    if args.normalized_intrinsics is not None:
-        return CameraModel(normalized_K=parse_normalized_intrinsics(args.normalized_intrinsics),
-                           source=f"normalised intrinsics {args.normalized_intrinsics}")  # fmt: skip
-    return CameraModel()
-
-
-def run_subcommand(spec: RecipeSpec, args: argparse.Namespace) -> int:
-    """Run ``predict`` or ``export``; returns the exit code (errors raise ``ValueError`` /
-    ``FileNotFoundError``, which the CLI prints as one line with exit code 2)."""
-    if args.command == "predict":
-        camera = _camera(args)  # validate the cheap arguments before loading the model
-        if not Path(args.input).exists():
-            raise FileNotFoundError(f"--input not found: {args.input}")
-        task, cfg = load_task(spec, args.checkpoint, args.overrides)
-        summary = predict(task, (int(cfg.data.height), int(cfg.data.width)), args.input,
-                          args.output, camera, args.batch_size, args.first_frame, args.device,
-                          progress=not args.no_progress)  # fmt: skip
-        extra = f", video {summary.video}" if summary.video else ""
-        skipped = f" ({len(summary.skipped)} skipped: first frame)" if summary.skipped else ""
-        print(f"predict: {len(summary.names)} depth maps{skipped} in {summary.output}{extra} "
-              f"({summary.seconds:.1f} s)")  # fmt: skip
-        return 0
-    if args.command == "export":
-        task, cfg = load_task(spec, args.checkpoint, args.overrides)
-        doc = export_onnx(task, cfg, args.output, args.opset, args.exporter)
-        for label in ("random", "real (synthetic scene)"):
-            c = doc["verification"][label]
-            print(f"onnxruntime vs PyTorch, {label} input: max abs error {c['max_abs_error']:.3g} "
-                  f"(max depth {c['max_abs_depth']:.3g}) {'ok' if c['passed'] else 'FAILED'}")  # fmt: skip
-        print(f"export: {args.output} (opset {doc['opset']}, {doc['exporter']} exporter), "
-              f"documented in {args.output}.json")  # fmt: skip
-        return 0 if doc["passed"] else 1
-    raise ValueError(f"unknown command {args.command!r}")

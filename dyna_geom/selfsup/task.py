@@ -2,7 +2,8 @@
 
 A recipe builds a *depth network* and a :class:`~dyna_geom.nn.MotionNet` and hands them to
 :class:`SelfSupervisedDepthTask`, which implements the engine's task protocol
-(:mod:`dyna_geom.engine.trainer`): one training step is the data flow of DESIGN.md,
+(:class:`~dyna_geom.engine.TrainingTask`): one training step is the data flow of
+``docs/architecture.md``,
 
 1. ``src_T_tgt = motion_net.pose(I_t, I_s)`` for every source ``s``;
 2. ``depth_net(I_t, [I_s], [src_T_tgt], K)`` -> multi-scale sigmoid disparities (and an optional
@@ -20,8 +21,9 @@ The depth-network protocol::
 A single-frame network (the Monodepth2 baseline) simply ignores the sources.
 
 Convention:
-    - batches are DESIGN.md dataset items collated: ``"image"`` ``(B, S, 3, H, W)`` target
-      first, ``"K"`` ``(B, 3, 3)``; ``"depth"`` and ``"dynamic_mask"`` where the data has them;
+    - batches are dataset items (``docs/conventions.md``, "Datasets") collated: ``"image"``
+      ``(B, S, 3, H, W)`` target first, ``"K"`` ``(B, 3, 3)``; ``"depth"`` and
+      ``"dynamic_mask"`` where the data has them;
     - depth is ``disp_to_depth(sigmoid, min_depth, max_depth)`` (Monodepth2's 0.1 .. 100 m);
     - the pose network sees the frames in temporal order through ``MotionNet.pose``;
     - evaluation follows :class:`~dyna_geom.metrics.DepthEvaluator` (median scaling, caps).
@@ -187,7 +189,7 @@ class SelfSupervisedDepthTask(nn.Module):
         test_frame_ids: the frames of evaluation batches (e.g. ``(0, -1)``).
         evaluator: makes the :class:`~dyna_geom.metrics.DepthEvaluator` of the validation
             metrics (the recipes pass their ``EvalConfig``'s, see
-            :func:`~dyna_geom.engine.recipe.build_evaluator`).
+            :func:`~dyna_geom.selfsup.builders.build_evaluator`).
     """
 
     def __init__(

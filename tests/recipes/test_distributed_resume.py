@@ -49,7 +49,7 @@ DDP_ARGS = ["train", "--preset", "smoke", "train.batch_size=2", "train.max_steps
 DRIVER = """
 import os, runpy, sys
 import torch
-from dyna_geom.engine.depth_task import SelfSupervisedDepthTask
+from dyna_geom.selfsup.task import SelfSupervisedDepthTask
 from dyna_geom.engine.trainer import Trainer
 
 recipe, dump, *argv = sys.argv[1:]
@@ -75,7 +75,7 @@ def fit(self, *args, **kwargs):
     return result
 
 
-import dyna_geom.engine.cli as cli
+import dyna_geom.selfsup.cli as cli
 
 _evaluate_depth = cli.evaluate_depth
 
@@ -164,7 +164,7 @@ def test_torchrun_two_processes_smoke(ddp_runs: Path) -> None:
     assert all("static" in results[m] for m in ("trained", "untrained", "row_prior"))
 
     # the final model loads into the recipe's task (strictly: every key matches)
-    from dyna_geom.engine.cli import load_task
+    from dyna_geom.selfsup.cli import load_task
 
     spec = _recipe_spec()
     task, cfg = load_task(spec, str(two / "run0"))

@@ -13,14 +13,9 @@ from typing import Any
 import pytest
 import torch
 
-from dyna_geom.engine.recipe import (
-    EvalConfig,
-    RowPrior,
-    evaluate_depth,
-    evaluate_pose,
-    parameter_device,
-)
 from dyna_geom.geometry import pose_from_axis_angle
+from dyna_geom.selfsup.configs import EvalConfig
+from dyna_geom.selfsup.evaluation import RowPrior, evaluate_depth, evaluate_pose, parameter_device
 
 META = torch.device("meta")
 

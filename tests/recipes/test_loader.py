@@ -1,15 +1,16 @@
-"""``dyna_geom.engine.loader``: the module that ``cli`` and ``inference`` share, so that neither
-imports the other (counting imports inside functions), and the old ``cli`` names still work."""
+"""``dyna_geom.selfsup.loader``: what the command line, ``predict`` and ``export`` need of a recipe,
+in a module that imports none of them (counting imports inside functions); the ``cli`` names of
+the loader still work. The whole package's import graph is checked in ``tests/test_structure.py``."""
 
 from __future__ import annotations
 
 import ast
 from pathlib import Path
 
-import dyna_geom.engine.cli as cli
-import dyna_geom.engine.loader as loader
+import dyna_geom.selfsup.cli as cli
+import dyna_geom.selfsup.loader as loader
 
-ENGINE = Path(loader.__file__).resolve().parent
+SELFSUP = Path(loader.__file__).resolve().parent
 
 
 def _imported_modules(path: Path) -> set[str]:
@@ -24,17 +25,17 @@ def _imported_modules(path: Path) -> set[str]:
     return {m for m in out if m.startswith("dyna_geom")}
 
 
-def test_cli_and_inference_do_not_import_each_other() -> None:
-    cli_imports = _imported_modules(ENGINE / "cli.py")
-    inference_imports = _imported_modules(ENGINE / "inference.py")
-    loader_imports = _imported_modules(ENGINE / "loader.py")
-    assert "dyna_geom.engine.cli" not in inference_imports
-    assert "dyna_geom.engine.inference" in cli_imports  # one way only
-    assert not {"dyna_geom.engine.cli", "dyna_geom.engine.inference"} & loader_imports
+def test_cli_predict_and_export_point_one_way() -> None:
+    cli_imports = _imported_modules(SELFSUP / "cli.py")
+    uses = {"dyna_geom.selfsup.predict", "dyna_geom.selfsup.export"}
+    assert uses <= cli_imports  # the command line uses them ...
+    for name in ("predict.py", "export.py", "loader.py"):  # ... and none of them the command line
+        assert "dyna_geom.selfsup.cli" not in _imported_modules(SELFSUP / name), name
+    assert not uses & _imported_modules(SELFSUP / "loader.py")
 
 
 def test_cli_has_no_import_error_guard() -> None:
-    tree = ast.parse((ENGINE / "cli.py").read_text(encoding="utf-8"))
+    tree = ast.parse((SELFSUP / "cli.py").read_text(encoding="utf-8"))
     for node in ast.walk(tree):
         if isinstance(node, ast.ExceptHandler) and node.type is not None:
             names = {n.id for n in ast.walk(node.type) if isinstance(n, ast.Name)}

@@ -37,7 +37,7 @@ import pytest
 import torch
 
 from dyna_geom.engine.checkpoint import load_checkpoint
-from dyna_geom.engine.loader import load_task
+from dyna_geom.selfsup.loader import load_task
 
 ROOT = Path(__file__).resolve().parents[2]
 FIXTURE = ROOT / "tests" / "data" / "old_checkpoint"

@@ -14,10 +14,10 @@ import pytest
 import torch
 
 from dyna_geom.engine.config import apply_overrides
-from dyna_geom.engine.depth_task import SelfSupervisedDepthTask, TaskConfig
-from dyna_geom.engine.recipe import build_dataset
 from dyna_geom.engine.trainer import StepInfo
 from dyna_geom.geometry import pose_from_axis_angle
+from dyna_geom.selfsup.builders import build_dataset
+from dyna_geom.selfsup.task import SelfSupervisedDepthTask, TaskConfig
 
 ROOT = Path(__file__).resolve().parents[2]
 

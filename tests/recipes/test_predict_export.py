@@ -29,8 +29,8 @@ import torch
 import torch.nn.functional as F
 
 from dyna_geom.data import SyntheticScenes
-from dyna_geom.engine.cli import load_task
-from dyna_geom.engine.inference import CameraModel, is_multi_frame, parse_intrinsics
+from dyna_geom.selfsup.cli import load_task
+from dyna_geom.selfsup.predict import CameraModel, is_multi_frame, parse_intrinsics
 
 ROOT = Path(__file__).resolve().parents[2]
 NET_HW = (64, 96)  # the smoke preset's network size
@@ -256,7 +256,7 @@ class _Recorder(torch.nn.Module):
 
 @pytest.mark.parametrize("policy", ["repeat", "skip"])
 def test_predict_previous_frame_is_the_source(inputs, tmp_path, policy) -> None:  # type: ignore[no-untyped-def]
-    from dyna_geom.engine.inference import predict
+    from dyna_geom.selfsup.predict import predict
 
     names = ["frame_00", "frame_01", "frame_02"]
     rgbs = [_read_rgb(inputs["folder"] / f"{n}.png") for n in names]
@@ -288,7 +288,7 @@ def test_predict_previous_frame_is_the_source(inputs, tmp_path, policy) -> None:
 
 
 def test_predict_video_source_is_previous_decoded_frame(inputs, tmp_path) -> None:  # type: ignore[no-untyped-def]
-    from dyna_geom.engine.inference import predict
+    from dyna_geom.selfsup.predict import predict
 
     cap = cv2.VideoCapture(str(inputs["video"]))
     decoded = []
@@ -360,7 +360,7 @@ def test_export_graph_uses_the_previous_frame(runs, tmp_path) -> None:  # type: 
     """
     import onnxruntime as ort
 
-    from dyna_geom.engine.inference import export_onnx
+    from dyna_geom.selfsup.export import export_onnx
 
     task, cfg = load_task(DYNA.SPEC, str(runs["dyna"]))
     g = torch.Generator().manual_seed(0)

@@ -13,9 +13,9 @@ import pytest
 import torch
 
 from dyna_geom.engine.config import ConfigError, apply_overrides
-from dyna_geom.engine.depth_task import SelfSupervisedDepthTask
-from dyna_geom.engine.recipe import build_dataset
 from dyna_geom.nn import CoarseDepthHead, DeformableSelfAttention, TemporalCrossAttention
+from dyna_geom.selfsup.builders import build_dataset
+from dyna_geom.selfsup.task import SelfSupervisedDepthTask
 
 ROOT = Path(__file__).resolve().parents[2]
 

@@ -1,0 +1,67 @@
+"""The self-supervised depth application both recipes share, on top of the engine and the layers.
+
+A recipe (``recipes/dyna_depthformer.py``, ``recipes/monodepth2.py``) defines its model config,
+its depth network and ``build_task(cfg)``; everything else comes from here:
+
+- :mod:`.task`        :class:`SelfSupervisedDepthTask` (poses, depth, motion field, objective),
+  the task the engine's :class:`~dyna_geom.engine.Trainer` trains, and its :class:`TaskConfig`
+- :mod:`.configs`     the shared settings: :class:`DataConfig`, :class:`LossConfig`,
+  :class:`EvalConfig`, the ``cpu`` / ``smoke`` budgets
+- :mod:`.builders`    settings -> objects: dataset, objective, pose network, evaluator
+- :mod:`.evaluation`  depth and ego-motion on the test split, the row prior, the results table
+- :mod:`.loader`      :class:`RecipeSpec`, :func:`load_task` (a trained model back from its file)
+- :mod:`.predict`     depth for an image, a folder or a video
+- :mod:`.export`      the ONNX graph, checked with onnxruntime
+- :mod:`.cli`         ``train | evaluate | predict | export``
+
+Layers point one way: this package imports :mod:`dyna_geom.engine` and the layer modules; the
+engine imports nothing of it.
+"""
+
+from dyna_geom.selfsup.builders import (
+    build_dataset,
+    build_evaluator,
+    build_motion_net,
+    build_objective,
+)
+from dyna_geom.selfsup.configs import (
+    DataConfig,
+    EvalConfig,
+    LossConfig,
+    cpu_alignment,
+    cpu_budget,
+    smoke_budget,
+)
+from dyna_geom.selfsup.evaluation import (
+    RowPrior,
+    evaluate_depth,
+    evaluate_pose,
+    format_results_table,
+    pose_test_dataset,
+)
+from dyna_geom.selfsup.loader import RecipeSpec, load_task, resolve_model_file
+from dyna_geom.selfsup.task import SelfSupervisedDepthTask, TaskConfig, split_frames
+
+__all__ = [
+    "SelfSupervisedDepthTask",
+    "TaskConfig",
+    "split_frames",
+    "DataConfig",
+    "LossConfig",
+    "EvalConfig",
+    "cpu_alignment",
+    "cpu_budget",
+    "smoke_budget",
+    "build_dataset",
+    "build_evaluator",
+    "build_motion_net",
+    "build_objective",
+    "RowPrior",
+    "evaluate_depth",
+    "evaluate_pose",
+    "format_results_table",
+    "pose_test_dataset",
+    "RecipeSpec",
+    "load_task",
+    "resolve_model_file",
+]

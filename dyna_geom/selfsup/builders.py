@@ -1,0 +1,104 @@
+"""From the shared settings to the objects: the dataset of a split, the objective, the pose
+network and the evaluator (:mod:`dyna_geom.selfsup.configs` holds the settings)."""
+
+from __future__ import annotations
+
+from typing import Any, Literal, Protocol
+
+from torch.utils.data import Dataset
+
+from dyna_geom.data import CityscapesSequences, KITTIRaw, SyntheticScenes
+from dyna_geom.metrics import DepthEvaluator
+from dyna_geom.nn import MotionNet
+from dyna_geom.objective import LossWeights, SelfSupervisedObjective
+from dyna_geom.selfsup.configs import DataConfig, EvalConfig, LossConfig
+
+__all__ = [
+    "build_dataset",
+    "build_evaluator",
+    "build_motion_net",
+    "build_objective",
+    "MotionNetFields",
+]
+
+
+def build_evaluator(cfg: EvalConfig) -> DepthEvaluator:
+    """A fresh :class:`~dyna_geom.metrics.DepthEvaluator` of the protocol ``cfg`` (test
+    evaluation and the task's validation metrics both use it).
+
+    Example:
+        >>> build_evaluator(EvalConfig(max_depth=50.0)).max_depth
+        50.0
+    """
+    return DepthEvaluator(
+        protocol=cfg.protocol, median_scaling=cfg.median_scaling, min_depth=cfg.min_depth,
+        max_depth=cfg.max_depth,
+    )  # fmt: skip
+
+
+def build_dataset(data: DataConfig, split: Literal["train", "val", "test"]) -> Dataset[Any]:
+    """The dataset of ``split`` with the frames of that split (test: ``test_frame_ids``)."""
+    data.check_paths()
+    frame_ids = data.test_frame_ids if split == "test" else data.frame_ids
+    augment = data.augment and split == "train"
+    if data.dataset == "synthetic":
+        length = {"train": data.train_length, "val": data.val_length, "test": data.test_length}[
+            split
+        ]
+        return SyntheticScenes(
+            split, height=data.height, width=data.width, frame_ids=frame_ids, seed=data.seed,
+            length=length, augment=augment, cache=data.cache,
+        )  # fmt: skip
+    split_spec = {"train": data.train_split, "val": data.val_split, "test": data.test_split}[split]
+    if split_spec is None:
+        raise ValueError(f"data.{split}_split is required for data.dataset={data.dataset!r}")
+    root = str(data.root)
+    if data.dataset == "kitti":
+        return KITTIRaw(
+            root, split_spec, height=data.height, width=data.width, frame_ids=frame_ids,
+            gt=data.gt if split == "test" else None, augment=augment,
+            # test: native-resolution GT (the protocol resizes the prediction to it) and no
+            # dropped frames (a missing neighbour repeats the target, counted by the loader)
+            native_gt=split == "test", missing_frame_policy="repeat" if split == "test" else "skip",
+        )  # fmt: skip
+    return CityscapesSequences(
+        root, split_spec, height=data.height, width=data.width, frame_ids=frame_ids,
+        augment=augment,
+    )  # fmt: skip
+
+
+def build_objective(loss: LossConfig, use_motion: bool) -> SelfSupervisedObjective:
+    """The objective of :mod:`dyna_geom.objective` from a :class:`LossConfig`."""
+    weights = LossWeights(
+        photometric=loss.photometric,
+        motion_smoothness=loss.motion_smoothness if use_motion else 0.0,
+        depth_smoothness=loss.depth_smoothness,
+        sparsity=loss.sparsity if use_motion else 0.0,
+    )
+    return SelfSupervisedObjective(
+        weights, use_automask=loss.automask, use_validity=loss.validity, alpha=loss.alpha,
+        smoothness=loss.smoothness,
+    )  # fmt: skip
+
+
+class MotionNetFields(Protocol):
+    """The model-config fields both recipes' ``ModelConfig`` share for the motion network."""
+
+    pose_layers: int
+    pose_weights: str | None
+    pose_width: int
+    pose_scale: float
+    pose_init_translation: tuple[float, float, float]
+    pose_translation_scale: float | None
+
+
+def build_motion_net(m: MotionNetFields) -> MotionNet:
+    """The pose (and motion-field) network from a recipe's model config."""
+    return MotionNet(
+        m.pose_layers,
+        weights=m.pose_weights,
+        width=m.pose_width,
+        pose_scale=m.pose_scale,
+        init_translation=m.pose_init_translation,
+        translation_scale=m.pose_translation_scale,
+    )

@@ -1,0 +1,170 @@
+"""The settings both recipes share besides the model: data, loss and evaluation, and the
+budgets of their ``cpu`` and ``smoke`` presets.
+
+A recipe nests them in its config as ``cfg.data``, ``cfg.loss`` and ``cfg.eval``, next to its own
+``cfg.model``, the task's ``cfg.task`` (:class:`~dyna_geom.selfsup.task.TaskConfig`) and the
+loop's ``cfg.train`` (:class:`~dyna_geom.engine.TrainerConfig`).
+"""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from pathlib import Path
+from typing import Any, Literal
+
+from dyna_geom.engine.trainer import TrainerConfig
+
+__all__ = [
+    "DataConfig",
+    "LossConfig",
+    "EvalConfig",
+    "cpu_budget",
+    "cpu_alignment",
+    "smoke_budget",
+]
+
+
+@dataclass
+class DataConfig:
+    """Which data to train and evaluate on.
+
+    Attributes:
+        dataset: ``"synthetic"`` (built in, the default), ``"kitti"`` or ``"cityscapes"``.
+        root: dataset folder (KITTI raw / Cityscapes); unused for the synthetic scenes.
+        height, width: network input size, multiples of 32.
+        frame_ids: training frames, target first (paper: ``(0, -1, 1)``).
+        test_frame_ids: frames at test time (paper: ``(0, -1)``; ``(0, -1, 1)`` optional).
+        train_split, val_split, test_split: split files (KITTI: ``folder frame side`` lines;
+            Cityscapes: split names); ignored for the synthetic scenes.
+        train_length, val_length, test_length: synthetic split sizes.
+        seed: the synthetic world's seed.
+        augment: frame-consistent flip + colour jitter during training.
+        cache: keep rendered synthetic items in memory.
+        gt: KITTI ground truth for evaluation: ``"velodyne"`` (eigen) or ``"improved"``
+            (eigen_benchmark).
+    """
+
+    dataset: Literal["synthetic", "kitti", "cityscapes"] = "synthetic"
+    root: str | None = None
+    height: int = 192
+    width: int = 640
+    frame_ids: tuple[int, ...] = (0, -1, 1)
+    test_frame_ids: tuple[int, ...] = (0, -1)
+    train_split: str | None = None
+    val_split: str | None = None
+    test_split: str | None = None
+    train_length: int = 2000
+    val_length: int = 100
+    test_length: int = 200
+    seed: int = 0
+    augment: bool = True
+    cache: bool = True
+    gt: Literal["velodyne", "improved"] = "velodyne"
+
+    def __post_init__(self) -> None:
+        if self.height % 32 or self.width % 32 or self.height <= 0 or self.width <= 0:
+            raise ValueError(
+                f"data.height and data.width must be positive multiples of 32, got "
+                f"{self.height}x{self.width}"
+            )
+        for name in ("frame_ids", "test_frame_ids"):
+            ids = tuple(getattr(self, name))
+            if not ids or ids[0] != 0 or len(set(ids)) != len(ids):
+                raise ValueError(f"data.{name} must start with 0 and be distinct, got {ids}")
+        if len(self.frame_ids) < 2:
+            raise ValueError(
+                f"data.frame_ids needs at least one source frame, got {self.frame_ids}"
+            )
+
+    def check_paths(self) -> None:
+        """Raise (one line) unless the dataset's files can be found: run before any work."""
+        if self.dataset == "synthetic":
+            return
+        if self.root is None:
+            raise ValueError(f"data.root is required for data.dataset={self.dataset!r}")
+        if not Path(self.root).is_dir():
+            raise ValueError(f"data.root {self.root!r} does not exist or is not a folder")
+
+
+@dataclass
+class LossConfig:
+    """The objective (paper section III-D); defaults are the paper's.
+
+    Attributes:
+        photometric, motion_smoothness, depth_smoothness, sparsity: the weights
+            ``{1, 0.01, 0.001, 0.01}``.
+        automask: Monodepth2's auto-mask (the "Mask" ablation of Table IV).
+        validity: mask samples outside the source image / behind the camera.
+        alpha: SSIM weight of the photometric error (0.85).
+        smoothness: ``"monodepth2"`` or the paper's ``"squared"`` form.
+    """
+
+    photometric: float = 1.0
+    motion_smoothness: float = 0.01
+    depth_smoothness: float = 0.001
+    sparsity: float = 0.01
+    automask: bool = True
+    validity: bool = True
+    alpha: float = 0.85
+    smoothness: Literal["monodepth2", "squared"] = "monodepth2"
+
+
+@dataclass
+class EvalConfig:
+    """The evaluation protocol (see :class:`~dyna_geom.metrics.DepthEvaluator`).
+
+    Attributes:
+        protocol: ``"none"`` (synthetic: every valid pixel), ``"eigen"``, ``"eigen_benchmark"``
+            or ``"cityscapes"``.
+        median_scaling: per-image median scaling (self-supervised monocular models).
+        min_depth, max_depth: the GT range and prediction caps (1e-3, 80).
+        batch_size: evaluation batch size.
+    """
+
+    protocol: Literal["none", "eigen", "eigen_benchmark", "cityscapes"] = "none"
+    median_scaling: bool = True
+    min_depth: float = 1e-3
+    max_depth: float = 80.0
+    batch_size: int = 8
+
+
+def cpu_budget() -> tuple[DataConfig, TrainerConfig, EvalConfig]:
+    """Data, loop and evaluation settings of the CPU main job, shared by both recipes so that
+    the baseline and Dyna-DepthFormer get the same budget (2 cores, <= 20 minutes).
+
+    64x224 frames, 1000 cached training clips (rendered once, ~30 s), no augmentation (the
+    procedural world is already varied; the jitter cost more than a training step), batch 4,
+    1500 steps of Adam with clipping at norm 10.
+    """
+    data = DataConfig(
+        height=64, width=224, train_length=1000, val_length=16, test_length=200, augment=False
+    )
+    train = TrainerConfig(
+        epochs=100, max_steps=1500, batch_size=4, grad_clip_norm=10.0, val_every_steps=500,
+        val_every_epochs=0, ckpt_every_steps=250, ckpt_every_epochs=0, picture_items=2,
+    )  # fmt: skip
+    return data, train, EvalConfig(batch_size=8)
+
+
+def cpu_alignment(max_steps: int) -> dict[str, Any]:
+    """The photometric pose-alignment settings of both recipes' ``cpu`` presets (task fields,
+    see :class:`~dyna_geom.selfsup.task.TaskConfig`): every training step refines the
+    pose network's pose by :func:`~dyna_geom.alignment.align_pose` on the current depth, the
+    rotation only for the first fifth of the steps, then the rotation and the speed along the
+    network's direction; test time refines it too. See docs/alignment.md."""
+    return {
+        "pose_alignment": True,
+        "test_alignment": True,
+        "alignment_translation": "speed",
+        "alignment_rotation_steps": max_steps // 5,
+    }
+
+
+def smoke_budget() -> tuple[DataConfig, TrainerConfig, EvalConfig]:
+    """Tiny settings for tests (a few steps on 64x96 images, < 1 minute)."""
+    data = DataConfig(height=64, width=96, train_length=8, val_length=2, test_length=4)
+    train = TrainerConfig(
+        epochs=1, max_steps=3, batch_size=2, val_every_steps=None, val_every_epochs=1,
+        ckpt_every_epochs=1, progress=False, picture_items=1,
+    )  # fmt: skip
+    return data, train, EvalConfig(batch_size=2)

@@ -1,0 +1,204 @@
+"""The trained model as an ONNX graph, checked with onnxruntime: ``export``.
+
+A sub-command of the recipes' shared command line (:mod:`dyna_geom.selfsup.cli`)::
+
+    python recipes/<recipe>.py export --checkpoint RUN_DIR|final.pt --output model.onnx
+        [--opset 18] [--exporter dynamo|legacy] [key=value ...]
+
+Convention:
+    - **ONNX graph** (:class:`InferenceGraph`): inputs ``image_tgt`` and ``image_prev``
+      ``(1, 3, H, W)`` float32 RGB in [0, 1] at the network size, ``K`` ``(1, 3, 3)`` float32
+      pixel intrinsics **at H x W** (scale them with the rule of :mod:`dyna_geom.selfsup.predict`:
+      ``fx' = s fx``, ``cx' = (cx + 0.5) s - 0.5``); output ``depth`` ``(1, 1, H, W)``. The pose
+      network runs inside. A single-frame model exports ``image_tgt`` only.
+    - **Check.** The export is checked with onnxruntime against PyTorch on random and real
+      (synthetic-scene) inputs; ``<output>.json`` documents the graph and the errors.
+    - **Exporters.** The default exporter is ``torch.onnx.export(..., dynamo=True)`` at opset 18
+      (its native opset); another opset, or a failure, falls back to the TorchScript exporter
+      (opset 16+: ``grid_sample`` of the deformable attention). Batch size 1, static shapes.
+"""
+
+from __future__ import annotations
+
+import json
+import time
+import warnings
+from pathlib import Path
+from typing import Any, Literal
+
+import numpy as np
+import torch
+from torch import nn
+
+from dyna_geom.data import SyntheticScenes
+from dyna_geom.selfsup.predict import CameraModel, is_multi_frame
+
+__all__ = ["InferenceGraph", "export_onnx"]
+
+
+class InferenceGraph(nn.Module):
+    """The exported inference graph: ``(image_tgt, image_prev, K) -> depth``.
+
+    Args:
+        task: a trained :class:`~dyna_geom.selfsup.task.SelfSupervisedDepthTask`.
+        multi_frame: use ``image_prev`` as the source frame (offset ``-1``); ``False``: the
+            graph takes ``image_tgt`` only (a single-frame model; ``K`` is then the default
+            camera at the network size, unused by such networks).
+
+    Shape:
+        - image_tgt, image_prev: ``(B, 3, H, W)`` in [0, 1].
+        - K: ``(B, 3, 3)`` pixel intrinsics at ``H x W``.
+        - Output: ``(B, 1, H, W)`` depth.
+    """
+
+    def __init__(self, task: nn.Module, multi_frame: bool, network_hw: tuple[int, int]) -> None:
+        super().__init__()
+        self.task = task
+        self.multi_frame = multi_frame
+        self.register_buffer(
+            "default_K", CameraModel().at(network_hw, network_hw), persistent=False
+        )
+
+    def forward(
+        self,
+        image_tgt: torch.Tensor,
+        image_prev: torch.Tensor | None = None,
+        K: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        if K is None:
+            default_K: torch.Tensor = self.default_K  # type: ignore[assignment]
+            K = default_K.expand(image_tgt.shape[0], 3, 3)
+        if self.multi_frame:
+            if image_prev is None:
+                raise ValueError("image_prev is required by a multi-frame model")
+            return self.task(image_tgt, [image_prev], K, offsets=[-1])
+        return self.task(image_tgt, [], K)
+
+    def extra_repr(self) -> str:
+        return f"multi_frame={self.multi_frame}"
+
+
+def _synthetic_pair(cfg: Any, network_hw: tuple[int, int]) -> tuple[torch.Tensor, ...]:
+    H, W = network_hw
+    seed = int(getattr(getattr(cfg, "data", None), "seed", 0))
+    item = SyntheticScenes("test", height=H, width=W, frame_ids=(0, -1), seed=seed, length=1)[0]
+    return item["image"][0:1], item["image"][1:2], item["K"][None]
+
+
+def export_onnx(
+    task: nn.Module,
+    cfg: Any,
+    output: str,
+    opset: int = 18,
+    exporter: Literal["dynamo", "legacy"] = "dynamo",
+    rtol: float = 1e-3,
+    atol: float = 1e-5,
+) -> dict[str, Any]:
+    """Export the inference graph to ONNX and check it with onnxruntime against PyTorch.
+
+    Args:
+        task: a trained task (moved to the CPU, eval mode).
+        cfg: its recipe config (``cfg.data.height/width``; the synthetic seed for the real input).
+        output: the ``.onnx`` path; ``<output>.json`` documents the model.
+        opset: ONNX opset (16+: ``grid_sample``). The dynamo exporter's own opset is 18; if it
+            cannot deliver the requested one the legacy (TorchScript) exporter is used.
+        exporter: ``"dynamo"`` (``torch.onnx.export(..., dynamo=True)``) or ``"legacy"``.
+        rtol, atol: the check passes if ``max |onnx - torch| <= atol + rtol * max |depth|`` on
+            both inputs.
+
+    Returns:
+        The documentation dict (also written as JSON), with ``"passed"``.
+    """
+    if opset < 16:
+        raise ValueError(
+            f"--opset must be >= 16 (grid_sample of the deformable attention), got {opset}"
+        )
+    import onnx
+    import onnxruntime as ort
+
+    H, W = int(cfg.data.height), int(cfg.data.width)
+    task = task.cpu().eval()
+    multi = is_multi_frame(task)
+    graph = InferenceGraph(task, multi, (H, W)).eval()
+    out = Path(output)
+    out.parent.mkdir(parents=True, exist_ok=True)
+    gen = torch.Generator().manual_seed(0)
+    rand = (torch.rand(1, 3, H, W, generator=gen), torch.rand(1, 3, H, W, generator=gen),
+            CameraModel().at((H, W), (H, W)))  # fmt: skip
+    real = _synthetic_pair(cfg, (H, W))
+    names = ["image_tgt", "image_prev", "K"] if multi else ["image_tgt"]
+    args = rand if multi else rand[:1]
+    large = sum(p.numel() * p.element_size() for p in task.parameters()) > 1.5 * 2**30
+    used, notes = exporter, []
+    t0 = time.perf_counter()
+    with warnings.catch_warnings():  # the exporters' tracer/deprecation chatter
+        warnings.simplefilter("ignore")
+        if exporter == "dynamo":
+            try:
+                torch.onnx.export(graph, args, str(out), input_names=names, output_names=["depth"],
+                                  opset_version=opset, dynamo=True, external_data=large,
+                                  verbose=False)  # fmt: skip
+                got = max(o.version for o in onnx.load(str(out), load_external_data=False).opset_import
+                          if o.domain in ("", "ai.onnx"))  # fmt: skip
+                if got != opset:
+                    notes.append(
+                        f"dynamo exporter produced opset {got}, not {opset}: legacy exporter used"
+                    )
+                    used = "legacy"
+            except Exception as err:  # noqa: BLE001 - fall back to the other exporter
+                notes.append(
+                    f"dynamo exporter failed ({type(err).__name__}: {str(err)[:200]}): legacy used"
+                )
+                used = "legacy"
+        if used == "legacy":
+            for extra in (out.with_name(out.name + ".data"),):
+                extra.unlink(missing_ok=True)
+            torch.onnx.export(graph, args, str(out), input_names=names, output_names=["depth"],
+                              opset_version=opset, dynamo=False, do_constant_folding=True)  # fmt: skip
+    export_s = time.perf_counter() - t0
+    model = onnx.load(str(out))
+    onnx.checker.check_model(str(out))
+    opset_got = max(o.version for o in model.opset_import if o.domain in ("", "ai.onnx"))
+    session = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    checks: dict[str, dict[str, float]] = {}
+    passed = True
+    for label, inputs in (("random", rand), ("real (synthetic scene)", real)):
+        feed = dict(zip(names, (t.numpy() for t in inputs)))
+        with torch.no_grad():
+            ref = graph(*inputs[: len(names)]).numpy()
+        got_depth = session.run(["depth"], feed)[0]
+        max_err = float(np.abs(got_depth - ref).max())
+        scale = float(np.abs(ref).max())
+        ok = bool(np.isfinite(got_depth).all()) and max_err <= atol + rtol * scale
+        passed &= ok
+        checks[label] = {"max_abs_error": max_err, "max_abs_depth": scale, "passed": ok}
+    described = {
+        "image_tgt": f"(1, 3, {H}, {W}) float32 RGB in [0, 1], the target frame at the network size",
+        "image_prev": f"(1, 3, {H}, {W}) float32 RGB in [0, 1], the previous frame (source, offset -1); "
+        "for the first frame of a sequence pass image_tgt again",
+        "K": f"(1, 3, 3) float32 pixel intrinsics at {H} x {W}, integer pixel centres "
+        "(resize rule: fx' = s fx, cx' = (cx + 0.5) s - 0.5)",
+    }
+    doc: dict[str, Any] = {
+        "model": out.name,
+        "exporter": used,
+        "opset": opset_got,
+        "inputs": [{"name": n, "description": described[n]} for n in names],
+        "outputs": [{"name": "depth", "description": f"(1, 1, {H}, {W}) float32 depth, the model's "
+                     "units (self-supervised: up to scale; median-scale for metric use)"}],
+        "network_size": [H, W],
+        "multi_frame": multi,
+        "pose_network_inside": multi,
+        "expected_intrinsics": "pixel K at the network size; default camera fx=0.58 W, "
+        "fy=1.92 H, cx=(W-1)/2, cy=(H-1)/2 (the synthetic scenes / KITTI-like)",
+        "default_K": CameraModel().at((H, W), (H, W))[0].tolist(),
+        "verification": {"tolerance": f"max abs error <= {atol} + {rtol} * max |depth|",
+                         **checks},
+        "passed": passed,
+        "export_seconds": export_s,
+        "notes": notes,
+        "versions": {"torch": str(torch.__version__), "onnx": onnx.__version__,
+                     "onnxruntime": ort.__version__},
+    }  # fmt: skip
+    out.with_name(out.name + ".json").write_text(json.dumps(doc, indent=2))
+    return doc
