@@ -42,6 +42,7 @@ from dyna_geom.selfsup.builders import build_evaluator, build_motion_net, build_
 from dyna_geom.selfsup.cli import RecipeSpec, main
 from dyna_geom.selfsup.configs import (
     DataConfig,
+    DepthModelConfig,
     EvalConfig,
     LossConfig,
     cpu_alignment,
@@ -52,29 +53,15 @@ from dyna_geom.selfsup.task import SelfSupervisedDepthTask, TaskConfig
 
 
 @dataclass
-class ModelConfig:
-    """The networks; defaults are the paper's (section IV-B) unless marked "ours".
+class ModelConfig(DepthModelConfig):
+    """The networks: the fields both recipes share (:class:`~dyna_geom.selfsup.configs.DepthModelConfig`:
+    depth encoder, pose network, decoder, initial depth) and the attention's. Defaults are the
+    paper's (section IV-B) unless marked "ours".
 
     Attributes:
-        encoder_layers: depth-encoder ResNet (paper: 50).
-        encoder_weights: local torchvision checkpoint for the depth encoder (paper: ImageNet
-            pre-trained; nothing is downloaded, ``None`` trains from scratch).
-        pose_layers: MotionNet's shared pair encoder (ours: 18, as Monodepth2's pose network).
-        pose_weights: local torchvision checkpoint for it.
-        pose_scale: output scale of the pose head (Monodepth2: 0.01, tuned for ImageNet-initialised
-            encoders).
-        pose_translation_scale: output scale of the pose head's translation (``None``: as
-            ``pose_scale``; see :class:`~dyna_geom.nn.PoseHead`).
-        pose_init_translation: initial pose-head translation, a forward-motion prior for
-            training from scratch (Monodepth2: zero).
-        init_depth: the depth the untrained depth network starts around (``None``: the sigmoid
-            midpoint, about ``2 * min_depth``). With ``pose_init_translation`` it sets the
-            scale the self-supervised depth starts at: keep their ratio near the scene's
-            (motion per frame / typical depth) and their size such that the scene's near and
-            far depths fit inside ``[min_depth, max_depth]``.
-        encoder_width, pose_width: base widths of the two ResNets (torchvision: 64; ours: 32
-            in the CPU preset, trained from scratch).
-        decoder_channels: HR-Depth decoder channels per level (HR-Depth: 16 .. 256).
+        encoder_layers: depth-encoder ResNet (paper: 50; ImageNet pre-trained in the paper,
+            ``encoder_weights``). The pose network is MotionNet's shared pair encoder (ours:
+            ResNet-18, as Monodepth2's pose network).
         num_heads: attention heads M (paper: 8).
         num_points: sampling points K per head (paper: 4; Table III ablates 1, 2, 4, 8).
         cross_attention: the temporal cross-attention (Table III "w/o cross-attn").
@@ -88,16 +75,6 @@ class ModelConfig:
     """
 
     encoder_layers: int = 50
-    encoder_weights: str | None = None
-    encoder_width: int = 64
-    pose_layers: int = 18
-    pose_weights: str | None = None
-    pose_width: int = 64
-    pose_scale: float = 0.01
-    pose_translation_scale: float | None = None
-    pose_init_translation: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    init_depth: float | None = None
-    decoder_channels: tuple[int, int, int, int, int] = (16, 32, 64, 128, 256)
     num_heads: int = 8
     num_points: int = 4
     cross_attention: bool = True

@@ -31,6 +31,7 @@ from dyna_geom.selfsup.builders import build_evaluator, build_motion_net, build_
 from dyna_geom.selfsup.cli import RecipeSpec, main
 from dyna_geom.selfsup.configs import (
     DataConfig,
+    DepthModelConfig,
     EvalConfig,
     LossConfig,
     cpu_alignment,
@@ -41,31 +42,10 @@ from dyna_geom.selfsup.task import SelfSupervisedDepthTask, TaskConfig
 
 
 @dataclass
-class ModelConfig:
-    """The networks (Monodepth2's defaults: ResNet-18 depth and pose encoders).
-
-    Attributes:
-        encoder_layers: depth-encoder ResNet (18, 34 or 50).
-        encoder_weights: local torchvision checkpoint for it (``None``: from scratch).
-        pose_layers: pose-network ResNet.
-        pose_weights: local torchvision checkpoint for it.
-        pose_scale, pose_translation_scale, pose_init_translation, init_depth: as in
-            Dyna-DepthFormer's ``ModelConfig`` (``recipes/dyna_depthformer.py``).
-        encoder_width, pose_width: base widths of the two ResNets (torchvision: 64).
-        decoder_channels: HR-Depth decoder channels per level.
-    """
-
-    encoder_layers: int = 18
-    encoder_weights: str | None = None
-    encoder_width: int = 64
-    pose_layers: int = 18
-    pose_weights: str | None = None
-    pose_width: int = 64
-    pose_scale: float = 0.01
-    pose_translation_scale: float | None = None
-    pose_init_translation: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    init_depth: float | None = None
-    decoder_channels: tuple[int, int, int, int, int] = (16, 32, 64, 128, 256)
+class ModelConfig(DepthModelConfig):
+    """The networks: exactly the fields both recipes share
+    (:class:`~dyna_geom.selfsup.configs.DepthModelConfig`), with Monodepth2's defaults
+    (ResNet-18 depth and pose encoders)."""
 
 
 @dataclass

@@ -3,22 +3,22 @@ network and the evaluator (:mod:`dyna_geom.selfsup.configs` holds the settings).
 
 from __future__ import annotations
 
-from typing import Any, Literal, Protocol
+from dataclasses import replace
+from typing import Any, Literal
 
 from torch.utils.data import Dataset
 
 from dyna_geom.data import CityscapesSequences, KITTIRaw, SyntheticScenes
 from dyna_geom.metrics import DepthEvaluator
 from dyna_geom.nn import MotionNet
-from dyna_geom.objective import LossWeights, SelfSupervisedObjective
-from dyna_geom.selfsup.configs import DataConfig, EvalConfig, LossConfig
+from dyna_geom.objective import SelfSupervisedObjective
+from dyna_geom.selfsup.configs import DataConfig, DepthModelConfig, EvalConfig, LossConfig
 
 __all__ = [
     "build_dataset",
     "build_evaluator",
     "build_motion_net",
     "build_objective",
-    "MotionNetFields",
 ]
 
 
@@ -68,31 +68,23 @@ def build_dataset(data: DataConfig, split: Literal["train", "val", "test"]) -> D
 
 
 def build_objective(loss: LossConfig, use_motion: bool) -> SelfSupervisedObjective:
-    """The objective of :mod:`dyna_geom.objective` from a :class:`LossConfig`."""
-    weights = LossWeights(
-        photometric=loss.photometric,
-        motion_smoothness=loss.motion_smoothness if use_motion else 0.0,
-        depth_smoothness=loss.depth_smoothness,
-        sparsity=loss.sparsity if use_motion else 0.0,
-    )
+    """The objective of :mod:`dyna_geom.objective` from a :class:`LossConfig` (without the
+    motion field, its two terms get weight 0).
+
+    Example:
+        >>> build_objective(LossConfig(), use_motion=False).weights.sparsity
+        0.0
+    """
+    weights = loss.weights()
+    if not use_motion:
+        weights = replace(weights, motion_smoothness=0.0, sparsity=0.0)
     return SelfSupervisedObjective(
         weights, use_automask=loss.automask, use_validity=loss.validity, alpha=loss.alpha,
         smoothness=loss.smoothness,
     )  # fmt: skip
 
 
-class MotionNetFields(Protocol):
-    """The model-config fields both recipes' ``ModelConfig`` share for the motion network."""
-
-    pose_layers: int
-    pose_weights: str | None
-    pose_width: int
-    pose_scale: float
-    pose_init_translation: tuple[float, float, float]
-    pose_translation_scale: float | None
-
-
-def build_motion_net(m: MotionNetFields) -> MotionNet:
+def build_motion_net(m: DepthModelConfig) -> MotionNet:
     """The pose (and motion-field) network from a recipe's model config."""
     return MotionNet(
         m.pose_layers,

@@ -1,5 +1,5 @@
-"""The settings both recipes share besides the model: data, loss and evaluation, and the
-budgets of their ``cpu`` and ``smoke`` presets.
+"""The settings both recipes share: the common model fields, data, loss and evaluation, and
+the budgets of their ``cpu`` and ``smoke`` presets.
 
 A recipe nests them in its config as ``cfg.data``, ``cfg.loss`` and ``cfg.eval``, next to its own
 ``cfg.model``, the task's ``cfg.task`` (:class:`~dyna_geom.selfsup.task.TaskConfig`) and the
@@ -8,20 +8,65 @@ loop's ``cfg.train`` (:class:`~dyna_geom.engine.TrainerConfig`).
 
 from __future__ import annotations
 
-from dataclasses import dataclass
+import inspect
+from dataclasses import dataclass, fields
 from pathlib import Path
 from typing import Any, Literal
 
 from dyna_geom.engine.trainer import TrainerConfig
+from dyna_geom.objective import LossWeights, SelfSupervisedObjective
 
 __all__ = [
     "DataConfig",
+    "DepthModelConfig",
     "LossConfig",
     "EvalConfig",
     "cpu_budget",
     "cpu_alignment",
     "smoke_budget",
 ]
+
+
+@dataclass
+class DepthModelConfig:
+    """The model fields every depth recipe shares (its ``ModelConfig`` subclasses this and adds
+    its own): the depth encoder, the pose network (:class:`~dyna_geom.nn.MotionNet`, built by
+    :func:`~dyna_geom.selfsup.builders.build_motion_net`), the decoder widths and the initial
+    depth. Defaults: Monodepth2's (ResNet-18 encoders at torchvision's width 64).
+
+    Attributes:
+        encoder_layers: depth-encoder ResNet (18, 34 or 50).
+        encoder_weights: local torchvision checkpoint for the depth encoder (nothing is
+            downloaded; ``None`` trains from scratch).
+        encoder_width: base width of the depth encoder (torchvision: 64).
+        pose_layers: MotionNet's shared pair encoder (Monodepth2's pose network: 18).
+        pose_weights: local torchvision checkpoint for it.
+        pose_width: base width of the pair encoder (torchvision: 64).
+        pose_scale: output scale of the pose head (Monodepth2: 0.01, tuned for
+            ImageNet-initialised encoders).
+        pose_translation_scale: output scale of the pose head's translation (``None``: as
+            ``pose_scale``; see :class:`~dyna_geom.nn.PoseHead`).
+        pose_init_translation: initial pose-head translation, a forward-motion prior for
+            training from scratch (Monodepth2: zero).
+        init_depth: the depth the untrained depth network starts around (``None``: the sigmoid
+            midpoint, about ``2 * min_depth``). With ``pose_init_translation`` it sets the
+            scale the self-supervised depth starts at: keep their ratio near the scene's
+            (motion per frame / typical depth) and their size such that the scene's near and
+            far depths fit inside ``[min_depth, max_depth]``.
+        decoder_channels: HR-Depth decoder channels per level (HR-Depth: 16 .. 256).
+    """
+
+    encoder_layers: int = 18
+    encoder_weights: str | None = None
+    encoder_width: int = 64
+    pose_layers: int = 18
+    pose_weights: str | None = None
+    pose_width: int = 64
+    pose_scale: float = 0.01
+    pose_translation_scale: float | None = None
+    pose_init_translation: tuple[float, float, float] = (0.0, 0.0, 0.0)
+    init_depth: float | None = None
+    decoder_channels: tuple[int, int, int, int, int] = (16, 32, 64, 128, 256)
 
 
 @dataclass
@@ -86,32 +131,48 @@ class DataConfig:
             raise ValueError(f"data.root {self.root!r} does not exist or is not a folder")
 
 
-@dataclass
-class LossConfig:
-    """The objective (paper section III-D); defaults are the paper's.
+def _objective_default(name: str) -> Any:
+    """The default of ``SelfSupervisedObjective(name=...)``: the layer's own, not restated."""
+    return inspect.signature(SelfSupervisedObjective).parameters[name].default
+
+
+@dataclass(frozen=True)
+class LossConfig(LossWeights):
+    """The objective (paper section III-D): the term weights of
+    :class:`~dyna_geom.objective.LossWeights` (inherited, with their defaults, the paper's) and
+    the settings of :class:`~dyna_geom.objective.SelfSupervisedObjective` (defaults read from
+    its signature). :func:`~dyna_geom.selfsup.builders.build_objective` builds the objective
+    from it.
 
     Attributes:
         photometric, motion_smoothness, depth_smoothness, sparsity: the weights
-            ``{1, 0.01, 0.001, 0.01}``.
-        automask: Monodepth2's auto-mask (the "Mask" ablation of Table IV).
-        validity: mask samples outside the source image / behind the camera.
+            ``{1, 0.01, 0.001, 0.01}`` (:class:`~dyna_geom.objective.LossWeights`).
+        automask: Monodepth2's auto-mask (the "Mask" ablation of Table IV; ``use_automask``).
+        validity: mask samples outside the source image / behind the camera
+            (``use_validity``).
         alpha: SSIM weight of the photometric error (0.85).
         smoothness: ``"monodepth2"`` or the paper's ``"squared"`` form.
+
+    Example:
+        >>> LossConfig(photometric=2.0).weights()
+        LossWeights(photometric=2.0, motion_smoothness=0.01, depth_smoothness=0.001, sparsity=0.01)
     """
 
-    photometric: float = 1.0
-    motion_smoothness: float = 0.01
-    depth_smoothness: float = 0.001
-    sparsity: float = 0.01
-    automask: bool = True
-    validity: bool = True
-    alpha: float = 0.85
-    smoothness: Literal["monodepth2", "squared"] = "monodepth2"
+    automask: bool = _objective_default("use_automask")
+    validity: bool = _objective_default("use_validity")
+    alpha: float = _objective_default("alpha")
+    smoothness: Literal["monodepth2", "squared"] = _objective_default("smoothness")
+
+    def weights(self) -> LossWeights:
+        """The four weights as a plain :class:`~dyna_geom.objective.LossWeights`."""
+        return LossWeights(**{f.name: getattr(self, f.name) for f in fields(LossWeights)})
 
 
 @dataclass
 class EvalConfig:
-    """The evaluation protocol (see :class:`~dyna_geom.metrics.DepthEvaluator`).
+    """The evaluation protocol (see :class:`~dyna_geom.metrics.DepthEvaluator`): the one
+    definition of the evaluation range, used by the test evaluation and by the task's
+    validation metrics (:func:`~dyna_geom.selfsup.builders.build_evaluator`).
 
     Attributes:
         protocol: ``"none"`` (synthetic: every valid pixel), ``"eigen"``, ``"eigen_benchmark"``

@@ -31,6 +31,7 @@ Convention:
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from typing import Any, Literal
@@ -54,6 +55,8 @@ from dyna_geom.losses import silog_loss
 from dyna_geom.metrics import DepthEvaluator
 from dyna_geom.nn import MotionNet, disp_to_depth
 from dyna_geom.objective import ObjectiveOutput, SelfSupervisedObjective
+from dyna_geom.selfsup.builders import build_evaluator
+from dyna_geom.selfsup.configs import EvalConfig
 from dyna_geom.warping import reproject
 
 __all__ = ["TaskConfig", "SelfSupervisedDepthTask", "split_frames"]
@@ -200,7 +203,7 @@ class SelfSupervisedDepthTask(nn.Module):
         cfg: TaskConfig,
         frame_ids: Sequence[int] = (0, -1, 1),
         test_frame_ids: Sequence[int] = (0, -1),
-        evaluator: Callable[[], DepthEvaluator] = DepthEvaluator,
+        evaluator: Callable[[], DepthEvaluator] | None = None,
     ) -> None:
         super().__init__()
         self.depth_net = depth_net
@@ -209,7 +212,7 @@ class SelfSupervisedDepthTask(nn.Module):
         self.cfg = cfg
         self.frame_ids = tuple(frame_ids)
         self.test_frame_ids = tuple(test_frame_ids)
-        self.evaluator = evaluator
+        self.evaluator = evaluator or functools.partial(build_evaluator, EvalConfig())
         self.pose_frozen = False
         self.motion_active = cfg.use_motion and cfg.motion_start_step == 0
         self.align_rotation_only = cfg.alignment_rotation_steps > 0
