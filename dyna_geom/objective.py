@@ -74,6 +74,77 @@ class ObjectiveOutput:
     warped: list[torch.Tensor] = field(default_factory=list)
 
 
+def _check_inputs(
+    image_tgt: torch.Tensor,
+    images_src: Sequence[torch.Tensor],
+    depths: Sequence[torch.Tensor],
+    disps: Sequence[torch.Tensor],
+    src_T_tgt: Sequence[torch.Tensor],
+    motions: Sequence[torch.Tensor | None] | None,
+) -> list[torch.Tensor | None]:
+    """Check the relations of :func:`self_supervised_objective`'s inputs; the motions as a list,
+    one per source (``None``: rigid)."""
+    check_bchw(image_tgt, "image_tgt", channels=3)
+    if len(images_src) == 0:
+        raise ValueError("images_src must hold at least one source frame, got none")
+    if len(src_T_tgt) != len(images_src):
+        raise ValueError(
+            f"src_T_tgt must have one pose per source: {len(src_T_tgt)} poses, {len(images_src)} sources"
+        )
+    if len(depths) == 0 or len(depths) != len(disps):
+        raise ValueError(
+            f"depths and disps must be non-empty and of equal length, got {len(depths)} and {len(disps)}"
+        )
+    out: list[torch.Tensor | None] = (
+        list(motions) if motions is not None else [None] * len(images_src)
+    )
+    if len(out) != len(images_src):
+        raise ValueError(
+            f"motions must have one entry per source: {len(out)} for {len(images_src)} sources"
+        )
+    return out
+
+
+def _photometric_at_scale(
+    image_tgt: torch.Tensor,
+    images_src: Sequence[torch.Tensor],
+    depth: torch.Tensor,
+    src_T_tgt: Sequence[torch.Tensor],
+    K: torch.Tensor,
+    motions: Sequence[torch.Tensor | None],
+    identity: torch.Tensor | None,
+    use_validity: bool,
+    alpha: float,
+) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor]]:
+    """The min-reprojection term of one scale's depth: ``(term, mask (B,1,H,W), warped)``."""
+    errors, valids, warped_all = [], [], []
+    for src, T, motion in zip(images_src, src_T_tgt, motions):
+        warped, valid = warp(src, depth, T, K, motion=motion)
+        errors.append(photometric_error(warped, image_tgt, alpha))
+        valids.append(valid)
+        warped_all.append(warped)
+    error = torch.cat(errors, 1)
+    per_pixel, mask = min_reprojection(
+        error, identity, torch.cat(valids, 1) if use_validity else None
+    )
+    if use_validity:
+        # a pixel that no source sees validly falls back to the unmasked (border-padded)
+        # minimum, so that a pose or depth that makes (almost) everything invalid cannot zero
+        # the loss and its gradient
+        seen = torch.cat(valids, 1).any(1, keepdim=True)
+        fallback, fallback_mask = min_reprojection(error, identity)
+        per_pixel = torch.where(seen, per_pixel, fallback)
+        mask = torch.where(seen, mask, fallback_mask)
+    return masked_mean(per_pixel, mask), mask, warped_all
+
+
+def _resized(image: torch.Tensor, size: tuple[int, ...] | torch.Size) -> torch.Tensor:
+    """``image`` bilinearly resized to ``size`` (``align_corners=False``); itself at that size."""
+    if image.shape[-2:] == size:
+        return image
+    return F.interpolate(image, size=size, mode="bilinear", align_corners=False)
+
+
 def self_supervised_objective(
     image_tgt: torch.Tensor,
     images_src: Sequence[torch.Tensor],
@@ -110,23 +181,7 @@ def self_supervised_objective(
     Returns:
         :class:`ObjectiveOutput`.
     """
-    check_bchw(image_tgt, "image_tgt", channels=3)
-    if len(images_src) == 0:
-        raise ValueError("images_src must hold at least one source frame, got none")
-    if len(src_T_tgt) != len(images_src):
-        raise ValueError(
-            f"src_T_tgt must have one pose per source: {len(src_T_tgt)} poses, {len(images_src)} sources"
-        )
-    if len(depths) == 0 or len(depths) != len(disps):
-        raise ValueError(
-            f"depths and disps must be non-empty and of equal length, got {len(depths)} and {len(disps)}"
-        )
-    motions = list(motions) if motions is not None else [None] * len(images_src)
-    if len(motions) != len(images_src):
-        raise ValueError(
-            f"motions must have one entry per source: {len(motions)} for {len(images_src)} sources"
-        )
-
+    motions = _check_inputs(image_tgt, images_src, depths, disps, src_T_tgt, motions)
     identity = None
     if use_automask:
         identity = torch.cat([photometric_error(src, image_tgt, alpha) for src in images_src], 1)
@@ -135,37 +190,15 @@ def self_supervised_objective(
     mask0 = torch.ones_like(image_tgt[:, :1], dtype=torch.bool)
     warped0: list[torch.Tensor] = []
     for s, (depth, disp) in enumerate(zip(depths, disps)):
-        errors, valids = [], []
-        for i, (src, T) in enumerate(zip(images_src, src_T_tgt)):
-            warped, valid = warp(src, depth, T, K, motion=motions[i])
-            errors.append(photometric_error(warped, image_tgt, alpha))
-            valids.append(valid)
-            if s == 0:
-                warped0.append(warped)
-        error = torch.cat(errors, 1)
-        per_pixel, mask = min_reprojection(
-            error, identity, torch.cat(valids, 1) if use_validity else None
+        term, mask, warped = _photometric_at_scale(
+            image_tgt, images_src, depth, src_T_tgt, K, motions, identity, use_validity, alpha
         )
-        if use_validity:
-            # a pixel that no source sees validly would leave the loss; if the network drifts to
-            # a pose/depth where (almost) nothing is valid, the loss would be ~0 with no
-            # gradient back (an attractor, seen at lr 1e-3). Such pixels fall back to the
-            # unmasked (border-padded) minimum, which points the way back.
-            seen = torch.cat(valids, 1).any(1, keepdim=True)
-            fallback, fallback_mask = min_reprojection(error, identity)
-            per_pixel = torch.where(seen, per_pixel, fallback)
-            mask = torch.where(seen, mask, fallback_mask)
-        photo_terms.append(masked_mean(per_pixel, mask))
+        photo_terms.append(term)
         if s == 0:
-            mask0 = mask
-        guide = (
-            image_tgt
-            if disp.shape[-2:] == image_tgt.shape[-2:]
-            else F.interpolate(
-                image_tgt, size=disp.shape[-2:], mode="bilinear", align_corners=False
-            )
+            mask0, warped0 = mask, warped
+        smooth = edge_aware_smoothness(
+            disp, _resized(image_tgt, disp.shape[-2:]), squared=smoothness == "squared"
         )
-        smooth = edge_aware_smoothness(disp, guide, squared=smoothness == "squared")
         smooth_terms.append(smooth / (2**s))
 
     L_p = torch.stack(photo_terms).mean()
@@ -227,10 +260,19 @@ class SelfSupervisedObjective(nn.Module):
         motions: Sequence[torch.Tensor | None] | None = None,
     ) -> ObjectiveOutput:
         return self_supervised_objective(
-            image_tgt, images_src, depths, disps, src_T_tgt, K, motions,
-            weights=self.weights, use_automask=self.use_automask, use_validity=self.use_validity,
-            alpha=self.alpha, smoothness=self.smoothness,
-        )  # fmt: skip
+            image_tgt,
+            images_src,
+            depths,
+            disps,
+            src_T_tgt,
+            K,
+            motions,
+            weights=self.weights,
+            use_automask=self.use_automask,
+            use_validity=self.use_validity,
+            alpha=self.alpha,
+            smoothness=self.smoothness,
+        )
 
     def extra_repr(self) -> str:
         return (

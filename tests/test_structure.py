@@ -20,8 +20,17 @@ from pathlib import Path
 import pytest
 
 PACKAGE = Path(__file__).resolve().parents[1] / "dyna_geom"
-DOMAIN = ("nn", "objective", "losses", "metrics", "data", "warping", "geometry", "alignment",
-          "selfsup")  # fmt: skip
+DOMAIN = (
+    "nn",
+    "objective",
+    "losses",
+    "metrics",
+    "data",
+    "warping",
+    "geometry",
+    "alignment",
+    "selfsup",
+)
 MAX_FUNCTION_LINES = 80
 
 
@@ -182,7 +191,6 @@ def _code_lines(node: ast.FunctionDef | ast.AsyncFunctionDef) -> int:
     return lines
 
 
-@pytest.mark.xfail(strict=True, reason="issue 13: predict, export_onnx and four others to split")
 def test_function_sizes() -> None:
     long = []
     for name, path in MODULES.items():

@@ -204,98 +204,26 @@ def sample_scene(rng: np.random.Generator, bank: TextureBank | None = None) -> S
     road_left = -1.75 - _LANE
     road_right = 1.75 + (2.3 if parking else 0.3)
     facade_x = np.array([max(road_left - u(1.0, 3.0), -8.0), road_right + u(0.5, 3.0)])
-
     backdrop_z = u(50.0, 68.0)
-    edges, heights, ftex, ftint = [], [], [], []
     facade_tex_choices = np.array([tex["brick"], tex["moon"], tex["brick"], tex["gravel"]])
-    for _side in range(2):
-        zs = [-40.0]
-        while zs[-1] < backdrop_z + 5:
-            zs.append(zs[-1] + u(6.0, 20.0))
-        n = len(zs) - 1
-        h = u(3.5, 12.0, n) * (rng.random(n) > 0.15)
-        edges.append(np.asarray(zs))
-        heights.append(h)
-        ftex.append(facade_tex_choices[rng.integers(0, 4, n)])
-        ftint.append(
-            np.stack([_palette(rng, _FACADE_COLOURS[j], 0.08) for j in rng.integers(0, 6, n)])
-        )
+    edges, heights, ftex, ftint = _sample_facades(rng, backdrop_z, facade_tex_choices)
 
-    boxes: list[tuple[np.ndarray, np.ndarray, np.ndarray, int, int, np.ndarray]] = []
-
-    def car_colour() -> np.ndarray:
-        return _palette(rng, _CAR_COLOURS[int(rng.integers(0, len(_CAR_COLOURS)))], 0.06)
-
-    def car_tex() -> int:
-        return int(rng.choice([tex["camera"], tex["moon"], tex["gravel"]]))
-
-    def add(centre_xz: tuple[float, float], size: np.ndarray, vel: np.ndarray, kind: int,
-            t: int, tint: np.ndarray, lift: float = 0.15) -> None:  # fmt: skip
-        w, hgt, ln = size
-        lo = np.array([centre_xz[0] - w / 2, -lift - hgt, centre_xz[1] - ln / 2])
-        hi = np.array([centre_xz[0] + w / 2, -lift, centre_xz[1] + ln / 2])
-        boxes.append((lo, hi, vel, kind, t, tint))
-
-    def car_size() -> np.ndarray:
-        if rng.random() < 0.2:  # van
-            return np.array([u(1.9, 2.1), u(1.9, 2.5), u(4.8, 5.8)])
-        return np.array([u(1.6, 1.9), u(1.3, 1.6), u(3.8, 4.6)])
-
+    boxes = _BoxSampler(rng, tex)
     if parking:
-        z = -15.0 + u(0, 5)
-        while z < backdrop_z - 5:
-            size = car_size()
-            if rng.random() < 0.7:
-                add(
-                    (1.75 + 0.25 + size[0] / 2, z),
-                    size,
-                    np.zeros(3),
-                    PARKED,
-                    car_tex(),
-                    car_colour(),
-                )
-            z += size[2] + u(0.8, 5.0)
-    for side_x in (road_left - 0.4, road_right + 0.4):
-        z = u(-10, 10)
-        while z < backdrop_z - 5:
-            add((side_x, z), np.array([0.15, u(3.0, 5.0), 0.15]), np.zeros(3), POLE,
-                tex["gravel"], _palette(rng, (0.35, 0.35, 0.37), 0.05), lift=0.0)  # fmt: skip
-            z += u(10.0, 25.0)
+        boxes.parked_cars(backdrop_z)
+    boxes.poles((road_left - 0.4, road_right + 0.4), backdrop_z)
+    boxes.moving(cam_x, cam_vel)
+    lo, hi, vel, kinds, btex, btint = (np.array(v) for v in zip(*boxes.boxes, strict=True))
 
-    n_moving = int(rng.integers(1, 5))
-    own_lane_free = True
-    for _ in range(n_moving):
-        kind = int(rng.choice([ONCOMING, CROSSING, COMOVING], p=[0.35, 0.25, 0.40]))
-        if kind == ONCOMING:
-            size = car_size()
-            vel = np.array([0.0, 0.0, -u(0.4, 1.5)])
-            add((-_LANE + u(-0.3, 0.3), u(8.0, 45.0)), size, vel, kind, car_tex(), car_colour())
-        elif kind == CROSSING:
-            direction = 1.0 if rng.random() < 0.5 else -1.0
-            if rng.random() < 0.3:  # cyclist
-                size = np.array([1.8, u(1.6, 1.8), 0.6])
-                vel = np.array([direction * u(0.3, 0.6), 0.0, 0.0])
-                lift = 0.0
-            else:  # a car driving across (long axis along x)
-                s = car_size()
-                size = np.array([s[2], s[1], s[0]])
-                vel = np.array([direction * u(0.4, 1.0), 0.0, 0.0])
-                lift = 0.15
-            add((u(-5.0, 3.0), u(12.0, 35.0)), size, vel, kind, car_tex(), car_colour(), lift)
-        else:
-            size = car_size()
-            if own_lane_free:
-                x, z = cam_x + u(-0.3, 0.3), u(5.0, 18.0)
-                own_lane_free = False
-            else:
-                x, z = -_LANE + u(-0.3, 0.3), u(4.0, 20.0)
-            add((x, z), size, cam_vel.copy(), kind, car_tex(), car_colour())
-
-    lo, hi, vel, kinds, btex, btint = (np.array(v) for v in zip(*boxes, strict=True))
     sun_el = u(0.3, 1.2)
     sun_az = u(-math.pi, math.pi)
-    sun = np.array([math.cos(sun_el) * math.sin(sun_az), -math.sin(sun_el),
-                    math.cos(sun_el) * math.cos(sun_az)])  # fmt: skip
+    sun = np.array(
+        [
+            math.cos(sun_el) * math.sin(sun_az),
+            -math.sin(sun_el),
+            math.cos(sun_el) * math.cos(sun_az),
+        ]
+    )
     cast = 1.0 + rng.uniform(-0.05, 0.05, 3)
     return Scene(
         cam_pos0=cam_pos0,
@@ -321,20 +249,137 @@ def sample_scene(rng: np.random.Generator, bank: TextureBank | None = None) -> S
         kind=kinds.astype(np.int64),
         box_tex=btex.astype(np.int64),
         box_tint=btint * cast,
-        ground_tint=np.stack(
-            [
-                _palette(rng, (0.33, 0.33, 0.35), 0.04),
-                _palette(rng, (0.62, 0.58, 0.52), 0.06),
-                _palette(rng, (0.30, 0.48, 0.20), 0.06),
-            ]  # fmt: skip
-        )
-        * cast,
+        ground_tint=np.stack([_palette(rng, c, s) for c, s in _GROUND_COLOURS]) * cast,
         sun=sun,
         ambient=u(0.45, 0.65),
         exposure=u(0.85, 1.15),
         sky_horizon=_palette(rng, (0.80, 0.85, 0.90), 0.05),
         sky_zenith=_palette(rng, (0.35, 0.55, 0.85), 0.08),
     )
+
+
+# the ground's three materials (road, pavement, verge): base colour and spread
+_GROUND_COLOURS = (
+    ((0.33, 0.33, 0.35), 0.04),
+    ((0.62, 0.58, 0.52), 0.06),
+    ((0.30, 0.48, 0.20), 0.06),
+)
+
+
+def _sample_facades(
+    rng: np.random.Generator, backdrop_z: float, tex_choices: np.ndarray
+) -> tuple[list[np.ndarray], list[np.ndarray], list[np.ndarray], list[np.ndarray]]:
+    """The two facade rows (left, right): segment edges along z, heights (0: a gap), texture
+    ids and tints."""
+    edges, heights, ftex, ftint = [], [], [], []
+    for _side in range(2):
+        zs = [-40.0]
+        while zs[-1] < backdrop_z + 5:
+            zs.append(zs[-1] + rng.uniform(6.0, 20.0))
+        n = len(zs) - 1
+        h = rng.uniform(3.5, 12.0, n) * (rng.random(n) > 0.15)
+        edges.append(np.asarray(zs))
+        heights.append(h)
+        ftex.append(tex_choices[rng.integers(0, 4, n)])
+        ftint.append(
+            np.stack([_palette(rng, _FACADE_COLOURS[j], 0.08) for j in rng.integers(0, 6, n)])
+        )
+    return edges, heights, ftex, ftint
+
+
+class _BoxSampler:
+    """The scene's boxes (parked cars, poles, moving objects), drawn from ``rng`` in order."""
+
+    def __init__(self, rng: np.random.Generator, tex: dict[str, int]) -> None:
+        self.rng, self.tex = rng, tex
+        self.boxes: list[tuple[np.ndarray, np.ndarray, np.ndarray, int, int, np.ndarray]] = []
+
+    def car_colour(self) -> np.ndarray:
+        return _palette(self.rng, _CAR_COLOURS[int(self.rng.integers(0, len(_CAR_COLOURS)))], 0.06)
+
+    def car_tex(self) -> int:
+        return int(self.rng.choice([self.tex["camera"], self.tex["moon"], self.tex["gravel"]]))
+
+    def car_size(self) -> np.ndarray:
+        u = self.rng.uniform
+        if self.rng.random() < 0.2:  # van
+            return np.array([u(1.9, 2.1), u(1.9, 2.5), u(4.8, 5.8)])
+        return np.array([u(1.6, 1.9), u(1.3, 1.6), u(3.8, 4.6)])
+
+    def add(
+        self,
+        centre_xz: tuple[float, float],
+        size: np.ndarray,
+        vel: np.ndarray,
+        kind: int,
+        tex: int,
+        tint: np.ndarray,
+        lift: float = 0.15,
+    ) -> None:
+        w, hgt, ln = size
+        lo = np.array([centre_xz[0] - w / 2, -lift - hgt, centre_xz[1] - ln / 2])
+        hi = np.array([centre_xz[0] + w / 2, -lift, centre_xz[1] + ln / 2])
+        self.boxes.append((lo, hi, vel, kind, tex, tint))
+
+    def parked_cars(self, backdrop_z: float) -> None:
+        """A row of parked cars along the right kerb (70 % of the slots taken)."""
+        u = self.rng.uniform
+        z = -15.0 + u(0, 5)
+        while z < backdrop_z - 5:
+            size = self.car_size()
+            if self.rng.random() < 0.7:
+                centre = (1.75 + 0.25 + size[0] / 2, z)
+                self.add(centre, size, np.zeros(3), PARKED, self.car_tex(), self.car_colour())
+            z += size[2] + u(0.8, 5.0)
+
+    def poles(self, xs: tuple[float, float], backdrop_z: float) -> None:
+        """Poles along both sides of the road."""
+        u = self.rng.uniform
+        for side_x in xs:
+            z = u(-10, 10)
+            while z < backdrop_z - 5:
+                size = np.array([0.15, u(3.0, 5.0), 0.15])
+                tint = _palette(self.rng, (0.35, 0.35, 0.37), 0.05)
+                self.add((side_x, z), size, np.zeros(3), POLE, self.tex["gravel"], tint, lift=0.0)
+                z += u(10.0, 25.0)
+
+    def moving(self, cam_x: float, cam_vel: np.ndarray) -> None:
+        """One to four moving objects: oncoming, crossing (cars, cyclists) or co-moving (the
+        first of these in the camera's own lane)."""
+        rng, u = self.rng, self.rng.uniform
+        own_lane_free = True
+        for _ in range(int(rng.integers(1, 5))):
+            kind = int(rng.choice([ONCOMING, CROSSING, COMOVING], p=[0.35, 0.25, 0.40]))
+            if kind == ONCOMING:
+                size = self.car_size()
+                vel = np.array([0.0, 0.0, -u(0.4, 1.5)])
+                centre = (-_LANE + u(-0.3, 0.3), u(8.0, 45.0))
+                self.add(centre, size, vel, kind, self.car_tex(), self.car_colour())
+            elif kind == CROSSING:
+                self._crossing()
+            else:
+                size = self.car_size()
+                if own_lane_free:
+                    x, z = cam_x + u(-0.3, 0.3), u(5.0, 18.0)
+                    own_lane_free = False
+                else:
+                    x, z = -_LANE + u(-0.3, 0.3), u(4.0, 20.0)
+                self.add((x, z), size, cam_vel.copy(), kind, self.car_tex(), self.car_colour())
+
+    def _crossing(self) -> None:
+        rng, u = self.rng, self.rng.uniform
+        direction = 1.0 if rng.random() < 0.5 else -1.0
+        if rng.random() < 0.3:  # cyclist
+            size = np.array([1.8, u(1.6, 1.8), 0.6])
+            vel = np.array([direction * u(0.3, 0.6), 0.0, 0.0])
+            lift = 0.0
+        else:  # a car driving across (long axis along x)
+            s = self.car_size()
+            size = np.array([s[2], s[1], s[0]])
+            vel = np.array([direction * u(0.4, 1.0), 0.0, 0.0])
+            lift = 0.15
+        centre = (u(-5.0, 3.0), u(12.0, 35.0))
+        self.add(centre, size, vel, CROSSING, self.car_tex(), self.car_colour(), lift)
 
 
 # texel size (metres) of each surface family
@@ -402,55 +447,14 @@ def render_frame(
         tg = -oy / dy
         m = (dy > 1e-6) & (tg < best)
         best[m], surf[m] = tg[m], _GROUND
-        # facades
-        for side, code in ((0, _FACADE_L), (1, _FACADE_R)):
-            tf = (np.float32(scene.facade_x[side]) - ox) / dx
-            ok = (tf > 0) & (tf < best)
-            if not ok.any():
-                continue
-            idx = np.nonzero(ok)[0]
-            tfi = tf[idx]
-            zh = oz + tfi * dz[idx]
-            yh = oy + tfi * dy[idx]
-            edges = scene.facade_edges[side]
-            seg = np.clip(np.searchsorted(edges, zh) - 1, 0, len(edges) - 2)
-            hit = (
-                (zh >= edges[0]) & (zh < scene.backdrop_z) & (yh >= -scene.facade_height[side][seg])
-            )
-            idx = idx[hit]
-            best[idx], surf[idx], aux[idx] = tfi[hit], code, seg[hit]
+        _hit_facades(scene, (ox, oy, oz), d, best, surf, aux)
         # backdrop z = backdrop_z
         tb = (np.float32(scene.backdrop_z) - oz) / dz
         m = (dz > 1e-6) & (tb < best) & (oy + tb * dy >= -scene.backdrop_height)
         best[m], surf[m] = tb[m], _BACKDROP
         # boxes, each only inside its projected bounding rectangle
-        bmin = scene.box_min + k * scene.box_vel
-        bmax = scene.box_max + k * scene.box_vel
-        Rt = R.T
         pix = np.arange(n).reshape(height, width)
-        for i in range(len(bmin)):
-            roi = _box_roi(bmin[i], bmax[i], Rt, o, K, height, width)
-            if roi is None:
-                continue
-            v0, v1, u0, u1 = roi
-            idx = pix[v0:v1, u0:u1].ravel()
-            tnear = np.full(idx.size, -np.inf, np.float32)
-            tfar = np.full(idx.size, np.inf, np.float32)
-            axis = np.zeros(idx.size, np.int64)
-            for a, (oa, da) in enumerate(((ox, dx), (oy, dy), (oz, dz))):
-                dai = da[idx]
-                inv = np.float32(1.0) / dai
-                t1 = (np.float32(bmin[i, a]) - oa) * inv
-                t2 = (np.float32(bmax[i, a]) - oa) * inv
-                lo = np.minimum(t1, t2)
-                hi = np.maximum(t1, t2)
-                upd = lo > tnear
-                axis[upd] = a
-                tnear = np.where(upd, lo, tnear)
-                tfar = np.minimum(tfar, hi)
-            hit = (tnear <= tfar) & (tnear > 0) & (tnear < best[idx])
-            idx, tnear, axis = idx[hit], tnear[hit], axis[hit]
-            best[idx], surf[idx], aux[idx] = tnear, _BOX + i, axis
+        _hit_boxes(scene, k, R, o, K, pix, (ox, oy, oz), d, best, surf, aux)
 
     image = _shade(scene, k, bank, d, (ox, oy, oz), best, surf, aux, K)
     sky = surf == _SKY
@@ -461,6 +465,78 @@ def render_frame(
         depth=depth.reshape(height, width),
         instance=instance.reshape(height, width),
     )
+
+
+def _hit_facades(
+    scene: Scene,
+    origin: tuple[np.float32, ...],
+    d: np.ndarray,
+    best: np.ndarray,
+    surf: np.ndarray,
+    aux: np.ndarray,
+) -> None:
+    """Intersect the rays ``d`` (3, N) with the two facade planes; where nearer than ``best``,
+    update ``best``, ``surf`` and ``aux`` (the facade segment) in place."""
+    ox, oy, oz = origin
+    dx, dy, dz = d
+    for side, code in ((0, _FACADE_L), (1, _FACADE_R)):
+        tf = (np.float32(scene.facade_x[side]) - ox) / dx
+        ok = (tf > 0) & (tf < best)
+        if not ok.any():
+            continue
+        idx = np.nonzero(ok)[0]
+        tfi = tf[idx]
+        zh = oz + tfi * dz[idx]
+        yh = oy + tfi * dy[idx]
+        edges = scene.facade_edges[side]
+        seg = np.clip(np.searchsorted(edges, zh) - 1, 0, len(edges) - 2)
+        hit = (zh >= edges[0]) & (zh < scene.backdrop_z) & (yh >= -scene.facade_height[side][seg])
+        idx = idx[hit]
+        best[idx], surf[idx], aux[idx] = tfi[hit], code, seg[hit]
+
+
+def _hit_boxes(
+    scene: Scene,
+    k: int,
+    R: np.ndarray,
+    o: np.ndarray,
+    K: np.ndarray,
+    pix: np.ndarray,
+    origin: tuple[np.float32, ...],
+    d: np.ndarray,
+    best: np.ndarray,
+    surf: np.ndarray,
+    aux: np.ndarray,
+) -> None:
+    """Intersect the rays with the boxes at frame ``k`` (slab test), each only inside its
+    projected bounding rectangle; where nearer than ``best``, update ``best``, ``surf`` (box
+    code) and ``aux`` (the axis of the face hit) in place."""
+    height, width = pix.shape
+    bmin = scene.box_min + k * scene.box_vel
+    bmax = scene.box_max + k * scene.box_vel
+    Rt = R.T
+    for i in range(len(bmin)):
+        roi = _box_roi(bmin[i], bmax[i], Rt, o, K, height, width)
+        if roi is None:
+            continue
+        v0, v1, u0, u1 = roi
+        idx = pix[v0:v1, u0:u1].ravel()
+        tnear = np.full(idx.size, -np.inf, np.float32)
+        tfar = np.full(idx.size, np.inf, np.float32)
+        axis = np.zeros(idx.size, np.int64)
+        for a, (oa, da) in enumerate(zip(origin, d)):
+            inv = np.float32(1.0) / da[idx]
+            t1 = (np.float32(bmin[i, a]) - oa) * inv
+            t2 = (np.float32(bmax[i, a]) - oa) * inv
+            lo = np.minimum(t1, t2)
+            hi = np.maximum(t1, t2)
+            upd = lo > tnear
+            axis[upd] = a
+            tnear = np.where(upd, lo, tnear)
+            tfar = np.minimum(tfar, hi)
+        hit = (tnear <= tfar) & (tnear > 0) & (tnear < best[idx])
+        idx, tnear, axis = idx[hit], tnear[hit], axis[hit]
+        best[idx], surf[idx], aux[idx] = tnear, _BOX + i, axis
 
 
 def _box_roi(
@@ -493,12 +569,21 @@ def _materials(scene: Scene, k: int, bank: TextureBank) -> dict[str, np.ndarray]
     """Per-material tables: ground (road, sidewalk, verge), facade segments, backdrop, boxes."""
     n_l, n_r, n_b = len(scene.facade_height[0]), len(scene.facade_height[1]), len(scene.box_min)
     ground_tex = [bank.index("gravel"), bank.index("moon"), bank.index("grass")]
-    tex = np.concatenate([ground_tex, scene.facade_tex[0], scene.facade_tex[1], [scene.backdrop_tex],
-                          scene.box_tex]).astype(np.int64)  # fmt: skip
-    tint = np.concatenate([scene.ground_tint, scene.facade_tint[0], scene.facade_tint[1],
-                           scene.backdrop_tint[None], scene.box_tint]).astype(np.float32)  # fmt: skip
-    texel = np.concatenate([np.full(3, _TEXEL_GROUND), np.full(n_l + n_r + 1, _TEXEL_FACADE),
-                            np.full(n_b, _TEXEL_BOX)]).astype(np.float32)  # fmt: skip
+    tex = np.concatenate(
+        [ground_tex, scene.facade_tex[0], scene.facade_tex[1], [scene.backdrop_tex], scene.box_tex]
+    ).astype(np.int64)
+    tint = np.concatenate(
+        [
+            scene.ground_tint,
+            scene.facade_tint[0],
+            scene.facade_tint[1],
+            scene.backdrop_tint[None],
+            scene.box_tint,
+        ]
+    ).astype(np.float32)
+    texel = np.concatenate(
+        [np.full(3, _TEXEL_GROUND), np.full(n_l + n_r + 1, _TEXEL_FACADE), np.full(n_b, _TEXEL_BOX)]
+    ).astype(np.float32)
     offset = np.zeros((len(tex), 3), np.float32)
     offset[len(tex) - n_b :] = scene.box_min + k * scene.box_vel
     # per surface code: first material id and the plane's normal axis (-1: per pixel, boxes)

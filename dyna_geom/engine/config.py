@@ -264,103 +264,137 @@ def _parse_text(text: str) -> Any:
 def _coerce_inner(value: Any, annotation: Any) -> Any:
     if annotation is Any or annotation is None:
         return _parse_text(value) if isinstance(value, str) else value
-    origin = get_origin(annotation)
-    args = get_args(annotation)
-
     if _is_union(annotation):
-        allows_none = type(None) in args
-        if value is None or (
-            allows_none and isinstance(value, str) and value.strip().lower() in _NONE_WORDS
-        ):
-            if allows_none:
-                return None
-            raise ValueError("None is not allowed")
-        errors = []
-        for arg in args:
-            if arg is type(None):
-                continue
-            try:
-                return _coerce_inner(value, arg)
-            except (ValueError, TypeError) as err:
-                errors.append(str(err))
-        raise ValueError("; ".join(e for e in errors if e))
-
+        return _coerce_union(value, get_args(annotation))
+    origin = get_origin(annotation)
     if origin is Literal:
-        for choice in args:
-            try:
-                candidate = _coerce_inner(value, type(choice))
-            except (ValueError, TypeError):
-                continue
-            if candidate == choice:
-                return choice
-        raise ValueError("choose from " + ", ".join(repr(a) for a in args))
-
-    if annotation is bool:
-        if isinstance(value, bool):
-            return value
-        if isinstance(value, int) and value in (0, 1):
-            return bool(value)
-        if isinstance(value, str):
-            word = value.strip().lower()
-            if word in _TRUE_WORDS:
-                return True
-            if word in _FALSE_WORDS:
-                return False
-        raise ValueError("not a boolean")
-    if annotation is int:
-        if isinstance(value, bool):
-            raise ValueError("not an integer")
-        if isinstance(value, int):
-            return value
-        if isinstance(value, float) and value.is_integer():
-            return int(value)
-        if isinstance(value, str):
-            return int(value.strip().replace("_", ""))
-        raise ValueError("not an integer")
-    if annotation is float:
-        if isinstance(value, bool):
-            raise ValueError("not a number")
-        if isinstance(value, (int, float)):
-            return float(value)
-        if isinstance(value, str):
-            return float(value.strip())
-        raise ValueError("not a number")
-    if annotation is str:
-        if isinstance(value, str):
-            text = value
-            if len(text) >= 2 and text[0] == text[-1] and text[0] in "'\"":
-                text = text[1:-1]
-            return text
-        if isinstance(value, (int, float)) and not isinstance(value, bool):
-            return str(value)
-        raise ValueError("not a string")
-    if annotation in (pathlib.Path, pathlib.PurePath):
-        if isinstance(value, (str, pathlib.PurePath)):
-            return pathlib.Path(value)
-        raise ValueError("not a path")
-
+        return _coerce_literal(value, get_args(annotation))
+    scalar = _SCALARS.get(annotation)
+    if scalar is not None:
+        return scalar(value)
     if origin in (tuple, list) or annotation in (tuple, list):
-        items = _as_sequence(value)
-        container = tuple if (origin or annotation) is tuple else list
-        if not args:
-            return container(items)
-        if container is tuple and not (len(args) == 2 and args[1] is Ellipsis):
-            if len(items) != len(args):
-                raise ValueError(f"need exactly {len(args)} items, got {len(items)}")
-            return tuple(_coerce_inner(v, a) for v, a in zip(items, args))
-        return container(_coerce_inner(v, args[0]) for v in items)
+        return _coerce_sequence(value, origin or annotation, get_args(annotation))
     if origin is dict or annotation is dict:
-        data = _parse_text(value) if isinstance(value, str) else value
-        if not isinstance(data, Mapping):
-            raise ValueError("not a mapping")
-        if len(args) == 2:
-            return {_coerce_inner(k, args[0]): _coerce_inner(v, args[1]) for k, v in data.items()}
-        return dict(data)
+        return _coerce_mapping(value, get_args(annotation))
     if isinstance(annotation, type) and dataclasses.is_dataclass(annotation):
         if isinstance(value, annotation):
             return value
         raise ValueError("a config section cannot be set to a single value; set its keys")
     return value
+
+
+def _coerce_union(value: Any, args: tuple[Any, ...]) -> Any:
+    allows_none = type(None) in args
+    if value is None or (
+        allows_none and isinstance(value, str) and value.strip().lower() in _NONE_WORDS
+    ):
+        if allows_none:
+            return None
+        raise ValueError("None is not allowed")
+    errors = []
+    for arg in args:
+        if arg is type(None):
+            continue
+        try:
+            return _coerce_inner(value, arg)
+        except (ValueError, TypeError) as err:
+            errors.append(str(err))
+    raise ValueError("; ".join(e for e in errors if e))
+
+
+def _coerce_literal(value: Any, choices: tuple[Any, ...]) -> Any:
+    for choice in choices:
+        try:
+            candidate = _coerce_inner(value, type(choice))
+        except (ValueError, TypeError):
+            continue
+        if candidate == choice:
+            return choice
+    raise ValueError("choose from " + ", ".join(repr(a) for a in choices))
+
+
+def _coerce_bool(value: Any) -> bool:
+    if isinstance(value, bool):
+        return value
+    if isinstance(value, int) and value in (0, 1):
+        return bool(value)
+    if isinstance(value, str):
+        word = value.strip().lower()
+        if word in _TRUE_WORDS:
+            return True
+        if word in _FALSE_WORDS:
+            return False
+    raise ValueError("not a boolean")
+
+
+def _coerce_int(value: Any) -> int:
+    if isinstance(value, bool):
+        raise ValueError("not an integer")
+    if isinstance(value, int):
+        return value
+    if isinstance(value, float) and value.is_integer():
+        return int(value)
+    if isinstance(value, str):
+        return int(value.strip().replace("_", ""))
+    raise ValueError("not an integer")
+
+
+def _coerce_float(value: Any) -> float:
+    if isinstance(value, bool):
+        raise ValueError("not a number")
+    if isinstance(value, (int, float)):
+        return float(value)
+    if isinstance(value, str):
+        return float(value.strip())
+    raise ValueError("not a number")
+
+
+def _coerce_str(value: Any) -> str:
+    if isinstance(value, str):
+        text = value
+        if len(text) >= 2 and text[0] == text[-1] and text[0] in "'\"":
+            text = text[1:-1]
+        return text
+    if isinstance(value, (int, float)) and not isinstance(value, bool):
+        return str(value)
+    raise ValueError("not a string")
+
+
+def _coerce_path(value: Any) -> pathlib.Path:
+    if isinstance(value, (str, pathlib.PurePath)):
+        return pathlib.Path(value)
+    raise ValueError("not a path")
+
+
+_SCALARS: dict[Any, Callable[[Any], Any]] = {
+    bool: _coerce_bool,
+    int: _coerce_int,
+    float: _coerce_float,
+    str: _coerce_str,
+    pathlib.Path: _coerce_path,
+    pathlib.PurePath: _coerce_path,
+}
+
+
+def _coerce_sequence(value: Any, kind: Any, args: tuple[Any, ...]) -> Any:
+    items = _as_sequence(value)
+    container = tuple if kind is tuple else list
+    if not args:
+        return container(items)
+    if container is tuple and not (len(args) == 2 and args[1] is Ellipsis):
+        if len(items) != len(args):
+            raise ValueError(f"need exactly {len(args)} items, got {len(items)}")
+        return tuple(_coerce_inner(v, a) for v, a in zip(items, args))
+    return container(_coerce_inner(v, args[0]) for v in items)
+
+
+def _coerce_mapping(value: Any, args: tuple[Any, ...]) -> dict[Any, Any]:
+    data = _parse_text(value) if isinstance(value, str) else value
+    if not isinstance(data, Mapping):
+        raise ValueError("not a mapping")
+    if len(args) == 2:
+        return {_coerce_inner(k, args[0]): _coerce_inner(v, args[1]) for k, v in data.items()}
+    return dict(data)
 
 
 def _as_sequence(value: Any) -> list[Any]:

@@ -33,7 +33,13 @@ from torch import nn
 from dyna_geom.data import SyntheticScenes
 from dyna_geom.selfsup.predict import CameraModel, is_multi_frame
 
-__all__ = ["InferenceGraph", "export_onnx"]
+__all__ = [
+    "InferenceGraph",
+    "export_onnx",
+    "export_graph",
+    "verify_export",
+    "describe_export",
+]
 
 
 class InferenceGraph(nn.Module):
@@ -94,7 +100,8 @@ def export_onnx(
     rtol: float = 1e-3,
     atol: float = 1e-5,
 ) -> dict[str, Any]:
-    """Export the inference graph to ONNX and check it with onnxruntime against PyTorch.
+    """Export the inference graph to ONNX, check it with onnxruntime against PyTorch and
+    document it: :func:`export_graph`, :func:`verify_export`, :func:`describe_export`.
 
     Args:
         task: a trained task (moved to the CPU, eval mode).
@@ -113,33 +120,66 @@ def export_onnx(
         raise ValueError(
             f"--opset must be >= 16 (grid_sample of the deformable attention), got {opset}"
         )
-    import onnx
-    import onnxruntime as ort
-
     H, W = int(cfg.data.height), int(cfg.data.width)
     task = task.cpu().eval()
-    multi = is_multi_frame(task)
-    graph = InferenceGraph(task, multi, (H, W)).eval()
+    graph = InferenceGraph(task, is_multi_frame(task), (H, W)).eval()
     out = Path(output)
     out.parent.mkdir(parents=True, exist_ok=True)
     gen = torch.Generator().manual_seed(0)
-    rand = (torch.rand(1, 3, H, W, generator=gen), torch.rand(1, 3, H, W, generator=gen),
-            CameraModel().at((H, W), (H, W)))  # fmt: skip
-    real = _synthetic_pair(cfg, (H, W))
-    names = ["image_tgt", "image_prev", "K"] if multi else ["image_tgt"]
-    args = rand if multi else rand[:1]
-    large = sum(p.numel() * p.element_size() for p in task.parameters()) > 1.5 * 2**30
-    used, notes = exporter, []
+    rand = (
+        torch.rand(1, 3, H, W, generator=gen),
+        torch.rand(1, 3, H, W, generator=gen),
+        CameraModel().at((H, W), (H, W)),
+    )
+    inputs = {"random": rand, "real (synthetic scene)": _synthetic_pair(cfg, (H, W))}
     t0 = time.perf_counter()
+    used, notes = export_graph(graph, rand, out, opset, exporter)
+    export_s = time.perf_counter() - t0
+    checks = verify_export(graph, out, inputs, rtol, atol)
+    doc = describe_export(graph, out, used, (H, W), checks, rtol, atol)
+    doc.update(export_seconds=export_s, notes=notes)
+    out.with_name(out.name + ".json").write_text(json.dumps(doc, indent=2))
+    return doc
+
+
+def _input_names(graph: InferenceGraph) -> list[str]:
+    return ["image_tgt", "image_prev", "K"] if graph.multi_frame else ["image_tgt"]
+
+
+def _opset_of(model: Any) -> int:
+    return max(o.version for o in model.opset_import if o.domain in ("", "ai.onnx"))
+
+
+def export_graph(
+    graph: InferenceGraph,
+    example: tuple[torch.Tensor, ...],
+    out: Path,
+    opset: int,
+    exporter: Literal["dynamo", "legacy"] = "dynamo",
+) -> tuple[str, list[str]]:
+    """Write ``graph`` to ``out`` as ONNX with the dynamo exporter (falling back to the legacy
+    one if it fails or gives another opset) or the legacy one. ``example``: ``(image_tgt,
+    image_prev, K)``, of which a single-frame graph takes the first. Returns the exporter used
+    and notes on any fallback."""
+    import onnx
+
+    names = _input_names(graph)
+    args = example[: len(names)]
+    large = sum(p.numel() * p.element_size() for p in graph.parameters()) > 1.5 * 2**30
+    used, notes = exporter, []
+    common: dict[str, Any] = {
+        "input_names": names,
+        "output_names": ["depth"],
+        "opset_version": opset,
+    }
     with warnings.catch_warnings():  # the exporters' tracer/deprecation chatter
         warnings.simplefilter("ignore")
         if exporter == "dynamo":
             try:
-                torch.onnx.export(graph, args, str(out), input_names=names, output_names=["depth"],
-                                  opset_version=opset, dynamo=True, external_data=large,
-                                  verbose=False)  # fmt: skip
-                got = max(o.version for o in onnx.load(str(out), load_external_data=False).opset_import
-                          if o.domain in ("", "ai.onnx"))  # fmt: skip
+                torch.onnx.export(
+                    graph, args, str(out), dynamo=True, external_data=large, verbose=False, **common
+                )
+                got = _opset_of(onnx.load(str(out), load_external_data=False))
                 if got != opset:
                     notes.append(
                         f"dynamo exporter produced opset {got}, not {opset}: legacy exporter used"
@@ -151,54 +191,86 @@ def export_onnx(
                 )
                 used = "legacy"
         if used == "legacy":
-            for extra in (out.with_name(out.name + ".data"),):
-                extra.unlink(missing_ok=True)
-            torch.onnx.export(graph, args, str(out), input_names=names, output_names=["depth"],
-                              opset_version=opset, dynamo=False, do_constant_folding=True)  # fmt: skip
-    export_s = time.perf_counter() - t0
-    model = onnx.load(str(out))
+            out.with_name(out.name + ".data").unlink(missing_ok=True)
+            torch.onnx.export(
+                graph, args, str(out), dynamo=False, do_constant_folding=True, **common
+            )
+    return used, notes
+
+
+def verify_export(
+    graph: InferenceGraph,
+    out: Path,
+    inputs: dict[str, tuple[torch.Tensor, ...]],
+    rtol: float = 1e-3,
+    atol: float = 1e-5,
+) -> dict[str, dict[str, float]]:
+    """Check the ONNX file ``out`` (``onnx.checker``) and run it with onnxruntime against
+    ``graph`` on each labelled input: per label the max abs error, the max abs depth and
+    ``passed`` (``max_abs_error <= atol + rtol * max_abs_depth`` and finite)."""
+    import onnx
+    import onnxruntime as ort
+
     onnx.checker.check_model(str(out))
-    opset_got = max(o.version for o in model.opset_import if o.domain in ("", "ai.onnx"))
     session = ort.InferenceSession(str(out), providers=["CPUExecutionProvider"])
+    names = _input_names(graph)
     checks: dict[str, dict[str, float]] = {}
-    passed = True
-    for label, inputs in (("random", rand), ("real (synthetic scene)", real)):
-        feed = dict(zip(names, (t.numpy() for t in inputs)))
+    for label, tensors in inputs.items():
+        feed = dict(zip(names, (t.numpy() for t in tensors)))
         with torch.no_grad():
-            ref = graph(*inputs[: len(names)]).numpy()
-        got_depth = session.run(["depth"], feed)[0]
-        max_err = float(np.abs(got_depth - ref).max())
+            ref = graph(*tensors[: len(names)]).numpy()
+        got = session.run(["depth"], feed)[0]
+        max_err = float(np.abs(got - ref).max())
         scale = float(np.abs(ref).max())
-        ok = bool(np.isfinite(got_depth).all()) and max_err <= atol + rtol * scale
-        passed &= ok
+        ok = bool(np.isfinite(got).all()) and max_err <= atol + rtol * scale
         checks[label] = {"max_abs_error": max_err, "max_abs_depth": scale, "passed": ok}
+    return checks
+
+
+def describe_export(
+    graph: InferenceGraph,
+    out: Path,
+    exporter: str,
+    network_hw: tuple[int, int],
+    checks: dict[str, dict[str, float]],
+    rtol: float = 1e-3,
+    atol: float = 1e-5,
+) -> dict[str, Any]:
+    """The documentation of an exported graph: inputs, output, expected intrinsics, the
+    verification of :func:`verify_export` and ``passed``, versions."""
+    import onnx
+    import onnxruntime as ort
+
+    H, W = network_hw
+    multi = graph.multi_frame
     described = {
         "image_tgt": f"(1, 3, {H}, {W}) float32 RGB in [0, 1], the target frame at the network size",
-        "image_prev": f"(1, 3, {H}, {W}) float32 RGB in [0, 1], the previous frame (source, offset -1); "
-        "for the first frame of a sequence pass image_tgt again",
+        "image_prev": f"(1, 3, {H}, {W}) float32 RGB in [0, 1], the previous frame (source, "
+        "offset -1); for the first frame of a sequence pass image_tgt again",
         "K": f"(1, 3, 3) float32 pixel intrinsics at {H} x {W}, integer pixel centres "
         "(resize rule: fx' = s fx, cx' = (cx + 0.5) s - 0.5)",
     }
-    doc: dict[str, Any] = {
+    depth = (
+        f"(1, 1, {H}, {W}) float32 depth, the model's units (self-supervised: up to scale; "
+        "median-scale for metric use)"
+    )
+    return {
         "model": out.name,
-        "exporter": used,
-        "opset": opset_got,
-        "inputs": [{"name": n, "description": described[n]} for n in names],
-        "outputs": [{"name": "depth", "description": f"(1, 1, {H}, {W}) float32 depth, the model's "
-                     "units (self-supervised: up to scale; median-scale for metric use)"}],
+        "exporter": exporter,
+        "opset": _opset_of(onnx.load(str(out))),
+        "inputs": [{"name": n, "description": described[n]} for n in _input_names(graph)],
+        "outputs": [{"name": "depth", "description": depth}],
         "network_size": [H, W],
         "multi_frame": multi,
         "pose_network_inside": multi,
         "expected_intrinsics": "pixel K at the network size; default camera fx=0.58 W, "
         "fy=1.92 H, cx=(W-1)/2, cy=(H-1)/2 (the synthetic scenes / KITTI-like)",
         "default_K": CameraModel().at((H, W), (H, W))[0].tolist(),
-        "verification": {"tolerance": f"max abs error <= {atol} + {rtol} * max |depth|",
-                         **checks},
-        "passed": passed,
-        "export_seconds": export_s,
-        "notes": notes,
-        "versions": {"torch": str(torch.__version__), "onnx": onnx.__version__,
-                     "onnxruntime": ort.__version__},
-    }  # fmt: skip
-    out.with_name(out.name + ".json").write_text(json.dumps(doc, indent=2))
-    return doc
+        "verification": {"tolerance": f"max abs error <= {atol} + {rtol} * max |depth|", **checks},
+        "passed": all(bool(c["passed"]) for c in checks.values()),
+        "versions": {
+            "torch": str(torch.__version__),
+            "onnx": onnx.__version__,
+            "onnxruntime": ort.__version__,
+        },
+    }

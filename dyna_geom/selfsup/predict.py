@@ -65,6 +65,7 @@ import numpy as np
 import torch
 import torch.nn.functional as F
 from torch import nn
+from tqdm.auto import tqdm
 
 from dyna_geom.engine.visualize import colorize_depth, save_png
 from dyna_geom.geometry import intrinsics_from_normalized, scale_intrinsics
@@ -300,6 +301,125 @@ class PredictSummary:
     seconds: float
 
 
+@dataclass
+class _Pair:
+    """One network input: a frame, its target and source tensors at the network size, its K."""
+
+    frame: _Frame
+    image_tgt: torch.Tensor  # (3, H, W)
+    image_src: torch.Tensor  # (3, H, W): the previous frame, or the frame itself
+    K: torch.Tensor  # (1, 3, 3) at the network size
+
+
+@dataclass
+class _PairLog:
+    """What :func:`_pairs` saw besides the pairs: the skipped frames and the first frame's K."""
+
+    skipped: list[str] = field(default_factory=list)
+    first_K: list[list[float]] = field(default_factory=list)
+
+
+def _pairs(
+    frames: Iterator[_Frame],
+    network_hw: tuple[int, int],
+    camera: CameraModel,
+    multi: bool,
+    first_frame: Literal["repeat", "skip"],
+    log: _PairLog,
+) -> Iterator[_Pair]:
+    """Frame source -> network inputs: every frame with its previous frame as the source (the
+    first frame: itself, or skipped under ``first_frame="skip"`` for a multi-frame model)."""
+    prev: torch.Tensor | None = None
+    for frame in frames:
+        h, w = frame.rgb.shape[:2]
+        x = _to_network(frame.rgb, network_hw)
+        K = camera.at((h, w), network_hw)
+        if not log.first_K:
+            log.first_K = K[0].tolist()
+        if multi and prev is None and first_frame == "skip":
+            log.skipped.append(frame.name)
+        else:
+            yield _Pair(frame, x, x if prev is None else prev, K)
+        prev = x
+
+
+def _batches(pairs: Iterator[_Pair], batch_size: int) -> Iterator[list[_Pair]]:
+    """Groups of ``batch_size`` pairs (the last one may be shorter), streamed."""
+    batch: list[_Pair] = []
+    for pair in pairs:
+        batch.append(pair)
+        if len(batch) >= batch_size:
+            yield batch
+            batch = []
+    if batch:
+        yield batch
+
+
+@torch.no_grad()
+def _depth_of(
+    task: nn.Module, batch: list[_Pair], device: torch.device, multi: bool
+) -> list[np.ndarray]:
+    """The model on one batch: float32 depth of each frame at its original resolution
+    (bilinear from the network size, ``align_corners=False``)."""
+    tgt = torch.stack([p.image_tgt for p in batch]).to(device)
+    K = torch.cat([p.K for p in batch]).to(device)
+    if multi:
+        src = torch.stack([p.image_src for p in batch]).to(device)
+        depth = task(tgt, [src], K, offsets=[-1])
+    else:
+        depth = task(tgt, [], K)
+    out = []
+    for pair, d in zip(batch, depth):
+        size = pair.frame.rgb.shape[:2]
+        full = F.interpolate(d[None].float(), size=size, mode="bilinear", align_corners=False)
+        out.append(full[0, 0].cpu().numpy().astype(np.float32))
+    return out
+
+
+class _DepthFiles:
+    """Sink: ``<name>.npy`` (the depth) and ``<name>.png`` (its colour map) per frame."""
+
+    def __init__(self, out_dir: Path) -> None:
+        self.out_dir = out_dir
+
+    def write(self, frame: _Frame, depth: np.ndarray, colour: np.ndarray) -> None:
+        np.save(self.out_dir / f"{frame.name}.npy", depth)
+        save_png(self.out_dir / f"{frame.name}.png", colour)
+
+    def close(self) -> None:
+        pass
+
+
+class _SideBySideVideo:
+    """Sink: ``input | depth`` frames of an ``mp4v`` video at the input's size and rate, opened
+    at the first frame."""
+
+    def __init__(self, path: Path, fps: float) -> None:
+        self.path, self.fps = path, fps
+        self.writer: cv2.VideoWriter | None = None
+
+    def write(self, frame: _Frame, depth: np.ndarray, colour: np.ndarray) -> None:
+        h, w = depth.shape
+        if self.writer is None:
+            fourcc = cv2.VideoWriter_fourcc(*"mp4v")  # type: ignore[attr-defined]
+            self.writer = cv2.VideoWriter(str(self.path), fourcc, self.fps, (2 * w, h))
+            if not self.writer.isOpened():
+                raise ValueError(f"--output: cannot write the video {self.path} (mp4v)")
+        side = np.concatenate([frame.rgb, colour], 1)
+        self.writer.write(cv2.cvtColor(side, cv2.COLOR_RGB2BGR))
+
+    def close(self) -> None:
+        if self.writer is not None:
+            self.writer.release()
+
+
+def _check_predict_args(batch_size: int, first_frame: str) -> None:
+    if batch_size < 1:
+        raise ValueError(f"--batch-size must be >= 1, got {batch_size}")
+    if first_frame not in ("repeat", "skip"):
+        raise ValueError(f"--first-frame must be 'repeat' or 'skip', got {first_frame!r}")
+
+
 def predict(
     task: nn.Module,
     network_hw: tuple[int, int],
@@ -312,6 +432,10 @@ def predict(
     progress: bool = True,
 ) -> PredictSummary:
     """Depth of an image, a folder of images (a sequence, sorted by name) or a video.
+
+    The frames stream through frame source -> (target, previous frame) pairs -> batches -> the
+    model -> the output sinks (depth files; for a video, the side-by-side video), then
+    ``predict.json`` records the run.
 
     Args:
         task: a trained task in eval mode (``task(image_tgt, images_src, K, offsets)``).
@@ -327,10 +451,7 @@ def predict(
     Returns:
         A :class:`PredictSummary`.
     """
-    if batch_size < 1:
-        raise ValueError(f"--batch-size must be >= 1, got {batch_size}")
-    if first_frame not in ("repeat", "skip"):
-        raise ValueError(f"--first-frame must be 'repeat' or 'skip', got {first_frame!r}")
+    _check_predict_args(batch_size, first_frame)
     camera = camera or CameraModel()
     dev = _device(device)
     source = _open_input(input_path)
@@ -343,76 +464,65 @@ def predict(
     out_dir.mkdir(parents=True, exist_ok=True)
     task = task.to(dev).eval()
     t0 = time.perf_counter()
-    names: list[str] = []
-    skipped: list[str] = []
-    Ks: list[list[list[float]]] = []
-    writer: cv2.VideoWriter | None = None
     video_path = out_dir / f"{source.stem}_depth.mp4" if source.kind == "video" else None
-    pending: list[tuple[_Frame, torch.Tensor, torch.Tensor, torch.Tensor]] = []
-
-    def flush() -> None:
-        nonlocal writer
-        if not pending:
-            return
-        tgt = torch.stack([p[1] for p in pending]).to(dev)
-        src = torch.stack([p[2] for p in pending]).to(dev)
-        K = torch.cat([p[3] for p in pending]).to(dev)
-        with torch.no_grad():
-            depth = task(tgt, [src], K, offsets=[-1]) if multi else task(tgt, [], K)
-        for (frame, *_), d in zip(pending, depth):
-            h, w = frame.rgb.shape[:2]
-            full = F.interpolate(d[None].float(), size=(h, w), mode="bilinear", align_corners=False)
-            arr = full[0, 0].cpu().numpy().astype(np.float32)
-            np.save(out_dir / f"{frame.name}.npy", arr)
-            colour = colorize_depth(arr)
-            save_png(out_dir / f"{frame.name}.png", colour)
-            if video_path is not None:
-                if writer is None:
-                    fourcc = cv2.VideoWriter_fourcc(*"mp4v")  # type: ignore[attr-defined]
-                    writer = cv2.VideoWriter(str(video_path), fourcc, source.fps, (2 * w, h))
-                    if not writer.isOpened():
-                        raise ValueError(f"--output: cannot write the video {video_path} (mp4v)")
-                side = np.concatenate([frame.rgb, colour], 1)
-                writer.write(cv2.cvtColor(side, cv2.COLOR_RGB2BGR))
-            names.append(frame.name)
-        pending.clear()
-
-    from tqdm.auto import tqdm
-
-    bar = tqdm(
-        total=source.total, desc=f"predict ({source.kind})", unit="frame", disable=not progress
-    )
-    prev: torch.Tensor | None = None
+    sinks: list[Any] = [_DepthFiles(out_dir)]
+    if video_path is not None:
+        sinks.append(_SideBySideVideo(video_path, source.fps))
+    log, names = _PairLog(), []
+    desc = f"predict ({source.kind})"
+    bar = tqdm(total=source.total, desc=desc, unit="frame", disable=not progress)
     try:
-        for frame in source.frames:
-            h, w = frame.rgb.shape[:2]
-            x = _to_network(frame.rgb, network_hw)
-            K = camera.at((h, w), network_hw)
-            if not Ks:
-                Ks = K[0].tolist()  # type: ignore[assignment]
-            if multi and prev is None and first_frame == "skip":
-                skipped.append(frame.name)
-            else:
-                pending.append((frame, x, x if prev is None else prev, K))
-            prev = x
-            if len(pending) >= batch_size:
-                flush()
-            bar.update(1)
-        flush()
+        frames = _counted(source.frames, bar)
+        for batch in _batches(
+            _pairs(frames, network_hw, camera, multi, first_frame, log), batch_size
+        ):
+            for pair, depth in zip(batch, _depth_of(task, batch, dev, multi)):
+                colour = colorize_depth(depth)
+                for sink in sinks:
+                    sink.write(pair.frame, depth, colour)
+                names.append(pair.frame.name)
     finally:
         bar.close()
         if source.close is not None:
             source.close()
-        if writer is not None:
-            writer.release()
-    seconds = time.perf_counter() - t0
+        for sink in sinks:
+            sink.close()
+    summary = PredictSummary(
+        names, log.skipped, out_dir, video_path, multi, time.perf_counter() - t0
+    )
+    _write_record(summary, input_path, source, network_hw, first_frame, camera, log)
+    return summary
+
+
+def _counted(frames: Iterator[_Frame], bar: Any) -> Iterator[_Frame]:
+    """``frames``, advancing the progress bar as each one is read."""
+    for frame in frames:
+        yield frame
+        bar.update(1)
+
+
+def _write_record(
+    summary: PredictSummary,
+    input_path: str,
+    source: _Source,
+    network_hw: tuple[int, int],
+    first_frame: str,
+    camera: CameraModel,
+    log: _PairLog,
+) -> None:
+    """Sink of the run: ``predict.json`` (settings, frames, timing)."""
     record = {
-        "input": str(input_path), "kind": source.kind, "network_size": list(network_hw),
-        "multi_frame": multi, "first_frame": first_frame if multi else "n/a (single-frame model)",
-        "intrinsics": camera.source, "K_network_first_frame": Ks, "frames": names,
-        "skipped": skipped, "video": None if video_path is None else video_path.name,
+        "input": str(input_path),
+        "kind": source.kind,
+        "network_size": list(network_hw),
+        "multi_frame": summary.multi_frame,
+        "first_frame": first_frame if summary.multi_frame else "n/a (single-frame model)",
+        "intrinsics": camera.source,
+        "K_network_first_frame": log.first_K,
+        "frames": summary.names,
+        "skipped": summary.skipped,
+        "video": None if summary.video is None else summary.video.name,
         "depth": "float32 .npy at the input's original resolution (bilinear from the network size)",
-        "seconds": seconds,
-    }  # fmt: skip
-    (out_dir / "predict.json").write_text(json.dumps(record, indent=2))
-    return PredictSummary(names, skipped, out_dir, video_path, multi, seconds)
+        "seconds": summary.seconds,
+    }
+    (summary.output / "predict.json").write_text(json.dumps(record, indent=2))
