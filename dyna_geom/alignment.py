@@ -137,9 +137,15 @@ def _pyramid_level(
         dtype=K.dtype,
     )
     return _Level(
-        tgt.reshape(B, C, h * w), stack, jacobian, points, wts.reshape(B, 1, h * w), K_l, norm,
+        tgt.reshape(B, C, h * w),
+        stack,
+        jacobian,
+        points,
+        wts.reshape(B, 1, h * w),
+        K_l,
+        norm,
         (h, w),
-    )  # fmt: skip
+    )
 
 
 def _huber(r: torch.Tensor, delta: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -319,9 +325,15 @@ def _repeat_level(lv: _Level, n: int) -> _Level:
 
     jac = None if lv.jacobian_tgt is None else rep(lv.jacobian_tgt)
     return _Level(
-        rep(lv.image_tgt), rep(lv.stack_src), jac, rep(lv.points_tgt), rep(lv.weights),
-        rep(lv.K), lv.N, lv.size,
-    )  # fmt: skip
+        rep(lv.image_tgt),
+        rep(lv.stack_src),
+        jac,
+        rep(lv.points_tgt),
+        rep(lv.weights),
+        rep(lv.K),
+        lv.N,
+        lv.size,
+    )
 
 
 def _align_hypotheses(
@@ -345,9 +357,16 @@ def _align_hypotheses(
     starts = torch.cat((starts[:, :3, :3], starts[:, :3, 3:] * factor[:, None, None]), 2)
     starts = torch.cat((starts, init[:, 3:].repeat(n, 1, 1)), 1)
     pose, done, spent, history = _align_level(
-        _repeat_level(lv, n), starts, active.repeat(n), iterations, delta, step_tol, cost_tol,
-        translation_scale.repeat(n), translation,
-    )  # fmt: skip
+        _repeat_level(lv, n),
+        starts,
+        active.repeat(n),
+        iterations,
+        delta,
+        step_tol,
+        cost_tol,
+        translation_scale.repeat(n),
+        translation,
+    )
     pick = history[-1].view(n, B).argmin(0) * B + torch.arange(B, device=init.device)
     return pose[pick], done[pick], spent.view(n, B).sum(0), [h[pick] for h in history]
 
@@ -493,10 +512,22 @@ def align_pose(
         torch.set_grad_enabled(differentiable and torch.is_grad_enabled()),
     ):
         return _align(
-            image_tgt, image_src, depth_tgt, K, src_T_tgt_init, valid, weights, iters,
-            huber_delta, step_tol, cost_tol, min_pixels, translation, hypotheses,
+            image_tgt,
+            image_src,
+            depth_tgt,
+            K,
+            src_T_tgt_init,
+            valid,
+            weights,
+            iters,
+            huber_delta,
+            step_tol,
+            cost_tol,
+            min_pixels,
+            translation,
+            hypotheses,
             method == "inverse",
-        )  # fmt: skip
+        )
 
 
 def _align(

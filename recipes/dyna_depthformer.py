@@ -226,9 +226,16 @@ def paper() -> DynaDepthFormerConfig:
         data=DataConfig(height=192, width=640, train_length=40000),
         task=TaskConfig(),
         loss=LossConfig(),
-        train=TrainerConfig(epochs=25, batch_size=16, grad_clip_norm=None, ckpt_every_steps=2000,
-                            val_every_steps=2000, find_unused_parameters=True, num_workers=4),
-    )  # fmt: skip
+        train=TrainerConfig(
+            epochs=25,
+            batch_size=16,
+            grad_clip_norm=None,
+            ckpt_every_steps=2000,
+            val_every_steps=2000,
+            find_unused_parameters=True,
+            num_workers=4,
+        ),
+    )
 
 
 @PRESETS.register("paper_kitti")
@@ -278,17 +285,27 @@ def cpu() -> DynaDepthFormerConfig:
         preset="cpu",
         run_dir="runs/dyna_depthformer_cpu",
         model=ModelConfig(
-            encoder_layers=18, encoder_width=32, pose_width=32, decoder_channels=(8, 16, 32, 64, 128),
-            pose_init_translation=(0.0, 0.0, -0.02), num_heads=4, num_points=4, attention_dim=64,
+            encoder_layers=18,
+            encoder_width=32,
+            pose_width=32,
+            decoder_channels=(8, 16, 32, 64, 128),
+            pose_init_translation=(0.0, 0.0, -0.02),
+            num_heads=4,
+            num_points=4,
+            attention_dim=64,
         ),
         data=data,
         task=TaskConfig(
-            refine_iterations=1, lr=5e-4, lr_drop_epoch=5, freeze_pose_epoch=None,
-            motion_start_step=train.max_steps // 2, **cpu_alignment(train.max_steps),
+            refine_iterations=1,
+            lr=5e-4,
+            lr_drop_epoch=5,
+            freeze_pose_epoch=None,
+            motion_start_step=train.max_steps // 2,
+            **cpu_alignment(train.max_steps),
         ),
         train=train,
         eval=ev,
-    )  # fmt: skip
+    )
 
 
 @PRESETS.register("smoke")

@@ -99,10 +99,14 @@ def build_task(cfg: Monodepth2Config) -> SelfSupervisedDepthTask:
         )
     motion_net = build_motion_net(cfg.model)
     return SelfSupervisedDepthTask(
-        SingleFrameDepthNet(cfg.model, cfg.task.min_depth, cfg.task.max_depth), motion_net, build_objective(cfg.loss, use_motion=False),
-        cfg.task, cfg.data.frame_ids, cfg.data.test_frame_ids,
+        SingleFrameDepthNet(cfg.model, cfg.task.min_depth, cfg.task.max_depth),
+        motion_net,
+        build_objective(cfg.loss, use_motion=False),
+        cfg.task,
+        cfg.data.frame_ids,
+        cfg.data.test_frame_ids,
         evaluator=functools.partial(build_evaluator, cfg.eval),
-    )  # fmt: skip
+    )
 
 
 PRESETS = PresetRegistry("monodepth2")
@@ -121,8 +125,10 @@ def paper() -> Monodepth2Config:
         run_dir="runs/monodepth2_paper",
         data=DataConfig(height=192, width=640, test_frame_ids=(0,), train_length=40000),
         task=_task(lr=1e-4, lr_drop_epoch=15, freeze_pose_epoch=None),
-        train=TrainerConfig(epochs=20, batch_size=12, ckpt_every_steps=2000, val_every_steps=2000, num_workers=4),
-    )  # fmt: skip
+        train=TrainerConfig(
+            epochs=20, batch_size=12, ckpt_every_steps=2000, val_every_steps=2000, num_workers=4
+        ),
+    )
 
 
 @PRESETS.register("cpu")
@@ -133,14 +139,21 @@ def cpu() -> Monodepth2Config:
     assert train.max_steps is not None
     data.test_frame_ids = (0,)
     return Monodepth2Config(
-        preset="cpu", run_dir="runs/monodepth2_cpu", data=data,
+        preset="cpu",
+        run_dir="runs/monodepth2_cpu",
+        data=data,
         model=ModelConfig(
-            encoder_width=32, pose_width=32, decoder_channels=(8, 16, 32, 64, 128),
+            encoder_width=32,
+            pose_width=32,
+            decoder_channels=(8, 16, 32, 64, 128),
             pose_init_translation=(0.0, 0.0, -0.02),
         ),
-        task=_task(lr=5e-4, lr_drop_epoch=5, freeze_pose_epoch=None, **cpu_alignment(train.max_steps)),
-        train=train, eval=ev,
-    )  # fmt: skip
+        task=_task(
+            lr=5e-4, lr_drop_epoch=5, freeze_pose_epoch=None, **cpu_alignment(train.max_steps)
+        ),
+        train=train,
+        eval=ev,
+    )
 
 
 @PRESETS.register("smoke")
@@ -149,9 +162,13 @@ def smoke() -> Monodepth2Config:
     data, train, ev = smoke_budget()
     data.test_frame_ids = (0,)
     return Monodepth2Config(
-        preset="smoke", run_dir="runs/monodepth2_smoke", data=data,
-        task=_task(freeze_pose_epoch=None), train=train, eval=ev,
-    )  # fmt: skip
+        preset="smoke",
+        run_dir="runs/monodepth2_smoke",
+        data=data,
+        task=_task(freeze_pose_epoch=None),
+        train=train,
+        eval=ev,
+    )
 
 
 SPEC = RecipeSpec(

@@ -31,9 +31,11 @@ def build_evaluator(cfg: EvalConfig) -> DepthEvaluator:
         50.0
     """
     return DepthEvaluator(
-        protocol=cfg.protocol, median_scaling=cfg.median_scaling, min_depth=cfg.min_depth,
+        protocol=cfg.protocol,
+        median_scaling=cfg.median_scaling,
+        min_depth=cfg.min_depth,
         max_depth=cfg.max_depth,
-    )  # fmt: skip
+    )
 
 
 def build_dataset(data: DataConfig, split: Literal["train", "val", "test"]) -> Dataset[Any]:
@@ -46,25 +48,41 @@ def build_dataset(data: DataConfig, split: Literal["train", "val", "test"]) -> D
             split
         ]
         return SyntheticScenes(
-            split, height=data.height, width=data.width, frame_ids=frame_ids, seed=data.seed,
-            length=length, augment=augment, cache=data.cache,
-        )  # fmt: skip
+            split,
+            height=data.height,
+            width=data.width,
+            frame_ids=frame_ids,
+            seed=data.seed,
+            length=length,
+            augment=augment,
+            cache=data.cache,
+        )
     split_spec = {"train": data.train_split, "val": data.val_split, "test": data.test_split}[split]
     if split_spec is None:
         raise ValueError(f"data.{split}_split is required for data.dataset={data.dataset!r}")
     root = str(data.root)
     if data.dataset == "kitti":
         return KITTIRaw(
-            root, split_spec, height=data.height, width=data.width, frame_ids=frame_ids,
-            gt=data.gt if split == "test" else None, augment=augment,
+            root,
+            split_spec,
+            height=data.height,
+            width=data.width,
+            frame_ids=frame_ids,
+            gt=data.gt if split == "test" else None,
+            augment=augment,
             # test: native-resolution GT (the protocol resizes the prediction to it) and no
             # dropped frames (a missing neighbour repeats the target, counted by the loader)
-            native_gt=split == "test", missing_frame_policy="repeat" if split == "test" else "skip",
-        )  # fmt: skip
+            native_gt=split == "test",
+            missing_frame_policy="repeat" if split == "test" else "skip",
+        )
     return CityscapesSequences(
-        root, split_spec, height=data.height, width=data.width, frame_ids=frame_ids,
+        root,
+        split_spec,
+        height=data.height,
+        width=data.width,
+        frame_ids=frame_ids,
         augment=augment,
-    )  # fmt: skip
+    )
 
 
 def build_objective(loss: LossConfig, use_motion: bool) -> SelfSupervisedObjective:
@@ -79,9 +97,12 @@ def build_objective(loss: LossConfig, use_motion: bool) -> SelfSupervisedObjecti
     if not use_motion:
         weights = replace(weights, motion_smoothness=0.0, sparsity=0.0)
     return SelfSupervisedObjective(
-        weights, use_automask=loss.automask, use_validity=loss.validity, alpha=loss.alpha,
+        weights,
+        use_automask=loss.automask,
+        use_validity=loss.validity,
+        alpha=loss.alpha,
         smoothness=loss.smoothness,
-    )  # fmt: skip
+    )
 
 
 def build_motion_net(m: DepthModelConfig) -> MotionNet:

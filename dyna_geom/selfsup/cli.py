@@ -62,8 +62,13 @@ def _versions() -> dict[str, str]:
 
     from dyna_geom import __version__
 
-    return {"dyna_geom": __version__, "torch": torch.__version__, "kornia": kornia.__version__,
-            "numpy": numpy.__version__, "python": platform.python_version()}  # fmt: skip
+    return {
+        "dyna_geom": __version__,
+        "torch": torch.__version__,
+        "kornia": kornia.__version__,
+        "numpy": numpy.__version__,
+        "python": platform.python_version(),
+    }
 
 
 def _make_config(
@@ -162,8 +167,13 @@ def cmd_train(spec: RecipeSpec, args: argparse.Namespace) -> int:
     fit = trainer.fit(
         resume=args.resume, overwrite=args.overwrite, allow_config_change=args.allow_config_change
     )
-    results["train"] = {"seconds": time.perf_counter() - t0, "steps": fit.step, "epochs": fit.epoch,
-                        "nonfinite_skipped": fit.nonfinite_skipped, "final": str(fit.final_path)}  # fmt: skip
+    results["train"] = {
+        "seconds": time.perf_counter() - t0,
+        "steps": fit.step,
+        "epochs": fit.epoch,
+        "nonfinite_skipped": fit.nonfinite_skipped,
+        "final": str(fit.final_path),
+    }
     if test_set is None or not trainer.is_main:
         return 0
     trained, results["pose"], results["pose_network"] = _evaluate_task(
@@ -191,8 +201,10 @@ def _report_train(
     num_test: int,
 ) -> None:
     """Print the results of :func:`cmd_train` and write ``results.json`` / ``results.txt``."""
-    print(f"\n{spec.name}: {num_test} test frames, frames {cfg.data.test_frame_ids}, "
-          f"{results['train']['steps']} steps in {results['train']['seconds'] / 60:.1f} min")  # fmt: skip
+    print(
+        f"\n{spec.name}: {num_test} test frames, frames {cfg.data.test_frame_ids}, "
+        f"{results['train']['steps']} steps in {results['train']['seconds'] / 60:.1f} min"
+    )
     print(text)
     ratio = results["trained"].get("ratio")
     if ratio:
@@ -230,17 +242,32 @@ def cmd_evaluate(spec: RecipeSpec, args: argparse.Namespace) -> int:
         if args.output
         else resolve_model_file(args.checkpoint).parent / f"eval_{args.split}.json"
     )
-    out.write_text(json.dumps({"recipe": spec.name, "split": args.split, "metrics": summary,
-                               "pose": pose, "pose_network": pose_network,
-                               "protocol": to_dict(cfg.eval), "config": to_dict(cfg),
-                               "versions": _versions()}, indent=2, default=float))  # fmt: skip
+    out.write_text(
+        json.dumps(
+            {
+                "recipe": spec.name,
+                "split": args.split,
+                "metrics": summary,
+                "pose": pose,
+                "pose_network": pose_network,
+                "protocol": to_dict(cfg.eval),
+                "config": to_dict(cfg),
+                "versions": _versions(),
+            },
+            indent=2,
+            default=float,
+        )
+    )
     print(f"results: {out}")
     return 0
 
 
 def _parser(spec: RecipeSpec) -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(prog=f"recipes/{spec.name}.py", description=__doc__,
-                                formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    p = argparse.ArgumentParser(
+        prog=f"recipes/{spec.name}.py",
+        description=__doc__,
+        formatter_class=argparse.RawDescriptionHelpFormatter,
+    )
     sub = p.add_subparsers(dest="command")
     t = sub.add_parser("train", help="train (then evaluate on the test split)")
     t.add_argument(
@@ -255,8 +282,11 @@ def _parser(spec: RecipeSpec) -> argparse.ArgumentParser:
         action="store_true",
         help="start again in a run folder that holds a checkpoint",
     )
-    t.add_argument("--allow-config-change", action="store_true",
-                   help="resume although the config differs (e.g. more epochs)")  # fmt: skip
+    t.add_argument(
+        "--allow-config-change",
+        action="store_true",
+        help="resume although the config differs (e.g. more epochs)",
+    )
     t.add_argument("overrides", nargs="*", help="config overrides key=value")
     e = sub.add_parser("evaluate", help="evaluate a trained model")
     e.add_argument("--checkpoint", required=True, help="a run folder or a model/checkpoint file")
@@ -288,40 +318,69 @@ pixel intrinsics at H x W (a single-frame model: image_tgt only); output depth (
 def _add_use_commands(subparsers: Any) -> None:
     """Add ``predict`` and ``export`` to the recipe's sub-command parser."""
     raw = argparse.RawDescriptionHelpFormatter
-    p = subparsers.add_parser("predict", help="depth for an image, a folder or a video",
-                              description=_PREDICT_HELP, formatter_class=raw)  # fmt: skip
+    p = subparsers.add_parser(
+        "predict",
+        help="depth for an image, a folder or a video",
+        description=_PREDICT_HELP,
+        formatter_class=raw,
+    )
     p.add_argument("--checkpoint", required=True, help="a run folder or a model/checkpoint file")
     p.add_argument("--input", required=True, help="an image, a folder of images or a video")
     p.add_argument("--output", required=True, help="output folder")
     cam = p.add_mutually_exclusive_group()
-    cam.add_argument("--intrinsics", default=None,
-                     help="pixel K at the input's size: 'fx,fy,cx,cy' or a .txt/.npy 3x3 file")  # fmt: skip
-    cam.add_argument("--normalized-intrinsics", default=None,
-                     help="KITTI-style normalised 'fx,fy,cx,cy' (default 0.58,1.92,0.5,0.5)")  # fmt: skip
+    cam.add_argument(
+        "--intrinsics",
+        default=None,
+        help="pixel K at the input's size: 'fx,fy,cx,cy' or a .txt/.npy 3x3 file",
+    )
+    cam.add_argument(
+        "--normalized-intrinsics",
+        default=None,
+        help="KITTI-style normalised 'fx,fy,cx,cy' (default 0.58,1.92,0.5,0.5)",
+    )
     p.add_argument("--batch-size", type=int, default=4, help="frames per forward pass (4)")
-    p.add_argument("--first-frame", choices=("repeat", "skip"), default="repeat",
-                   help="frame 0 of a sequence: its own previous frame (default), or no output")  # fmt: skip
+    p.add_argument(
+        "--first-frame",
+        choices=("repeat", "skip"),
+        default="repeat",
+        help="frame 0 of a sequence: its own previous frame (default), or no output",
+    )
     p.add_argument("--device", default="auto", help="auto (CUDA if available), cpu or cuda")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("overrides", nargs="*", help="config overrides key=value")
-    e = subparsers.add_parser("export", help="ONNX of the inference graph, checked with onnxruntime",
-                              description=_EXPORT_HELP, formatter_class=raw)  # fmt: skip
+    e = subparsers.add_parser(
+        "export",
+        help="ONNX of the inference graph, checked with onnxruntime",
+        description=_EXPORT_HELP,
+        formatter_class=raw,
+    )
     e.add_argument("--checkpoint", required=True, help="a run folder or a model/checkpoint file")
     e.add_argument("--output", required=True, help="the .onnx file")
-    e.add_argument("--opset", type=int, default=18,
-                   help="ONNX opset, >= 16 (18: the dynamo exporter's own; others: legacy exporter)")  # fmt: skip
-    e.add_argument("--exporter", choices=("dynamo", "legacy"), default="dynamo",
-                   help="torch.onnx.export(dynamo=True) (default) or the TorchScript exporter")  # fmt: skip
+    e.add_argument(
+        "--opset",
+        type=int,
+        default=18,
+        help="ONNX opset, >= 16 (18: the dynamo exporter's own; others: legacy exporter)",
+    )
+    e.add_argument(
+        "--exporter",
+        choices=("dynamo", "legacy"),
+        default="dynamo",
+        help="torch.onnx.export(dynamo=True) (default) or the TorchScript exporter",
+    )
     e.add_argument("overrides", nargs="*", help="config overrides key=value")
 
 
 def _camera(args: argparse.Namespace) -> CameraModel:
     if args.intrinsics is not None:
-        return CameraModel(pixel_K=parse_intrinsics(args.intrinsics),
-                           source=f"pixel intrinsics {args.intrinsics}")  # fmt: skip
+        return CameraModel(
+            pixel_K=parse_intrinsics(args.intrinsics), source=f"pixel intrinsics {args.intrinsics}"
+        )
     if args.normalized_intrinsics is not None:
-        return CameraModel(normalized_K=parse_normalized_intrinsics(args.normalized_intrinsics),
-                           source=f"normalised intrinsics {args.normalized_intrinsics}")  # fmt: skip
+        return CameraModel(
+            normalized_K=parse_normalized_intrinsics(args.normalized_intrinsics),
+            source=f"normalised intrinsics {args.normalized_intrinsics}",
+        )
     return CameraModel()
 
 

@@ -201,9 +201,16 @@ def cpu_budget() -> tuple[DataConfig, TrainerConfig, EvalConfig]:
         height=64, width=224, train_length=1000, val_length=16, test_length=200, augment=False
     )
     train = TrainerConfig(
-        epochs=100, max_steps=1500, batch_size=4, grad_clip_norm=10.0, val_every_steps=500,
-        val_every_epochs=0, ckpt_every_steps=250, ckpt_every_epochs=0, picture_items=2,
-    )  # fmt: skip
+        epochs=100,
+        max_steps=1500,
+        batch_size=4,
+        grad_clip_norm=10.0,
+        val_every_steps=500,
+        val_every_epochs=0,
+        ckpt_every_steps=250,
+        ckpt_every_epochs=0,
+        picture_items=2,
+    )
     return data, train, EvalConfig(batch_size=8)
 
 
@@ -225,7 +232,13 @@ def smoke_budget() -> tuple[DataConfig, TrainerConfig, EvalConfig]:
     """Tiny settings for tests (a few steps on 64x96 images, < 1 minute)."""
     data = DataConfig(height=64, width=96, train_length=8, val_length=2, test_length=4)
     train = TrainerConfig(
-        epochs=1, max_steps=3, batch_size=2, val_every_steps=None, val_every_epochs=1,
-        ckpt_every_epochs=1, progress=False, picture_items=1,
-    )  # fmt: skip
+        epochs=1,
+        max_steps=3,
+        batch_size=2,
+        val_every_steps=None,
+        val_every_epochs=1,
+        ckpt_every_epochs=1,
+        progress=False,
+        picture_items=1,
+    )
     return data, train, EvalConfig(batch_size=2)

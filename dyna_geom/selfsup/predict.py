@@ -248,8 +248,14 @@ def _open_input(value: str) -> _Source:
                 ok, bgr = cap.read()
                 i += 1
 
-        return _Source("video", frames(), count if count > 0 else None, path.stem,
-                       fps if math.isfinite(fps) and fps > 0 else 10.0, cap.release)  # fmt: skip
+        return _Source(
+            "video",
+            frames(),
+            count if count > 0 else None,
+            path.stem,
+            fps if math.isfinite(fps) and fps > 0 else 10.0,
+            cap.release,
+        )
     if suffix in IMAGE_SUFFIXES:
         return _Source("image", iter([_Frame(path.stem, _read_image(path))]), 1, path.stem)
     raise ValueError(

@@ -294,11 +294,17 @@ class SelfSupervisedDepthTask(nn.Module):
         gray_src = torch.cat([s.detach().mean(1, keepdim=True) for s in images_src])
         iters = self.cfg.alignment_iterations
         refined, _ = align_pose(
-            gray_tgt, gray_src, depth_tgt.detach().repeat(S, 1, 1, 1), K.repeat(S, 1, 1),
-            torch.cat([T.detach() for T in src_T_tgt]), levels=len(iters), iterations=iters,
-            huber_delta=self.cfg.alignment_huber, translation=translation,
+            gray_tgt,
+            gray_src,
+            depth_tgt.detach().repeat(S, 1, 1, 1),
+            K.repeat(S, 1, 1),
+            torch.cat([T.detach() for T in src_T_tgt]),
+            levels=len(iters),
+            iterations=iters,
+            huber_delta=self.cfg.alignment_huber,
+            translation=translation,
             translation_hypotheses=self.cfg.alignment_hypotheses or None,
-        )  # fmt: skip
+        )
         return list(refined.split(B))
 
     @staticmethod
@@ -431,7 +437,7 @@ class SelfSupervisedDepthTask(nn.Module):
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
         """One training step: the loss and its terms as detached 0-d tensors (the trainer
         reads them on the host only at its log rows)."""
-        step = step_info.step if step_info is not None else self.cfg.motion_start_step
+        step = step_info.step
         self.motion_active = self.cfg.use_motion and step >= self.cfg.motion_start_step
         self.align_rotation_only = step < self.cfg.alignment_rotation_steps
         out, _ = self.compute(batch)

@@ -38,8 +38,12 @@ def test_loss_config_is_the_layers_weights_and_objective_defaults() -> None:
     assert issubclass(LossConfig, LossWeights)
     assert LossConfig().weights() == LossWeights()
     params = inspect.signature(SelfSupervisedObjective).parameters
-    for field, param in (("automask", "use_automask"), ("validity", "use_validity"),
-                         ("alpha", "alpha"), ("smoothness", "smoothness")):  # fmt: skip
+    for field, param in (
+        ("automask", "use_automask"),
+        ("validity", "use_validity"),
+        ("alpha", "alpha"),
+        ("smoothness", "smoothness"),
+    ):
         assert getattr(LossConfig(), field) == params[param].default, field
     assert repr(build_objective(LossConfig(), use_motion=True)) == repr(SelfSupervisedObjective())
 
@@ -77,7 +81,10 @@ def test_the_task_takes_its_evaluation_range_from_eval_config() -> None:
     default = type(task)(task.depth_net, task.motion_net, task.objective, task.cfg).evaluator()
     reference = build_evaluator(EvalConfig())
     assert (default.protocol, default.min_depth, default.max_depth, default.median_scaling) == (
-        reference.protocol, reference.min_depth, reference.max_depth, reference.median_scaling
-    )  # fmt: skip
+        reference.protocol,
+        reference.min_depth,
+        reference.max_depth,
+        reference.median_scaling,
+    )
     source = (ROOT / "dyna_geom" / "selfsup" / "task.py").read_text()
     assert "DepthEvaluator(" not in source

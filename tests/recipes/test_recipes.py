@@ -13,6 +13,7 @@ import pytest
 import torch
 
 from dyna_geom.engine.config import ConfigError, apply_overrides
+from dyna_geom.engine.trainer import StepInfo
 from dyna_geom.nn import CoarseDepthHead, DeformableSelfAttention, TemporalCrossAttention
 from dyna_geom.selfsup.builders import build_dataset
 from dyna_geom.selfsup.task import SelfSupervisedDepthTask
@@ -31,6 +32,7 @@ def _load(name: str) -> ModuleType:
 
 DYNA = _load("dyna_depthformer")
 MONO = _load("monodepth2")
+STEP0 = StepInfo(epoch=0, step=0, batch_in_epoch=0, steps_per_epoch=1, rank=0, world_size=1)
 
 
 def _batch(cfg: Any, n: int = 2) -> dict[str, torch.Tensor]:
@@ -163,7 +165,7 @@ def test_ablation_switch_builds_runs_and_removes(overrides: list[str], absent: l
     calls: list[int] = []
     real = task.motion_net.motion_field
     task.motion_net.motion_field = lambda *a: calls.append(1) or real(*a)  # type: ignore[method-assign]
-    loss, terms = task.training_step(batch, None)  # type: ignore[arg-type]
+    loss, terms = task.training_step(batch, STEP0)
     assert torch.isfinite(loss)
     loss.backward()
     grads = [p.grad for p in task.depth_net.parameters() if p.grad is not None]
@@ -252,10 +254,10 @@ def test_true_pose_option_bypasses_the_pose_network() -> None:
     ds = build_dataset(cfg.data, "train")
     batch["pose"] = torch.stack([ds[i]["pose"] for i in range(2)])
     task.motion_net.pose = lambda *a, **k: pytest.fail("pose network called")  # type: ignore[method-assign]
-    loss, _ = task.training_step(batch, None)  # type: ignore[arg-type]
+    loss, _ = task.training_step(batch, STEP0)
     assert torch.isfinite(loss)
     with pytest.raises(ValueError, match="needs batch\\['pose'\\]"):
-        task.training_step({k: v for k, v in batch.items() if k != "pose"}, None)  # type: ignore[arg-type]
+        task.training_step({k: v for k, v in batch.items() if k != "pose"}, STEP0)
 
 
 def test_depth_supervision_option_trains_on_ground_truth() -> None:
@@ -266,7 +268,7 @@ def test_depth_supervision_option_trains_on_ground_truth() -> None:
     opt = torch.optim.Adam(task.parameters(), lr=1e-3)
     losses = []
     for _ in range(5):
-        loss, terms = task.training_step(batch, None)  # type: ignore[arg-type]
+        loss, terms = task.training_step(batch, STEP0)
         opt.zero_grad()
         loss.backward()
         opt.step()
