@@ -87,6 +87,12 @@ class ModelConfig:
             are projected in and added back through a zero-initialised projection).
         ffn_dim: feed-forward width of the attention blocks (ours: 4 x attention_dim).
         detach_geometry: stop gradients from the attention into coarse depth and pose.
+        checkpoint_encoder: gradient-checkpoint the depth encoder's residual blocks
+            (:class:`~dyna_geom.nn.ResNetEncoder` ``checkpoint_blocks``), and
+        checkpoint_refinement: MotionNet's refinement passes (``MotionNet.checkpoint_refinement``):
+            the same loss and gradients with less memory, for one more forward of what they
+            checkpoint (ours: on in the ``paper`` presets; see ``docs/training.md``,
+            "Memory-lean training").
     """
 
     encoder_layers: int = 50
@@ -108,6 +114,8 @@ class ModelConfig:
     attention_dim: int = 256
     ffn_dim: int | None = None
     detach_geometry: bool = False
+    checkpoint_encoder: bool = False
+    checkpoint_refinement: bool = False
 
     def __post_init__(self) -> None:
         if self.attention_stride not in (4, 8, 16, 32):
@@ -149,7 +157,10 @@ class DynaDepthNet(nn.Module):
     def __init__(self, m: ModelConfig, min_depth: float, max_depth: float) -> None:
         super().__init__()
         self.encoder = ResNetEncoder(
-            m.encoder_layers, weights=m.encoder_weights, width=m.encoder_width
+            m.encoder_layers,
+            weights=m.encoder_weights,
+            width=m.encoder_width,
+            checkpoint_blocks=m.checkpoint_encoder,
         )
         channels = self.encoder.num_channels
         self.level = {2: 0, 4: 1, 8: 2, 16: 3, 32: 4}[m.attention_stride]
@@ -222,6 +233,7 @@ def build_task(cfg: DynaDepthFormerConfig) -> SelfSupervisedDepthTask:
     """The Dyna-DepthFormer task from its config."""
     depth_net = DynaDepthNet(cfg.model, cfg.task.min_depth, cfg.task.max_depth)
     motion_net = build_motion_net(cfg.model)
+    motion_net.checkpoint_refinement = cfg.model.checkpoint_refinement
     objective = build_objective(cfg.loss, cfg.task.use_motion)
     return SelfSupervisedDepthTask(
         depth_net,
@@ -247,7 +259,7 @@ def paper() -> DynaDepthFormerConfig:
     return DynaDepthFormerConfig(
         preset="paper",
         run_dir="runs/dyna_depthformer_paper",
-        model=ModelConfig(),
+        model=ModelConfig(checkpoint_encoder=True, checkpoint_refinement=True),
         data=DataConfig(height=192, width=640, train_length=40000),
         task=TaskConfig(),
         loss=LossConfig(),

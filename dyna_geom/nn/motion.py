@@ -9,18 +9,15 @@ head gives the residual per-pixel translation ``T_res`` (``X_s = R X_t + t + T_r
 
 from __future__ import annotations
 
-import contextlib
 import os
-from collections.abc import Iterator
 
 import torch
 import torch.nn.functional as F
 from torch import nn
-from torch.nn.modules.batchnorm import _BatchNorm
-from torch.utils.checkpoint import checkpoint
 
 from dyna_geom._checks import check_bchw, check_same_batch, check_same_hw
 from dyna_geom.geometry import pose_from_axis_angle
+from dyna_geom.nn._checkpoint import checkpoint_bn
 from dyna_geom.nn.decoders import ConvBlock
 from dyna_geom.nn.resnet import ResNetEncoder
 from dyna_geom.warping import warp
@@ -234,7 +231,7 @@ class MotionNet(nn.Module):
         for _ in range(iterations):
             inputs = (image_tgt, image_src, depth_tgt, src_T_tgt, K, motion, warped)
             if lean:
-                motion, warped, valid = self._checkpointed_pass(*inputs)
+                motion, warped, valid = checkpoint_bn(self, self._refine_pass, *inputs)
             else:
                 motion, warped, valid = self._refine_pass(*inputs)
         return motion, warped, valid
@@ -253,39 +250,3 @@ class MotionNet(nn.Module):
         motion = motion + self.motion_field(image_tgt, warped)
         warped, valid = warp(image_src, depth_tgt, src_T_tgt, K, motion=motion)
         return motion, warped, valid
-
-    def _checkpointed_pass(
-        self, *inputs: torch.Tensor
-    ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-        """:meth:`_refine_pass` under non-reentrant checkpointing (RNG states preserved)."""
-        recomputing = False
-
-        def run(*args: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
-            frozen = _running_stats_frozen(self) if recomputing else contextlib.nullcontext()
-            with frozen:
-                return self._refine_pass(*args)
-
-        out = checkpoint(run, *inputs, use_reentrant=False)
-        recomputing = True  # every later call of ``run`` is the backward's recomputation
-        return out  # type: ignore[no-any-return]
-
-
-@contextlib.contextmanager
-def _running_stats_frozen(module: nn.Module) -> Iterator[None]:
-    """BatchNorm layers in training mode normalise with the batch statistics (as they do
-    anyway) but leave ``running_mean``/``running_var``/``num_batches_tracked`` unchanged:
-    momentum 0 (``running <- 1 * running + 0 * batch``, exact for finite statistics) and the
-    counter restored. The running buffers are still passed, so autograd saves the same
-    tensors as in the first run (which the checkpoint verifies)."""
-    layers = [m for m in module.modules() if isinstance(m, _BatchNorm) and m.track_running_stats]
-    saved = [(m.momentum, m.num_batches_tracked) for m in layers]
-    for m in layers:
-        m.momentum = 0.0
-        if m.num_batches_tracked is not None:
-            m.num_batches_tracked = m.num_batches_tracked.clone()
-    try:
-        yield
-    finally:
-        for m, (momentum, count) in zip(layers, saved):
-            m.momentum = momentum
-            m.num_batches_tracked = count

@@ -13,6 +13,7 @@ import torch
 from torch import nn
 
 from dyna_geom._checks import check_bchw
+from dyna_geom.nn._checkpoint import checkpoint_bn
 
 __all__ = ["ResNetEncoder", "BasicBlock", "Bottleneck", "load_torchvision_weights"]
 
@@ -167,6 +168,12 @@ class ResNetEncoder(nn.Module):
             ``width * (1, 2, 4, 8)`` planes. A narrower encoder (e.g. 32: about 4x fewer
             multiply-adds) is for training from scratch on a CPU; torchvision weights only
             fit ``width=64``.
+        checkpoint_blocks: gradient-checkpoint every residual block (``torch.utils.checkpoint``,
+            non-reentrant): a block keeps only its input for the backward and recomputes its
+            activations there. The outputs, the gradients and the BatchNorm running statistics
+            are the same as without it; it costs one more forward of the blocks. An attribute
+            of the same name, settable after construction; without gradients (``no_grad``,
+            inference) the blocks run plain.
 
     Shape:
         - image: :math:`(B, 3 n, H, W)`, values in [0, 1]
@@ -185,6 +192,7 @@ class ResNetEncoder(nn.Module):
         >>> enc = ResNetEncoder(18)
         >>> [tuple(f.shape[1:]) for f in enc(torch.rand(1, 3, 64, 96))]
         [(64, 32, 48), (64, 16, 24), (128, 8, 12), (256, 4, 6), (512, 2, 3)]
+        >>> enc.checkpoint_blocks = True  # memory-lean training from now on
     """
 
     mean: torch.Tensor
@@ -196,8 +204,10 @@ class ResNetEncoder(nn.Module):
         num_input_images: int = 1,
         weights: str | os.PathLike[str] | None = None,
         width: int = 64,
+        checkpoint_blocks: bool = False,
     ) -> None:
         super().__init__()
+        self.checkpoint_blocks = checkpoint_blocks
         if width < 8:
             raise ValueError(f"width must be >= 8, got {width}")
         if num_layers not in _CONFIGS:
@@ -243,17 +253,26 @@ class ResNetEncoder(nn.Module):
                 nn.init.zeros_(m.bias)
 
     def extra_repr(self) -> str:
+        lean = ", checkpoint_blocks=True" if self.checkpoint_blocks else ""
         return (
             f"num_layers={self.num_layers}, num_input_images={self.num_input_images}, "
-            f"width={self.width}"
+            f"width={self.width}{lean}"
         )
 
     def forward(self, image: torch.Tensor) -> list[torch.Tensor]:
         check_bchw(image, "image", channels=3 * self.num_input_images)
         x = (image - self.mean.to(image.dtype)) / self.std.to(image.dtype)
         f0 = self.relu(self.bn1(self.conv1(x)))
-        f1 = self.layer1(self.maxpool(f0))
-        f2 = self.layer2(f1)
-        f3 = self.layer3(f2)
-        f4 = self.layer4(f3)
+        f1 = self._stage(self.layer1, self.maxpool(f0))
+        f2 = self._stage(self.layer2, f1)
+        f3 = self._stage(self.layer3, f2)
+        f4 = self._stage(self.layer4, f3)
         return [f0, f1, f2, f3, f4]
+
+    def _stage(self, layer: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
+        """``layer(x)``, with :attr:`checkpoint_blocks` one checkpoint per residual block."""
+        if not (self.checkpoint_blocks and torch.is_grad_enabled()):
+            return layer(x)  # type: ignore[no-any-return]
+        for block in layer:
+            x = checkpoint_bn(block, block, x)
+        return x

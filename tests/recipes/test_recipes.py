@@ -179,6 +179,44 @@ def test_ablation_switch_builds_runs_and_removes(overrides: list[str], absent: l
         assert task.depth_net.cross.attention.num_points == 1
 
 
+def test_memory_lean_options_are_on_in_the_paper_presets() -> None:
+    for cfg in (DYNA.paper(), DYNA.paper_kitti(), DYNA.paper_cityscapes()):
+        assert cfg.model.checkpoint_encoder and cfg.model.checkpoint_refinement, cfg.preset
+    for cfg in (DYNA.cpu(), DYNA.smoke()):
+        assert not (cfg.model.checkpoint_encoder or cfg.model.checkpoint_refinement), cfg.preset
+
+
+def test_memory_lean_options_give_the_same_loss_gradients_and_buffers() -> None:
+    """One training step of the whole task (smoke preset, motion field on, 2 refinement passes,
+    float32) with the depth encoder's blocks and the refinement passes checkpointed and
+    without: the loss terms, every parameter's gradient and every buffer (BatchNorm running
+    statistics) are exactly equal (``torch.equal``, no tolerance)."""
+    runs = []
+    for flag in ("false", "true"):
+        overrides = [f"model.checkpoint_encoder={flag}", f"model.checkpoint_refinement={flag}"]
+        cfg = apply_overrides(DYNA.smoke(), [*overrides, "task.refine_iterations=2"])
+        torch.manual_seed(0)
+        task = DYNA.build_task(cfg).train()
+        assert task.depth_net.encoder.checkpoint_blocks == (flag == "true")
+        assert task.motion_net.checkpoint_refinement == (flag == "true")
+        batch = _batch(cfg)
+        torch.manual_seed(1)
+        loss, terms = task.training_step(batch, None)  # type: ignore[arg-type]
+        loss.backward()
+        grads = {n: p.grad for n, p in task.named_parameters() if p.grad is not None}
+        buffers = {n: b.clone() for n, b in task.named_buffers()}
+        runs.append((loss.detach(), terms, grads, buffers))
+    (loss_a, terms_a, grads_a, bufs_a), (loss_b, terms_b, grads_b, bufs_b) = runs
+    assert torch.equal(loss_a, loss_b) and terms_a == terms_b
+    assert grads_a.keys() == grads_b.keys() and any(
+        n.startswith("motion_net.motion_head") for n in grads_a
+    )
+    for name in grads_a:
+        assert torch.equal(grads_a[name], grads_b[name]), name
+    for name in bufs_a:
+        assert torch.equal(bufs_a[name], bufs_b[name]), name
+
+
 def test_points_and_heads_reach_the_attention() -> None:
     cfg = apply_overrides(DYNA.smoke(), ["model.num_points=8", "model.num_heads=4"])
     task = DYNA.build_task(cfg)
