@@ -8,8 +8,9 @@ Dyna-DepthFormer recipe (full; w/o cross-attn; w/o self-attn; w/o motion field; 
 n = 0; K = 1 and K = 8 sampling points) and the Monodepth2 baseline recipe, all timed
 interleaved (round-robin) in one process. Settings: the ``cpu`` preset (its resolution and
 batch size) and the ``paper`` preset at 192x640, batch 4 (Dyna-DepthFormer: ResNet-50 depth
-encoder, n = 6; baseline: ResNet-18), the setting of the paper's memory figure (6.6 GB full vs
-3.5 GB baseline at batch 4, ratio 1.89). On CPU the 192x640 steps take tens of seconds: quick
+encoder, n = 6, with the preset's gradient checkpointing of the depth encoder's blocks and of
+the refinement passes; baseline: ResNet-18), the setting of the paper's memory figure (6.6 GB
+full vs 3.5 GB baseline at batch 4, ratio 1.89). On CPU the 192x640 steps take tens of seconds: quick
 mode runs the ``cpu`` preset only, with one repeat; full mode adds 192x640 with 2 repeats.
 
 Columns: ``speed-up`` = baseline step time / this step time (< 1: slower than the baseline);
