@@ -2,6 +2,7 @@
 
 from __future__ import annotations
 
+import dataclasses
 import importlib.util
 import json
 import sys
@@ -203,7 +204,8 @@ def test_memory_lean_options_give_the_same_loss_gradients_and_buffers() -> None:
         assert task.motion_net.checkpoint_refinement == (flag == "true")
         batch = _batch(cfg)
         torch.manual_seed(1)
-        loss, terms = task.training_step(batch, None)  # type: ignore[arg-type]
+        at_motion = dataclasses.replace(STEP0, step=cfg.task.motion_start_step)
+        loss, terms = task.training_step(batch, at_motion)
         loss.backward()
         grads = {n: p.grad for n, p in task.named_parameters() if p.grad is not None}
         buffers = {n: b.clone() for n, b in task.named_buffers()}
