@@ -284,9 +284,9 @@ def cpu() -> DynaDepthFormerConfig:
     """The main job, sized for 2 CPU cores and trained from scratch: ResNet-18 at half width
     (32), a half-width HR-Depth decoder, 64x224, 4 heads x 4 points on 64 channels at stride 16,
     one refinement iteration, Adam 5e-4 (x0.1 for the sixth epoch, the paper's 15-of-25 drop
-    in miniature); the motion field joins after the first half of the steps (rigid warm-up);
-    photometric pose alignment refines the pose network's pose at every step and at test time
-    (:func:`~dyna_geom.selfsup.configs.cpu_alignment`);
+    in miniature); photometric pose alignment refines the pose network's pose at every step
+    and at test time (:func:`~dyna_geom.selfsup.configs.cpu_alignment`), the rotation only for
+    the first fifth of the steps, after which the motion field joins (a rigid warm-up);
     the pose head starts from a forward-motion prior (translation (0, 0, -0.02)), without which
     a pose network trained from scratch settled on a sideways motion in our runs. The
     data/loop budget is shared with the baseline
@@ -312,7 +312,7 @@ def cpu() -> DynaDepthFormerConfig:
             lr=5e-4,
             lr_drop_epoch=5,
             freeze_pose_epoch=None,
-            motion_start_step=train.max_steps // 2,
+            motion_start_step=train.max_steps // 5,
             **cpu_alignment(train.max_steps),
         ),
         train=train,

@@ -1,10 +1,11 @@
-"""Frame-consistent augmentation of dataset items: resize, horizontal flip, colour jitter.
+"""Frame-consistent augmentation of dataset items: resize, crop, horizontal flip, colour jitter.
 
 All frames of an item get the *same* transform, and the geometry follows exactly, so that the
 warping identities that hold for the raw item still hold for the augmented one:
 
 - resize: ``K`` by :func:`dyna_geom.geometry.scale_intrinsics` (integer-pixel-centre rule);
   images bilinear (antialiased), depth / masks / instances / motion nearest;
+- crop: columns ``left .. left + width - 1`` of every frame and dense map, ``cx -> cx - left``;
 - horizontal flip: ``u -> W - 1 - u``; with ``F = diag(-1, 1, 1)`` camera points map as ``F X``,
   so ``cx -> W - 1 - cx`` (skew negated), ``src_T_tgt -> F4 src_T_tgt F4`` with
   ``F4 = diag(-1, 1, 1, 1)``, and the motion field is flipped and its x component negated;
@@ -32,6 +33,8 @@ from dyna_geom.geometry import scale_intrinsics
 
 __all__ = [
     "resize_item",
+    "crop_item",
+    "RandomWidthCrop",
     "hflip_item",
     "color_jitter_item",
     "sample_jitter",
@@ -246,3 +249,70 @@ class FrameConsistentAugment:
         if float(r[1]) < self.jitter_prob:
             out = color_jitter_item(out, sample_jitter(**self.ranges, generator=generator))
         return out
+
+
+def crop_item(item: dict[str, Any], left: int, width: int) -> dict[str, Any]:
+    """Crop every frame and dense ground truth of ``item`` to ``width`` columns from ``left``.
+
+    Args:
+        item: a dataset item.
+        left: first column kept.
+        width: number of columns kept; ``left + width`` must not exceed the item's width.
+
+    Returns:
+        A new item (views of the input's tensors); ``K``'s principal point moves by ``-left``.
+        Poses and the motion field are unchanged: cropping does not move the camera.
+
+    Example:
+        >>> item = {"image": torch.rand(2, 3, 8, 16), "K": torch.tensor(
+        ...     [[10.0, 0, 7.5], [0, 10.0, 3.5], [0, 0, 1]])}
+        >>> out = crop_item(item, 4, 8)
+        >>> out["image"].shape, out["K"][0].tolist()
+        (torch.Size([2, 3, 8, 8]), [10.0, 0.0, 3.5])
+    """
+    full = _check_item(item)[1]
+    if width <= 0 or left < 0 or left + width > full:
+        raise ValueError(
+            f"crop left={left}, width={width} must lie inside the item's {full} columns"
+        )
+    out = dict(item)
+    out["image"] = item["image"][..., left : left + width]
+    K = item["K"].clone()
+    K[0, 2] -= left
+    out["K"] = K
+    for key in _DENSE_NEAREST:
+        if key in item:
+            out[key] = item[key][..., left : left + width]
+    return out
+
+
+class RandomWidthCrop(torch.utils.data.Dataset[dict[str, Any]]):
+    """A dataset whose items are cropped to ``width`` columns at a random position.
+
+    The position is uniform over the item's columns, drawn from torch's global generator (so
+    the trainer's seeding and its checkpointed RNG states make it reproducible); the full
+    height is kept. See :func:`crop_item`.
+
+    Args:
+        dataset: a map-style dataset of items (``docs/conventions.md``, "Datasets").
+        width: the crop's width in pixels, positive and at most the items' width.
+
+    Example:
+        >>> items = [{"image": torch.rand(2, 3, 8, 16), "K": torch.eye(3)}]
+        >>> RandomWidthCrop(items, 8)[0]["image"].shape
+        torch.Size([2, 3, 8, 8])
+    """
+
+    def __init__(self, dataset: Any, width: int) -> None:
+        if width <= 0:
+            raise ValueError(f"width must be positive, got {width}")
+        self.dataset, self.width = dataset, width
+
+    def __len__(self) -> int:
+        return len(self.dataset)
+
+    def __getitem__(self, index: int) -> dict[str, Any]:
+        item = self.dataset[index]
+        full = _check_item(item)[1]
+        left = int(torch.randint(0, full - self.width + 1, ()).item()) if full > self.width else 0
+        return crop_item(item, left, self.width)

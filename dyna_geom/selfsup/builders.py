@@ -9,6 +9,7 @@ from typing import Any, Literal
 from torch.utils.data import Dataset
 
 from dyna_geom.data import CityscapesSequences, KITTIRaw, SyntheticScenes
+from dyna_geom.data.transforms import RandomWidthCrop
 from dyna_geom.metrics import DepthEvaluator
 from dyna_geom.nn import MotionNet
 from dyna_geom.objective import SelfSupervisedObjective
@@ -39,8 +40,16 @@ def build_evaluator(cfg: EvalConfig) -> DepthEvaluator:
 
 
 def build_dataset(data: DataConfig, split: Literal["train", "val", "test"]) -> Dataset[Any]:
-    """The dataset of ``split`` with the frames of that split (test: ``test_frame_ids``)."""
+    """The dataset of ``split`` with the frames of that split (test: ``test_frame_ids``); the
+    training split cropped to ``data.train_crop_width`` columns if set."""
     data.check_paths()
+    dataset = _split_dataset(data, split)
+    if split == "train" and data.train_crop_width is not None:
+        return RandomWidthCrop(dataset, data.train_crop_width)
+    return dataset
+
+
+def _split_dataset(data: DataConfig, split: Literal["train", "val", "test"]) -> Dataset[Any]:
     frame_ids = data.test_frame_ids if split == "test" else data.frame_ids
     augment = data.augment and split == "train"
     if data.dataset == "synthetic":

@@ -87,6 +87,10 @@ class DataConfig:
         cache: keep rendered synthetic items in memory.
         gt: KITTI ground truth for evaluation: ``"velodyne"`` (eigen) or ``"improved"``
             (eigen_benchmark).
+        train_crop_width: train on crops of this many columns (a multiple of 32, at most
+            ``width``) at a random position of each ``height x width`` training item
+            (:class:`~dyna_geom.data.transforms.RandomWidthCrop`; ``K`` follows); validation
+            and test keep the whole frame. ``None``: no crop.
     """
 
     dataset: Literal["synthetic", "kitti", "cityscapes"] = "synthetic"
@@ -105,8 +109,15 @@ class DataConfig:
     augment: bool = True
     cache: bool = True
     gt: Literal["velodyne", "improved"] = "velodyne"
+    train_crop_width: int | None = None
 
     def __post_init__(self) -> None:
+        crop = self.train_crop_width
+        if crop is not None and (crop <= 0 or crop % 32 or crop > self.width):
+            raise ValueError(
+                f"data.train_crop_width must be a positive multiple of 32 and at most "
+                f"data.width={self.width}, got {crop}"
+            )
         if self.height % 32 or self.width % 32 or self.height <= 0 or self.width <= 0:
             raise ValueError(
                 f"data.height and data.width must be positive multiples of 32, got "

@@ -9,13 +9,15 @@ from hypothesis import strategies as st
 
 from dyna_geom.data.transforms import (
     FrameConsistentAugment,
+    RandomWidthCrop,
     color_jitter_item,
+    crop_item,
     hflip_item,
     resize_item,
     sample_jitter,
 )
 from dyna_geom.geometry import pose_from_axis_angle, project
-from dyna_geom.warping import warp
+from dyna_geom.warping import reproject, warp
 
 
 def _item(seed: int = 0, h: int = 12, w: int = 20) -> dict[str, torch.Tensor]:
@@ -111,3 +113,47 @@ def test_augment_module_and_errors():
         FrameConsistentAugment(flip_prob=2.0)
     with pytest.raises(ValueError, match=r"item\['image'\]"):
         hflip_item({"image": torch.rand(3, 12, 20), "K": torch.eye(3)})
+
+
+@settings(max_examples=10, deadline=None)
+@given(st.integers(0, 1000), st.integers(0, 8))
+def test_crop_commutes_with_warp(seed, left):
+    """warp(crop(item)) == crop(warp(item)) where the crop's source samples stay inside it; a
+    point's pixel moves by ``-left``."""
+    item = _item(seed)
+    cropped = crop_item(item, left, 12)
+    X = torch.tensor([0.7, -0.3, 4.0]).view(1, 3, 1, 1)
+    uv, _ = project(X, item["K"][None])
+    uv_c, _ = project(X, cropped["K"][None])
+    torch.testing.assert_close(uv_c, uv - torch.tensor([float(left), 0.0]).view(1, 2, 1, 1))
+    for j in range(2):
+        args = (item["pose"][j][None], item["K"][None], item["motion"][j][None])
+        out, valid = warp(item["image"][1 + j][None], item["depth"][None], *args)
+        out_c, valid_c = warp(cropped["image"][1 + j][None], cropped["depth"][None],
+                              cropped["pose"][j][None], cropped["K"][None],
+                              cropped["motion"][j][None])  # fmt: skip
+        uv_src, _ = reproject(cropped["depth"][None], *((cropped["pose"][j][None],
+                              cropped["K"][None], cropped["motion"][j][None])))  # fmt: skip
+        inner = (uv_src[:, :1] >= 1) & (uv_src[:, :1] <= 10)  # whole bilinear cells in the crop
+        both = (valid[..., left : left + 12] & valid_c & inner).expand_as(out_c)
+        assert both.any()
+        torch.testing.assert_close(out_c[both], out[..., left : left + 12][both], rtol=0, atol=1e-5)
+    assert item["image"].shape[-1] == 20  # input untouched
+
+
+def test_random_width_crop_keeps_every_key_in_step():
+    torch.manual_seed(0)
+    ds = RandomWidthCrop([_item(0)], 8)
+    lefts = set()
+    for _ in range(20):
+        out = ds[0]
+        assert out["image"].shape[-1] == out["depth"].shape[-1] == out["motion"].shape[-1] == 8
+        left = 8.3 - float(out["K"][0, 2])
+        full = _item(0)["image"][..., round(left) : round(left) + 8]
+        assert torch.equal(out["image"], full)
+        lefts.add(round(left))
+    assert len(ds) == 1 and len(lefts) > 3
+    with pytest.raises(ValueError, match="width"):
+        RandomWidthCrop([_item(0)], 0)
+    with pytest.raises(ValueError, match="left"):
+        crop_item(_item(0), 15, 8)
