@@ -43,6 +43,8 @@ RUNS: dict[str, tuple[str, list[str], str]] = {
                           "Dyna-DepthFormer, motion field from step 300, seed 0"),
     "dyna_motion300_s1": ("dyna_depthformer", ["train.seed=1", "task.motion_start_step=300"],
                           "Dyna-DepthFormer, motion field from step 300, seed 1"),
+    "dyna_motion300_s2": ("dyna_depthformer", ["train.seed=2", "task.motion_start_step=300"],
+                          "Dyna-DepthFormer, motion field from step 300, seed 2"),
     "dyna_m300_crop128_s0": ("dyna_depthformer", ["train.seed=0", "task.motion_start_step=300",
                                                   "data.train_crop_width=128"],
                              "Dyna-DepthFormer, motion from step 300, 64x128 training crops, seed 0"),
