@@ -2,7 +2,11 @@
 
 from __future__ import annotations
 
+import importlib.util
 import math
+import sys
+from pathlib import Path
+from types import ModuleType
 
 import torch
 
@@ -81,3 +85,16 @@ def make_image(
     return torch.nn.functional.interpolate(
         coarse, size=(H, W), mode="bilinear", align_corners=False
     ).to(device)
+
+
+def load_recipe(name: str) -> ModuleType:
+    """The recipe script ``recipes/<name>.py`` as a module (loaded once per test session)."""
+    module_name = f"_test_recipe_{name}"
+    if module_name not in sys.modules:
+        path = Path(__file__).resolve().parents[1] / "recipes" / f"{name}.py"
+        spec = importlib.util.spec_from_file_location(module_name, path)
+        assert spec is not None and spec.loader is not None
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[module_name] = module
+        spec.loader.exec_module(module)
+    return sys.modules[module_name]

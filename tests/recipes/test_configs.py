@@ -4,13 +4,12 @@ layers' own parameters or at one shared dataclass instead of restating them."""
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import inspect
-import sys
 from pathlib import Path
 from types import ModuleType
 
 import pytest
+from helpers import load_recipe
 
 from dyna_geom.engine.config import apply_overrides, from_dict, to_dict
 from dyna_geom.objective import LossWeights, SelfSupervisedObjective
@@ -20,18 +19,7 @@ from dyna_geom.selfsup.configs import DepthModelConfig, EvalConfig, LossConfig
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def _load(name: str) -> ModuleType:
-    module_name = f"_configs_recipe_{name}"
-    if module_name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(module_name, ROOT / "recipes" / f"{name}.py")
-        assert spec is not None and spec.loader is not None
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[module_name] = module
-        spec.loader.exec_module(module)
-    return sys.modules[module_name]
-
-
-DYNA, MONO = _load("dyna_depthformer"), _load("monodepth2")
+DYNA, MONO = load_recipe("dyna_depthformer"), load_recipe("monodepth2")
 
 
 def test_loss_config_is_the_layers_weights_and_objective_defaults() -> None:

@@ -21,20 +21,18 @@ state dict's names, which these tests pin.
 from __future__ import annotations
 
 import gzip
-import importlib.util
 import io
 import json
 import pickletools
 import shutil
-import sys
 import zipfile
 from pathlib import Path
-from types import ModuleType
 
 import cv2
 import numpy as np
 import pytest
 import torch
+from helpers import load_recipe
 
 from dyna_geom.engine.checkpoint import load_checkpoint
 from dyna_geom.selfsup.loader import load_task
@@ -43,18 +41,7 @@ ROOT = Path(__file__).resolve().parents[2]
 FIXTURE = ROOT / "tests" / "data" / "old_checkpoint"
 
 
-def _load(name: str) -> ModuleType:
-    module_name = f"_old_checkpoint_recipe_{name}"
-    if module_name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(module_name, ROOT / "recipes" / f"{name}.py")
-        assert spec is not None and spec.loader is not None
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[module_name] = module
-        spec.loader.exec_module(module)
-    return sys.modules[module_name]
-
-
-DYNA = _load("dyna_depthformer")
+DYNA = load_recipe("dyna_depthformer")
 
 
 @pytest.fixture(scope="module")

@@ -4,14 +4,12 @@ rotation-only warm-up, and the test-time pose."""
 
 from __future__ import annotations
 
-import importlib.util
-import sys
 from pathlib import Path
-from types import ModuleType
 from typing import Any
 
 import pytest
 import torch
+from helpers import load_recipe
 
 from dyna_geom.engine.config import apply_overrides
 from dyna_geom.engine.trainer import StepInfo
@@ -22,17 +20,8 @@ from dyna_geom.selfsup.task import SelfSupervisedDepthTask, TaskConfig
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def _load(name: str) -> ModuleType:
-    spec = importlib.util.spec_from_file_location(f"recipe_{name}", ROOT / "recipes" / f"{name}.py")
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
-    return mod
-
-
-MONO = _load("monodepth2")
-DYNA = _load("dyna_depthformer")
+MONO = load_recipe("monodepth2")
+DYNA = load_recipe("dyna_depthformer")
 ALIGN = ["task.pose_alignment=true", "task.alignment_iterations=[3,3]"]
 
 

@@ -15,9 +15,7 @@ perturbed model's depths of about 2.8, both exporters).
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
 from pathlib import Path
 from types import ModuleType
 from typing import Any
@@ -27,6 +25,7 @@ import numpy as np
 import pytest
 import torch
 import torch.nn.functional as F
+from helpers import load_recipe
 
 from dyna_geom.data import SyntheticScenes
 from dyna_geom.selfsup.cli import load_task
@@ -37,19 +36,8 @@ NET_HW = (64, 96)  # the smoke preset's network size
 IMG_HW = (128, 160)  # the test images' size
 
 
-def _load(name: str) -> ModuleType:
-    module_name = f"_predict_export_recipe_{name}"
-    if module_name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(module_name, ROOT / "recipes" / f"{name}.py")
-        assert spec is not None and spec.loader is not None
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[module_name] = module
-        spec.loader.exec_module(module)
-    return sys.modules[module_name]
-
-
-DYNA = _load("dyna_depthformer")
-MONO = _load("monodepth2")
+DYNA = load_recipe("dyna_depthformer")
+MONO = load_recipe("monodepth2")
 
 
 def _cli(mod: ModuleType, *args: str) -> int:

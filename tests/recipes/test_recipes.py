@@ -3,15 +3,14 @@
 from __future__ import annotations
 
 import dataclasses
-import importlib.util
 import json
-import sys
 from pathlib import Path
 from types import ModuleType
 from typing import Any
 
 import pytest
 import torch
+from helpers import load_recipe
 
 from dyna_geom.engine.config import ConfigError, apply_overrides
 from dyna_geom.engine.trainer import StepInfo
@@ -22,17 +21,8 @@ from dyna_geom.selfsup.task import SelfSupervisedDepthTask
 ROOT = Path(__file__).resolve().parents[2]
 
 
-def _load(name: str) -> ModuleType:
-    spec = importlib.util.spec_from_file_location(f"recipe_{name}", ROOT / "recipes" / f"{name}.py")
-    assert spec is not None and spec.loader is not None
-    mod = importlib.util.module_from_spec(spec)
-    sys.modules[spec.name] = mod
-    spec.loader.exec_module(mod)
-    return mod
-
-
-DYNA = _load("dyna_depthformer")
-MONO = _load("monodepth2")
+DYNA = load_recipe("dyna_depthformer")
+MONO = load_recipe("monodepth2")
 STEP0 = StepInfo(epoch=0, step=0, batch_in_epoch=0, steps_per_epoch=1, rank=0, world_size=1)
 
 
