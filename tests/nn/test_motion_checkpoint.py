@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from helpers import saved_tensor_bytes
 
 from dyna_geom.nn import MotionNet
 
@@ -68,18 +69,13 @@ def test_checkpointing_saves_fewer_tensors_for_backward() -> None:
     for flag in (False, True):
         net = _net(torch.float32)
         net.checkpoint_refinement = flag
-        total = 0
 
-        def pack(t: torch.Tensor) -> torch.Tensor:
-            nonlocal total
-            total += t.numel() * t.element_size()
-            return t
-
-        with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
+        def forward(net: MotionNet = net) -> torch.Tensor:
             img_t, img_s, depth, T, K = _inputs(torch.float32)
             motion, warped, _ = net.refine(img_t, img_s, depth, T, K, 3)
-        (warped.mean() + motion.mean()).backward()
-        saved[flag] = total
+            return warped.mean() + motion.mean()
+
+        saved[flag] = saved_tensor_bytes(forward)
     assert saved[True] < 0.2 * saved[False], saved
 
 

@@ -4,6 +4,7 @@ from __future__ import annotations
 
 import pytest
 import torch
+from helpers import saved_tensor_bytes
 
 from dyna_geom.nn import ResNetEncoder
 
@@ -49,17 +50,12 @@ def test_checkpointing_saves_fewer_tensors_for_backward() -> None:
     saved = {}
     for flag in (False, True):
         enc = _encoder(50, torch.float32, flag)
-        total = 0
+        image = torch.rand(2, 3, 64, 96)
 
-        def pack(t: torch.Tensor) -> torch.Tensor:
-            nonlocal total
-            total += t.numel() * t.element_size()
-            return t
+        def forward(enc: ResNetEncoder = enc, image: torch.Tensor = image) -> torch.Tensor:
+            return torch.stack([f.mean() for f in enc(image)]).sum()
 
-        with torch.autograd.graph.saved_tensors_hooks(pack, lambda t: t):
-            feats = enc(torch.rand(2, 3, 64, 96))
-        sum(f.mean() for f in feats).backward()  # type: ignore[union-attr]
-        saved[flag] = total
+        saved[flag] = saved_tensor_bytes(forward)
     assert saved[True] < 0.5 * saved[False], saved
 
 
