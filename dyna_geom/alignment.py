@@ -28,7 +28,6 @@ from dataclasses import dataclass
 import torch
 import torch.nn.functional as F
 from kornia.filters import spatial_gradient
-from kornia.geometry.conversions import axis_angle_to_rotation_matrix
 
 from dyna_geom._checks import (
     check_bchw,
@@ -43,6 +42,7 @@ from dyna_geom.geometry import (
     ALIGN_CORNERS,
     _homogeneous_pixels,
     _rays,
+    _so3_exp,
     scale_intrinsics,
 )
 
@@ -153,8 +153,7 @@ def _huber(r: torch.Tensor, delta: float) -> tuple[torch.Tensor, torch.Tensor]:
     a = r.abs()
     quadratic = a <= delta
     penalty = torch.where(quadratic, 0.5 * r * r, delta * (a - 0.5 * delta))
-    weight = torch.where(quadratic, torch.ones_like(a), delta / a.clamp(min=1e-12))
-    return penalty, weight
+    return penalty, delta / a.clamp(min=delta)  # 1 exactly where |r| <= delta
 
 
 def _linearise(lv: _Level, src_T_tgt: torch.Tensor, delta: float) -> _Linearisation:
@@ -212,22 +211,24 @@ def _jacobian(
 _E_Z = torch.tensor([0.0, 0.0, 1.0]).view(1, 3, 1)
 
 
+def _rigid(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
+    """``[R | t]`` ``(B, 4, 4)`` of rotations ``(B, 3, 3)`` and translations ``(B, 3)``."""
+    bottom = _BOTTOM_ROW.to(R).expand(R.shape[0], 1, 4)
+    return torch.cat((torch.cat((R, t[..., None]), 2), bottom), 1)
+
+
+_BOTTOM_ROW = torch.tensor([[[0.0, 0.0, 0.0, 1.0]]])
+
+
 def _increment(xi: torch.Tensor) -> torch.Tensor:
     """``[Exp(phi) | rho]`` ``(B, 4, 4)`` of steps ``xi = (rho, phi)`` ``(B, 6)``."""
-    T = torch.eye(4, device=xi.device, dtype=xi.dtype).repeat(xi.shape[0], 1, 1)
-    T[:, :3, :3] = axis_angle_to_rotation_matrix(xi[:, 3:])
-    T[:, :3, 3] = xi[:, :3]
-    return T
+    return _rigid(_so3_exp(xi[:, 3:]), xi[:, :3])
 
 
 def _increment_inverse(xi: torch.Tensor) -> torch.Tensor:
-    """The inverse ``[R^T | -R^T rho]`` of :func:`_increment`."""
-    T = _increment(xi)
-    R_t = T[:, :3, :3].transpose(1, 2).clone()
-    # rho from xi, not from a view of T: autograd saves it, and T is written in place below
-    T[:, :3, 3] = -torch.matmul(R_t, xi[:, :3, None])[..., 0]
-    T[:, :3, :3] = R_t
-    return T
+    """The inverse ``[R^T | -R^T rho]`` of :func:`_increment`, with ``R^T = Exp(-phi)``."""
+    R_t = _so3_exp(-xi[:, 3:])
+    return _rigid(R_t, -torch.matmul(R_t, xi[:, :3, None])[..., 0])
 
 
 def _solve(lin: _Linearisation, damping: torch.Tensor, basis: torch.Tensor) -> torch.Tensor:

@@ -22,6 +22,9 @@ Convention (every function in this module):
 
 from __future__ import annotations
 
+import contextlib
+from typing import Any
+
 import torch
 import torch.nn.functional as F
 from kornia.geometry.conversions import axis_angle_to_rotation_matrix
@@ -392,6 +395,66 @@ def transform_points(a_T_b: torch.Tensor, points_b: torch.Tensor) -> torch.Tenso
     )
 
 
+#: the cross-product generators: ``[phi]_x = phi @ _SKEW.view(3, 9)`` viewed as ``(B, 3, 3)``
+_SKEW = torch.tensor(
+    [
+        [[0.0, 0.0, 0.0], [0.0, 0.0, -1.0], [0.0, 1.0, 0.0]],
+        [[0.0, 0.0, 1.0], [0.0, 0.0, 0.0], [-1.0, 0.0, 0.0]],
+        [[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 0.0]],
+    ]
+)
+#: below this angle (radians) the Rodrigues coefficients use their Taylor series
+_SMALL_ANGLE = 1e-3
+
+
+def _so3_exp(phi: torch.Tensor) -> torch.Tensor:
+    """Rotation matrices ``Exp(phi)`` ``(B, 3, 3)`` of rotation vectors ``phi`` ``(B, 3)``.
+
+    Rodrigues in the form ``cos(a) I + sinc(a) [phi]_x + (1 - cos a) / a^2 phi phi^T`` with
+    ``a = |phi|``, and the Taylor series ``1 - a^2 / 6`` and ``1/2 - a^2 / 24`` of the two
+    coefficients below ``_SMALL_ANGLE`` (finite values and gradients at ``phi = 0``). It is
+    the function of Kornia's ``axis_angle_to_rotation_matrix``, written here because that one
+    evaluates both of its branches for every item in about a hundred small operations, where
+    the solver of :mod:`dyna_geom.alignment` calls it at every iteration; this one takes about
+    twenty. ``tests/test_geometry.py`` checks it against Kornia's, values and gradients.
+
+    Example:
+        >>> R = _so3_exp(torch.tensor([[0.0, 0.0, 1.5707963]]))
+        >>> torch.allclose(R[0], torch.tensor([[0.0, -1.0, 0.0], [1.0, 0.0, 0.0], [0.0, 0.0, 1.0]]), atol=1e-6)
+        True
+    """
+    B = phi.shape[0]
+    a2 = (phi * phi).sum(1)
+    small = a2 < _SMALL_ANGLE**2
+    a = torch.where(small, torch.ones_like(a2), a2).sqrt()
+    cos = torch.cos(a)
+    sinc = torch.where(small, 1.0 - a2 / 6.0, torch.sin(a) / a)
+    cosc = torch.where(small, 0.5 - a2 / 24.0, (1.0 - cos) / (a * a))
+    cos = torch.where(small, 1.0 - 0.5 * a2, cos)
+    skew = (phi @ _SKEW.to(phi).view(3, 9)).view(B, 3, 3)
+    outer = phi[:, :, None] * phi[:, None, :]
+    eye = torch.eye(3, device=phi.device, dtype=phi.dtype)
+    return torch.addcmul(
+        torch.addcmul(cos[:, None, None] * eye, sinc[:, None, None], skew),
+        cosc[:, None, None],
+        outer,
+    )
+
+
+def _no_autocast(x: torch.Tensor) -> contextlib.AbstractContextManager[Any]:
+    """Autocast off (where it is on) on ``x``'s device, so that geometry runs in its inputs'
+    dtype."""
+    device = x.device.type
+    if torch.is_autocast_enabled(device):
+        return torch.autocast(device, enabled=False)
+    return contextlib.nullcontext()
+
+
+def _at_least_float32(x: torch.Tensor) -> torch.Tensor:
+    """``x`` in float32 if it is float16 or bfloat16, else unchanged (float64 stays)."""
+    return x.float() if x.dtype in (torch.float16, torch.bfloat16) else x
+
+
 def _compose(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
     bottom = torch.zeros(R.shape[0], 1, 4, device=R.device, dtype=R.dtype)
     bottom[:, 0, 3] = 1.0
@@ -416,7 +479,9 @@ def pose_from_axis_angle(
     Convention:
         Rotation by Kornia's ``axis_angle_to_rotation_matrix`` (Rodrigues, differentiable at
         the identity and finite at 180 degrees). ``invert`` is the exact closed-form inverse,
-        so ``pose(r, t) @ pose(r, t, invert=True) == I``.
+        so ``pose(r, t) @ pose(r, t, invert=True) == I``. Computed in float32 for float16 or
+        bfloat16 inputs, with autocast off (float64 stays float64): the pose of a network
+        trained under autocast is a float32 pose.
 
     Example:
         >>> T = pose_from_axis_angle(torch.zeros(1, 3), torch.tensor([[1.0, 2.0, 3.0]]), invert=True)
@@ -430,11 +495,13 @@ def pose_from_axis_angle(
     if translation.dim() != 2 or translation.shape[1] != 3:
         raise ValueError(f"translation must have shape (B, 3), got {tuple(translation.shape)}")
     check_same_batch([("axis_angle", axis_angle), ("translation", translation)])
-    R = axis_angle_to_rotation_matrix(axis_angle)
-    if invert:
-        R = R.transpose(1, 2)
-        return _compose(R, -torch.matmul(R, translation.unsqueeze(-1)).squeeze(-1))
-    return _compose(R, translation)
+    with _no_autocast(axis_angle):
+        axis_angle, translation = _at_least_float32(axis_angle), _at_least_float32(translation)
+        R = axis_angle_to_rotation_matrix(axis_angle)
+        if invert:
+            R = R.transpose(1, 2)
+            return _compose(R, -torch.matmul(R, translation.unsqueeze(-1)).squeeze(-1))
+        return _compose(R, translation)
 
 
 def invert_pose(a_T_b: torch.Tensor) -> torch.Tensor:

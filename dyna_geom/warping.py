@@ -21,7 +21,6 @@ Convention:
 
 from __future__ import annotations
 
-import contextlib
 from typing import Any
 
 import torch
@@ -42,6 +41,7 @@ from dyna_geom.geometry import (
     _divide,
     _homogeneous_pixels,
     _inverse_3x3,
+    _no_autocast,
     _pixel_axes,
     _pixel_rays,
     _uv_to_grid_matrix,
@@ -81,14 +81,6 @@ def _validate(
         finite=[("src_T_tgt", src_T_tgt), ("depth_tgt", depth_tgt), ("motion", motion)],
         intrinsics=[("K", K)],
     )
-
-
-def _no_autocast(x: torch.Tensor) -> contextlib.AbstractContextManager[Any]:
-    """Autocast off (where it is on) so that the projection runs in ``x``'s dtype."""
-    device = x.device.type
-    if torch.is_autocast_enabled(device):
-        return torch.autocast(device, enabled=False)
-    return contextlib.nullcontext()
 
 
 def _camera_matrices(

@@ -383,3 +383,49 @@ def test_backproject_under_bf16_autocast_is_finite() -> None:
     inv = _inverse_3x3(K.bfloat16())
     assert inv.dtype == torch.bfloat16
     torch.testing.assert_close(inv.float(), torch.linalg.inv(K), rtol=1e-2, atol=1e-4)
+
+
+# ---------------------------------------------------------------- the solver's SO(3) exponential
+@given(
+    st.lists(st.floats(-1.0, 1.0), min_size=3, max_size=3),
+    st.sampled_from([0.0, 1e-9, 1e-5, 9.9e-4, 1.01e-3, 0.05, 1.0, 3.0, math.pi, 5.0]),
+)
+def test_so3_exp_matches_kornia(direction: list[float], angle: float) -> None:
+    """The solver's Rodrigues equals Kornia's ``axis_angle_to_rotation_matrix`` (float64, to
+    1e-12) on both sides of the Taylor threshold, at 0, at pi and beyond."""
+    from dyna_geom.geometry import _so3_exp
+
+    d = torch.tensor([direction], dtype=torch.float64)
+    phi = d / d.norm().clamp(min=1e-12) * angle if d.norm() > 1e-6 else torch.zeros_like(d)
+    R = _so3_exp(phi)
+    torch.testing.assert_close(R, axis_angle_to_rotation_matrix(phi), rtol=0, atol=1e-12)
+    torch.testing.assert_close(R @ R.transpose(1, 2), torch.eye(3, dtype=torch.float64)[None])
+
+
+@pytest.mark.parametrize("scale", [0.0, 1e-4, 0.3, 2.5])
+def test_so3_exp_gradients(scale: float) -> None:
+    """gradcheck in float64 (at zero through the Taylor branch), and the same gradient as
+    Kornia's function to 1e-10."""
+    from dyna_geom.geometry import _so3_exp
+
+    torch.manual_seed(0)
+    phi = (torch.randn(3, 3, dtype=torch.float64) * scale).requires_grad_()
+    assert torch.autograd.gradcheck(_so3_exp, (phi,))
+    w = torch.randn(3, 3, 3, dtype=torch.float64)
+    (g_ours,) = torch.autograd.grad((_so3_exp(phi) * w).sum(), phi)
+    (g_kornia,) = torch.autograd.grad((axis_angle_to_rotation_matrix(phi) * w).sum(), phi)
+    torch.testing.assert_close(g_ours, g_kornia, rtol=0, atol=1e-10)
+
+
+def test_pose_from_axis_angle_is_float32_under_autocast() -> None:
+    """A pose head's bfloat16 output under autocast gives a float32 pose, equal to the float32
+    computation on the same (rounded) values; float64 stays float64."""
+    torch.manual_seed(0)
+    r, t = (torch.randn(4, 3) * 0.01).bfloat16(), torch.randn(4, 3).bfloat16()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        T = pose_from_axis_angle(r, t, invert=True)
+    assert T.dtype == torch.float32
+    torch.testing.assert_close(T, pose_from_axis_angle(r.float(), t.float(), invert=True))
+    r64 = r.double()
+    with torch.autocast("cpu", dtype=torch.bfloat16):
+        assert pose_from_axis_angle(r64, t.double()).dtype == torch.float64

@@ -16,6 +16,9 @@ Precisions (the names of PyTorch Lightning):
                         on CPU and CUDA
 ``"16-mixed"``          ``torch.autocast(dtype=torch.float16)``,    scaled by
                         CUDA only                                   ``torch.amp.GradScaler``
+``"auto"``              ``"bf16"`` where the device computes        float32
+                        bfloat16 natively (:func:`native_bf16`),
+                        else ``"32"``
 ======================  ==========================================  ===========================
 
 Convention:
@@ -66,6 +69,8 @@ __all__ = [
     "Precision",
     "PRECISIONS",
     "check_precision",
+    "native_bf16",
+    "resolve_precision",
     "autocast_context",
     "make_grad_scaler",
     "float32_region",
@@ -73,8 +78,8 @@ __all__ = [
     "channels_last",
 ]
 
-Precision = Literal["32", "bf16", "16-mixed"]
-PRECISIONS: tuple[str, ...] = ("32", "bf16", "16-mixed")
+Precision = Literal["32", "bf16", "16-mixed", "auto"]
+PRECISIONS: tuple[str, ...] = ("32", "bf16", "16-mixed", "auto")
 
 _AUTOCAST_DTYPE = {"bf16": torch.bfloat16, "16-mixed": torch.float16}
 _DEVICE_TYPES = ("cpu", "cuda")
@@ -87,7 +92,7 @@ def check_precision(precision: str, device_type: str, name: str = "train.precisi
     """Raise a one-line ``ValueError`` naming ``name`` unless ``precision`` runs on ``device_type``.
 
     Args:
-        precision: ``"32"``, ``"bf16"`` or ``"16-mixed"``.
+        precision: ``"32"``, ``"bf16"``, ``"16-mixed"`` or ``"auto"``.
         device_type: ``"cpu"`` or ``"cuda"`` (``torch.device.type``).
         name: the config key shown in the message.
     """
@@ -101,13 +106,44 @@ def check_precision(precision: str, device_type: str, name: str = "train.precisi
         )
 
 
+def native_bf16(device_type: str) -> bool:
+    """Whether ``device_type`` computes bfloat16 natively: a CUDA device that supports it, or a
+    CPU with AVX512-BF16 or AMX (where oneDNN's bfloat16 convolutions are fast; elsewhere they
+    are emulated and slower than float32).
+
+    Example:
+        >>> native_bf16("meta")
+        False
+    """
+    if device_type == "cuda":
+        return torch.cuda.is_available() and torch.cuda.is_bf16_supported()
+    if device_type != "cpu":
+        return False
+    probes = ("_is_avx512_bf16_supported", "_is_amx_tile_supported")
+    return any(getattr(torch.cpu, probe, lambda: False)() for probe in probes)
+
+
+def resolve_precision(precision: str, device_type: str, name: str = "train.precision") -> str:
+    """The precision that runs: ``"auto"`` is ``"bf16"`` where :func:`native_bf16` holds, else
+    ``"32"``; the other precisions are returned as they are (after :func:`check_precision`).
+
+    Example:
+        >>> resolve_precision("auto", "meta"), resolve_precision("bf16", "cpu")
+        ('32', 'bf16')
+    """
+    if precision == "auto":
+        return "bf16" if native_bf16(device_type) else "32"
+    check_precision(precision, device_type, name)
+    return precision
+
+
 def autocast_context(
     precision: str, device_type: str, name: str = "train.precision"
 ) -> contextlib.AbstractContextManager[Any]:
     """The autocast of ``precision`` on ``device_type`` (a no-op context for ``"32"``).
 
     Args:
-        precision: ``"32"``, ``"bf16"`` or ``"16-mixed"`` (see the module table).
+        precision: ``"32"``, ``"bf16"``, ``"16-mixed"`` or ``"auto"`` (see the module table).
         device_type: ``"cpu"`` or ``"cuda"``.
         name: the config key named by the error.
 
@@ -117,7 +153,7 @@ def autocast_context(
     Raises:
         ValueError: an unknown precision, or ``"16-mixed"`` on a device other than CUDA.
     """
-    check_precision(precision, device_type, name)
+    precision = resolve_precision(precision, device_type, name)
     if precision == "32":
         return contextlib.nullcontext()
     return torch.autocast(device_type, dtype=_AUTOCAST_DTYPE[precision])
@@ -125,7 +161,7 @@ def autocast_context(
 
 def make_grad_scaler(precision: str, device_type: str) -> torch.amp.GradScaler | None:
     """A ``torch.amp.GradScaler`` for ``"16-mixed"``, else ``None`` (bf16 needs no scaling)."""
-    check_precision(precision, device_type)
+    precision = resolve_precision(precision, device_type)
     return torch.amp.GradScaler(device_type) if precision == "16-mixed" else None
 
 

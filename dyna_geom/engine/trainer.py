@@ -125,8 +125,8 @@ from .precision import (
     PRECISIONS,
     autocast_context,
     channels_last,
-    check_precision,
     make_grad_scaler,
+    resolve_precision,
 )
 from .sampler import ResumableSampler
 from .visualize import save_png
@@ -174,9 +174,10 @@ class TrainerConfig:
         sync_batchnorm: convert BatchNorm to SyncBatchNorm when running on several ranks.
         progress: show a tqdm bar on rank 0.
         tensorboard: also log to TensorBoard when it is installed.
-        precision: ``"32"`` (float32), ``"bf16"`` (bfloat16 autocast, CPU and CUDA) or
-            ``"16-mixed"`` (float16 autocast with a gradient scaler, CUDA only); see
-            :mod:`.precision`.
+        precision: ``"32"`` (float32), ``"bf16"`` (bfloat16 autocast, CPU and CUDA),
+            ``"16-mixed"`` (float16 autocast with a gradient scaler, CUDA only) or ``"auto"``
+            (``"bf16"`` where the device computes bfloat16 natively, else ``"32"``; the
+            trainer's ``precision`` attribute holds what runs); see :mod:`.precision`.
         channels_last: model and image batches in the ``torch.channels_last`` memory format.
         compile: compile the task's networks with ``torch.compile`` (in place, same state dict).
     """
@@ -206,7 +207,7 @@ class TrainerConfig:
     sync_batchnorm: bool = False
     progress: bool = True
     tensorboard: bool = True
-    precision: Literal["32", "bf16", "16-mixed"] = "32"
+    precision: Literal["32", "bf16", "16-mixed", "auto"] = "32"
     channels_last: bool = False
     compile: bool = False
 
@@ -560,7 +561,8 @@ class Trainer:
         self.preset = preset
         self.collate_fn = collate_fn
         self.dist: DistInfo = init_distributed(self.cfg.device)
-        check_precision(self.cfg.precision, self.dist.device.type)
+        #: the precision that runs (``train.precision`` with ``"auto"`` resolved)
+        self.precision = resolve_precision(self.cfg.precision, self.dist.device.type)
         self._scaler: torch.amp.GradScaler | None = None
         self._params: list[nn.Parameter] = []
         self._state = TrainState()
@@ -623,7 +625,7 @@ class Trainer:
 
     # ------------------------------------------------------------------ precision and devices
     def _autocast(self) -> contextlib.AbstractContextManager[Any]:
-        return autocast_context(self.cfg.precision, self.dist.device.type)
+        return autocast_context(self.precision, self.dist.device.type)
 
     def _to_device(self, batch: Any) -> Any:
         """A batch on the training device, in the training memory format."""
@@ -639,7 +641,7 @@ class Trainer:
             self.task.to(memory_format=torch.channels_last)
         if cfg.compile:
             _compile_networks(self.task)
-        self._scaler = make_grad_scaler(cfg.precision, self.dist.device.type)
+        self._scaler = make_grad_scaler(self.precision, self.dist.device.type)
 
     # ------------------------------------------------------------------ one step
     def _train_step(self, model: nn.Module, batch: Any, info: StepInfo) -> dict[str, Any]:
@@ -693,7 +695,7 @@ class Trainer:
         if loss.requires_grad:  # also for a non-finite loss: DDP's reducer needs every backward
             (scaler.scale(loss) if scaler is not None else loss).backward()
         if cfg.grad_clip_norm is not None and scaler is None:
-            norm = torch.nn.utils.clip_grad_norm_(self._params, cfg.grad_clip_norm)
+            norm = torch.nn.utils.clip_grad_norm_(self._params, cfg.grad_clip_norm, foreach=True)
             finite = finite & torch.isfinite(norm)  # grads are synchronised: same on all ranks
             scalars["grad_norm"] = norm.detach()
         if not self._all_ranks_finite(finite):
@@ -704,7 +706,9 @@ class Trainer:
         if scaler is not None:
             if cfg.grad_clip_norm is not None:
                 scaler.unscale_(optimizer)
-                norm = torch.nn.utils.clip_grad_norm_(self._params, cfg.grad_clip_norm)
+                norm = torch.nn.utils.clip_grad_norm_(
+                    self._params, cfg.grad_clip_norm, foreach=True
+                )
                 scalars["grad_norm"] = norm.detach()
             scaler.step(optimizer)  # skips the step itself if the unscaled gradients overflow
             scaler.update()

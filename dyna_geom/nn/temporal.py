@@ -21,7 +21,7 @@ from dyna_geom._checks import (
     check_same_batch,
     check_same_hw,
 )
-from dyna_geom.geometry import pixel_grid, uv_to_unit
+from dyna_geom.geometry import _at_least_float32, pixel_grid, uv_to_unit
 from dyna_geom.nn.attention import DeformableAttention
 from dyna_geom.warping import reproject
 
@@ -70,8 +70,8 @@ def project_reference_points(
 
     Convention:
         Source and target feature maps have the same size ``h x w``. ``valid`` is the
-        reprojection's validity (in front of the source camera, inside the source map).
-        Invalid references fall back to the query's own pixel centre ``((u+0.5)/w, (v+0.5)/h)``,
+        reprojection's validity (in front of the source camera, inside the source map),
+        computed in float32 for float16/bfloat16 inputs (under autocast too). Invalid references fall back to the query's own pixel centre ``((u+0.5)/w, (v+0.5)/h)``,
         so ``unit`` is always finite and inside ``[0, 1]`` there; the attention layers mask
         them out with ``valid``.
 
@@ -89,7 +89,10 @@ def project_reference_points(
     check_intrinsics(K, "K", batch=B)
     if detach:
         depth_tgt, src_T_tgt = depth_tgt.detach(), src_T_tgt.detach()
-    uv_src, valid = reproject(depth_tgt, src_T_tgt, K, eps=eps)
+    # float32 under autocast too: the reference points are geometry
+    uv_src, valid = reproject(
+        _at_least_float32(depth_tgt), _at_least_float32(src_T_tgt), K, eps=eps
+    )
     unit = uv_to_unit(uv_src, h, w).flatten(2).transpose(1, 2)  # (B, h*w, 2)
     own = _own_pixel_unit(B, h, w, unit.device, unit.dtype)
     valid_q = valid.flatten(2).transpose(1, 2)  # (B, h*w, 1)

@@ -173,6 +173,7 @@ def cmd_train(spec: RecipeSpec, args: argparse.Namespace) -> int:
         "epochs": fit.epoch,
         "nonfinite_skipped": fit.nonfinite_skipped,
         "final": str(fit.final_path),
+        "precision": trainer.precision,
     }
     if test_set is None or not trainer.is_main:
         return 0
@@ -203,7 +204,8 @@ def _report_train(
     """Print the results of :func:`cmd_train` and write ``results.json`` / ``results.txt``."""
     print(
         f"\n{spec.name}: {num_test} test frames, frames {cfg.data.test_frame_ids}, "
-        f"{results['train']['steps']} steps in {results['train']['seconds'] / 60:.1f} min"
+        f"{results['train']['steps']} steps in {results['train']['seconds'] / 60:.1f} min "
+        f"(precision {results['train']['precision']})"
     )
     print(text)
     ratio = results["trained"].get("ratio")

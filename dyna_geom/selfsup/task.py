@@ -42,6 +42,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from dyna_geom.alignment import align_pose
+from dyna_geom.engine.optim import adam
 from dyna_geom.engine.trainer import StepInfo, TrainerConfig
 from dyna_geom.engine.visualize import (
     colorize_depth,
@@ -243,12 +244,15 @@ class SelfSupervisedDepthTask(nn.Module):
         src_T_tgt: Sequence[torch.Tensor],
         K: torch.Tensor,
     ) -> list[torch.Tensor]:
-        """The sigmoid disparities, finest scale first (the coarse one, if any, last)."""
+        """The sigmoid disparities, finest scale first (the coarse one, if any, last), in
+        float32 also under autocast: the depth, the warps, reprojections and losses computed
+        from them then run in float32 (bfloat16's 8 mantissa bits put pixel coordinates a
+        pixel apart at 224 columns)."""
         out = self.depth_net(image_tgt, list(images_src), list(src_T_tgt), K)
         disps = [out["disp"][s] for s in sorted(out["disp"])]
         if out.get("coarse_disp") is not None:
             disps.append(out["coarse_disp"])
-        return disps
+        return [d.float() for d in disps]
 
     def _to_depth(self, disp: torch.Tensor, size: tuple[int, ...]) -> torch.Tensor:
         if disp.shape[-2:] != size:
@@ -448,7 +452,7 @@ class SelfSupervisedDepthTask(nn.Module):
     def configure_optimizers(
         self, cfg: TrainerConfig
     ) -> tuple[torch.optim.Optimizer, torch.optim.lr_scheduler.LRScheduler | None]:
-        opt = torch.optim.Adam(
+        opt = adam(
             self.parameters(),
             lr=self.cfg.lr,
             betas=self.cfg.betas,

@@ -22,6 +22,8 @@ from dyna_geom.engine.precision import (
     channels_last,
     float32_region,
     make_grad_scaler,
+    native_bf16,
+    resolve_precision,
     to_float32,
 )
 
@@ -294,3 +296,22 @@ def test_grad_scaler_path_skips_overflow_and_is_checkpointed(
     Trainer(resumed, ToyDataset(16), None, cfg.train, run, config=cfg).fit(resume="latest")
     for a, b in zip(ref.parameters(), resumed.parameters()):
         assert torch.equal(a, b)
+
+
+@pytest.mark.parametrize("native", [False, True])
+def test_auto_precision_follows_the_hardware(
+    tmp_path: pathlib.Path, monkeypatch: pytest.MonkeyPatch, native: bool
+) -> None:
+    """``"auto"`` trains in bf16 on a CPU with AVX512-BF16 or AMX and in float32 without (the
+    CPU probes patched); the trainer's ``precision`` says which."""
+    monkeypatch.setattr(torch.cpu, "_is_avx512_bf16_supported", lambda: native)
+    monkeypatch.setattr(torch.cpu, "_is_amx_tile_supported", lambda: False)
+    assert native_bf16("cpu") is native
+    assert resolve_precision("auto", "cpu") == ("bf16" if native else "32")
+    assert resolve_precision("32", "cpu") == "32" and resolve_precision("bf16", "cpu") == "bf16"
+    assert not native_bf16("meta")
+    task = Recording()
+    trainer = Trainer(task, ToyDataset(8), None, _cfg(epochs=1, precision="auto"), tmp_path)
+    assert trainer.precision == ("bf16" if native else "32")
+    trainer.fit()
+    assert [enabled for enabled, *_ in task.seen_train] == [native] * 2
