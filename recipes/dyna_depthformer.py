@@ -21,7 +21,7 @@ from __future__ import annotations
 
 import functools
 import sys
-from dataclasses import dataclass, field
+from dataclasses import dataclass, field, replace
 from typing import Any
 
 import torch
@@ -290,9 +290,13 @@ def cpu() -> DynaDepthFormerConfig:
     the pose head starts from a forward-motion prior (translation (0, 0, -0.02)), without which
     a pose network trained from scratch settled on a sideways motion in our runs. The
     data/loop budget is shared with the baseline
-    (:func:`~dyna_geom.selfsup.configs.cpu_budget`)."""
+    (:func:`~dyna_geom.selfsup.configs.cpu_budget`); this recipe trains with
+    ``train.precision="auto"`` (bf16 where the CPU or GPU computes it natively, else float32)
+    and ``train.channels_last=true``, the fastest settings measured, at the float32 runs'
+    accuracy (``docs/results.md``)."""
     data, train, ev = cpu_budget()
     assert train.max_steps is not None
+    train = replace(train, precision="auto", channels_last=True)
     return DynaDepthFormerConfig(
         preset="cpu",
         run_dir="runs/dyna_depthformer_cpu",
