@@ -40,6 +40,7 @@ from dyna_geom._checks import (
 from dyna_geom.geometry import (
     _GRID_LIMIT,
     ALIGN_CORNERS,
+    _compose,
     _homogeneous_pixels,
     _rays,
     _so3_exp,
@@ -211,24 +212,15 @@ def _jacobian(
 _E_Z = torch.tensor([0.0, 0.0, 1.0]).view(1, 3, 1)
 
 
-def _rigid(R: torch.Tensor, t: torch.Tensor) -> torch.Tensor:
-    """``[R | t]`` ``(B, 4, 4)`` of rotations ``(B, 3, 3)`` and translations ``(B, 3)``."""
-    bottom = _BOTTOM_ROW.to(R).expand(R.shape[0], 1, 4)
-    return torch.cat((torch.cat((R, t[..., None]), 2), bottom), 1)
-
-
-_BOTTOM_ROW = torch.tensor([[[0.0, 0.0, 0.0, 1.0]]])
-
-
 def _increment(xi: torch.Tensor) -> torch.Tensor:
     """``[Exp(phi) | rho]`` ``(B, 4, 4)`` of steps ``xi = (rho, phi)`` ``(B, 6)``."""
-    return _rigid(_so3_exp(xi[:, 3:]), xi[:, :3])
+    return _compose(_so3_exp(xi[:, 3:]), xi[:, :3])
 
 
 def _increment_inverse(xi: torch.Tensor) -> torch.Tensor:
     """The inverse ``[R^T | -R^T rho]`` of :func:`_increment`, with ``R^T = Exp(-phi)``."""
     R_t = _so3_exp(-xi[:, 3:])
-    return _rigid(R_t, -torch.matmul(R_t, xi[:, :3, None])[..., 0])
+    return _compose(R_t, -torch.matmul(R_t, xi[:, :3, None])[..., 0])
 
 
 def _solve(lin: _Linearisation, damping: torch.Tensor, basis: torch.Tensor) -> torch.Tensor:

@@ -71,9 +71,10 @@ def project_reference_points(
     Convention:
         Source and target feature maps have the same size ``h x w``. ``valid`` is the
         reprojection's validity (in front of the source camera, inside the source map),
-        computed in float32 for float16/bfloat16 inputs (under autocast too). Invalid references fall back to the query's own pixel centre ``((u+0.5)/w, (v+0.5)/h)``,
-        so ``unit`` is always finite and inside ``[0, 1]`` there; the attention layers mask
-        them out with ``valid``.
+        computed in float32 for float16/bfloat16 inputs (under autocast too). Invalid
+        references fall back to the query's own pixel centre ``((u+0.5)/w, (v+0.5)/h)``, so
+        ``unit`` is always finite and inside ``[0, 1]`` there; the attention layers mask them
+        out with ``valid``.
 
     Example:
         >>> K = torch.tensor([[[4.0, 0.0, 3.5], [0.0, 4.0, 1.5], [0.0, 0.0, 1.0]]])
