@@ -36,7 +36,7 @@ from dyna_geom.losses import photometric_error
 from dyna_geom.metrics.motion import MotionFieldEvaluator
 from dyna_geom.nn import MotionNet
 from dyna_geom.objective import LossWeights, self_supervised_objective
-from dyna_geom.warping import warp
+from dyna_geom.warping import reproject, warp
 
 ROOT = Path(__file__).resolve().parents[1]
 SKY_DEPTH = 100.0  # the depth given to sky pixels (no ground truth): the decoder's max depth
@@ -54,6 +54,8 @@ class RungConfig:
     seed: int = 0
     width: int = 32
     motion_scale: float = 0.01
+    field_scaling: str = "metric"
+    pyramid_levels: int = 0
     refine_iterations: int = 1
     automask: bool = True
     sparsity: float = 0.01
@@ -67,6 +69,20 @@ ROUTES: dict[str, RungConfig] = {
     "scale0.1": RungConfig(motion_scale=0.1, description="motion head scale 0.1 (not 0.01)"),
     "no_automask_scale0.1": RungConfig(
         automask=False, motion_scale=0.1, description="auto-mask off, motion head scale 0.1"
+    ),
+    "depth_scaled": RungConfig(
+        field_scaling="depth", description="field relative to the depth (Delta T = D head)"
+    ),
+    "depth_scaled_no_automask": RungConfig(
+        field_scaling="depth",
+        automask=False,
+        description="field relative to the depth, auto-mask off",
+    ),
+    "pyramid3": RungConfig(pyramid_levels=3, description="photometric also on 3 coarser levels"),
+    "depth_scaled_pyramid3": RungConfig(
+        field_scaling="depth",
+        pyramid_levels=3,
+        description="field relative to the depth, photometric also on 3 coarser levels",
     ),
 }
 
@@ -91,13 +107,13 @@ def batch_of(data: dict[str, torch.Tensor], idx: torch.Tensor) -> dict[str, torc
     out = {k: v[idx] for k, v in data.items()}
     out["image"] = out["image"].float() / 255.0
     out["has_depth"] = out["depth"] > 0
-    out["depth"] = torch.where(out["has_depth"], out["depth"], torch.full_like(out["depth"], SKY_DEPTH))
+    out["depth"] = torch.where(
+        out["has_depth"], out["depth"], torch.full_like(out["depth"], SKY_DEPTH)
+    )
     return out
 
 
-def fields(
-    net: MotionNet, b: dict[str, torch.Tensor], iterations: int
-) -> list[torch.Tensor]:
+def fields(net: MotionNet, b: dict[str, torch.Tensor], iterations: int) -> list[torch.Tensor]:
     """The refined field of each source on the true depth and pose."""
     image = b["image"]
     return [
@@ -109,7 +125,9 @@ def fields(
 def train(cfg: RungConfig, data: dict[str, torch.Tensor], log: Path) -> MotionNet:
     """Train MotionNet's field (the pose head is unused) for ``cfg.steps`` steps."""
     torch.manual_seed(cfg.seed)
-    net = MotionNet(18, width=cfg.width, motion_scale=cfg.motion_scale)
+    net = MotionNet(
+        18, width=cfg.width, motion_scale=cfg.motion_scale, field_scaling=cfg.field_scaling
+    )
     params = [*net.encoder.parameters(), *net.motion_head.parameters()]
     opt = torch.optim.Adam(params, lr=cfg.lr)
     weights = LossWeights(sparsity=cfg.sparsity, motion_smoothness=cfg.motion_smoothness)
@@ -139,6 +157,7 @@ def train(cfg: RungConfig, data: dict[str, torch.Tensor], log: Path) -> MotionNe
             motions,
             weights=weights,
             use_automask=cfg.automask,
+            pyramid_levels=cfg.pyramid_levels,
         )
         opt.zero_grad(set_to_none=True)
         out.loss.backward()
@@ -155,12 +174,24 @@ def train(cfg: RungConfig, data: dict[str, torch.Tensor], log: Path) -> MotionNe
     return net
 
 
+def _image_flow(b: dict[str, torch.Tensor], s: int) -> torch.Tensor:
+    """``(B, 1, H, W)`` pixels each target pixel moves to in source ``s`` under the true motion."""
+    uv, _ = reproject(b["depth"], b["pose"][:, s], b["K"], motion=b["motion"][:, s])
+    h, w = uv.shape[-2:]
+    v, u = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
+    return (uv - torch.stack([u, v]).to(uv)).norm(dim=1, keepdim=True)
+
+
 @torch.no_grad()
 def evaluate(net: MotionNet, data: dict[str, torch.Tensor], cfg: RungConfig) -> dict[str, Any]:
-    """The rung's figures on the test split (both sources of every item)."""
+    """The rung's figures on the test split (both sources of every item); ``moving`` pixels
+    are split into those that move by under 1 px in the image (``image_static``: co-moving
+    cars, the auto-mask's case) and the rest."""
     net.eval()
-    ev = MotionFieldEvaluator()
-    photo: dict[str, list[torch.Tensor]] = {k: [] for k in ("moving_field", "moving_rigid", "static_field", "static_rigid")}
+    evs = {k: MotionFieldEvaluator() for k in ("all", "image_static", "image_moving")}
+    photo: dict[str, list[torch.Tensor]] = {
+        k: [] for k in ("moving_field", "moving_rigid", "static_field", "static_rigid")
+    }
     n = data["image"].shape[0]
     for start in range(0, n, 8):
         b = batch_of(data, torch.arange(start, min(start + 8, n)))
@@ -171,29 +202,64 @@ def evaluate(net: MotionNet, data: dict[str, torch.Tensor], cfg: RungConfig) -> 
             _, valid_true = warp(image[:, s + 1], b["depth"], T, b["K"], motion=gt)
             moving = (b["dynamic_mask"] > 0) & b["has_depth"] & valid_true
             static = (b["dynamic_mask"] == 0) & b["has_depth"]
-            ev.update(motion, gt, moving, static)
+            slow = _image_flow(b, s) < 1.0
+            evs["all"].update(motion, gt, moving, static)
+            evs["image_static"].update(motion, gt, moving & slow, static)
+            evs["image_moving"].update(motion, gt, moving & ~slow, static)
             for name, m in (("field", motion), ("rigid", None)):
                 warped, _ = warp(image[:, s + 1], b["depth"], T, b["K"], motion=m)
                 err = photometric_error(warped, image[:, 0])
                 photo[f"moving_{name}"].append(err[moving])
                 photo[f"static_{name}"].append(err[static])
-    out: dict[str, Any] = ev.metrics()
+    out: dict[str, Any] = evs["all"].metrics()
+    for k in ("image_static", "image_moving"):
+        m = evs[k].metrics()
+        for key in ("moving_rel_epe_median", "moving_within_30", "moving_pixels"):
+            out[f"{k}_{key}"] = m[key]
     for k, v in photo.items():
         out[f"photometric_{k}"] = float(torch.cat(v).mean())
     return out
 
 
-def run_route(name: str, out_dir: Path, train_data: dict[str, torch.Tensor], test_data: dict[str, torch.Tensor]) -> dict[str, Any]:
+def run_route(
+    name: str,
+    out_dir: Path,
+    train_data: dict[str, torch.Tensor],
+    test_data: dict[str, torch.Tensor],
+) -> dict[str, Any]:
     cfg = ROUTES[name]
     run = out_dir / name
     run.mkdir(parents=True, exist_ok=True)
     t0 = time.perf_counter()
     net = train(cfg, train_data, run / "train.csv")
     seconds = time.perf_counter() - t0
-    res = {"route": name, "config": asdict(cfg), "train_seconds": seconds, "test": evaluate(net, test_data, cfg)}
-    torch.save(net.state_dict(), run / "motion_net.pt")
+    torch.save({"state_dict": net.state_dict(), "train_seconds": seconds}, run / "motion_net.pt")
+    res = {
+        "route": name,
+        "config": asdict(cfg),
+        "train_seconds": seconds,
+        "test": evaluate(net, test_data, cfg),
+    }
     (run / "results.json").write_text(json.dumps(res, indent=2) + "\n")
     return res
+
+
+def reevaluate(name: str, out_dir: Path, test_data: dict[str, torch.Tensor]) -> dict[str, Any]:
+    """Evaluate a route's saved network again (after the evaluation changed)."""
+    cfg = ROUTES[name]
+    saved = torch.load(out_dir / name / "motion_net.pt")
+    net = MotionNet(
+        18, width=cfg.width, motion_scale=cfg.motion_scale, field_scaling=cfg.field_scaling
+    )
+    net.load_state_dict(saved["state_dict"])
+    res = {
+        "route": name,
+        "config": asdict(cfg),
+        "train_seconds": saved["train_seconds"],
+        "test": evaluate(net, test_data, cfg),
+    }
+    (out_dir / name / "results.json").write_text(json.dumps(res, indent=2) + "\n")
+    return res["test"]
 
 
 def table(out_dir: Path) -> str:
@@ -221,11 +287,14 @@ def table(out_dir: Path) -> str:
 
 
 def main() -> None:
-    p = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
     p.add_argument("--route", default="paper", help="comma-separated route names")
     p.add_argument("--runs-dir", default=str(ROOT / "runs" / "motion_rung"))
     p.add_argument("--threads", type=int, default=None)
     p.add_argument("--table", action="store_true", help="print the table of finished routes")
+    p.add_argument("--evaluate", action="store_true", help="re-evaluate saved routes' networks")
     a = p.parse_args()
     out_dir = Path(a.runs_dir)
     if a.table:
@@ -236,6 +305,9 @@ def main() -> None:
     train_data = load_split("train", 1000, out_dir)
     test_data = load_split("test", 200, out_dir)
     for name in a.route.split(","):
+        if a.evaluate:
+            print(name, json.dumps(reevaluate(name, out_dir, test_data)), flush=True)
+            continue
         if (out_dir / name / "results.json").is_file():
             continue
         res = run_route(name, out_dir, train_data, test_data)

@@ -32,6 +32,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from dyna_geom._checks import check_bchw
+from dyna_geom.geometry import scale_intrinsics
 from dyna_geom.losses import (
     edge_aware_smoothness,
     group_sparsity,
@@ -145,6 +146,43 @@ def _resized(image: torch.Tensor, size: tuple[int, ...] | torch.Size) -> torch.T
     return F.interpolate(image, size=size, mode="bilinear", align_corners=False)
 
 
+def _area(image: torch.Tensor, size: tuple[int, int]) -> torch.Tensor:
+    return F.interpolate(image, size=size, mode="area")
+
+
+def _pyramid_terms(
+    image_tgt: torch.Tensor,
+    images_src: Sequence[torch.Tensor],
+    depth: torch.Tensor,
+    src_T_tgt: Sequence[torch.Tensor],
+    K: torch.Tensor,
+    motions: Sequence[torch.Tensor | None],
+    levels: int,
+    use_automask: bool,
+    use_validity: bool,
+    alpha: float,
+) -> list[torch.Tensor]:
+    """The min-reprojection term of the finest depth on ``levels`` coarser image levels
+    (images, depth and motion area-averaged by ``2**k``, ``K`` scaled exactly)."""
+    H, W = image_tgt.shape[-2:]
+    terms = []
+    for k in range(1, levels + 1):
+        size = (max(H >> k, 1), max(W >> k, 1))
+        tgt = _area(image_tgt, size)
+        srcs = [_area(s, size) for s in images_src]
+        identity = None
+        if use_automask:
+            identity = torch.cat([photometric_error(s, tgt, alpha) for s in srcs], 1)
+        K_k = scale_intrinsics(K, size[1] / W, size[0] / H)
+        coarse_motions = [None if m is None else _area(m, size) for m in motions]
+        term, _, _ = _photometric_at_scale(
+            tgt, srcs, _area(depth, size), src_T_tgt, K_k, coarse_motions, identity,
+            use_validity, alpha,
+        )  # fmt: skip
+        terms.append(term)
+    return terms
+
+
 def self_supervised_objective(
     image_tgt: torch.Tensor,
     images_src: Sequence[torch.Tensor],
@@ -158,6 +196,7 @@ def self_supervised_objective(
     use_validity: bool = True,
     alpha: float = 0.85,
     smoothness: str = "monodepth2",
+    pyramid_levels: int = 0,
 ) -> ObjectiveOutput:
     """Multi-scale self-supervised loss of one training step.
 
@@ -177,6 +216,11 @@ def self_supervised_objective(
         alpha: SSIM weight of the photometric error.
         smoothness: ``"monodepth2"`` (first-order, mean-normalised disparity) or ``"squared"``
             (the paper's ``(grad D e^{-grad I})^2``).
+        pyramid_levels: also evaluate the photometric term of the finest depth on this many
+            coarser image levels (``2**k`` smaller, area-averaged images, depth and motion
+            fields, ``K`` scaled), averaged with the other scales' terms: a displacement of
+            ``d`` pixels is ``d / 2**k`` pixels there, inside the reach of the bilinear
+            sampler's gradient. ``0`` (default): the full-resolution terms only (Monodepth2).
 
     Returns:
         :class:`ObjectiveOutput`.
@@ -201,6 +245,11 @@ def self_supervised_objective(
         )
         smooth_terms.append(smooth / (2**s))
 
+    if pyramid_levels:
+        photo_terms += _pyramid_terms(
+            image_tgt, images_src, depths[0], src_T_tgt, K, motions, pyramid_levels,
+            use_automask, use_validity, alpha,
+        )  # fmt: skip
     L_p = torch.stack(photo_terms).mean()
     L_sd = torch.stack(smooth_terms).mean()
     active = [m for m in motions if m is not None]
@@ -229,7 +278,7 @@ class SelfSupervisedObjective(nn.Module):
     Example:
         >>> obj = SelfSupervisedObjective()
         >>> obj
-        SelfSupervisedObjective(weights=LossWeights(photometric=1.0, motion_smoothness=0.01, depth_smoothness=0.001, sparsity=0.01), use_automask=True, use_validity=True, alpha=0.85, smoothness='monodepth2')
+        SelfSupervisedObjective(weights=LossWeights(photometric=1.0, motion_smoothness=0.01, depth_smoothness=0.001, sparsity=0.01), use_automask=True, use_validity=True, alpha=0.85, smoothness='monodepth2', pyramid_levels=0)
     """
 
     def __init__(
@@ -239,10 +288,14 @@ class SelfSupervisedObjective(nn.Module):
         use_validity: bool = True,
         alpha: float = 0.85,
         smoothness: str = "monodepth2",
+        pyramid_levels: int = 0,
     ) -> None:
         super().__init__()
         if smoothness not in ("monodepth2", "squared"):
             raise ValueError(f"smoothness must be 'monodepth2' or 'squared', got {smoothness!r}")
+        if pyramid_levels < 0:
+            raise ValueError(f"pyramid_levels must be >= 0, got {pyramid_levels}")
+        self.pyramid_levels = int(pyramid_levels)
         self.weights = weights
         self.use_automask = use_automask
         self.use_validity = use_validity
@@ -272,10 +325,12 @@ class SelfSupervisedObjective(nn.Module):
             use_validity=self.use_validity,
             alpha=self.alpha,
             smoothness=self.smoothness,
+            pyramid_levels=self.pyramid_levels,
         )
 
     def extra_repr(self) -> str:
         return (
             f"weights={self.weights}, use_automask={self.use_automask}, "
-            f"use_validity={self.use_validity}, alpha={self.alpha}, smoothness={self.smoothness!r}"
+            f"use_validity={self.use_validity}, alpha={self.alpha}, smoothness={self.smoothness!r}, "
+            f"pyramid_levels={self.pyramid_levels}"
         )

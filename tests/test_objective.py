@@ -3,6 +3,7 @@ the scale averaging and the term weights against a hand computation from the pub
 
 from __future__ import annotations
 
+import functools
 from dataclasses import replace
 
 import pytest
@@ -215,3 +216,65 @@ def test_doubling_a_weight_adds_that_term_and_zero_removes_it(item, name: str) -
     rest = sum(getattr(base, t) * out.terms[t] for t in _TERMS if t != name)
     torch.testing.assert_close(removed.loss, rest, rtol=1e-12, atol=1e-15)
     torch.testing.assert_close(out.loss - removed.loss, weighted, rtol=1e-9, atol=1e-15)
+
+
+def _coarse_term_by_hand(item, depth, motions, k: int) -> torch.Tensor:
+    """The min-reprojection term at image level ``k`` from the public layers."""
+    H, W = item["image"].shape[-2:]
+    size = (H >> k, W >> k)
+    area = functools.partial(F.interpolate, size=size, mode="area")
+    tgt = area(item["image"][:, 0])
+    srcs = [area(item["image"][:, 1]), area(item["image"][:, 2])]
+    K = item["K"].clone()
+    s = 1.0 / 2**k
+    K[:, :2, :2] *= s
+    K[:, :2, 2] = (K[:, :2, 2] + 0.5) * s - 0.5
+    errors, valids = [], []
+    for src, T, m in zip(srcs, (item["pose"][:, 0], item["pose"][:, 1]), motions):
+        warped, valid = warp(src, area(depth), T, K, motion=area(m))
+        errors.append(photometric_error(warped, tgt))
+        valids.append(valid)
+    identity = torch.cat([photometric_error(src, tgt) for src in srcs], 1)
+    per_pixel, mask = min_reprojection(torch.cat(errors, 1), identity, torch.cat(valids, 1))
+    return masked_mean(per_pixel, mask)
+
+
+def test_pyramid_levels_add_the_coarse_terms_to_the_mean(item) -> None:
+    depth = _true_depth(item)
+    motions = [item["motion"][:, 0] * 0.5, item["motion"][:, 1] * 0.5]
+    base = self_supervised_objective(**_args(item, depth), motions=motions)
+    out = self_supervised_objective(**_args(item, depth), motions=motions, pyramid_levels=2)
+    coarse = [_coarse_term_by_hand(item, depth, motions, k) for k in (1, 2)]
+    expected = (base.terms["photometric"] + coarse[0] + coarse[1]) / 3
+    torch.testing.assert_close(out.terms["photometric"], expected, rtol=1e-5, atol=1e-7)
+    # only the photometric term changes
+    for key in ("depth_smoothness", "motion_smoothness", "sparsity", "counted"):
+        torch.testing.assert_close(out.terms[key], base.terms[key])
+    with pytest.raises(ValueError, match="pyramid_levels"):
+        SelfSupervisedObjective(pyramid_levels=-1)
+
+
+def test_pyramid_levels_reach_a_displacement_the_full_level_cannot() -> None:
+    """A textured plane shifted by 6 px: the gradient of the photometric term in a constant
+    lateral field points toward the true shift on the pyramid, on average over pixels."""
+    torch.manual_seed(0)
+    from skimage import data as skdata
+
+    img = torch.from_numpy(skdata.brick()[:64, :224].astype("float32") / 255.0)
+    img = img.expand(1, 3, 64, 224).contiguous()
+    depth = torch.full((1, 1, 64, 224), 10.0)
+    K = torch.tensor([[[100.0, 0.0, 111.5], [0.0, 100.0, 31.5], [0.0, 0.0, 1.0]]])
+    T = torch.eye(4).unsqueeze(0)
+    src = torch.roll(img, shifts=-6, dims=-1)  # x_src = x_tgt - 6 px: motion -0.6 m in x
+    grads = {}
+    for levels in (0, 3):
+        field = torch.zeros(1, 3, 1, 1, requires_grad=True)
+        motion = field.expand(1, 3, 64, 224)
+        out = self_supervised_objective(
+            img, [src], [depth], [1.0 / depth], [T], K, [motion], use_automask=False,
+            pyramid_levels=levels,
+        )  # fmt: skip
+        (g,) = torch.autograd.grad(out.loss, field)
+        grads[levels] = g[0, 0, 0, 0].item()
+    # the right direction decreases x (motion -true_shift): a descent step is -grad
+    assert grads[3] > 0 and abs(grads[3]) > abs(grads[0])

@@ -15,6 +15,13 @@ from dyna_geom._checks import check_bchw, check_same_batch, check_same_hw
 __all__ = ["MotionFieldEvaluator", "motion_field_errors"]
 
 
+def _check_mask(mask: object, name: str) -> None:
+    if not isinstance(mask, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(mask).__name__}")
+    if mask.dim() != 4 or mask.shape[1] != 1:
+        raise ValueError(f"{name} must have shape (B, 1, H, W), got {tuple(mask.shape)}")
+
+
 def motion_field_errors(
     motion_pred: torch.Tensor,
     motion_gt: torch.Tensor,
@@ -50,8 +57,8 @@ def motion_field_errors(
     """
     check_bchw(motion_pred, "motion_pred", channels=3)
     check_bchw(motion_gt, "motion_gt", channels=3)
-    check_bchw(moving, "moving", channels=1)
-    check_bchw(static, "static", channels=1)
+    _check_mask(moving, "moving")
+    _check_mask(static, "static")
     pairs = [("motion_pred", motion_pred), ("motion_gt", motion_gt), ("moving", moving)]
     check_same_batch([*pairs, ("static", static)])
     check_same_hw([*pairs, ("static", static)])
@@ -97,14 +104,14 @@ class MotionFieldEvaluator:
         """``moving_rel_epe_median``, ``moving_within_30`` (share of moving pixels with a
         relative error <= ``within``), ``static_median``, ``static_p95`` (metres) and the pixel
         counts ``moving_pixels``, ``static_pixels``; NaN where a set is empty."""
-        rel = torch.cat(self._rel) if self._rel else torch.zeros(0, dtype=torch.float64)
-        stat = torch.cat(self._static) if self._static else torch.zeros(0, dtype=torch.float64)
+        rel = torch.cat(self._rel).numpy() if self._rel else np.zeros(0)
+        stat = torch.cat(self._static).numpy() if self._static else np.zeros(0)
         nan = float("nan")
         return {
-            "moving_rel_epe_median": float(rel.median()) if rel.numel() else nan,
-            "moving_within_30": float((rel <= self.within).double().mean()) if rel.numel() else nan,
-            "static_median": float(stat.median()) if stat.numel() else nan,
-            "static_p95": float(np.percentile(stat.numpy(), 95)) if stat.numel() else nan,
-            "moving_pixels": float(rel.numel()),
-            "static_pixels": float(stat.numel()),
+            "moving_rel_epe_median": float(np.median(rel)) if rel.size else nan,
+            "moving_within_30": float((rel <= self.within).mean()) if rel.size else nan,
+            "static_median": float(np.median(stat)) if stat.size else nan,
+            "static_p95": float(np.percentile(stat, 95)) if stat.size else nan,
+            "moving_pixels": float(rel.size),
+            "static_pixels": float(stat.size),
         }

@@ -124,6 +124,11 @@ class MotionNet(nn.Module):
             ``(0, 0, -v)`` for a camera driving forward: points of the earlier frame come
             closer); default zero (Monodepth2). See ``docs/training.md``, "The pose network's
             scales and prior".
+        field_scaling: what the motion head's output is: ``"metric"`` (the paper: a translation
+            in metres, ``Delta T = head``) or ``"depth"`` (a translation relative to the target
+            depth, ``Delta T = D_t * head`` with ``D_t`` detached; an image-space displacement
+            then maps to the same output at every distance). See ``docs/results.md``, "The
+            motion rung".
         checkpoint_refinement: gradient-checkpoint every refinement pass of :meth:`refine`
             (``torch.utils.checkpoint``, non-reentrant): a pass keeps only its output field and
             warp for the backward and recomputes its activations there. The loss and the
@@ -157,9 +162,13 @@ class MotionNet(nn.Module):
         init_translation: tuple[float, float, float] = (0.0, 0.0, 0.0),
         translation_scale: float | None = None,
         checkpoint_refinement: bool = False,
+        field_scaling: str = "metric",
     ) -> None:
         super().__init__()
+        if field_scaling not in ("metric", "depth"):
+            raise ValueError(f"field_scaling must be 'metric' or 'depth', got {field_scaling!r}")
         self.checkpoint_refinement = checkpoint_refinement
+        self.field_scaling = field_scaling
         self.encoder = ResNetEncoder(num_layers, num_input_images=2, weights=weights, width=width)
         self.pose_head = PoseHead(
             self.encoder.num_channels[-1], scale=pose_scale, translation_scale=translation_scale
@@ -192,11 +201,22 @@ class MotionNet(nn.Module):
         axis_angle, translation = self.pose_head(feats[-1])
         return pose_from_axis_angle(axis_angle, translation, invert=source_before_target)
 
-    def motion_field(self, image_tgt: torch.Tensor, image_src_warped: torch.Tensor) -> torch.Tensor:
-        """Residual translation ``Delta T`` ``(B, 3, H, W)`` from ``(I_t, I_{s->t})``."""
+    def motion_field(
+        self,
+        image_tgt: torch.Tensor,
+        image_src_warped: torch.Tensor,
+        depth_tgt: torch.Tensor | None = None,
+    ) -> torch.Tensor:
+        """Residual translation ``Delta T`` ``(B, 3, H, W)`` from ``(I_t, I_{s->t})``;
+        ``depth_tgt`` ``(B, 1, H, W)`` is needed (and only used) with ``field_scaling="depth"``."""
         self._check_pair(image_tgt, image_src_warped)
         feats = self.encoder(torch.cat([image_tgt, image_src_warped], 1))
-        return self.motion_head(feats, (image_tgt.shape[-2], image_tgt.shape[-1]))
+        out = self.motion_head(feats, (image_tgt.shape[-2], image_tgt.shape[-1]))
+        if self.field_scaling == "metric":
+            return out
+        if depth_tgt is None:
+            raise ValueError("motion_field needs depth_tgt when field_scaling='depth'")
+        return out * depth_tgt.detach().to(out.dtype)
 
     def refine(
         self,
@@ -247,6 +267,6 @@ class MotionNet(nn.Module):
         warped: torch.Tensor,
     ) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor]:
         """One refinement iteration: add the field of ``(I_t, I_{s->t})``, re-warp."""
-        motion = motion + self.motion_field(image_tgt, warped)
+        motion = motion + self.motion_field(image_tgt, warped, depth_tgt)
         warped, valid = warp(image_src, depth_tgt, src_T_tgt, K, motion=motion)
         return motion, warped, valid

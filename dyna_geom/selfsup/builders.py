@@ -111,6 +111,7 @@ def build_objective(loss: LossConfig, use_motion: bool) -> SelfSupervisedObjecti
         use_validity=loss.validity,
         alpha=loss.alpha,
         smoothness=loss.smoothness,
+        pyramid_levels=loss.pyramid_levels,
     )
 
 
@@ -123,4 +124,6 @@ def build_motion_net(m: DepthModelConfig) -> MotionNet:
         pose_scale=m.pose_scale,
         init_translation=m.pose_init_translation,
         translation_scale=m.pose_translation_scale,
+        motion_scale=m.motion_scale,
+        field_scaling=m.motion_field_scaling,
     )

@@ -54,6 +54,11 @@ class DepthModelConfig:
             (motion per frame / typical depth) and their size such that the scene's near and
             far depths fit inside ``[min_depth, max_depth]``.
         decoder_channels: HR-Depth decoder channels per level (HR-Depth: 16 .. 256).
+        motion_scale: output scale of MotionNet's motion-field head (0.01, like the pose
+            head's).
+        motion_field_scaling: ``"metric"`` (the paper: the head gives metres) or ``"depth"``
+            (the head gives a translation relative to the target depth; see
+            :class:`~dyna_geom.nn.MotionNet` ``field_scaling``).
     """
 
     encoder_layers: int = 18
@@ -67,6 +72,8 @@ class DepthModelConfig:
     pose_init_translation: tuple[float, float, float] = (0.0, 0.0, 0.0)
     init_depth: float | None = None
     decoder_channels: tuple[int, int, int, int, int] = (16, 32, 64, 128, 256)
+    motion_scale: float = 0.01
+    motion_field_scaling: Literal["metric", "depth"] = "metric"
 
 
 @dataclass
@@ -163,6 +170,8 @@ class LossConfig(LossWeights):
             (``use_validity``).
         alpha: SSIM weight of the photometric error (0.85).
         smoothness: ``"monodepth2"`` or the paper's ``"squared"`` form.
+        pyramid_levels: coarser image levels the photometric term is also evaluated on
+            (``pyramid_levels`` of :func:`~dyna_geom.objective.self_supervised_objective`).
 
     Example:
         >>> LossConfig(photometric=2.0).weights()
@@ -173,6 +182,7 @@ class LossConfig(LossWeights):
     validity: bool = _objective_default("use_validity")
     alpha: float = _objective_default("alpha")
     smoothness: Literal["monodepth2", "squared"] = _objective_default("smoothness")
+    pyramid_levels: int = _objective_default("pyramid_levels")
 
     def weights(self) -> LossWeights:
         """The four weights as a plain :class:`~dyna_geom.objective.LossWeights`."""

@@ -124,3 +124,27 @@ def test_translation_scale_scales_only_the_translation() -> None:
     torch.testing.assert_close(pose[:, 2, 3], torch.full((2,), -0.3), atol=3e-2, rtol=0)
     with pytest.raises(ValueError, match="translation_scale"):
         PoseHead(64, translation_scale=0.0)
+
+
+def test_depth_scaled_field_is_the_head_times_the_detached_depth():
+    torch.manual_seed(0)
+    metric = MotionNet(18, width=16).eval()
+    scaled = MotionNet(18, width=16, field_scaling="depth").eval()
+    scaled.load_state_dict(metric.state_dict())
+    torch.nn.init.normal_(metric.motion_head.out[1].weight, std=0.1)
+    scaled.load_state_dict(metric.state_dict())
+    img_t, img_s = torch.rand(2, 3, H, W), torch.rand(2, 3, H, W)
+    depth = (torch.rand(2, 1, H, W) * 5 + 2).requires_grad_(True)
+    head = metric.motion_field(img_t, img_s)
+    field = scaled.motion_field(img_t, img_s, depth)
+    torch.testing.assert_close(field, head * depth.detach())
+    assert head.abs().max() > 0
+    field.sum().backward()
+    assert depth.grad is None  # no gradient into the depth through the field's scale
+    T = torch.eye(4).expand(2, 4, 4).clone()
+    motion, _, _ = scaled.refine(img_t, img_s, depth.detach(), T, K, iterations=1)
+    torch.testing.assert_close(motion, field.detach())
+    with pytest.raises(ValueError, match="depth_tgt"):
+        scaled.motion_field(img_t, img_s)
+    with pytest.raises(ValueError, match="field_scaling"):
+        MotionNet(18, field_scaling="inverse")
