@@ -265,13 +265,18 @@ class SelfSupervisedDepthTask(nn.Module):
         images_src: Sequence[torch.Tensor],
         K: torch.Tensor,
         offsets: Sequence[int] | None = None,
+        src_T_tgt: Sequence[torch.Tensor] | None = None,
     ) -> torch.Tensor:
         """Inference: depth ``(B, 1, H, W)`` of ``image_tgt`` given its source frames (test time:
-        the previous frame, ``offsets`` default ``-1`` each; none for a single-frame network)."""
-        src_T_tgt = self.poses(image_tgt, images_src, offsets) if len(images_src) else []
+        the previous frame, ``offsets`` default ``-1`` each; none for a single-frame network).
+        ``src_T_tgt``: known poses of the sources (e.g. the true ones of the ladder's true-pose
+        rung), used as they are instead of the pose network's (no test-time alignment)."""
+        given = src_T_tgt is not None
+        if src_T_tgt is None:
+            src_T_tgt = self.poses(image_tgt, images_src, offsets) if len(images_src) else []
         size = tuple(image_tgt.shape[-2:])
         depth = self._to_depth(self.disparities(image_tgt, images_src, src_T_tgt, K)[0], size)
-        if self.cfg.test_alignment and len(images_src) and self._depth_uses_sources:
+        if self.cfg.test_alignment and not given and len(images_src) and self._depth_uses_sources:
             refined = self.align(
                 image_tgt, images_src, depth, K, src_T_tgt, self.cfg.alignment_translation
             )
@@ -486,7 +491,8 @@ class SelfSupervisedDepthTask(nn.Module):
 
     @torch.no_grad()
     def predict_batch(self, batch: Mapping[str, Any]) -> torch.Tensor:
-        """Depth of the target frames of a batch, using its source frames (test-time frames)."""
+        """Depth of the target frames of a batch, using its source frames (test-time frames);
+        with ``pose_source="ground_truth"`` the batch's true ``"pose"`` is the sources' pose."""
         image_tgt, images_src = split_frames(batch["image"])
         ids = (
             self.test_frame_ids
@@ -497,7 +503,14 @@ class SelfSupervisedDepthTask(nn.Module):
             raise ValueError(
                 f"batch['image'] holds {len(images_src) + 1} frames; expected test_frame_ids {self.test_frame_ids}"
             )
-        return self(image_tgt, images_src, batch["K"], ids[1:])
+        known = None
+        if self.cfg.pose_source == "ground_truth":
+            if "pose" not in batch:
+                raise ValueError(
+                    "task.pose_source='ground_truth' needs batch['pose'] at test time too"
+                )
+            known = [batch["pose"][:, i] for i in range(len(images_src))]
+        return self(image_tgt, images_src, batch["K"], ids[1:], known)
 
     @torch.no_grad()
     def make_picture(self, batch: Mapping[str, Any]) -> np.ndarray:

@@ -288,6 +288,22 @@ def test_true_pose_option_bypasses_the_pose_network() -> None:
     assert torch.isfinite(loss)
     with pytest.raises(ValueError, match="needs batch\\['pose'\\]"):
         task.training_step({k: v for k, v in batch.items() if k != "pose"}, STEP0)
+    # test time uses the true pose too: the depth network's cross-attention gets exactly it
+    task.eval()
+    seen: list[torch.Tensor] = []
+    forward = task.depth_net.forward
+
+    def spy(image_tgt, images_src, src_T_tgt, K):  # type: ignore[no-untyped-def]
+        seen.extend(src_T_tgt)
+        return forward(image_tgt, images_src, src_T_tgt, K)
+
+    task.depth_net.forward = spy  # type: ignore[method-assign]
+    test = {"image": batch["image"][:, :2], "K": batch["K"], "pose": batch["pose"][:, :1]}
+    depth = task.predict_batch(test)
+    assert depth.shape == (2, 1, *batch["image"].shape[-2:]) and len(seen) == 1
+    assert torch.equal(seen[0], batch["pose"][:, 0])
+    with pytest.raises(ValueError, match="at test time"):
+        task.predict_batch({k: v for k, v in test.items() if k != "pose"})
 
 
 def test_depth_supervision_option_trains_on_ground_truth() -> None:
