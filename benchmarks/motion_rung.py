@@ -54,6 +54,7 @@ class RungConfig:
     motion_scale: float = 0.01
     field_scaling: str = "metric"
     pyramid_levels: int = 0
+    field_stride: int = 1
     refine_iterations: int = 1
     automask: bool = True
     sparsity: float = 0.01
@@ -81,6 +82,30 @@ ROUTES: dict[str, RungConfig] = {
         field_scaling="depth",
         pyramid_levels=3,
         description="field relative to the depth, photometric also on 3 coarser levels",
+    ),
+    "depth_s0.1_pyr3": RungConfig(
+        field_scaling="depth", motion_scale=0.1, pyramid_levels=3,
+        description="field relative to the depth, head scale 0.1, photometric on 3 coarser levels",
+    ),
+    "depth_s0.1_pyr3_noam": RungConfig(
+        field_scaling="depth", motion_scale=0.1, pyramid_levels=3, automask=False,
+        description="the same, auto-mask off",
+    ),
+    "metric_s0.1_pyr3": RungConfig(
+        motion_scale=0.1, pyramid_levels=3,
+        description="head scale 0.1, photometric on 3 coarser levels (metric field)",
+    ),
+    "depth_s0.1": RungConfig(
+        field_scaling="depth", motion_scale=0.1,
+        description="field relative to the depth, head scale 0.1 (no pyramid)",
+    ),
+    "depth_s0.1_pyr3_noam_stride8": RungConfig(
+        field_scaling="depth", motion_scale=0.1, pyramid_levels=3, automask=False, field_stride=8,
+        description="field relative to the depth, head scale 0.1, 3 coarser levels, auto-mask off, one translation per 8x8 cell",
+    ),
+    "depth_s0.1_pyr3_noam_nosparsity": RungConfig(
+        field_scaling="depth", motion_scale=0.1, pyramid_levels=3, automask=False, sparsity=0.0,
+        description="field relative to the depth, head scale 0.1, 3 coarser levels, auto-mask off, no sparsity",
     ),
 }
 
@@ -124,7 +149,8 @@ def train(cfg: RungConfig, data: dict[str, torch.Tensor], log: Path) -> MotionNe
     """Train MotionNet's field (the pose head is unused) for ``cfg.steps`` steps."""
     torch.manual_seed(cfg.seed)
     net = MotionNet(
-        18, width=cfg.width, motion_scale=cfg.motion_scale, field_scaling=cfg.field_scaling
+        18, width=cfg.width, motion_scale=cfg.motion_scale, field_scaling=cfg.field_scaling,
+        field_stride=cfg.field_stride
     )
     params = [*net.encoder.parameters(), *net.motion_head.parameters()]
     opt = torch.optim.Adam(params, lr=cfg.lr)
@@ -247,7 +273,8 @@ def reevaluate(name: str, out_dir: Path, test_data: dict[str, torch.Tensor]) -> 
     cfg = ROUTES[name]
     saved = torch.load(out_dir / name / "motion_net.pt")
     net = MotionNet(
-        18, width=cfg.width, motion_scale=cfg.motion_scale, field_scaling=cfg.field_scaling
+        18, width=cfg.width, motion_scale=cfg.motion_scale, field_scaling=cfg.field_scaling,
+        field_stride=cfg.field_stride
     )
     net.load_state_dict(saved["state_dict"])
     res = {

@@ -69,9 +69,11 @@ class PoseHead(nn.Module):
 class MotionFieldHead(nn.Module):
     """U-Net style decoder over the pair features -> ``(B, 3, H, W)`` translation field.
 
-    monodepth2-style upsampling decoder (ConvBlock, nearest x2, skip concat, ConvBlock) to
-    stride 1; the last 3x3 convolution is initialised to zero (weights and bias), so the field
-    is exactly zero at initialisation (training starts rigid).
+    monodepth2-style upsampling decoder (ConvBlock, nearest x2, skip concat, ConvBlock) down to
+    stride ``output_stride``; the last 3x3 convolution is initialised to zero (weights and
+    bias), so the field is exactly zero at initialisation (training starts rigid). With
+    ``output_stride > 1`` the field is predicted on that coarser grid and repeated (nearest) to
+    the input size: one translation per ``s x s`` cell.
     """
 
     def __init__(
@@ -79,18 +81,23 @@ class MotionFieldHead(nn.Module):
         num_ch_enc: list[int],
         num_ch_dec: tuple[int, ...] = (16, 32, 64, 128, 256),
         scale: float = 1.0,
+        output_stride: int = 1,
     ) -> None:
         super().__init__()
+        if output_stride not in (1, 2, 4, 8, 16):
+            raise ValueError(f"output_stride must be 1, 2, 4, 8 or 16, got {output_stride}")
         self.scale = scale
+        self.output_stride = output_stride
+        self.last_level = output_stride.bit_length() - 1  # decoder level i has stride 2**i
         self.up0 = nn.ModuleList()
         self.up1 = nn.ModuleList()
         cin = num_ch_enc[4]
-        for i in range(4, -1, -1):
+        for i in range(4, self.last_level - 1, -1):
             self.up0.append(ConvBlock(cin, num_ch_dec[i]))
             skip = num_ch_enc[i - 1] if i > 0 else 0
             self.up1.append(ConvBlock(num_ch_dec[i] + skip, num_ch_dec[i]))
             cin = num_ch_dec[i]
-        last = nn.Conv2d(num_ch_dec[0], 3, 3)
+        last = nn.Conv2d(cin, 3, 3)
         nn.init.zeros_(last.weight)
         assert last.bias is not None
         nn.init.zeros_(last.bias)
@@ -98,14 +105,17 @@ class MotionFieldHead(nn.Module):
 
     def forward(self, features: list[torch.Tensor], size: tuple[int, int]) -> torch.Tensor:
         x = features[4]
-        for k, i in enumerate(range(4, -1, -1)):
+        for k, i in enumerate(range(4, self.last_level - 1, -1)):
             x = self.up0[k](x)
             target = features[i - 1].shape[-2:] if i > 0 else size
             x = F.interpolate(x, size=target, mode="nearest")
             if i > 0:
                 x = torch.cat([x, features[i - 1]], 1)
             x = self.up1[k](x)
-        return self.out(x) * self.scale
+        out = self.out(x) * self.scale
+        if out.shape[-2:] != size:
+            out = F.interpolate(out, size=size, mode="nearest")
+        return out
 
 
 class MotionNet(nn.Module):
@@ -129,6 +139,8 @@ class MotionNet(nn.Module):
             depth, ``Delta T = D_t * head`` with ``D_t`` detached; an image-space displacement
             then maps to the same output at every distance). See ``docs/results.md``, "The
             motion rung".
+        field_stride: the motion head predicts one translation per ``field_stride`` pixels
+            square (1: per pixel, the paper; see :class:`MotionFieldHead`).
         checkpoint_refinement: gradient-checkpoint every refinement pass of :meth:`refine`
             (``torch.utils.checkpoint``, non-reentrant): a pass keeps only its output field and
             warp for the backward and recomputes its activations there. The loss and the
@@ -163,6 +175,7 @@ class MotionNet(nn.Module):
         translation_scale: float | None = None,
         checkpoint_refinement: bool = False,
         field_scaling: str = "metric",
+        field_stride: int = 1,
     ) -> None:
         super().__init__()
         if field_scaling not in ("metric", "depth"):
@@ -180,7 +193,9 @@ class MotionNet(nn.Module):
                 bias = self.pose_head.pose_2.bias
                 assert bias is not None
                 bias[3:] = torch.tensor(init_translation) / self.pose_head.translation_scale
-        self.motion_head = MotionFieldHead(self.encoder.num_channels, scale=motion_scale)
+        self.motion_head = MotionFieldHead(
+            self.encoder.num_channels, scale=motion_scale, output_stride=field_stride
+        )
 
     @staticmethod
     def _check_pair(image_tgt: torch.Tensor, image_src: torch.Tensor) -> None:
