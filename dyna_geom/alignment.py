@@ -23,11 +23,11 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
+from typing import TypeVar
 
 import torch
 import torch.nn.functional as F
-from kornia.filters import spatial_gradient
 
 from dyna_geom._checks import (
     check_bchw,
@@ -77,8 +77,20 @@ class AlignmentInfo:
 
 
 @dataclass
+class _Linearisation:
+    """The cost at one pose and what a Gauss-Newton step needs there."""
+
+    cost: torch.Tensor  # (B,)
+    hessian: torch.Tensor | None  # (B, 6, 6); None where only the cost was asked for
+    gradient: torch.Tensor | None  # (B, 6)
+    count: torch.Tensor  # (B,) weight mass of the valid pixels
+    trace: torch.Tensor  # (B,) trace of the Hessian (0: no texture, or not computed)
+
+
+@dataclass
 class _Level:
-    """One pyramid level, flattened: target values, source stack, rays and per-pixel weights."""
+    """One pyramid level of the plain (reference) path: target values, source stack, rays and
+    per-pixel weights, flattened. It keeps the autograd graph (``differentiable=True``)."""
 
     image_tgt: torch.Tensor  # (B, C, N)
     stack_src: torch.Tensor  # (B, 3C, h, w): the source and its x, y gradients (forward)
@@ -89,15 +101,104 @@ class _Level:
     N: torch.Tensor  # (3, 3) pixel -> grid normalisation
     size: tuple[int, int]
 
+    @property
+    def inverse(self) -> bool:
+        return self.jacobian_tgt is not None
+
+    def linearise(self, src_T_tgt: torch.Tensor, delta: float, hessian: bool) -> _Linearisation:
+        return _linearise(self, src_T_tgt, delta)
+
+    def repeat(self, n: int) -> _Level:
+        return _repeat_fields(self, n, ("N", "size"))
+
 
 @dataclass
-class _Linearisation:
-    """The cost at one pose and what a Gauss-Newton step needs there."""
+class _FastLevel:
+    """One pyramid level of the fast inverse-compositional path (no autograd graph).
 
-    cost: torch.Tensor  # (B,)
-    hessian: torch.Tensor  # (B, 6, 6)
-    gradient: torch.Tensor  # (B, 6)
-    count: torch.Tensor  # (B,) weight mass of the valid pixels
+    The projection ``N K [R | t]`` is one batched matmul on the target points; the Jacobian of
+    the target image is fixed, stored with a spare row that receives the residual, so that
+    ``[J^T W J | J^T W r]`` is one ``(6, CN) x (CN, 7)`` product per item.
+    """
+
+    image_tgt: torch.Tensor  # (B, C, N)
+    image_src: torch.Tensor  # (B, C, h, w)
+    points_tgt: torch.Tensor  # (B, 3, N)
+    jacobian: torch.Tensor  # (B, 7, C*N): rows 0-5 the target's Jacobian, row 6 a residual slot
+    weights: torch.Tensor  # (B, 1, N)
+    NK: torch.Tensor  # (B, 3, 3): pixel -> grid normalisation times K
+    size: tuple[int, int]
+
+    inverse = True
+
+    def linearise(self, src_T_tgt: torch.Tensor, delta: float, hessian: bool) -> _Linearisation:
+        return _linearise_fast(self, src_T_tgt, delta, hessian)
+
+    def repeat(self, n: int) -> _FastLevel:
+        return _repeat_fields(self, n, ("size",))
+
+
+_AnyLevel = _Level | _FastLevel
+_L = TypeVar("_L", _Level, _FastLevel)
+
+
+def _repeat_fields(lv: _L, n: int, keep: tuple[str, ...]) -> _L:
+    """``lv`` with every tensor field's batch repeated ``n`` times (item ``b`` of copy ``j`` at
+    ``j * B + b``), except the fields in ``keep``."""
+    out = {}
+    for f in fields(lv):
+        x = getattr(lv, f.name)
+        if f.name in keep or x is None:
+            out[f.name] = x
+        else:
+            out[f.name] = x.repeat(n, *([1] * (x.dim() - 1)))
+    return type(lv)(**out)
+
+
+def _image_gradients(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Central differences ``(x[u+1] - x[u-1]) / 2`` in u and v, replicate-padded: Kornia's
+    ``spatial_gradient(x, mode="diff", normalized=True)`` without the convolution."""
+    p = F.pad(x, (1, 1, 1, 1), mode="replicate")
+    gx = 0.5 * (p[..., 1:-1, 2:] - p[..., 1:-1, :-2])
+    gy = 0.5 * (p[..., 2:, 1:-1] - p[..., :-2, 1:-1])
+    return gx, gy
+
+
+def _downsampled(
+    image_tgt: torch.Tensor,
+    image_src: torch.Tensor,
+    depth_tgt: torch.Tensor,
+    K: torch.Tensor,
+    weights: torch.Tensor,
+    level: int,
+) -> tuple[torch.Tensor, ...]:
+    """Level ``level`` of the area-averaged pyramid: target, source, weights, depth, K."""
+    H, W = image_tgt.shape[-2:]
+    h, w = max(H >> level, 1), max(W >> level, 1)
+    if (h, w) == (H, W):
+        return image_tgt, image_src, weights, depth_tgt, K
+
+    C = image_tgt.shape[1]
+    stack = torch.cat(
+        (image_tgt, image_src, weights, (weights > 0).to(weights.dtype), depth_tgt), 1
+    )
+    if H % h == 0 and W % w == 0:  # area averaging by an integer factor: a plain average pool
+        stack = F.avg_pool2d(stack, (H // h, W // w))
+    else:
+        stack = F.interpolate(stack, size=(h, w), mode="area")
+    tgt, src, wts, full, depth = stack.split((C, C, 1, 1, 1), 1)
+    # a coarse pixel is valid only where all the fine pixels it covers are
+    wts = torch.where(full > 0.999, wts, torch.zeros_like(wts))
+    return tgt, src, wts, depth, scale_intrinsics(K, w / W, h / H)
+
+
+def _normalisation(h: int, w: int, like: torch.Tensor) -> torch.Tensor:
+    """``(3, 3)`` pixel -> ``grid_sample`` grid map (``align_corners=False``)."""
+    return torch.tensor(
+        [[2.0 / w, 0.0, 1.0 / w - 1.0], [0.0, 2.0 / h, 1.0 / h - 1.0], [0.0, 0.0, 1.0]],
+        device=like.device,
+        dtype=like.dtype,
+    )
 
 
 def _pyramid_level(
@@ -108,43 +209,31 @@ def _pyramid_level(
     weights: torch.Tensor,
     level: int,
     inverse: bool,
-) -> _Level:
-    H, W = image_tgt.shape[-2:]
-    h, w = max(H >> level, 1), max(W >> level, 1)
-
-    def down(x: torch.Tensor) -> torch.Tensor:
-        return x if (h, w) == (H, W) else F.interpolate(x, size=(h, w), mode="area")
-
-    tgt, src, wts = down(image_tgt), down(image_src), down(weights)
-    # a coarse pixel is valid only where all the fine pixels it covers are
-    wts = torch.where(down((weights > 0).to(weights.dtype)) > 0.999, wts, torch.zeros_like(wts))
-    depth = down(depth_tgt)
-    K_l = scale_intrinsics(K, w / W, h / H) if (h, w) != (H, W) else K
-    B, C = src.shape[:2]
-    points = _rays(K_l, h, w) * depth.reshape(B, 1, h * w)
-    jacobian = None
-    if inverse:
-        g = spatial_gradient(tgt, mode="diff", normalized=True).reshape(B, C, 2, h * w)
-        uv = _homogeneous_pixels(h, w, K.device, K.dtype)[..., :2].transpose(1, 2)
-        z = points[:, 2:].clamp(min=_EPS)
-        jacobian = _jacobian(points, uv, z, K_l, g[:, :, 0], g[:, :, 1]).reshape(B, 6, C * h * w)
-        stack = src
-    else:
-        grads = spatial_gradient(src, mode="diff", normalized=True)  # (B, C, 2, h, w)
-        stack = torch.cat((src, grads[:, :, 0], grads[:, :, 1]), 1)
-    norm = torch.tensor(
-        [[2.0 / w, 0.0, 1.0 / w - 1.0], [0.0, 2.0 / h, 1.0 / h - 1.0], [0.0, 0.0, 1.0]],
-        device=K.device,
-        dtype=K.dtype,
-    )
-    return _Level(
-        tgt.reshape(B, C, h * w),
-        stack,
-        jacobian,
+    fast: bool = False,
+) -> _AnyLevel:
+    tgt, src, wts, depth, K_l = _downsampled(image_tgt, image_src, depth_tgt, K, weights, level)
+    (B, C, h, w), n = src.shape, src.shape[-2] * src.shape[-1]
+    points = _rays(K_l, h, w) * depth.reshape(B, 1, n)
+    norm = _normalisation(h, w, K)
+    gx, gy = _image_gradients(tgt if inverse else src)
+    if not inverse:
+        stack = torch.cat((src, gx, gy), 1)
+        return _Level(tgt.reshape(B, C, n), stack, None, points, wts.reshape(B, 1, n), K_l, norm, (h, w))  # fmt: skip
+    uv = _homogeneous_pixels(h, w, K.device, K.dtype)[..., :2].transpose(1, 2)
+    z = points[:, 2:].clamp(min=_EPS)
+    if not fast:
+        J = _jacobian(points, uv, z, K_l, gx.reshape(B, C, n), gy.reshape(B, C, n))
+        J = J.reshape(B, 6, C * n)
+        return _Level(tgt.reshape(B, C, n), src, J, points, wts.reshape(B, 1, n), K_l, norm, (h, w))  # fmt: skip
+    jacobian = torch.empty(B, 7, C, n, device=K.device, dtype=K.dtype)
+    _jacobian(points, uv, z, K_l, gx.reshape(B, C, n), gy.reshape(B, C, n), out=jacobian)
+    return _FastLevel(
+        tgt.reshape(B, C, n).contiguous(),
+        src.contiguous(),
         points,
-        wts.reshape(B, 1, h * w),
-        K_l,
-        norm,
+        jacobian.view(B, 7, C * n),
+        wts.reshape(B, 1, n),
+        torch.matmul(norm, K_l),
         (h, w),
     )
 
@@ -158,7 +247,8 @@ def _huber(r: torch.Tensor, delta: float) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def _linearise(lv: _Level, src_T_tgt: torch.Tensor, delta: float) -> _Linearisation:
-    """Warp at ``src_T_tgt``; the robust cost, the IRLS Hessian ``J^T W J`` and ``J^T W r``."""
+    """Warp at ``src_T_tgt``; the robust cost, the IRLS Hessian ``J^T W J`` and ``J^T W r``
+    (the plain path: every quantity built from scratch, autograd-friendly)."""
     B, C, n = lv.image_tgt.shape
     h, w = lv.size
     X = torch.matmul(src_T_tgt[:, :3, :3], lv.points_tgt) + src_T_tgt[:, :3, 3:]  # (B, 3, N)
@@ -185,7 +275,67 @@ def _linearise(lv: _Level, src_T_tgt: torch.Tensor, delta: float) -> _Linearisat
     Wr = (irls * weight_px).reshape(B, 1, C * n)
     hessian = torch.bmm(J * Wr, J.transpose(1, 2)) / norm[:, None, None]
     gradient = torch.bmm(J, (Wr * r.reshape(B, 1, C * n)).transpose(1, 2))[..., 0] / norm[:, None]
-    return _Linearisation(cost, hessian, gradient, count)
+    trace = torch.diagonal(hessian, dim1=1, dim2=2).sum(1)
+    return _Linearisation(cost, hessian, gradient, count, trace)
+
+
+def _linearise_fast(
+    lv: _FastLevel, src_T_tgt: torch.Tensor, delta: float, hessian: bool
+) -> _Linearisation:
+    """:func:`_linearise` on a :class:`_FastLevel`: the same cost, ``J^T W J`` and ``J^T W r``
+    with a fraction of the passes over the pixels, in chunks of items that fit in cache;
+    ``hessian=False``: the cost only."""
+    B, C, n = lv.image_tgt.shape
+    A = torch.matmul(lv.NK, src_T_tgt[:, :3])  # (B, 3, 4): pixel grid of N K [R | t]
+    step = max(1, _CHUNK // (C * n))
+    parts = [_chunk_fast(lv, A, delta, hessian, b, min(b + step, B)) for b in range(0, B, step)]
+    cost, count, out = (torch.cat(x) if x[0] is not None else None for x in zip(*parts))
+    assert cost is not None and count is not None
+    norm = count.clamp(min=1e-12)
+    if out is None:
+        return _Linearisation(cost / norm, None, None, count, torch.zeros_like(cost))
+    out = out / norm[:, None, None]
+    trace = torch.diagonal(out, dim1=1, dim2=2).sum(1)
+    return _Linearisation(cost / norm, out[..., :6], out[..., 6], count, trace)
+
+
+_CHUNK = 1 << 17  # samples (C * N * items) per chunk of :func:`_linearise_fast`
+
+
+def _chunk_fast(
+    lv: _FastLevel, A: torch.Tensor, delta: float, hessian: bool, b0: int, b1: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """Items ``b0:b1`` of :func:`_linearise_fast`: unnormalised cost, count and
+    ``[J^T W J | J^T W r]`` (``None`` for the cost only)."""
+    _, C, n = lv.image_tgt.shape
+    B = b1 - b0
+    A = A[b0:b1]
+    g = torch.baddbmm(A[..., 3:], A[..., :3], lv.points_tgt[b0:b1])  # (B, 3, N)
+    z = g[:, 2:]
+    zc = z.clamp(min=_EPS)
+    grid = g[:, :2].div_(zc)
+    inside = (z > _EPS) & (grid.abs().amax(1, keepdim=True) <= 1.0)  # (B, 1, N)
+    grid = grid.clamp_(-_GRID_LIMIT, _GRID_LIMIT).transpose(1, 2).unflatten(1, lv.size)
+    sampled = F.grid_sample(
+        lv.image_src[b0:b1],
+        grid,
+        mode="bilinear",
+        padding_mode="border",
+        align_corners=ALIGN_CORNERS,
+    )
+    r = sampled.view(B, C, n).sub_(lv.image_tgt[b0:b1])
+    weight_px = lv.weights[b0:b1] * inside  # (B, 1, N)
+    a = r.abs()
+    a_in = a.clamp(max=delta)
+    penalty = (a - 0.5 * a_in).mul_(a_in)  # Huber: 0.5 a^2 inside delta, delta (a - delta / 2) out
+    count = weight_px.sum((1, 2)) * C
+    cost = torch.bmm(penalty, weight_px.transpose(1, 2)).sum((1, 2))
+    if not hessian:
+        return cost, count, None
+    W = a.clamp_(min=delta).reciprocal_().mul_(weight_px).mul_(delta).view(B, 1, C * n)
+    J = lv.jacobian[b0:b1]
+    J[:, 6] = r.view(B, C * n)
+    return cost, count, torch.bmm(J[:, :6] * W, J.transpose(1, 2))
 
 
 def _jacobian(
@@ -195,8 +345,10 @@ def _jacobian(
     K: torch.Tensor,
     gx: torch.Tensor,
     gy: torch.Tensor,
+    out: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """``d I_s(proj(K X_s)) / d xi`` ``(B, 6, C, N)`` for the left increment ``xi = (rho, phi)``.
+    """``d I_s(proj(K X_s)) / d xi`` ``(B, 6, C, N)`` for the left increment ``xi = (rho, phi)``
+    (written into the first six rows of ``out`` ``(B, >= 6, C, N)`` if given).
 
     ``d uv / d X_s = (K[:2] - uv e_z^T) / z`` chained with the image gradients ``gx, gy``
     ``(B, C, N)`` gives ``a = d I / d X_s``; ``d X_s / d xi = [I | -[X_s]x]``, so the rotation
@@ -206,7 +358,13 @@ def _jacobian(
     row_v = (K[:, 1, :, None] - uv[:, 1:] * _E_Z.to(uv)) / z
     ax, ay, az = (gx * row_u[:, k : k + 1] + gy * row_v[:, k : k + 1] for k in range(3))
     x, y, zz = X[:, 0:1], X[:, 1:2], X[:, 2:3]
-    return torch.stack((ax, ay, az, y * az - zz * ay, zz * ax - x * az, x * ay - y * ax), 1)
+    if out is None:
+        return torch.stack((ax, ay, az, y * az - zz * ay, zz * ax - x * az, x * ay - y * ax), 1)
+    out[:, 0], out[:, 1], out[:, 2] = ax, ay, az
+    torch.sub(y * az, zz * ay, out=out[:, 3])
+    torch.sub(zz * ax, x * az, out=out[:, 4])
+    torch.sub(x * ay, y * ax, out=out[:, 5])
+    return out
 
 
 _E_Z = torch.tensor([0.0, 0.0, 1.0]).view(1, 3, 1)
@@ -223,26 +381,30 @@ def _increment_inverse(xi: torch.Tensor) -> torch.Tensor:
     return _compose(R_t, -torch.matmul(R_t, xi[:, :3, None])[..., 0])
 
 
-def _solve(lin: _Linearisation, damping: torch.Tensor, basis: torch.Tensor) -> torch.Tensor:
+def _solve(lin: _Linearisation, damping: torch.Tensor, basis: torch.Tensor | None) -> torch.Tensor:
     """The Levenberg-Marquardt step ``-(H + lambda diag(H))^-1 g`` in float64, restricted to
-    the span of ``basis`` ``(B, 6, k)``: ``xi = basis eta``."""
-    Bm = basis.double()
-    H = Bm.transpose(1, 2) @ lin.hessian.double() @ Bm
-    g = (Bm.transpose(1, 2) @ lin.gradient.double()[..., None])[..., 0]
+    the span of ``basis`` ``(B, 6, k)`` (``None``: all six directions): ``xi = basis eta``."""
+    assert lin.hessian is not None and lin.gradient is not None
+    H, g = lin.hessian.double(), lin.gradient.double()[..., None]
+    if basis is not None:
+        Bm = basis.double()
+        H, g = Bm.transpose(1, 2) @ H @ Bm, Bm.transpose(1, 2) @ g
     diag = torch.diagonal(H, dim1=1, dim2=2)
     scale = diag.amax(1, keepdim=True).clamp(min=1e-30)
     A = H + torch.diag_embed(damping.double()[:, None] * diag + 1e-9 * scale)
     eta = -torch.linalg.solve(A, g)
-    return (Bm @ eta[..., None])[..., 0].to(lin.gradient.dtype)
+    if basis is not None:
+        eta = Bm @ eta
+    return eta[..., 0].to(lin.gradient.dtype)
 
 
-def _basis(pose: torch.Tensor, translation: str, inverse: bool) -> torch.Tensor:
-    """The free directions ``(B, 6, k)`` of the increment: all six, the rotation only, or the
-    rotation and the translation along its current direction (``"speed"``)."""
+def _basis(pose: torch.Tensor, translation: str, inverse: bool) -> torch.Tensor | None:
+    """The free directions ``(B, 6, k)`` of the increment: all six (``None``), the rotation
+    only, or the rotation and the translation along its current direction (``"speed"``)."""
+    if translation == "full":
+        return None
     B = pose.shape[0]
     eye = torch.eye(6, device=pose.device, dtype=pose.dtype).expand(B, 6, 6)
-    if translation == "full":
-        return eye
     if translation == "none":
         return eye[:, :, 3:]
     t = pose[:, :3, 3]
@@ -257,17 +419,25 @@ def _basis(pose: torch.Tensor, translation: str, inverse: bool) -> torch.Tensor:
 
 
 def _where(mask: torch.Tensor, a: _Linearisation, b: _Linearisation) -> _Linearisation:
+    """Per item, ``a`` where ``mask`` else ``b``; a cost-only ``a`` keeps ``b``'s Hessian and
+    gradient (the caller solves no further step from it)."""
     m1, m2 = mask, mask[:, None]
+    hessian, gradient = b.hessian, b.gradient
+    if a.hessian is not None and a.gradient is not None:
+        assert b.hessian is not None and b.gradient is not None
+        hessian = torch.where(m2[:, :, None], a.hessian, b.hessian)
+        gradient = torch.where(m2, a.gradient, b.gradient)
     return _Linearisation(
         torch.where(m1, a.cost, b.cost),
-        torch.where(m2[:, :, None], a.hessian, b.hessian),
-        torch.where(m2, a.gradient, b.gradient),
+        hessian,
+        gradient,
         torch.where(m1, a.count, b.count),
+        torch.where(m1, a.trace, b.trace),
     )
 
 
 def _align_level(
-    lv: _Level,
+    lv: _AnyLevel,
     pose: torch.Tensor,
     active: torch.Tensor,
     iterations: int,
@@ -276,22 +446,23 @@ def _align_level(
     cost_tol: float,
     translation_scale: torch.Tensor,
     translation: str,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[torch.Tensor]]:
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[torch.Tensor], _Linearisation]:
     """LM iterations at one level; returns the pose, the items that converged, the iterations
-    spent per item and the cost history."""
+    spent per item, the cost history and the linearisation at the returned pose (its Hessian
+    may be stale: only its cost and count are for use)."""
     B = pose.shape[0]
-    lin = _linearise(lv, pose, delta)
+    lin = lv.linearise(pose, delta, iterations > 0)
     damping = torch.full((B,), 1e-4, device=pose.device, dtype=pose.dtype)
     done = ~active
     spent = torch.zeros(B, dtype=torch.long, device=pose.device)
     history = [lin.cost]
-    for _ in range(iterations):
-        xi = _solve(lin, damping, _basis(pose, translation, lv.jacobian_tgt is not None))
-        if lv.jacobian_tgt is None:  # forward compositional: src_T_tgt <- inc(xi) src_T_tgt
+    for i in range(iterations):
+        xi = _solve(lin, damping, _basis(pose, translation, lv.inverse))
+        if not lv.inverse:  # forward compositional: src_T_tgt <- inc(xi) src_T_tgt
             candidate = torch.matmul(_increment(xi), pose)
         else:  # inverse compositional: src_T_tgt <- src_T_tgt inc(-xi)^-1
             candidate = torch.matmul(pose, _increment_inverse(-xi))
-        trial = _linearise(lv, candidate, delta)
+        trial = lv.linearise(candidate, delta, i + 1 < iterations)  # the last: its cost only
         accept = (
             (trial.cost < lin.cost) & (trial.count >= 0.5 * lin.count) & (trial.count > 0) & ~done
         )
@@ -307,30 +478,11 @@ def _align_level(
         history.append(lin.cost)
         if bool(done.all()):
             break
-    return pose, done & active, spent, history
-
-
-def _repeat_level(lv: _Level, n: int) -> _Level:
-    """``lv`` with its batch repeated ``n`` times (item ``b`` of copy ``j`` at ``j * B + b``)."""
-
-    def rep(x: torch.Tensor) -> torch.Tensor:
-        return x.repeat(n, *([1] * (x.dim() - 1)))
-
-    jac = None if lv.jacobian_tgt is None else rep(lv.jacobian_tgt)
-    return _Level(
-        rep(lv.image_tgt),
-        rep(lv.stack_src),
-        jac,
-        rep(lv.points_tgt),
-        rep(lv.weights),
-        rep(lv.K),
-        lv.N,
-        lv.size,
-    )
+    return pose, done & active, spent, history, lin
 
 
 def _align_hypotheses(
-    lv: _Level,
+    lv: _AnyLevel,
     init: torch.Tensor,
     scales: Sequence[float],
     active: torch.Tensor,
@@ -340,17 +492,17 @@ def _align_hypotheses(
     cost_tol: float,
     translation_scale: torch.Tensor,
     translation: str,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[torch.Tensor]]:
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[torch.Tensor], _Linearisation]:
     """:func:`_align_level` started from every translation length ``scale * |t_init|`` in one
-    batched solve; per item, the hypothesis with the lowest final cost (its pose, convergence
-    and history; the iterations of all hypotheses)."""
+    batched solve; per item, the hypothesis with the lowest final cost (its pose, convergence,
+    history and linearisation; the iterations of all hypotheses)."""
     n, B = len(scales), init.shape[0]
     factor = torch.tensor(scales, device=init.device, dtype=init.dtype).repeat_interleave(B)
     starts = init.repeat(n, 1, 1)
     starts = torch.cat((starts[:, :3, :3], starts[:, :3, 3:] * factor[:, None, None]), 2)
     starts = torch.cat((starts, init[:, 3:].repeat(n, 1, 1)), 1)
-    pose, done, spent, history = _align_level(
-        _repeat_level(lv, n),
+    pose, done, spent, history, lin = _align_level(
+        lv.repeat(n),
         starts,
         active.repeat(n),
         iterations,
@@ -361,7 +513,8 @@ def _align_hypotheses(
         translation,
     )
     pick = history[-1].view(n, B).argmin(0) * B + torch.arange(B, device=init.device)
-    return pose[pick], done[pick], spent.view(n, B).sum(0), [h[pick] for h in history]
+    picked = _Linearisation(lin.cost[pick], None, None, lin.count[pick], lin.trace[pick])
+    return pose[pick], done[pick], spent.view(n, B).sum(0), [h[pick] for h in history], picked
 
 
 def _check_inputs(
@@ -500,10 +653,8 @@ def align_pose(
     iters = [iterations] * levels if isinstance(iterations, int) else list(iterations)
     if len(iters) != levels or min(iters) < 0:
         raise ValueError(f"iterations must be >= 0, one per level ({levels}), got {iterations}")
-    with (
-        torch.autocast(image_tgt.device.type, enabled=False),
-        torch.set_grad_enabled(differentiable and torch.is_grad_enabled()),
-    ):
+    grad = differentiable and torch.is_grad_enabled()
+    with torch.autocast(image_tgt.device.type, enabled=False), torch.set_grad_enabled(grad):
         return _align(
             image_tgt,
             image_src,
@@ -520,6 +671,7 @@ def align_pose(
             translation,
             hypotheses,
             method == "inverse",
+            method == "inverse" and not grad,
         )
 
 
@@ -539,6 +691,7 @@ def _align(
     translation: str,
     hypotheses: list[float] | None,
     inverse: bool,
+    fast: bool,
 ) -> tuple[torch.Tensor, AlignmentInfo]:
     dtype = torch.float64 if depth_tgt.dtype == torch.float64 else torch.float32
     image_tgt, image_src, depth_tgt, K, init = (
@@ -551,28 +704,22 @@ def _align(
     B = init.shape[0]
     positive = torch.where(depth_tgt > 0, depth_tgt, torch.full_like(depth_tgt, float("nan")))
     translation_scale = positive.flatten(1).nanmedian(1).values.nan_to_num(1.0).clamp(min=1e-6)
-    finest = _pyramid_level(image_tgt, image_src, depth_tgt, K, wts, 0, inverse)
-    start = _linearise(finest, init, delta)
-    usable = ((wts > 0).flatten(1).sum(1) >= min_pixels) & (
-        torch.diagonal(start.hessian, dim1=1, dim2=2).sum(1) > 1e-12
-    )
+    pyramid = (image_tgt, image_src, depth_tgt, K, wts)
+    finest = _pyramid_level(*pyramid, 0, inverse, fast)
+    start = finest.linearise(init, delta, True)
+    usable = ((wts > 0).flatten(1).sum(1) >= min_pixels) & (start.trace > 1e-12)
     pose, spent = init, torch.zeros(B, dtype=torch.long, device=init.device)
     history: list[torch.Tensor] = []
-    converged = torch.zeros(B, dtype=torch.bool, device=init.device)
     for k, n in zip(range(len(iters) - 1, -1, -1), iters):
-        lv = (
-            finest
-            if k == 0
-            else _pyramid_level(image_tgt, image_src, depth_tgt, K, wts, k, inverse)
-        )
+        lv = finest if k == 0 else _pyramid_level(*pyramid, k, inverse, fast)
         args = (usable, n, delta, step_tol, cost_tol, translation_scale, translation)
         if hypotheses is not None and k == len(iters) - 1:
-            pose, converged, used, hist = _align_hypotheses(lv, pose, hypotheses, *args)
+            pose, converged, used, hist, final = _align_hypotheses(lv, pose, hypotheses, *args)
         else:
-            pose, converged, used, hist = _align_level(lv, pose, *args)
+            pose, converged, used, hist, final = _align_level(lv, pose, *args)
         spent, history = spent + used, [*history, torch.stack(hist)]
-    final = _linearise(finest, pose, delta)
-    # a coarse level may have wandered: keep whichever of the start and the result is better
+    # `final` is the finest level's linearisation at `pose` (the loop ends at level 0).
+    # A coarse level may have wandered: keep whichever of the start and the result is better
     better = usable & (final.cost <= start.cost)
     pose = torch.where(better[:, None, None], pose, init)
     cost = torch.where(better, final.cost, start.cost)

@@ -773,3 +773,63 @@ def test_not_differentiable_by_default() -> None:
     assert not pose.requires_grad
     pose, _ = align_pose(s["image_tgt"], image, depth, s["K"], init, levels=1, differentiable=True)
     assert pose.requires_grad
+
+
+# ---------------------------------------------------------------- the fast path
+@pytest.mark.parametrize("translation", ["full", "speed", "none"])
+@pytest.mark.parametrize("hypotheses", [None, (0.5, 1.0, 2.0)])
+def test_fast_path_matches_the_plain_path(
+    synthetic_pairs: dict[str, torch.Tensor], translation: str, hypotheses: Any
+) -> None:
+    """The default (inverse compositional, no graph) runs the fast level code
+    (``_FastLevel``: one matmul projection, the Jacobian with a residual row, chunked); with
+    ``differentiable=True`` the same solve runs the plain ``_linearise`` path. Both must give
+    the same poses and costs (float32; reductions in a different order)."""
+    p = synthetic_pairs
+    B = 6
+    args = (p["image_tgt"][:B], p["image_src"][:B], p["depth_tgt"][:B], p["K"][:B])
+    init = _rough_start(p["pose"][:B])
+    kw: dict[str, Any] = dict(
+        valid=args[2] > 0, weights=p["static"][:B], levels=3, iterations=(10, 10, 5),
+        huber_delta=0.01, translation=translation, translation_hypotheses=hypotheses,
+    )  # fmt: skip
+    fast, info_fast = align_pose(*args, init, **kw)
+    plain, info_plain = align_pose(*args, init, differentiable=True, **kw)
+    torch.testing.assert_close(fast, plain, atol=2e-4, rtol=0)
+    torch.testing.assert_close(info_fast.cost, info_plain.cost, rtol=1e-3, atol=1e-9)
+    torch.testing.assert_close(info_fast.initial_cost, info_plain.initial_cost, rtol=1e-5, atol=0)
+    # the stopping rule (relative cost change <= cost_tol) may fire one iteration apart
+    assert (info_fast.iterations - info_plain.iterations).abs().max() <= 1
+    for a, b in zip(info_fast.history, info_plain.history):
+        n = min(a.shape[0], b.shape[0])
+        torch.testing.assert_close(a[:n], b[:n], rtol=2e-3, atol=1e-9)
+
+
+def test_fast_linearisation_matches_the_plain_one() -> None:
+    """One linearisation of each level code at a generic pose: the same cost, count, ``J^T W J``
+    and ``J^T W r`` (float64, so the tolerance is round-off), including samples that leave the
+    source image, robust (Huber) outliers and per-pixel weights; the cost-only call gives the
+    same cost."""
+    from dyna_geom import alignment as al
+
+    true = _pose([0.02, -0.03, 0.01], [0.4, -0.2, 0.3])
+    s = _scene("step", true, H=24, W=40, seed=3)
+    weights = torch.rand(
+        1, 1, 24, 40, generator=torch.Generator().manual_seed(1), dtype=torch.float64
+    )
+    weights = weights.repeat(3, 1, 1, 1)
+    weights[1, :, :5] = 0.0
+    args = [x.repeat(3, 1, 1, 1) for x in (s["image_tgt"], s["image_src"], s["depth_tgt"])]
+    K = s["K"].repeat(3, 1, 1)
+    pose = _rough_start(true).repeat(3, 1, 1)
+    pose[2, 0, 3] += 1.5  # far off: many samples outside the source image
+    for level in (0, 1):
+        plain = al._pyramid_level(*args, K, weights, level, True, False)
+        fast = al._pyramid_level(*args, K, weights, level, True, True)
+        a = plain.linearise(pose, 0.01, True)
+        b = fast.linearise(pose, 0.01, True)
+        for name in ("cost", "count", "hessian", "gradient", "trace"):
+            torch.testing.assert_close(getattr(b, name), getattr(a, name), rtol=1e-9, atol=1e-14)
+        c = fast.linearise(pose, 0.01, False)
+        assert c.hessian is None
+        torch.testing.assert_close(c.cost, a.cost, rtol=1e-9, atol=0)
