@@ -11,14 +11,17 @@ Two kinds of check:
 - **value** (NaN/Inf, singular intrinsics): read the data, and on an accelerator each one is a
   host-device synchronisation. They run while :func:`checks_enabled` is true (the default) and
   are skipped when :func:`set_checks` turns them off, or while tracing, compiling or exporting.
-  :func:`check_values` runs all the value checks of one call behind a single synchronisation.
+  :func:`check_values` runs all the value checks of one call behind a single synchronisation,
+  and inside :func:`deferred_checks` every value check of a whole block (e.g. one training
+  step, with its many internal calls of public layers) shares one synchronisation at its end.
 """
 
 from __future__ import annotations
 
+import contextlib
 import os
 import warnings
-from collections.abc import Sequence
+from collections.abc import Iterator, Sequence
 from types import TracebackType
 
 import torch
@@ -38,6 +41,7 @@ __all__ = [
     "check_pose",
     "check_pose_shape",
     "check_values",
+    "deferred_checks",
 ]
 
 CHECKS_ENV = "DYNA_GEOM_CHECKS"
@@ -184,7 +188,10 @@ def check_same_hw(tensors: Sequence[tuple[str, torch.Tensor]]) -> None:
 def check_finite(x: torch.Tensor, name: str) -> None:
     """Raise if ``x`` holds NaN or Inf (a value check: skipped when checks are off)."""
     if value_checks_active():
-        _raise_if_not_finite(x, name)
+        if _pending is not None:
+            _pending.append(_Deferred(_finite_sum(x), ((name, x),), ()))
+        else:
+            _raise_if_not_finite(x, name)
 
 
 def _raise_if_not_finite(x: torch.Tensor, name: str) -> None:
@@ -212,7 +219,10 @@ def check_intrinsics(K: object, name: str = "K", batch: int | None = None) -> to
     """
     t = check_intrinsics_shape(K, name, batch)
     if value_checks_active():
-        _raise_if_bad_intrinsics(t, name)
+        if _pending is not None:
+            check_values(intrinsics=[(name, t)])
+        else:
+            _raise_if_bad_intrinsics(t, name)
     return t
 
 
@@ -292,9 +302,90 @@ def check_values(
     total = terms[0]
     for term in terms[1:]:
         total = total + term
+    finite_items = (*items, *((n, t) for n, t in probed if t is not None))
+    check = _Deferred(total, finite_items, tuple(intrinsics))
+    if _pending is not None:
+        _pending.append(check)
+        return
+    if not bool(torch.isfinite(total)):
+        check.raise_first()
+
+
+class _Deferred:
+    """The value checks of one call: the fast test's 0-dim ``total`` and what to check exactly
+    if it is not finite."""
+
+    def __init__(
+        self,
+        total: torch.Tensor,
+        finite: Sequence[tuple[str, torch.Tensor]],
+        intrinsics: Sequence[tuple[str, torch.Tensor]],
+    ) -> None:
+        self.total, self.finite, self.intrinsics = total, finite, intrinsics
+
+    def raise_first(self) -> None:
+        """Raise the exact check's ``ValueError`` for the first offending argument, if any."""
+        for n, t in self.finite:
+            _raise_if_not_finite(t, n)
+        for n, K in self.intrinsics:
+            _raise_if_bad_intrinsics(K, n)
+
+
+_pending: list[_Deferred] | None = None  # the value checks deferred by deferred_checks()
+
+
+@contextlib.contextmanager
+def deferred_checks() -> Iterator[None]:
+    """Defer the value checks made inside the block to its end, behind one synchronisation.
+
+    Every :func:`check_finite`, :func:`check_intrinsics`, :func:`check_pose` and
+    :func:`check_values` inside the block records its fast test (a 0-dim tensor, no host read)
+    instead of reading it; at the end of the block the sum of all of them is read once, and only
+    if it is not finite are the exact checks run, in call order, raising the same ``ValueError``
+    (naming the argument) as without the block. If the block raises, the recorded checks run
+    first, and a bad input's ``ValueError`` is raised from the block's exception (a NaN input
+    may have made a later operation fail). Nested blocks join the outermost one. Structural
+    checks (shapes, dtypes) still run at the call.
+
+    Returns:
+        a context manager.
+
+    Example:
+        >>> from dyna_geom.warping import reproject
+        >>> K, T = torch.eye(3)[None], torch.eye(4)[None]
+        >>> with deferred_checks():  # the reads of both calls: one synchronisation, at the end
+        ...     uv, _ = reproject(torch.ones(1, 1, 2, 3), T, K)
+        ...     uv, _ = reproject(2 * torch.ones(1, 1, 2, 3), T, K)
+        >>> try:
+        ...     with deferred_checks():
+        ...         uv, _ = reproject(torch.full((1, 1, 2, 3), float("nan")), T, K)
+        ... except ValueError as e:
+        ...     print(e)
+        depth_tgt must be finite, got 6 non-finite value(s)
+    """
+    global _pending
+    if _pending is not None:  # nested: the outermost block reads
+        yield
+        return
+    _pending = []
+    try:
+        yield
+    except BaseException as exc:
+        pending, _pending = _pending, None
+        try:
+            for check in pending:
+                check.raise_first()
+        except ValueError as bad_input:
+            raise bad_input from exc
+        raise
+    pending, _pending = _pending, None
+    if not pending:
+        return
+    total = pending[0].total
+    for check in pending[1:]:
+        total = total + check.total.to(total.device)
     if bool(torch.isfinite(total)):
         return
-    for n, t in [*items, *((n, t) for n, t in probed if t is not None)]:
-        _raise_if_not_finite(t, n)
-    for n, K in intrinsics:
-        _raise_if_bad_intrinsics(K, n)
+    for check in pending:
+        if not bool(torch.isfinite(check.total)):
+            check.raise_first()

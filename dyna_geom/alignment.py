@@ -476,7 +476,7 @@ def _align_level(
         damping = torch.where(accept, damping * 0.3, damping * 8.0).clamp(1e-8, 1e8)
         done = done | ((small | flat) & ~done) | (damping >= 1e8)
         history.append(lin.cost)
-        if bool(done.all()):
+        if pose.device.type == "cpu" and bool(done.all()):  # a host read, but no device sync
             break
     return pose, done & active, spent, history, lin
 
@@ -616,6 +616,10 @@ def align_pose(
         pixels or without texture (a Gauss-Newton Hessian of zero) keeps its initial pose and
         is flagged ``converged=False``. Each level starts LM afresh (damping 1e-4); a step is
         accepted only if it lowers the cost, so ``info.history`` never rises within a level.
+        On CPU a level stops once every item has stopped; on an accelerator it runs all its
+        iterations (the stopped items frozen), so the solve makes no host synchronisation.
+        The default runs a fast inverse-compositional path without an autograd graph;
+        ``differentiable=True`` (and ``method="forward"``) run the plain path, which keeps one.
 
     Example:
         >>> from dyna_geom.geometry import pose_from_axis_angle

@@ -133,3 +133,80 @@ def test_no_cuda_sync_but_the_finiteness_flag(
         result = Trainer(SyncFree(), ToyDataset(32), None, cfg, tmp_path / precision).fit()
         assert result.step == 6
     assert len(flag_reads) == 12
+
+
+# ------------------------------------------------- the full Dyna-DepthFormer step (issue 20)
+ALIGNMENT_FILE = pathlib.Path(__file__).resolve().parents[2] / "dyna_geom" / "alignment.py"
+
+
+def _dyna_step_reads(overrides: list[str]) -> list[tuple[pathlib.Path, str]]:
+    """``(file, function)`` of every host read outside torch during one ``training_step`` and
+    its backward pass of the smoke preset with 6 refinement passes (after a warm-up step)."""
+    from helpers import load_recipe
+
+    from dyna_geom.engine.config import apply_overrides
+    from dyna_geom.engine.trainer import StepInfo
+    from dyna_geom.selfsup.builders import build_dataset
+
+    dyna = load_recipe("dyna_depthformer")
+    cfg = apply_overrides(dyna.smoke(), ["task.refine_iterations=6", *overrides])
+    torch.manual_seed(0)
+    task = dyna.build_task(cfg)
+    ds = build_dataset(cfg.data, "train")
+    items = [ds[i] for i in range(2)]
+    batch = {k: torch.stack([it[k] for it in items]) for k in ("image", "K", "depth", "pose")}
+    info = StepInfo(epoch=0, step=3, batch_in_epoch=3, steps_per_epoch=8, rank=0, world_size=1)
+    task.training_step(batch, info)[0].backward()  # warm-up: lazy set-up reads are not counted
+    task.steps_begun = 1  # type: ignore[attr-defined]
+    with counting_reads(task) as events:  # type: ignore[arg-type]
+        loss, _ = task.training_step(batch, info)
+        loss.backward()
+    assert torch.isfinite(loss)
+    reads = [(pathlib.Path(f).resolve(), fn) for _, f, fn in events]
+    return [(f, fn) for f, fn in reads if TORCH_DIR not in f.parents]
+
+
+def test_full_model_step_makes_at_most_two_host_reads() -> None:
+    """Issue 20: at most 2 host reads per training step of the full model. The value checks of
+    the public layers it calls (warp, reproject, project_reference_points, scale_intrinsics, ...;
+    38 reads before) are deferred to one read at the end of the step (``deferred_checks``)."""
+    sites = _dyna_step_reads([])
+    assert len(sites) <= 2, sites
+    assert all(fn == "deferred_checks" for _, fn in sites), sites
+
+
+def test_full_model_step_with_alignment_reads_only_the_cpu_early_exit() -> None:
+    """With ``task.pose_alignment``, the only further reads are align_pose's early exit on CPU
+    (a read of a CPU tensor, no device sync; on an accelerator the levels run all their
+    iterations and make none)."""
+    sites = _dyna_step_reads(["task.pose_alignment=true"])
+    other = [(f, fn) for f, fn in sites if (f, fn) != (ALIGNMENT_FILE, "_align_level")]
+    assert len(other) <= 2 and all(fn == "deferred_checks" for _, fn in other), other
+    assert len(sites) > len(other)  # the early exit is there on CPU: the check is not vacuous
+
+
+def test_deferred_checks_name_the_bad_input() -> None:
+    """A NaN in the batch still raises the layer's own message, naming the argument, at the end
+    of the step."""
+    import math
+
+    from dyna_geom._checks import deferred_checks
+    from dyna_geom.warping import warp
+
+    image = torch.rand(1, 3, 4, 6)
+    depth = torch.ones(1, 1, 4, 6)
+    depth[0, 0, 1, 2] = math.nan
+    K = torch.tensor([[[5.0, 0.0, 2.5], [0.0, 5.0, 1.5], [0.0, 0.0, 1.0]]])
+    with pytest.raises(ValueError, match="depth_tgt must be finite, got 1 non-finite"):
+        with deferred_checks():
+            warp(image, depth, torch.eye(4)[None], K)
+    singular = K.clone()
+    singular[0, 0, 0] = 0.0
+    with pytest.raises(ValueError, match="K must be invertible"):
+        with deferred_checks():
+            warp(image, torch.ones(1, 1, 4, 6), torch.eye(4)[None], singular)
+    with pytest.raises(ValueError, match="depth_tgt must be finite") as err:
+        with deferred_checks():
+            warp(image, depth, torch.eye(4)[None], K)
+            raise RuntimeError("a later failure caused by the NaN")
+    assert isinstance(err.value.__cause__, RuntimeError)
