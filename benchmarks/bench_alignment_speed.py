@@ -1,0 +1,110 @@
+"""align_pose against its implementation at commit 14e5630, side by side in one run (issue 20).
+
+16 (t, t-1) pairs of the SyntheticScenes test split, true depth, static mask (``weights = 1 -
+dynamic_mask``, sky masked by ``valid``), ``levels=3, iterations=(10, 10, 5), huber_delta=0.01,
+translation="full"``, start: identity rotation and 60 % of the true translation turned 10 deg
+(as ``bench_alignment.py``). The old ``dyna_geom/alignment.py`` is loaded from
+``git show 14e5630:dyna_geom/alignment.py`` into a temporary module; both run on the same
+tensors, interleaved, best of ``--repeats``. The solver's floor: one linearisation of the
+finest level (warp, robust cost, ``J^T W J`` and ``J^T W r``) and one cost-only evaluation of it,
+on the fast path.
+
+Run: ``python benchmarks/bench_alignment_speed.py [--threads 1] [--repeats 7]``.
+"""
+
+from __future__ import annotations
+
+import argparse
+import importlib.util
+import subprocess
+import sys
+import tempfile
+import time
+from pathlib import Path
+from types import ModuleType
+from typing import Any
+
+import torch
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _timing import machine_info  # noqa: E402
+from bench_alignment import _pairs, _rough_start  # noqa: E402
+
+from dyna_geom import alignment as new  # noqa: E402
+from dyna_geom.metrics import pose_errors  # noqa: E402
+
+OLD_COMMIT = "14e5630"
+SETTINGS: dict[str, Any] = dict(levels=3, iterations=(10, 10, 5), huber_delta=0.01, translation="full")  # fmt: skip
+
+
+def _old_module() -> ModuleType:
+    root = Path(__file__).resolve().parents[1]
+    text = subprocess.run(
+        ["git", "show", f"{OLD_COMMIT}:dyna_geom/alignment.py"],
+        cwd=root, check=True, capture_output=True, text=True,
+    ).stdout  # fmt: skip
+    path = Path(tempfile.mkdtemp()) / "alignment_14e5630.py"
+    path.write_text(text)
+    spec = importlib.util.spec_from_file_location("alignment_14e5630", path)
+    assert spec is not None and spec.loader is not None
+    module = importlib.util.module_from_spec(spec)
+    sys.modules[spec.name] = module
+    spec.loader.exec_module(module)
+    return module
+
+
+def _best(fn: Any, repeats: int) -> tuple[float, Any]:
+    out, times = fn(), []
+    for _ in range(repeats):
+        t0 = time.perf_counter()
+        out = fn()
+        times.append(time.perf_counter() - t0)
+    return 1e3 * min(times), out
+
+
+def _errors(pose: torch.Tensor, true: torch.Tensor) -> dict[str, float]:
+    e = pose_errors(pose, true)
+    t = true[:, :3, 3].double()
+    rel = (pose[:, :3, 3].double() - t).norm(dim=1) / t.norm(dim=1)
+    return {
+        "rot_deg_median": round(float(e["rot_deg"].median()), 4),
+        "rot_deg_p90": round(float(e["rot_deg"].quantile(0.9)), 4),
+        "t_rel_median": round(float(rel.median()), 4),
+        "t_rel_p90": round(float(rel.quantile(0.9)), 4),
+    }
+
+
+def run(height: int, width: int, repeats: int, old: ModuleType) -> dict[str, Any]:
+    p = _pairs(16, height, width)
+    init = _rough_start(p["pose"])
+    args = (p["image_tgt"], p["image_src"], p["depth_tgt"], p["K"], init)
+    kw = dict(valid=p["depth_tgt"] > 0, weights=p["static"], **SETTINGS)
+    row: dict[str, Any] = {"size": f"16 pairs {height}x{width}"}
+    for name, mod in (("old", old), ("new", new), ("old", old), ("new", new)):  # interleaved
+        ms, (pose, info) = _best(lambda mod=mod: mod.align_pose(*args, **kw), repeats)
+        row[f"{name}_ms"] = round(min(ms, row.get(f"{name}_ms", ms)), 1)
+        row[f"{name}_errors"] = _errors(pose, p["pose"])
+        row[f"{name}_cost"] = float(info.cost.mean())
+    row["speedup"] = round(row["old_ms"] / row["new_ms"], 2)
+    wts = p["static"] * (p["depth_tgt"] > 0).float()
+    with torch.no_grad():
+        finest = new._pyramid_level(*args[:4], wts, 0, True, True)
+        row["floor_linearise_ms"] = round(_best(lambda: finest.linearise(init, 0.01, True), repeats)[0], 2)  # fmt: skip
+        row["floor_cost_only_ms"] = round(_best(lambda: finest.linearise(init, 0.01, False), repeats)[0], 2)  # fmt: skip
+    return row
+
+
+def main() -> None:
+    ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
+    ap.add_argument("--threads", type=int, default=1)
+    ap.add_argument("--repeats", type=int, default=7)
+    a = ap.parse_args()
+    torch.set_num_threads(a.threads)
+    print(machine_info())
+    old = _old_module()
+    for h, w in ((64, 224), (192, 640)):
+        print(run(h, w, a.repeats if h == 64 else max(1, a.repeats // 3), old))
+
+
+if __name__ == "__main__":
+    main()
