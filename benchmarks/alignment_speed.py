@@ -9,7 +9,7 @@ tensors, interleaved, best of ``--repeats``. The solver's floor: one linearisati
 finest level (warp, robust cost, ``J^T W J`` and ``J^T W r``) and one cost-only evaluation of it,
 on the fast path.
 
-Run: ``python benchmarks/bench_alignment_speed.py [--threads 1] [--repeats 7]``.
+Run: ``python benchmarks/alignment_speed.py [--threads 1] [--repeats 7]``.
 """
 
 from __future__ import annotations
