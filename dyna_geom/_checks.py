@@ -293,8 +293,8 @@ def check_values(
         return
     items = [(n, t) for n, t in finite if t is not None]
     terms = [_finite_sum(t) for _, t in items]
-    if probe is not None:
-        terms.append(probe)
+    if probe is not None:  # detached: a check records nothing in autograd, in either mode
+        terms.append(probe.detach())
     for _, K in intrinsics:  # NaN where |det K| < 1e-12, non-finite where an entry is
         terms.append(torch.sqrt(_det_3x3(K).abs() - _DET_MIN).sum())
     if not terms:

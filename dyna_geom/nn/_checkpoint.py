@@ -2,7 +2,10 @@
 
 ``torch.utils.checkpoint`` runs a checkpointed function twice, once in the forward and once
 during the backward; a BatchNorm layer in training mode inside it would update its running
-statistics twice. :func:`checkpoint_bn` freezes them during the recomputation.
+statistics twice. :func:`checkpoint_bn` freezes them during the recomputation, and skips the
+value checks there: the forward has checked the very same values (immediately, or inside
+:func:`~dyna_geom._checks.deferred_checks`), and a check in the backward would be a host
+synchronisation outside any deferred block.
 """
 
 from __future__ import annotations
@@ -16,6 +19,8 @@ from torch import nn
 from torch.nn.modules.batchnorm import _BatchNorm
 from torch.utils.checkpoint import checkpoint
 
+from dyna_geom._checks import set_checks
+
 __all__ = ["checkpoint_bn", "running_stats_frozen"]
 
 _Out = TypeVar("_Out")
@@ -25,13 +30,16 @@ def checkpoint_bn(module: nn.Module, fn: Callable[..., _Out], *inputs: torch.Ten
     """``fn(*inputs)`` under non-reentrant ``torch.utils.checkpoint`` (RNG states preserved).
 
     ``fn`` runs ``module``'s layers; their BatchNorm running statistics are updated by the first
-    run only, so values, gradients and buffers all end as with ``fn(*inputs)``.
+    run only, so values, gradients and buffers all end as with ``fn(*inputs)``. The
+    recomputation runs without value checks (the forward checked the same values); the checks
+    record nothing in autograd, so both runs save the same tensors.
     """
     recomputing = False
 
     def run(*args: torch.Tensor) -> _Out:
-        frozen = running_stats_frozen(module) if recomputing else contextlib.nullcontext()
-        with frozen:
+        if not recomputing:
+            return fn(*args)
+        with running_stats_frozen(module), set_checks(False):
             return fn(*args)
 
     out = checkpoint(run, *inputs, use_reentrant=False)

@@ -41,6 +41,7 @@ import torch
 import torch.nn.functional as F
 from torch import nn
 
+from dyna_geom._checks import deferred_checks
 from dyna_geom.alignment import align_pose
 from dyna_geom.engine.optim import adam
 from dyna_geom.engine.trainer import StepInfo, TrainerConfig
@@ -444,7 +445,8 @@ class SelfSupervisedDepthTask(nn.Module):
         step = step_info.step
         self.motion_active = self.cfg.use_motion and step >= self.cfg.motion_start_step
         self.align_rotation_only = step < self.cfg.alignment_rotation_steps
-        out, _ = self.compute(batch)
+        with deferred_checks():  # the layers' value checks: one host read for the whole step
+            out, _ = self.compute(batch)
         terms = {k: torch.as_tensor(v).detach() for k, v in out.terms.items()}
         terms["loss"] = out.loss.detach()
         return out.loss, terms

@@ -139,9 +139,9 @@ def test_no_cuda_sync_but_the_finiteness_flag(
 ALIGNMENT_FILE = pathlib.Path(__file__).resolve().parents[2] / "dyna_geom" / "alignment.py"
 
 
-def _dyna_step_reads(overrides: list[str]) -> list[tuple[pathlib.Path, str]]:
-    """``(file, function)`` of every host read outside torch during one ``training_step`` and
-    its backward pass of the smoke preset with 6 refinement passes (after a warm-up step)."""
+def _dyna_smoke_step(overrides: list[str]) -> tuple[Any, dict[str, torch.Tensor], Any]:
+    """The smoke preset's task with 6 refinement passes, a batch of 2 and a step past the
+    motion field's start."""
     from helpers import load_recipe
 
     from dyna_geom.engine.config import apply_overrides
@@ -156,9 +156,16 @@ def _dyna_step_reads(overrides: list[str]) -> list[tuple[pathlib.Path, str]]:
     items = [ds[i] for i in range(2)]
     batch = {k: torch.stack([it[k] for it in items]) for k in ("image", "K", "depth", "pose")}
     info = StepInfo(epoch=0, step=3, batch_in_epoch=3, steps_per_epoch=8, rank=0, world_size=1)
+    return task, batch, info
+
+
+def _dyna_step_reads(overrides: list[str]) -> list[tuple[pathlib.Path, str]]:
+    """``(file, function)`` of every host read outside torch during one ``training_step`` and
+    its backward pass of the smoke preset with 6 refinement passes (after a warm-up step)."""
+    task, batch, info = _dyna_smoke_step(overrides)
     task.training_step(batch, info)[0].backward()  # warm-up: lazy set-up reads are not counted
-    task.steps_begun = 1  # type: ignore[attr-defined]
-    with counting_reads(task) as events:  # type: ignore[arg-type]
+    task.steps_begun = 1
+    with counting_reads(task) as events:
         loss, _ = task.training_step(batch, info)
         loss.backward()
     assert torch.isfinite(loss)
@@ -166,23 +173,22 @@ def _dyna_step_reads(overrides: list[str]) -> list[tuple[pathlib.Path, str]]:
     return [(f, fn) for f, fn in reads if TORCH_DIR not in f.parents]
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="deferred_checks is not wired into the training step: under it, gradient-checkpointed recomputation (checkpoint_refinement) saw different saved tensors (tests/recipes/test_recipes.py::test_memory_lean_options...); issue 20 item 4 open",
+@pytest.mark.parametrize(
+    "overrides",
+    [[], ["model.checkpoint_refinement=true", "model.checkpoint_encoder=true"]],
+    ids=["plain", "checkpointed"],
 )
-def test_full_model_step_makes_at_most_two_host_reads() -> None:
-    """Issue 20: at most 2 host reads per training step of the full model. The value checks of
-    the public layers it calls (warp, reproject, project_reference_points, scale_intrinsics, ...;
-    38 reads before) are deferred to one read at the end of the step (``deferred_checks``)."""
-    sites = _dyna_step_reads([])
+def test_full_model_step_makes_at_most_two_host_reads(overrides: list[str]) -> None:
+    """Issue 20: at most 2 host reads per training step of the full model, forward and
+    backward. The value checks of the public layers it calls (warp, reproject,
+    project_reference_points, scale_intrinsics, ...; 38 reads before) are deferred to one read
+    at the end of the step (``deferred_checks``); the checkpointed passes' recomputation in the
+    backward runs without them (the forward checked the same values)."""
+    sites = _dyna_step_reads(overrides)
     assert len(sites) <= 2, sites
     assert all(fn == "deferred_checks" for _, fn in sites), sites
 
 
-@pytest.mark.xfail(
-    strict=True,
-    reason="deferred_checks is not wired into the training step: under it, gradient-checkpointed recomputation (checkpoint_refinement) saw different saved tensors (tests/recipes/test_recipes.py::test_memory_lean_options...); issue 20 item 4 open",
-)
 def test_full_model_step_with_alignment_reads_only_the_cpu_early_exit() -> None:
     """With ``task.pose_alignment``, the only further reads are align_pose's early exit on CPU
     (a read of a CPU tensor, no device sync; on an accelerator the levels run all their
@@ -218,3 +224,42 @@ def test_deferred_checks_name_the_bad_input() -> None:
             warp(image, depth, torch.eye(4)[None], K)
             raise RuntimeError("a later failure caused by the NaN")
     assert isinstance(err.value.__cause__, RuntimeError)
+
+
+def _nan_in_K(batch: dict[str, torch.Tensor]) -> None:
+    batch["K"][1, 0, 2] = float("nan")
+
+
+def _singular_K(batch: dict[str, torch.Tensor]) -> None:
+    batch["K"][1, 0, 0] = 0.0
+
+
+def _nan_in_image(batch: dict[str, torch.Tensor]) -> None:
+    batch["image"][0, 0, 0, 0, 0] = float("nan")  # reaches the pose net's output first
+
+
+@pytest.mark.parametrize(
+    ("corrupt", "message"),
+    [
+        (_nan_in_K, "K must be finite, got 1 non-finite value"),
+        (_singular_K, "K must be invertible"),
+        (_nan_in_image, r"src_T_tgt\[0\] must be finite"),
+    ],
+)
+def test_full_model_step_raises_the_same_named_error_as_without_deferral(
+    corrupt: Any, message: str, monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """Bad input in a training step raises the layer's own ``ValueError`` (naming the argument),
+    the same one as with the checks run at each call."""
+    from dyna_geom.selfsup import task as task_module
+
+    task, batch, info = _dyna_smoke_step(["task.refine_iterations=2"])
+    corrupt(batch)
+    errors = []
+    for deferred in (True, False):
+        if not deferred:
+            monkeypatch.setattr(task_module, "deferred_checks", contextlib.nullcontext)
+        with pytest.raises(ValueError, match=message) as err:
+            task.training_step({k: v.clone() for k, v in batch.items()}, info)
+        errors.append(str(err.value))
+    assert errors[0] == errors[1]
