@@ -7,7 +7,7 @@ translation="full"``, start: identity rotation and 60 % of the true translation 
 ``git show 14e5630:dyna_geom/alignment.py`` into a temporary module; both run on the same
 tensors, interleaved, best of ``--repeats``. The solver's floor: one linearisation of the
 finest level (warp, robust cost, ``J^T W J`` and ``J^T W r``) and one cost-only evaluation of it,
-on the fast path.
+on the fast path. Also the new one without its default length search, and at its defaults.
 
 Run: ``python benchmarks/alignment_speed.py [--threads 1] [--repeats 7]``.
 """
@@ -86,6 +86,12 @@ def run(height: int, width: int, repeats: int, old: ModuleType) -> dict[str, Any
         row[f"{name}_errors"] = _errors(pose, p["pose"])
         row[f"{name}_cost"] = float(info.cost.mean())
     row["speedup"] = round(row["old_ms"] / row["new_ms"], 2)
+    # the new one without its default length search, and at its defaults (iterations 10, 10, 20,
+    # huber_delta 0.05) with the same valid and weights
+    masks = {"valid": kw["valid"], "weights": kw["weights"]}
+    for name, extra in (("new_no_search", {**kw, "length_search": None}), ("new_defaults", masks)):
+        ms, (pose, info) = _best(lambda extra=extra: new.align_pose(*args, **extra), repeats)
+        row[f"{name}_ms"], row[f"{name}_errors"] = round(ms, 1), _errors(pose, p["pose"])
     wts = p["static"] * (p["depth_tgt"] > 0).float()
     with torch.no_grad():
         finest = new._pyramid_level(*args[:4], wts, 0, True, True)

@@ -47,9 +47,15 @@ from dyna_geom.geometry import (
     scale_intrinsics,
 )
 
-__all__ = ["AlignmentInfo", "align_pose"]
+__all__ = ["AlignmentInfo", "align_pose", "LENGTH_SEARCH"]
 
 _EPS = 1e-3  # smallest source depth in front of the camera (as warp)
+
+LENGTH_SEARCH: tuple[float, ...] = (1.0, *(2.0 ** (k / 6) for k in range(-6, 7) if k != 0))
+"""The default ``length_search`` of :func:`align_pose`: 1 first (it wins ties), then the factors
+``2^(k/6)`` from 0.5 to 2 (steps of 12 %)."""
+
+_ROTATION_FIRST = 5  # rotation-only iterations after the length search, at the coarsest level
 
 
 @dataclass
@@ -65,7 +71,8 @@ class AlignmentInfo:
             item with too few valid or textured pixels (it keeps its initial pose).
         valid_fraction: ``(B,)`` the fraction of target pixels used at the final pose.
         history: one ``(iterations + 1, B)`` tensor per level, coarsest first: the cost of the
-            current (accepted) pose after each iteration; it never rises.
+            current (accepted) pose after each iteration (the coarsest from the pose after the
+            length search, see ``length_search``); it never rises.
     """
 
     cost: torch.Tensor
@@ -469,7 +476,14 @@ def _align_level(
         small = (xi[:, 3:].norm(dim=1) < step_tol) & (
             xi[:, :3].norm(dim=1) < step_tol * translation_scale
         )
-        flat = (lin.cost - trial.cost).abs() <= cost_tol * lin.cost.clamp(min=1e-12)
+        # flat: the step changed the cost by less than cost_tol, or the quadratic model
+        # promised less (-g.xi - xi^T H xi / 2: nothing left to gain from this point)
+        assert lin.hessian is not None and lin.gradient is not None
+        promised = -(lin.gradient * xi).sum(1) - 0.5 * (
+            xi[:, None, :] @ lin.hessian @ xi[:, :, None]
+        ).view(B)
+        tol = cost_tol * lin.cost.clamp(min=1e-12)
+        flat = ((lin.cost - trial.cost).abs() <= tol) | (promised <= tol)
         spent = spent + (~done).long()
         pose = torch.where(accept[:, None, None], candidate, pose)
         lin = _where(accept, trial, lin)
@@ -517,6 +531,24 @@ def _align_hypotheses(
     return pose[pick], done[pick], spent.view(n, B).sum(0), [h[pick] for h in history], picked
 
 
+def _search_length(
+    lv: _AnyLevel, init: torch.Tensor, factors: Sequence[float], active: torch.Tensor, delta: float
+) -> torch.Tensor:
+    """``init`` with its translation scaled, per item, by the factor of lowest cost at ``lv``
+    (cost only, no step; one batched evaluation; the first factor wins ties)."""
+    n, B = len(factors), init.shape[0]
+    factor = torch.tensor(factors, device=init.device, dtype=init.dtype)
+    with torch.no_grad():
+        starts = init.detach().repeat(n, 1, 1)
+        starts[:, :3, 3] *= factor.repeat_interleave(B)[:, None]
+        lin = lv.repeat(n).linearise(starts, delta, False)
+        cost, seen = lin.cost.view(n, B), lin.count.view(n, B) > 0
+        cost = torch.where(seen, cost, torch.full_like(cost, math.inf))
+        best = torch.where(active, factor[cost.argmin(0)], torch.ones_like(factor[:1]))
+    scaled = torch.cat((init[:, :3, :3], init[:, :3, 3:] * best[:, None, None]), 2)
+    return torch.cat((scaled, init[:, 3:]), 1)
+
+
 def _check_inputs(
     image_tgt: torch.Tensor,
     image_src: torch.Tensor,
@@ -559,13 +591,14 @@ def align_pose(
     valid: torch.Tensor | None = None,
     weights: torch.Tensor | None = None,
     levels: int = 3,
-    iterations: int | Sequence[int] = 10,
+    iterations: int | Sequence[int] | None = None,
     huber_delta: float = 0.05,
     step_tol: float = 1e-5,
     cost_tol: float = 1e-5,
     min_pixels: int = 32,
     translation: str = "full",
     translation_hypotheses: Sequence[float] | None = None,
+    length_search: Sequence[float] | None = LENGTH_SEARCH,
     method: str = "inverse",
     differentiable: bool = False,
 ) -> tuple[torch.Tensor, AlignmentInfo]:
@@ -584,7 +617,7 @@ def align_pose(
         levels: pyramid levels (1 = full resolution only); level ``k`` is ``2^k`` times smaller
             (area averaging).
         iterations: LM iterations per level, one number for all or one per level (coarsest
-            first).
+            first); default (``None``): 10 per level and 20 at the finest.
         huber_delta: the Huber threshold of the per-channel residual (image units).
         step_tol: stop an item when its step is below this (radians; translation in units of
             the median of the positive depths).
@@ -601,6 +634,13 @@ def align_pose(
             batched solve, and every item goes on from the hypothesis with the lowest cost
             there. For a start whose speed may be far off (the cost's basin along the
             translation's length is narrow); ``None``: the initial pose only.
+        length_search: factors of the initial translation's length whose cost (no step) is
+            evaluated at the coarsest level before its iterations; every item starts from the
+            factor of lowest cost (the first wins ties), and the rotation alone is refined
+            there for ``min(5, iterations)`` iterations before the level's own (counted in
+            ``info.iterations``, not in ``info.history``). The default :data:`LENGTH_SEARCH`
+            covers 0.5 to 2 in steps of 12 %, closer than the cost's basin along the length;
+            ``None`` skips both. Not with ``translation="none"`` or no coarsest iterations.
         method: ``"inverse"`` compositional (the Jacobian of the target image, computed once
             per level; Baker & Matthews) or ``"forward"`` compositional (the source image's
             gradients resampled at every iteration; exact for a depth attached to the target).
@@ -654,7 +694,17 @@ def align_pose(
             "translation_hypotheses must be a non-empty sequence of finite factors > 0, "
             f"got {translation_hypotheses!r}"
         )
-    iters = [iterations] * levels if isinstance(iterations, int) else list(iterations)
+    search = None if length_search is None else list(length_search)
+    if search is not None and (not search or not all(math.isfinite(f) and f > 0 for f in search)):
+        raise ValueError(
+            f"length_search must be a non-empty sequence of finite factors > 0, got {length_search!r}"
+        )
+    if translation == "none":
+        search = None
+    if iterations is None:
+        iters = [10] * (levels - 1) + [20]
+    else:
+        iters = [iterations] * levels if isinstance(iterations, int) else list(iterations)
     if len(iters) != levels or min(iters) < 0:
         raise ValueError(f"iterations must be >= 0, one per level ({levels}), got {iterations}")
     grad = differentiable and torch.is_grad_enabled()
@@ -674,6 +724,7 @@ def align_pose(
             min_pixels,
             translation,
             hypotheses,
+            search,
             method == "inverse",
             method == "inverse" and not grad,
         )
@@ -694,6 +745,7 @@ def _align(
     min_pixels: int,
     translation: str,
     hypotheses: list[float] | None,
+    search: list[float] | None,
     inverse: bool,
     fast: bool,
 ) -> tuple[torch.Tensor, AlignmentInfo]:
@@ -717,6 +769,13 @@ def _align(
     for k, n in zip(range(len(iters) - 1, -1, -1), iters):
         lv = finest if k == 0 else _pyramid_level(*pyramid, k, inverse, fast)
         args = (usable, n, delta, step_tol, cost_tol, translation_scale, translation)
+        if search is not None and k == len(iters) - 1 and n > 0:
+            pose = _search_length(lv, pose, search, usable, delta)
+            # the rotation at the found length first: from a rotation-free start, a full step
+            # trades the rotation for a sideways translation
+            rot = (usable, min(_ROTATION_FIRST, n), *args[2:-1], "none")
+            pose, _, used, _, _ = _align_level(lv, pose, *rot)
+            spent = spent + used
         if hypotheses is not None and k == len(iters) - 1:
             pose, converged, used, hist, final = _align_hypotheses(lv, pose, hypotheses, *args)
         else:

@@ -45,11 +45,12 @@ def _intrinsics(H: int, W: int) -> torch.Tensor:
     )
 
 
-def _texture(X: torch.Tensor, seed: int, channels: int) -> torch.Tensor:
+def _texture(X: torch.Tensor, seed: int, channels: int, fine: float = 1.0) -> torch.Tensor:
     """A smooth solid texture of 3D points ``X`` ``(B, 3, N)`` -> ``(B, C, N)`` in (0.05, 0.95).
 
-    Wavelengths 2.5-8 m: 7 pixels or more at the scenes' depths, so bilinear resampling is
-    accurate; the amplitudes sum to 0.45, so nothing is clipped (a clip would put kinks in it).
+    Wavelengths (2.5-8 m) / ``fine``: with ``fine=1``, 7 pixels or more at the scenes' depths,
+    so bilinear resampling is accurate; the amplitudes sum to 0.45, so nothing is clipped (a
+    clip would put kinks in it).
     """
     g = torch.Generator().manual_seed(seed)
     out = []
@@ -57,7 +58,7 @@ def _texture(X: torch.Tensor, seed: int, channels: int) -> torch.Tensor:
         n = 6
         dirs = torch.randn(n, 3, generator=g, dtype=torch.float64)
         dirs = dirs / dirs.norm(dim=1, keepdim=True)
-        freq = 0.8 + 1.7 * torch.rand(n, generator=g, dtype=torch.float64)
+        freq = fine * (0.8 + 1.7 * torch.rand(n, generator=g, dtype=torch.float64))
         phase = 2 * math.pi * torch.rand(n, generator=g, dtype=torch.float64)
         amp = 0.5 + torch.rand(n, generator=g, dtype=torch.float64)
         amp = 0.45 * amp / amp.sum()
@@ -88,8 +89,9 @@ def _cast(prims: list[Prim], origin: torch.Tensor, direction: torch.Tensor) -> t
 
 
 def _render(
-    prims: list[Prim], cam_T_tgt: torch.Tensor, K: torch.Tensor, H: int, W: int, seed: int, C: int
-) -> tuple[torch.Tensor, torch.Tensor]:
+    prims: list[Prim], cam_T_tgt: torch.Tensor, K: torch.Tensor, H: int, W: int, seed: int, C: int,
+    fine: float = 1.0,
+) -> tuple[torch.Tensor, torch.Tensor]:  # fmt: skip
     """Image ``(B, C, H, W)`` and z-depth ``(B, 1, H, W)`` of the camera ``cam_T_tgt``."""
     B = cam_T_tgt.shape[0]
     v, u = torch.meshgrid(
@@ -100,7 +102,7 @@ def _render(
     origin = -R.transpose(1, 2) @ t  # the camera centre in the target frame
     direction = R.transpose(1, 2) @ rays  # camera z = 1 per unit of lam: lam is the z-depth
     lam = _cast(prims, origin, direction)
-    image = _texture(origin + direction * lam[:, None], seed, C)
+    image = _texture(origin + direction * lam[:, None], seed, C, fine)
     return image.reshape(B, C, H, W), lam.reshape(B, 1, H, W)
 
 
@@ -362,7 +364,8 @@ def test_translation_hypotheses_recover_a_far_speed(
     depth with the sky at 80 m and the static mask. Measured on these 12 pairs: without
     hypotheses 10 of 12 speeds end within 10 % and two stay 39 % and 47 % short; with
     ``(0.5, 1, 2, 4)`` 11 of 12 within 10 % and the worst 11 %, median rotation error 0.05
-    deg. Asserted: all within 15 %, >= 11 within 10 %, median rotation < 0.15 deg."""
+    deg. Asserted: all within 15 %, >= 11 within 10 %, median rotation < 0.15 deg. Without the
+    default length search (which alone brings the worst to 7 %)."""
     p = synthetic_pairs
     true = p["pose"]
     init = torch.eye(4).repeat(true.shape[0], 1, 1)
@@ -372,7 +375,7 @@ def test_translation_hypotheses_recover_a_far_speed(
     args = (grey_tgt, grey_src, far, p["K"], init)
     kw: dict[str, Any] = {
         "weights": p["static"], "translation": "speed", "levels": 3,
-        "iterations": (10, 10, 5), "huber_delta": 0.01,
+        "iterations": (10, 10, 5), "huber_delta": 0.01, "length_search": None,
     }  # fmt: skip
     plain, _ = align_pose(*args, **kw)
     multi, info = align_pose(*args, translation_hypotheses=(0.5, 1, 2, 4), **kw)
@@ -384,6 +387,76 @@ def test_translation_hypotheses_recover_a_far_speed(
     assert bool((info.cost <= info.initial_cost).all())
     for h in info.history:  # the chosen hypothesis' history never rises
         assert bool((h[1:] <= h[:-1] + 1e-7).all())
+
+
+# a corridor seen from inside: walls 1.6 m to either side, floor, ceiling, back wall at 12 m
+CORRIDOR: list[Prim] = [("room", (-1.6, -1.3, -1.0), (1.6, 1.2, 12.0))]
+CORRIDOR_SPEEDS = (0.4, 0.7, 1.0, 1.4)  # metres forward per frame
+CORRIDOR_TURNS = ((0.0, 0.3, 0.0), (0.2, -0.5, 0.0), (-0.3, 0.8, 0.1), (0.1, -0.2, -0.1))  # deg
+
+
+@pytest.fixture(scope="module")
+def corridor() -> dict[str, torch.Tensor]:
+    """Forward motion of 0.4-1.4 m with turns of up to 0.85 deg through :data:`CORRIDOR` at
+    64x224, textured 4x finer than the other scenes (wavelengths 0.6-2 m, 6 pixels or more at
+    the back wall), exact depth."""
+    rotvec = torch.tensor(
+        [[math.radians(a) for a in t] for t in CORRIDOR_TURNS], dtype=torch.float64
+    )
+    t = torch.tensor([[0.02, -0.01, v] for v in CORRIDOR_SPEEDS], dtype=torch.float64)
+    true = pose_from_axis_angle(rotvec, t)
+    H, W, B = 64, 224, true.shape[0]
+    K = _intrinsics(H, W)
+    identity = torch.eye(4, dtype=torch.float64).expand(B, 4, 4)
+    image_tgt, depth_tgt = _render(CORRIDOR, identity, K, H, W, 3, 1, fine=4.0)
+    image_src, _ = _render(CORRIDOR, true, K, H, W, 3, 1, fine=4.0)
+    return {
+        "image_tgt": image_tgt.float(), "image_src": image_src.float(),
+        "depth_tgt": depth_tgt.float(), "K": K.expand(B, 3, 3).float(), "pose": true,
+    }  # fmt: skip
+
+
+def _rotation_error_deg(pred: torch.Tensor, gt: torch.Tensor) -> torch.Tensor:
+    """The angle of ``R_pred R_gt^T`` in float64, from ``|R_pred - R_gt|_F = 2 sqrt(2)
+    sin(angle / 2)`` (exact near 0, where an ``acos`` of the trace in float32 steps by 0.02 deg)."""
+    diff = (pred[:, :3, :3].double() - gt[:, :3, :3].double()).flatten(1).norm(dim=1)
+    return torch.rad2deg(2 * torch.asin((diff / (2 * math.sqrt(2))).clamp(max=1.0)))
+
+
+@pytest.mark.parametrize("length", [0.5, 0.75, 1.25, 1.5])
+def test_default_converges_from_a_rough_speed_in_a_corridor(
+    corridor: dict[str, torch.Tensor], length: float
+) -> None:
+    """Issue 20: with default arguments, from no rotation and the translation's length off by up
+    to 50 %, every motion ends within 0.05 deg and 3 % of the truth, converged."""
+    c = corridor
+    true = c["pose"]
+    init = torch.eye(4).repeat(true.shape[0], 1, 1)
+    init[:, :3, 3] = length * true[:, :3, 3].float()
+    args = (c["image_tgt"], c["image_src"], c["depth_tgt"], c["K"], init)
+    pose, info = align_pose(*args)
+    rot = _rotation_error_deg(pose, true)
+    err = _translation_error(pose, true)
+    assert float(rot.max()) <= 0.05, rot
+    assert float(err.max()) <= 0.03, err
+    assert bool(info.converged.all()), info.converged
+    for h in info.history:  # the length search and the rotation-first iterations included
+        assert bool((h[1:] <= h[:-1]).all())
+    if length == 0.5:  # the failure the length search is for
+        plain, _ = align_pose(*args, length_search=None)
+        assert float(_translation_error(plain, true).max()) > 0.1
+
+
+def test_default_keeps_the_start_of_a_textureless_corridor(
+    corridor: dict[str, torch.Tensor],
+) -> None:
+    c = corridor
+    flat = torch.full_like(c["image_tgt"], 0.5)
+    init = torch.eye(4).repeat(c["pose"].shape[0], 1, 1)
+    init[:, :3, 3] = 0.5 * c["pose"][:, :3, 3].float()
+    pose, info = align_pose(flat, flat.clone(), c["depth_tgt"], c["K"], init)
+    assert torch.equal(pose, init) and bool(torch.isfinite(pose).all())
+    assert not bool(info.converged.any())
 
 
 @pytest.mark.parametrize("method", METHODS)
@@ -431,11 +504,11 @@ def test_cost_matches_reference_and_never_rises(method: str) -> None:
     torch.testing.assert_close(info.cost, _reference_cost(*args, pose, weights), rtol=1e-9, atol=0)
     assert len(info.history) == 3
     for h in info.history:
-        assert h.shape[1] == 1 and 2 <= h.shape[0] <= 11
+        assert h.shape[1] == 1 and 2 <= h.shape[0] <= 21  # default: 10, 10 and 20 iterations
         assert bool((h[1:] <= h[:-1]).all()), h
     assert float(info.history[-1][-1, 0]) == pytest.approx(float(info.cost[0]), rel=1e-12)
     assert float(info.cost[0]) < 0.5 * float(info.initial_cost[0])
-    assert 0 < int(info.iterations[0]) <= 30
+    assert 0 < int(info.iterations[0]) <= 45  # + 5 rotation-first iterations
 
 
 def test_iterations_per_level() -> None:
@@ -446,7 +519,7 @@ def test_iterations_per_level() -> None:
         levels=2, iterations=[4, 0], step_tol=0.0, cost_tol=0.0,
     )  # fmt: skip
     assert [h.shape[0] for h in info.history] == [5, 1]
-    assert int(info.iterations[0]) == 4
+    assert int(info.iterations[0]) == 4 + 4  # and the length search's rotation-first min(5, 4)
 
 
 # ---------------------------------------------------------------- degenerate input
