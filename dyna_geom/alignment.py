@@ -23,11 +23,11 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
-from dataclasses import dataclass
+from dataclasses import dataclass, fields
+from typing import TypeVar
 
 import torch
 import torch.nn.functional as F
-from kornia.filters import spatial_gradient
 
 from dyna_geom._checks import (
     check_bchw,
@@ -47,9 +47,15 @@ from dyna_geom.geometry import (
     scale_intrinsics,
 )
 
-__all__ = ["AlignmentInfo", "align_pose"]
+__all__ = ["AlignmentInfo", "align_pose", "LENGTH_SEARCH"]
 
 _EPS = 1e-3  # smallest source depth in front of the camera (as warp)
+
+LENGTH_SEARCH: tuple[float, ...] = (1.0, *(2.0 ** (k / 6) for k in range(-6, 7) if k != 0))
+"""The default ``length_search`` of :func:`align_pose`: 1 first (it wins ties), then the factors
+``2^(k/6)`` from 0.5 to 2 (steps of 12 %)."""
+
+_ROTATION_FIRST = 5  # rotation-only iterations after the length search, at the coarsest level
 
 
 @dataclass
@@ -65,7 +71,8 @@ class AlignmentInfo:
             item with too few valid or textured pixels (it keeps its initial pose).
         valid_fraction: ``(B,)`` the fraction of target pixels used at the final pose.
         history: one ``(iterations + 1, B)`` tensor per level, coarsest first: the cost of the
-            current (accepted) pose after each iteration; it never rises.
+            current (accepted) pose after each iteration (the coarsest from the pose after the
+            length search, see ``length_search``); it never rises.
     """
 
     cost: torch.Tensor
@@ -77,8 +84,20 @@ class AlignmentInfo:
 
 
 @dataclass
+class _Linearisation:
+    """The cost at one pose and what a Gauss-Newton step needs there."""
+
+    cost: torch.Tensor  # (B,)
+    hessian: torch.Tensor | None  # (B, 6, 6); None where only the cost was asked for
+    gradient: torch.Tensor | None  # (B, 6)
+    count: torch.Tensor  # (B,) weight mass of the valid pixels
+    trace: torch.Tensor  # (B,) trace of the Hessian (0: no texture, or not computed)
+
+
+@dataclass
 class _Level:
-    """One pyramid level, flattened: target values, source stack, rays and per-pixel weights."""
+    """One pyramid level of the plain (reference) path: target values, source stack, rays and
+    per-pixel weights, flattened. It keeps the autograd graph (``differentiable=True``)."""
 
     image_tgt: torch.Tensor  # (B, C, N)
     stack_src: torch.Tensor  # (B, 3C, h, w): the source and its x, y gradients (forward)
@@ -89,15 +108,104 @@ class _Level:
     N: torch.Tensor  # (3, 3) pixel -> grid normalisation
     size: tuple[int, int]
 
+    @property
+    def inverse(self) -> bool:
+        return self.jacobian_tgt is not None
+
+    def linearise(self, src_T_tgt: torch.Tensor, delta: float, hessian: bool) -> _Linearisation:
+        return _linearise(self, src_T_tgt, delta)
+
+    def repeat(self, n: int) -> _Level:
+        return _repeat_fields(self, n, ("N", "size"))
+
 
 @dataclass
-class _Linearisation:
-    """The cost at one pose and what a Gauss-Newton step needs there."""
+class _FastLevel:
+    """One pyramid level of the fast inverse-compositional path (no autograd graph).
 
-    cost: torch.Tensor  # (B,)
-    hessian: torch.Tensor  # (B, 6, 6)
-    gradient: torch.Tensor  # (B, 6)
-    count: torch.Tensor  # (B,) weight mass of the valid pixels
+    The projection ``N K [R | t]`` is one batched matmul on the target points; the Jacobian of
+    the target image is fixed, stored with a spare row that receives the residual, so that
+    ``[J^T W J | J^T W r]`` is one ``(6, CN) x (CN, 7)`` product per item.
+    """
+
+    image_tgt: torch.Tensor  # (B, C, N)
+    image_src: torch.Tensor  # (B, C, h, w)
+    points_tgt: torch.Tensor  # (B, 3, N)
+    jacobian: torch.Tensor  # (B, 7, C*N): rows 0-5 the target's Jacobian, row 6 a residual slot
+    weights: torch.Tensor  # (B, 1, N)
+    NK: torch.Tensor  # (B, 3, 3): pixel -> grid normalisation times K
+    size: tuple[int, int]
+
+    inverse = True
+
+    def linearise(self, src_T_tgt: torch.Tensor, delta: float, hessian: bool) -> _Linearisation:
+        return _linearise_fast(self, src_T_tgt, delta, hessian)
+
+    def repeat(self, n: int) -> _FastLevel:
+        return _repeat_fields(self, n, ("size",))
+
+
+_AnyLevel = _Level | _FastLevel
+_L = TypeVar("_L", _Level, _FastLevel)
+
+
+def _repeat_fields(lv: _L, n: int, keep: tuple[str, ...]) -> _L:
+    """``lv`` with every tensor field's batch repeated ``n`` times (item ``b`` of copy ``j`` at
+    ``j * B + b``), except the fields in ``keep``."""
+    out = {}
+    for f in fields(lv):
+        x = getattr(lv, f.name)
+        if f.name in keep or x is None:
+            out[f.name] = x
+        else:
+            out[f.name] = x.repeat(n, *([1] * (x.dim() - 1)))
+    return type(lv)(**out)
+
+
+def _image_gradients(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """Central differences ``(x[u+1] - x[u-1]) / 2`` in u and v, replicate-padded: Kornia's
+    ``spatial_gradient(x, mode="diff", normalized=True)`` without the convolution."""
+    p = F.pad(x, (1, 1, 1, 1), mode="replicate")
+    gx = 0.5 * (p[..., 1:-1, 2:] - p[..., 1:-1, :-2])
+    gy = 0.5 * (p[..., 2:, 1:-1] - p[..., :-2, 1:-1])
+    return gx, gy
+
+
+def _downsampled(
+    image_tgt: torch.Tensor,
+    image_src: torch.Tensor,
+    depth_tgt: torch.Tensor,
+    K: torch.Tensor,
+    weights: torch.Tensor,
+    level: int,
+) -> tuple[torch.Tensor, ...]:
+    """Level ``level`` of the area-averaged pyramid: target, source, weights, depth, K."""
+    H, W = image_tgt.shape[-2:]
+    h, w = max(H >> level, 1), max(W >> level, 1)
+    if (h, w) == (H, W):
+        return image_tgt, image_src, weights, depth_tgt, K
+
+    C = image_tgt.shape[1]
+    stack = torch.cat(
+        (image_tgt, image_src, weights, (weights > 0).to(weights.dtype), depth_tgt), 1
+    )
+    if H % h == 0 and W % w == 0:  # area averaging by an integer factor: a plain average pool
+        stack = F.avg_pool2d(stack, (H // h, W // w))
+    else:
+        stack = F.interpolate(stack, size=(h, w), mode="area")
+    tgt, src, wts, full, depth = stack.split((C, C, 1, 1, 1), 1)
+    # a coarse pixel is valid only where all the fine pixels it covers are
+    wts = torch.where(full > 0.999, wts, torch.zeros_like(wts))
+    return tgt, src, wts, depth, scale_intrinsics(K, w / W, h / H)
+
+
+def _normalisation(h: int, w: int, like: torch.Tensor) -> torch.Tensor:
+    """``(3, 3)`` pixel -> ``grid_sample`` grid map (``align_corners=False``)."""
+    return torch.tensor(
+        [[2.0 / w, 0.0, 1.0 / w - 1.0], [0.0, 2.0 / h, 1.0 / h - 1.0], [0.0, 0.0, 1.0]],
+        device=like.device,
+        dtype=like.dtype,
+    )
 
 
 def _pyramid_level(
@@ -108,43 +216,31 @@ def _pyramid_level(
     weights: torch.Tensor,
     level: int,
     inverse: bool,
-) -> _Level:
-    H, W = image_tgt.shape[-2:]
-    h, w = max(H >> level, 1), max(W >> level, 1)
-
-    def down(x: torch.Tensor) -> torch.Tensor:
-        return x if (h, w) == (H, W) else F.interpolate(x, size=(h, w), mode="area")
-
-    tgt, src, wts = down(image_tgt), down(image_src), down(weights)
-    # a coarse pixel is valid only where all the fine pixels it covers are
-    wts = torch.where(down((weights > 0).to(weights.dtype)) > 0.999, wts, torch.zeros_like(wts))
-    depth = down(depth_tgt)
-    K_l = scale_intrinsics(K, w / W, h / H) if (h, w) != (H, W) else K
-    B, C = src.shape[:2]
-    points = _rays(K_l, h, w) * depth.reshape(B, 1, h * w)
-    jacobian = None
-    if inverse:
-        g = spatial_gradient(tgt, mode="diff", normalized=True).reshape(B, C, 2, h * w)
-        uv = _homogeneous_pixels(h, w, K.device, K.dtype)[..., :2].transpose(1, 2)
-        z = points[:, 2:].clamp(min=_EPS)
-        jacobian = _jacobian(points, uv, z, K_l, g[:, :, 0], g[:, :, 1]).reshape(B, 6, C * h * w)
-        stack = src
-    else:
-        grads = spatial_gradient(src, mode="diff", normalized=True)  # (B, C, 2, h, w)
-        stack = torch.cat((src, grads[:, :, 0], grads[:, :, 1]), 1)
-    norm = torch.tensor(
-        [[2.0 / w, 0.0, 1.0 / w - 1.0], [0.0, 2.0 / h, 1.0 / h - 1.0], [0.0, 0.0, 1.0]],
-        device=K.device,
-        dtype=K.dtype,
-    )
-    return _Level(
-        tgt.reshape(B, C, h * w),
-        stack,
-        jacobian,
+    fast: bool = False,
+) -> _AnyLevel:
+    tgt, src, wts, depth, K_l = _downsampled(image_tgt, image_src, depth_tgt, K, weights, level)
+    (B, C, h, w), n = src.shape, src.shape[-2] * src.shape[-1]
+    points = _rays(K_l, h, w) * depth.reshape(B, 1, n)
+    norm = _normalisation(h, w, K)
+    gx, gy = _image_gradients(tgt if inverse else src)
+    if not inverse:
+        stack = torch.cat((src, gx, gy), 1)
+        return _Level(tgt.reshape(B, C, n), stack, None, points, wts.reshape(B, 1, n), K_l, norm, (h, w))  # fmt: skip
+    uv = _homogeneous_pixels(h, w, K.device, K.dtype)[..., :2].transpose(1, 2)
+    z = points[:, 2:].clamp(min=_EPS)
+    if not fast:
+        J = _jacobian(points, uv, z, K_l, gx.reshape(B, C, n), gy.reshape(B, C, n))
+        J = J.reshape(B, 6, C * n)
+        return _Level(tgt.reshape(B, C, n), src, J, points, wts.reshape(B, 1, n), K_l, norm, (h, w))  # fmt: skip
+    jacobian = torch.empty(B, 7, C, n, device=K.device, dtype=K.dtype)
+    _jacobian(points, uv, z, K_l, gx.reshape(B, C, n), gy.reshape(B, C, n), out=jacobian)
+    return _FastLevel(
+        tgt.reshape(B, C, n).contiguous(),
+        src.contiguous(),
         points,
-        wts.reshape(B, 1, h * w),
-        K_l,
-        norm,
+        jacobian.view(B, 7, C * n),
+        wts.reshape(B, 1, n),
+        torch.matmul(norm, K_l),
         (h, w),
     )
 
@@ -158,7 +254,8 @@ def _huber(r: torch.Tensor, delta: float) -> tuple[torch.Tensor, torch.Tensor]:
 
 
 def _linearise(lv: _Level, src_T_tgt: torch.Tensor, delta: float) -> _Linearisation:
-    """Warp at ``src_T_tgt``; the robust cost, the IRLS Hessian ``J^T W J`` and ``J^T W r``."""
+    """Warp at ``src_T_tgt``; the robust cost, the IRLS Hessian ``J^T W J`` and ``J^T W r``
+    (the plain path: every quantity built from scratch, autograd-friendly)."""
     B, C, n = lv.image_tgt.shape
     h, w = lv.size
     X = torch.matmul(src_T_tgt[:, :3, :3], lv.points_tgt) + src_T_tgt[:, :3, 3:]  # (B, 3, N)
@@ -185,7 +282,67 @@ def _linearise(lv: _Level, src_T_tgt: torch.Tensor, delta: float) -> _Linearisat
     Wr = (irls * weight_px).reshape(B, 1, C * n)
     hessian = torch.bmm(J * Wr, J.transpose(1, 2)) / norm[:, None, None]
     gradient = torch.bmm(J, (Wr * r.reshape(B, 1, C * n)).transpose(1, 2))[..., 0] / norm[:, None]
-    return _Linearisation(cost, hessian, gradient, count)
+    trace = torch.diagonal(hessian, dim1=1, dim2=2).sum(1)
+    return _Linearisation(cost, hessian, gradient, count, trace)
+
+
+def _linearise_fast(
+    lv: _FastLevel, src_T_tgt: torch.Tensor, delta: float, hessian: bool
+) -> _Linearisation:
+    """:func:`_linearise` on a :class:`_FastLevel`: the same cost, ``J^T W J`` and ``J^T W r``
+    with a fraction of the passes over the pixels, in chunks of items that fit in cache;
+    ``hessian=False``: the cost only."""
+    B, C, n = lv.image_tgt.shape
+    A = torch.matmul(lv.NK, src_T_tgt[:, :3])  # (B, 3, 4): pixel grid of N K [R | t]
+    step = max(1, _CHUNK // (C * n))
+    parts = [_chunk_fast(lv, A, delta, hessian, b, min(b + step, B)) for b in range(0, B, step)]
+    cost, count, out = (torch.cat(x) if x[0] is not None else None for x in zip(*parts))
+    assert cost is not None and count is not None
+    norm = count.clamp(min=1e-12)
+    if out is None:
+        return _Linearisation(cost / norm, None, None, count, torch.zeros_like(cost))
+    out = out / norm[:, None, None]
+    trace = torch.diagonal(out, dim1=1, dim2=2).sum(1)
+    return _Linearisation(cost / norm, out[..., :6], out[..., 6], count, trace)
+
+
+_CHUNK = 1 << 17  # samples (C * N * items) per chunk of :func:`_linearise_fast`
+
+
+def _chunk_fast(
+    lv: _FastLevel, A: torch.Tensor, delta: float, hessian: bool, b0: int, b1: int
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
+    """Items ``b0:b1`` of :func:`_linearise_fast`: unnormalised cost, count and
+    ``[J^T W J | J^T W r]`` (``None`` for the cost only)."""
+    _, C, n = lv.image_tgt.shape
+    B = b1 - b0
+    A = A[b0:b1]
+    g = torch.baddbmm(A[..., 3:], A[..., :3], lv.points_tgt[b0:b1])  # (B, 3, N)
+    z = g[:, 2:]
+    zc = z.clamp(min=_EPS)
+    grid = g[:, :2].div_(zc)
+    inside = (z > _EPS) & (grid.abs().amax(1, keepdim=True) <= 1.0)  # (B, 1, N)
+    grid = grid.clamp_(-_GRID_LIMIT, _GRID_LIMIT).transpose(1, 2).unflatten(1, lv.size)
+    sampled = F.grid_sample(
+        lv.image_src[b0:b1],
+        grid,
+        mode="bilinear",
+        padding_mode="border",
+        align_corners=ALIGN_CORNERS,
+    )
+    r = sampled.view(B, C, n).sub_(lv.image_tgt[b0:b1])
+    weight_px = lv.weights[b0:b1] * inside  # (B, 1, N)
+    a = r.abs()
+    a_in = a.clamp(max=delta)
+    penalty = (a - 0.5 * a_in).mul_(a_in)  # Huber: 0.5 a^2 inside delta, delta (a - delta / 2) out
+    count = weight_px.sum((1, 2)) * C
+    cost = torch.bmm(penalty, weight_px.transpose(1, 2)).sum((1, 2))
+    if not hessian:
+        return cost, count, None
+    W = a.clamp_(min=delta).reciprocal_().mul_(weight_px).mul_(delta).view(B, 1, C * n)
+    J = lv.jacobian[b0:b1]
+    J[:, 6] = r.view(B, C * n)
+    return cost, count, torch.bmm(J[:, :6] * W, J.transpose(1, 2))
 
 
 def _jacobian(
@@ -195,8 +352,10 @@ def _jacobian(
     K: torch.Tensor,
     gx: torch.Tensor,
     gy: torch.Tensor,
+    out: torch.Tensor | None = None,
 ) -> torch.Tensor:
-    """``d I_s(proj(K X_s)) / d xi`` ``(B, 6, C, N)`` for the left increment ``xi = (rho, phi)``.
+    """``d I_s(proj(K X_s)) / d xi`` ``(B, 6, C, N)`` for the left increment ``xi = (rho, phi)``
+    (written into the first six rows of ``out`` ``(B, >= 6, C, N)`` if given).
 
     ``d uv / d X_s = (K[:2] - uv e_z^T) / z`` chained with the image gradients ``gx, gy``
     ``(B, C, N)`` gives ``a = d I / d X_s``; ``d X_s / d xi = [I | -[X_s]x]``, so the rotation
@@ -206,7 +365,13 @@ def _jacobian(
     row_v = (K[:, 1, :, None] - uv[:, 1:] * _E_Z.to(uv)) / z
     ax, ay, az = (gx * row_u[:, k : k + 1] + gy * row_v[:, k : k + 1] for k in range(3))
     x, y, zz = X[:, 0:1], X[:, 1:2], X[:, 2:3]
-    return torch.stack((ax, ay, az, y * az - zz * ay, zz * ax - x * az, x * ay - y * ax), 1)
+    if out is None:
+        return torch.stack((ax, ay, az, y * az - zz * ay, zz * ax - x * az, x * ay - y * ax), 1)
+    out[:, 0], out[:, 1], out[:, 2] = ax, ay, az
+    torch.sub(y * az, zz * ay, out=out[:, 3])
+    torch.sub(zz * ax, x * az, out=out[:, 4])
+    torch.sub(x * ay, y * ax, out=out[:, 5])
+    return out
 
 
 _E_Z = torch.tensor([0.0, 0.0, 1.0]).view(1, 3, 1)
@@ -223,26 +388,30 @@ def _increment_inverse(xi: torch.Tensor) -> torch.Tensor:
     return _compose(R_t, -torch.matmul(R_t, xi[:, :3, None])[..., 0])
 
 
-def _solve(lin: _Linearisation, damping: torch.Tensor, basis: torch.Tensor) -> torch.Tensor:
+def _solve(lin: _Linearisation, damping: torch.Tensor, basis: torch.Tensor | None) -> torch.Tensor:
     """The Levenberg-Marquardt step ``-(H + lambda diag(H))^-1 g`` in float64, restricted to
-    the span of ``basis`` ``(B, 6, k)``: ``xi = basis eta``."""
-    Bm = basis.double()
-    H = Bm.transpose(1, 2) @ lin.hessian.double() @ Bm
-    g = (Bm.transpose(1, 2) @ lin.gradient.double()[..., None])[..., 0]
+    the span of ``basis`` ``(B, 6, k)`` (``None``: all six directions): ``xi = basis eta``."""
+    assert lin.hessian is not None and lin.gradient is not None
+    H, g = lin.hessian.double(), lin.gradient.double()[..., None]
+    if basis is not None:
+        Bm = basis.double()
+        H, g = Bm.transpose(1, 2) @ H @ Bm, Bm.transpose(1, 2) @ g
     diag = torch.diagonal(H, dim1=1, dim2=2)
     scale = diag.amax(1, keepdim=True).clamp(min=1e-30)
     A = H + torch.diag_embed(damping.double()[:, None] * diag + 1e-9 * scale)
     eta = -torch.linalg.solve(A, g)
-    return (Bm @ eta[..., None])[..., 0].to(lin.gradient.dtype)
+    if basis is not None:
+        eta = Bm @ eta
+    return eta[..., 0].to(lin.gradient.dtype)
 
 
-def _basis(pose: torch.Tensor, translation: str, inverse: bool) -> torch.Tensor:
-    """The free directions ``(B, 6, k)`` of the increment: all six, the rotation only, or the
-    rotation and the translation along its current direction (``"speed"``)."""
+def _basis(pose: torch.Tensor, translation: str, inverse: bool) -> torch.Tensor | None:
+    """The free directions ``(B, 6, k)`` of the increment: all six (``None``), the rotation
+    only, or the rotation and the translation along its current direction (``"speed"``)."""
+    if translation == "full":
+        return None
     B = pose.shape[0]
     eye = torch.eye(6, device=pose.device, dtype=pose.dtype).expand(B, 6, 6)
-    if translation == "full":
-        return eye
     if translation == "none":
         return eye[:, :, 3:]
     t = pose[:, :3, 3]
@@ -257,17 +426,25 @@ def _basis(pose: torch.Tensor, translation: str, inverse: bool) -> torch.Tensor:
 
 
 def _where(mask: torch.Tensor, a: _Linearisation, b: _Linearisation) -> _Linearisation:
+    """Per item, ``a`` where ``mask`` else ``b``; a cost-only ``a`` keeps ``b``'s Hessian and
+    gradient (the caller solves no further step from it)."""
     m1, m2 = mask, mask[:, None]
+    hessian, gradient = b.hessian, b.gradient
+    if a.hessian is not None and a.gradient is not None:
+        assert b.hessian is not None and b.gradient is not None
+        hessian = torch.where(m2[:, :, None], a.hessian, b.hessian)
+        gradient = torch.where(m2, a.gradient, b.gradient)
     return _Linearisation(
         torch.where(m1, a.cost, b.cost),
-        torch.where(m2[:, :, None], a.hessian, b.hessian),
-        torch.where(m2, a.gradient, b.gradient),
+        hessian,
+        gradient,
         torch.where(m1, a.count, b.count),
+        torch.where(m1, a.trace, b.trace),
     )
 
 
 def _align_level(
-    lv: _Level,
+    lv: _AnyLevel,
     pose: torch.Tensor,
     active: torch.Tensor,
     iterations: int,
@@ -276,61 +453,50 @@ def _align_level(
     cost_tol: float,
     translation_scale: torch.Tensor,
     translation: str,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[torch.Tensor]]:
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[torch.Tensor], _Linearisation]:
     """LM iterations at one level; returns the pose, the items that converged, the iterations
-    spent per item and the cost history."""
+    spent per item, the cost history and the linearisation at the returned pose (its Hessian
+    may be stale: only its cost and count are for use)."""
     B = pose.shape[0]
-    lin = _linearise(lv, pose, delta)
+    lin = lv.linearise(pose, delta, iterations > 0)
     damping = torch.full((B,), 1e-4, device=pose.device, dtype=pose.dtype)
     done = ~active
     spent = torch.zeros(B, dtype=torch.long, device=pose.device)
     history = [lin.cost]
-    for _ in range(iterations):
-        xi = _solve(lin, damping, _basis(pose, translation, lv.jacobian_tgt is not None))
-        if lv.jacobian_tgt is None:  # forward compositional: src_T_tgt <- inc(xi) src_T_tgt
+    for i in range(iterations):
+        xi = _solve(lin, damping, _basis(pose, translation, lv.inverse))
+        if not lv.inverse:  # forward compositional: src_T_tgt <- inc(xi) src_T_tgt
             candidate = torch.matmul(_increment(xi), pose)
         else:  # inverse compositional: src_T_tgt <- src_T_tgt inc(-xi)^-1
             candidate = torch.matmul(pose, _increment_inverse(-xi))
-        trial = _linearise(lv, candidate, delta)
+        trial = lv.linearise(candidate, delta, i + 1 < iterations)  # the last: its cost only
         accept = (
             (trial.cost < lin.cost) & (trial.count >= 0.5 * lin.count) & (trial.count > 0) & ~done
         )
         small = (xi[:, 3:].norm(dim=1) < step_tol) & (
             xi[:, :3].norm(dim=1) < step_tol * translation_scale
         )
-        flat = (lin.cost - trial.cost).abs() <= cost_tol * lin.cost.clamp(min=1e-12)
+        # flat: the step changed the cost by less than cost_tol, or the quadratic model
+        # promised less (-g.xi - xi^T H xi / 2: nothing left to gain from this point)
+        assert lin.hessian is not None and lin.gradient is not None
+        promised = -(lin.gradient * xi).sum(1) - 0.5 * (
+            xi[:, None, :] @ lin.hessian @ xi[:, :, None]
+        ).view(B)
+        tol = cost_tol * lin.cost.clamp(min=1e-12)
+        flat = ((lin.cost - trial.cost).abs() <= tol) | (promised <= tol)
         spent = spent + (~done).long()
         pose = torch.where(accept[:, None, None], candidate, pose)
         lin = _where(accept, trial, lin)
         damping = torch.where(accept, damping * 0.3, damping * 8.0).clamp(1e-8, 1e8)
         done = done | ((small | flat) & ~done) | (damping >= 1e8)
         history.append(lin.cost)
-        if bool(done.all()):
+        if pose.device.type == "cpu" and bool(done.all()):  # a host read, but no device sync
             break
-    return pose, done & active, spent, history
-
-
-def _repeat_level(lv: _Level, n: int) -> _Level:
-    """``lv`` with its batch repeated ``n`` times (item ``b`` of copy ``j`` at ``j * B + b``)."""
-
-    def rep(x: torch.Tensor) -> torch.Tensor:
-        return x.repeat(n, *([1] * (x.dim() - 1)))
-
-    jac = None if lv.jacobian_tgt is None else rep(lv.jacobian_tgt)
-    return _Level(
-        rep(lv.image_tgt),
-        rep(lv.stack_src),
-        jac,
-        rep(lv.points_tgt),
-        rep(lv.weights),
-        rep(lv.K),
-        lv.N,
-        lv.size,
-    )
+    return pose, done & active, spent, history, lin
 
 
 def _align_hypotheses(
-    lv: _Level,
+    lv: _AnyLevel,
     init: torch.Tensor,
     scales: Sequence[float],
     active: torch.Tensor,
@@ -340,17 +506,17 @@ def _align_hypotheses(
     cost_tol: float,
     translation_scale: torch.Tensor,
     translation: str,
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[torch.Tensor]]:
+) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor, list[torch.Tensor], _Linearisation]:
     """:func:`_align_level` started from every translation length ``scale * |t_init|`` in one
-    batched solve; per item, the hypothesis with the lowest final cost (its pose, convergence
-    and history; the iterations of all hypotheses)."""
+    batched solve; per item, the hypothesis with the lowest final cost (its pose, convergence,
+    history and linearisation; the iterations of all hypotheses)."""
     n, B = len(scales), init.shape[0]
     factor = torch.tensor(scales, device=init.device, dtype=init.dtype).repeat_interleave(B)
     starts = init.repeat(n, 1, 1)
     starts = torch.cat((starts[:, :3, :3], starts[:, :3, 3:] * factor[:, None, None]), 2)
     starts = torch.cat((starts, init[:, 3:].repeat(n, 1, 1)), 1)
-    pose, done, spent, history = _align_level(
-        _repeat_level(lv, n),
+    pose, done, spent, history, lin = _align_level(
+        lv.repeat(n),
         starts,
         active.repeat(n),
         iterations,
@@ -361,7 +527,26 @@ def _align_hypotheses(
         translation,
     )
     pick = history[-1].view(n, B).argmin(0) * B + torch.arange(B, device=init.device)
-    return pose[pick], done[pick], spent.view(n, B).sum(0), [h[pick] for h in history]
+    picked = _Linearisation(lin.cost[pick], None, None, lin.count[pick], lin.trace[pick])
+    return pose[pick], done[pick], spent.view(n, B).sum(0), [h[pick] for h in history], picked
+
+
+def _search_length(
+    lv: _AnyLevel, init: torch.Tensor, factors: Sequence[float], active: torch.Tensor, delta: float
+) -> torch.Tensor:
+    """``init`` with its translation scaled, per item, by the factor of lowest cost at ``lv``
+    (cost only, no step; one batched evaluation; the first factor wins ties)."""
+    n, B = len(factors), init.shape[0]
+    factor = torch.tensor(factors, device=init.device, dtype=init.dtype)
+    with torch.no_grad():
+        starts = init.detach().repeat(n, 1, 1)
+        starts[:, :3, 3] *= factor.repeat_interleave(B)[:, None]
+        lin = lv.repeat(n).linearise(starts, delta, False)
+        cost, seen = lin.cost.view(n, B), lin.count.view(n, B) > 0
+        cost = torch.where(seen, cost, torch.full_like(cost, math.inf))
+        best = torch.where(active, factor[cost.argmin(0)], torch.ones_like(factor[:1]))
+    scaled = torch.cat((init[:, :3, :3], init[:, :3, 3:] * best[:, None, None]), 2)
+    return torch.cat((scaled, init[:, 3:]), 1)
 
 
 def _check_inputs(
@@ -406,13 +591,14 @@ def align_pose(
     valid: torch.Tensor | None = None,
     weights: torch.Tensor | None = None,
     levels: int = 3,
-    iterations: int | Sequence[int] = 10,
+    iterations: int | Sequence[int] | None = None,
     huber_delta: float = 0.05,
     step_tol: float = 1e-5,
     cost_tol: float = 1e-5,
     min_pixels: int = 32,
     translation: str = "full",
     translation_hypotheses: Sequence[float] | None = None,
+    length_search: Sequence[float] | None = LENGTH_SEARCH,
     method: str = "inverse",
     differentiable: bool = False,
 ) -> tuple[torch.Tensor, AlignmentInfo]:
@@ -431,7 +617,7 @@ def align_pose(
         levels: pyramid levels (1 = full resolution only); level ``k`` is ``2^k`` times smaller
             (area averaging).
         iterations: LM iterations per level, one number for all or one per level (coarsest
-            first).
+            first); default (``None``): 10 per level and 20 at the finest.
         huber_delta: the Huber threshold of the per-channel residual (image units).
         step_tol: stop an item when its step is below this (radians; translation in units of
             the median of the positive depths).
@@ -448,6 +634,13 @@ def align_pose(
             batched solve, and every item goes on from the hypothesis with the lowest cost
             there. For a start whose speed may be far off (the cost's basin along the
             translation's length is narrow); ``None``: the initial pose only.
+        length_search: factors of the initial translation's length whose cost (no step) is
+            evaluated at the coarsest level before its iterations; every item starts from the
+            factor of lowest cost (the first wins ties), and the rotation alone is refined
+            there for ``min(5, iterations)`` iterations before the level's own (counted in
+            ``info.iterations``, not in ``info.history``). The default :data:`LENGTH_SEARCH`
+            covers 0.5 to 2 in steps of 12 %, closer than the cost's basin along the length;
+            ``None`` skips both. Not with ``translation="none"`` or no coarsest iterations.
         method: ``"inverse"`` compositional (the Jacobian of the target image, computed once
             per level; Baker & Matthews) or ``"forward"`` compositional (the source image's
             gradients resampled at every iteration; exact for a depth attached to the target).
@@ -463,6 +656,10 @@ def align_pose(
         pixels or without texture (a Gauss-Newton Hessian of zero) keeps its initial pose and
         is flagged ``converged=False``. Each level starts LM afresh (damping 1e-4); a step is
         accepted only if it lowers the cost, so ``info.history`` never rises within a level.
+        On CPU a level stops once every item has stopped; on an accelerator it runs all its
+        iterations (the stopped items frozen), so the solve makes no host synchronisation.
+        The default runs a fast inverse-compositional path without an autograd graph;
+        ``differentiable=True`` (and ``method="forward"``) run the plain path, which keeps one.
 
     Example:
         >>> from dyna_geom.geometry import pose_from_axis_angle
@@ -497,13 +694,21 @@ def align_pose(
             "translation_hypotheses must be a non-empty sequence of finite factors > 0, "
             f"got {translation_hypotheses!r}"
         )
-    iters = [iterations] * levels if isinstance(iterations, int) else list(iterations)
+    search = None if length_search is None else list(length_search)
+    if search is not None and (not search or not all(math.isfinite(f) and f > 0 for f in search)):
+        raise ValueError(
+            f"length_search must be a non-empty sequence of finite factors > 0, got {length_search!r}"
+        )
+    if translation == "none":
+        search = None
+    if iterations is None:
+        iters = [10] * (levels - 1) + [20]
+    else:
+        iters = [iterations] * levels if isinstance(iterations, int) else list(iterations)
     if len(iters) != levels or min(iters) < 0:
         raise ValueError(f"iterations must be >= 0, one per level ({levels}), got {iterations}")
-    with (
-        torch.autocast(image_tgt.device.type, enabled=False),
-        torch.set_grad_enabled(differentiable and torch.is_grad_enabled()),
-    ):
+    grad = differentiable and torch.is_grad_enabled()
+    with torch.autocast(image_tgt.device.type, enabled=False), torch.set_grad_enabled(grad):
         return _align(
             image_tgt,
             image_src,
@@ -519,7 +724,9 @@ def align_pose(
             min_pixels,
             translation,
             hypotheses,
+            search,
             method == "inverse",
+            method == "inverse" and not grad,
         )
 
 
@@ -538,7 +745,9 @@ def _align(
     min_pixels: int,
     translation: str,
     hypotheses: list[float] | None,
+    search: list[float] | None,
     inverse: bool,
+    fast: bool,
 ) -> tuple[torch.Tensor, AlignmentInfo]:
     dtype = torch.float64 if depth_tgt.dtype == torch.float64 else torch.float32
     image_tgt, image_src, depth_tgt, K, init = (
@@ -551,28 +760,29 @@ def _align(
     B = init.shape[0]
     positive = torch.where(depth_tgt > 0, depth_tgt, torch.full_like(depth_tgt, float("nan")))
     translation_scale = positive.flatten(1).nanmedian(1).values.nan_to_num(1.0).clamp(min=1e-6)
-    finest = _pyramid_level(image_tgt, image_src, depth_tgt, K, wts, 0, inverse)
-    start = _linearise(finest, init, delta)
-    usable = ((wts > 0).flatten(1).sum(1) >= min_pixels) & (
-        torch.diagonal(start.hessian, dim1=1, dim2=2).sum(1) > 1e-12
-    )
+    pyramid = (image_tgt, image_src, depth_tgt, K, wts)
+    finest = _pyramid_level(*pyramid, 0, inverse, fast)
+    start = finest.linearise(init, delta, True)
+    usable = ((wts > 0).flatten(1).sum(1) >= min_pixels) & (start.trace > 1e-12)
     pose, spent = init, torch.zeros(B, dtype=torch.long, device=init.device)
     history: list[torch.Tensor] = []
-    converged = torch.zeros(B, dtype=torch.bool, device=init.device)
     for k, n in zip(range(len(iters) - 1, -1, -1), iters):
-        lv = (
-            finest
-            if k == 0
-            else _pyramid_level(image_tgt, image_src, depth_tgt, K, wts, k, inverse)
-        )
+        lv = finest if k == 0 else _pyramid_level(*pyramid, k, inverse, fast)
         args = (usable, n, delta, step_tol, cost_tol, translation_scale, translation)
+        if search is not None and k == len(iters) - 1 and n > 0:
+            pose = _search_length(lv, pose, search, usable, delta)
+            # the rotation at the found length first: from a rotation-free start, a full step
+            # trades the rotation for a sideways translation
+            rot = (usable, min(_ROTATION_FIRST, n), *args[2:-1], "none")
+            pose, _, used, _, _ = _align_level(lv, pose, *rot)
+            spent = spent + used
         if hypotheses is not None and k == len(iters) - 1:
-            pose, converged, used, hist = _align_hypotheses(lv, pose, hypotheses, *args)
+            pose, converged, used, hist, final = _align_hypotheses(lv, pose, hypotheses, *args)
         else:
-            pose, converged, used, hist = _align_level(lv, pose, *args)
+            pose, converged, used, hist, final = _align_level(lv, pose, *args)
         spent, history = spent + used, [*history, torch.stack(hist)]
-    final = _linearise(finest, pose, delta)
-    # a coarse level may have wandered: keep whichever of the start and the result is better
+    # `final` is the finest level's linearisation at `pose` (the loop ends at level 0).
+    # A coarse level may have wandered: keep whichever of the start and the result is better
     better = usable & (final.cost <= start.cost)
     pose = torch.where(better[:, None, None], pose, init)
     cost = torch.where(better, final.cost, start.cost)
