@@ -84,28 +84,47 @@ ROUTES: dict[str, RungConfig] = {
         description="field relative to the depth, photometric also on 3 coarser levels",
     ),
     "depth_s0.1_pyr3": RungConfig(
-        field_scaling="depth", motion_scale=0.1, pyramid_levels=3,
+        field_scaling="depth",
+        motion_scale=0.1,
+        pyramid_levels=3,
         description="field relative to the depth, head scale 0.1, photometric on 3 coarser levels",
     ),
     "depth_s0.1_pyr3_noam": RungConfig(
-        field_scaling="depth", motion_scale=0.1, pyramid_levels=3, automask=False,
+        field_scaling="depth",
+        motion_scale=0.1,
+        pyramid_levels=3,
+        automask=False,
         description="the same, auto-mask off",
     ),
     "metric_s0.1_pyr3": RungConfig(
-        motion_scale=0.1, pyramid_levels=3,
+        motion_scale=0.1,
+        pyramid_levels=3,
         description="head scale 0.1, photometric on 3 coarser levels (metric field)",
     ),
     "depth_s0.1": RungConfig(
-        field_scaling="depth", motion_scale=0.1,
+        field_scaling="depth",
+        motion_scale=0.1,
         description="field relative to the depth, head scale 0.1 (no pyramid)",
     ),
     "depth_s0.1_pyr3_noam_stride8": RungConfig(
-        field_scaling="depth", motion_scale=0.1, pyramid_levels=3, automask=False, field_stride=8,
+        field_scaling="depth",
+        motion_scale=0.1,
+        pyramid_levels=3,
+        automask=False,
+        field_stride=8,
         description="field relative to the depth, head scale 0.1, 3 coarser levels, auto-mask off, one translation per 8x8 cell",
     ),
     "depth_s0.1_pyr3_noam_nosparsity": RungConfig(
-        field_scaling="depth", motion_scale=0.1, pyramid_levels=3, automask=False, sparsity=0.0,
+        field_scaling="depth",
+        motion_scale=0.1,
+        pyramid_levels=3,
+        automask=False,
+        sparsity=0.0,
         description="field relative to the depth, head scale 0.1, 3 coarser levels, auto-mask off, no sparsity",
+    ),
+    "depth_s0.1_pyr3_sparsity0.1": RungConfig(
+        field_scaling="depth", motion_scale=0.1, pyramid_levels=3, sparsity=0.1,
+        description="field relative to the depth, head scale 0.1, 3 coarser levels, sparsity weight 0.1",
     ),
 }
 
@@ -149,8 +168,11 @@ def train(cfg: RungConfig, data: dict[str, torch.Tensor], log: Path) -> MotionNe
     """Train MotionNet's field (the pose head is unused) for ``cfg.steps`` steps."""
     torch.manual_seed(cfg.seed)
     net = MotionNet(
-        18, width=cfg.width, motion_scale=cfg.motion_scale, field_scaling=cfg.field_scaling,
-        field_stride=cfg.field_stride
+        18,
+        width=cfg.width,
+        motion_scale=cfg.motion_scale,
+        field_scaling=cfg.field_scaling,
+        field_stride=cfg.field_stride,
     )
     params = [*net.encoder.parameters(), *net.motion_head.parameters()]
     opt = torch.optim.Adam(params, lr=cfg.lr)
@@ -210,12 +232,15 @@ def _image_flow(b: dict[str, torch.Tensor], s: int) -> torch.Tensor:
 def evaluate(net: MotionNet, data: dict[str, torch.Tensor], cfg: RungConfig) -> dict[str, Any]:
     """The rung's figures on the test split (both sources of every item); ``moving`` pixels
     are split into those that move by under 1 px in the image (``image_static``: co-moving
-    cars, the auto-mask's case) and the rest."""
+    cars, the auto-mask's case) and the rest. ``image_epe``: the distance in pixels between
+    where the predicted and the true field send a moving pixel in the source (the part of
+    the field the photometric loss can see)."""
     net.eval()
     evs = {k: MotionFieldEvaluator() for k in ("all", "image_static", "image_moving")}
     photo: dict[str, list[torch.Tensor]] = {
         k: [] for k in ("moving_field", "moving_rigid", "static_field", "static_rigid")
     }
+    image_epe: list[torch.Tensor] = []
     n = data["image"].shape[0]
     for start in range(0, n, 8):
         b = batch_of(data, torch.arange(start, min(start + 8, n)))
@@ -228,6 +253,9 @@ def evaluate(net: MotionNet, data: dict[str, torch.Tensor], cfg: RungConfig) -> 
             static = (b["dynamic_mask"] == 0) & b["has_depth"]
             slow = _image_flow(b, s) < 1.0
             evs["all"].update(motion, gt, moving, static)
+            uv_pred, _ = reproject(b["depth"], T, b["K"], motion=motion)
+            uv_true, _ = reproject(b["depth"], T, b["K"], motion=gt)
+            image_epe.append((uv_pred - uv_true).norm(dim=1, keepdim=True)[moving])
             evs["image_static"].update(motion, gt, moving & slow, static)
             evs["image_moving"].update(motion, gt, moving & ~slow, static)
             for name, m in (("field", motion), ("rigid", None)):
@@ -242,6 +270,9 @@ def evaluate(net: MotionNet, data: dict[str, torch.Tensor], cfg: RungConfig) -> 
             out[f"{k}_{key}"] = m[key]
     for k, v in photo.items():
         out[f"photometric_{k}"] = float(torch.cat(v).mean())
+    epe = torch.cat(image_epe)
+    out["image_epe_median"] = float(epe.median())
+    out["image_within_1px"] = float((epe < 1.0).double().mean())
     return out
 
 
@@ -273,8 +304,11 @@ def reevaluate(name: str, out_dir: Path, test_data: dict[str, torch.Tensor]) -> 
     cfg = ROUTES[name]
     saved = torch.load(out_dir / name / "motion_net.pt")
     net = MotionNet(
-        18, width=cfg.width, motion_scale=cfg.motion_scale, field_scaling=cfg.field_scaling,
-        field_stride=cfg.field_stride
+        18,
+        width=cfg.width,
+        motion_scale=cfg.motion_scale,
+        field_scaling=cfg.field_scaling,
+        field_stride=cfg.field_stride,
     )
     net.load_state_dict(saved["state_dict"])
     res = {
@@ -289,21 +323,27 @@ def reevaluate(name: str, out_dir: Path, test_data: dict[str, torch.Tensor]) -> 
 
 def table(out_dir: Path) -> str:
     """The markdown table of every finished route."""
-    head = (
-        "| route | moving: median rel. EPE | moving: within 30 % | static: median / p95 (m) "
-        "| photometric moving: field / rigid | static: field / rigid | minutes |\n"
-        "|---|---|---|---|---|---|---|"
-    )
-    lines = [head]
+    lines = [
+        "| route | moving: median rel. EPE (3D) | moving: within 30 % | moving: image EPE (px) "
+        "/ within 1 px | static: median / p95 (m) | photometric moving: field / rigid "
+        "| photometric static: field / rigid | minutes |",
+        "|---|---|---|---|---|---|---|---|",
+    ]
     for name in ROUTES:
         path = out_dir / name / "results.json"
         if not path.is_file():
             continue
         r = json.loads(path.read_text())
         m = r["test"]
+        image = (
+            f"{m['image_epe_median']:.2f} / {m['image_within_1px']:.2f}"
+            if "image_epe_median" in m
+            else "-"
+        )
         lines.append(
             f"| {r['config']['description']} (`{name}`) | {m['moving_rel_epe_median']:.3f} | "
-            f"{m['moving_within_30']:.3f} | {m['static_median']:.4f} / {m['static_p95']:.4f} | "
+            f"{m['moving_within_30']:.3f} | {image} | "
+            f"{m['static_median']:.3f} / {m['static_p95']:.3f} | "
             f"{m['photometric_moving_field']:.4f} / {m['photometric_moving_rigid']:.4f} | "
             f"{m['photometric_static_field']:.4f} / {m['photometric_static_rigid']:.4f} | "
             f"{r['train_seconds'] / 60:.1f} |"
