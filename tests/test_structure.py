@@ -22,6 +22,7 @@ import pytest
 PACKAGE = Path(__file__).resolve().parents[1] / "dyna_geom"
 DOMAIN = (
     "nn",
+    "models",
     "objective",
     "losses",
     "metrics",

@@ -1,0 +1,160 @@
+"""The depth network of Dyna-DepthFormer (Yan et al., section III-B) and its settings."""
+
+from __future__ import annotations
+
+from dataclasses import dataclass
+from typing import Any
+
+import torch
+from torch import nn
+
+from dyna_geom.geometry import scale_intrinsics
+from dyna_geom.models.config import DepthModelConfig
+from dyna_geom.nn import (
+    CoarseDepthHead,
+    DeformableSelfAttention,
+    HRDepthDecoder,
+    ResNetEncoder,
+    TemporalCrossAttention,
+    depth_to_sigmoid,
+)
+
+__all__ = ["DynaDepthNetConfig", "DynaDepthNet"]
+
+
+@dataclass
+class DynaDepthNetConfig(DepthModelConfig):
+    """The networks: the fields both recipes share (:class:`~dyna_geom.models.DepthModelConfig`:
+    depth encoder, pose network, decoder, initial depth) and the attention's. Defaults are the
+    paper's (section IV-B) unless marked "ours".
+
+    Attributes:
+        encoder_layers: depth-encoder ResNet (paper: 50; ImageNet pre-trained in the paper,
+            ``encoder_weights``). The pose network is MotionNet's shared pair encoder (ours:
+            ResNet-18, as Monodepth2's pose network).
+        num_heads: attention heads M (paper: 8).
+        num_points: sampling points K per head (paper: 4; Table III ablates 1, 2, 4, 8).
+        cross_attention: the temporal cross-attention (Table III "w/o cross-attn").
+        self_attention: the self-attention refinement (Table III "w/o self-attn").
+        attention_stride: the feature level the attention runs on (ours: 16, i.e. 12x40 at
+            192x640; the paper does not say).
+        attention_dim: channels inside the attention blocks (ours: 256; the level's features
+            are projected in and added back through a zero-initialised projection).
+        ffn_dim: feed-forward width of the attention blocks (ours: 4 x attention_dim).
+        detach_geometry: stop gradients from the attention into coarse depth and pose.
+        checkpoint_encoder: gradient-checkpoint the depth encoder's residual blocks
+            (:class:`~dyna_geom.nn.ResNetEncoder` ``checkpoint_blocks``), and
+        checkpoint_refinement: MotionNet's refinement passes (``MotionNet.checkpoint_refinement``):
+            the same loss and gradients with less memory, for one more forward of what they
+            checkpoint (ours: on in the ``paper`` presets; see ``docs/training.md``,
+            "Memory-lean training").
+    """
+
+    encoder_layers: int = 50
+    num_heads: int = 8
+    num_points: int = 4
+    cross_attention: bool = True
+    self_attention: bool = True
+    attention_stride: int = 16
+    attention_dim: int = 256
+    ffn_dim: int | None = None
+    detach_geometry: bool = False
+    checkpoint_encoder: bool = False
+    checkpoint_refinement: bool = False
+
+    def __post_init__(self) -> None:
+        if self.attention_stride not in (4, 8, 16, 32):
+            raise ValueError(
+                f"model.attention_stride must be 4, 8, 16 or 32, got {self.attention_stride}"
+            )
+        if self.num_points < 1 or self.num_heads < 1:
+            raise ValueError(
+                f"model.num_points and model.num_heads must be >= 1, got {self.num_points}, {self.num_heads}"
+            )
+        if self.attention_dim % self.num_heads:
+            raise ValueError(
+                f"model.attention_dim ({self.attention_dim}) must be divisible by model.num_heads ({self.num_heads})"
+            )
+
+
+class DynaDepthNet(nn.Module):
+    """The depth network of Dyna-DepthFormer (section III-B), wiring only.
+
+    ``forward(image_tgt, images_src, src_T_tgt, K)`` follows the depth-network protocol of
+    :mod:`dyna_geom.selfsup.task`; with both attentions off it is the baseline
+    encoder-decoder and uses no source frame.
+    """
+
+    def __init__(self, m: DynaDepthNetConfig, min_depth: float, max_depth: float) -> None:
+        super().__init__()
+        self.encoder = ResNetEncoder(
+            m.encoder_layers,
+            weights=m.encoder_weights,
+            width=m.encoder_width,
+            checkpoint_blocks=m.checkpoint_encoder,
+        )
+        channels = self.encoder.num_channels
+        self.level = {2: 0, 4: 1, 8: 2, 16: 3, 32: 4}[m.attention_stride]
+        self.stride = m.attention_stride
+        c = channels[self.level]
+        self.uses_attention = m.cross_attention or m.self_attention
+        self.uses_sources = m.cross_attention  # the depth depends on the source frames and poses
+        self.coarse: CoarseDepthHead | None = None
+        self.cross: TemporalCrossAttention | None = None
+        self.refine: DeformableSelfAttention | None = None
+        if self.uses_attention:
+            self.proj_in = nn.Conv2d(c, m.attention_dim, 1)
+            self.proj_out = nn.Conv2d(m.attention_dim, c, 1)
+            for p in self.proj_out.parameters():  # weight and bias: the blocks start as identity
+                nn.init.zeros_(p)
+        ffn = m.ffn_dim or 4 * m.attention_dim
+        if m.cross_attention:
+            self.coarse = CoarseDepthHead(
+                c, min_depth=min_depth, max_depth=max_depth, init_depth=m.init_depth
+            )
+            self.cross = TemporalCrossAttention(
+                m.attention_dim,
+                m.num_heads,
+                m.num_points,
+                ffn_dim=ffn,
+                detach_geometry=m.detach_geometry,
+            )
+        if m.self_attention:
+            self.refine = DeformableSelfAttention(
+                m.attention_dim, m.num_heads, m.num_points, ffn_dim=ffn
+            )
+        init_disp = (
+            None if m.init_depth is None else depth_to_sigmoid(m.init_depth, min_depth, max_depth)
+        )
+        self.decoder = HRDepthDecoder(channels, num_ch_dec=m.decoder_channels, init_disp=init_disp)
+
+    def forward(
+        self,
+        image_tgt: torch.Tensor,
+        images_src: list[torch.Tensor],
+        src_T_tgt: list[torch.Tensor],
+        K: torch.Tensor,
+    ) -> dict[str, Any]:
+        B = image_tgt.shape[0]
+        use_sources = self.cross is not None and len(images_src) > 0
+        frames = torch.cat([image_tgt, *images_src], 0) if use_sources else image_tgt
+        feats = self.encoder(frames)
+        feats_tgt = [f[:B] for f in feats]
+        out: dict[str, Any] = {"coarse_disp": None}
+        if self.uses_attention:
+            f = feats_tgt[self.level]
+            x = self.proj_in(f)
+            if self.cross is not None and self.coarse is not None:
+                coarse_disp, coarse_depth = self.coarse(f)
+                out["coarse_disp"] = coarse_disp
+                sources = feats[self.level][B:]
+                feats_src = [self.proj_in(g) for g in sources.split(B)] if use_sources else []
+                K_level = scale_intrinsics(K, 1.0 / self.stride)
+                x = self.cross(
+                    x, feats_src, coarse_depth, src_T_tgt if use_sources else [], K_level
+                )
+            if self.refine is not None:
+                x = self.refine(x)
+            feats_tgt[self.level] = f + self.proj_out(x)
+        out["disp"] = self.decoder(feats_tgt)
+        return out
