@@ -19,14 +19,12 @@ table) or ``python recipes/dyna_depthformer.py --help``; presets: ``cpu`` (defau
 
 from __future__ import annotations
 
-import functools
 import sys
 from dataclasses import dataclass, field, replace
 
 from dyna_geom.engine.config import PresetRegistry
 from dyna_geom.engine.trainer import TrainerConfig
 from dyna_geom.models import DynaDepthNet, DynaDepthNetConfig
-from dyna_geom.selfsup.builders import build_evaluator, build_motion_net, build_objective
 from dyna_geom.selfsup.cli import RecipeSpec, main
 from dyna_geom.selfsup.configs import (
     DataConfig,
@@ -34,8 +32,10 @@ from dyna_geom.selfsup.configs import (
     LossConfig,
     cpu_alignment,
     cpu_budget,
+    cpu_widths,
     smoke_budget,
 )
+from dyna_geom.selfsup.loader import build_task as build_depth_task
 from dyna_geom.selfsup.task import SelfSupervisedDepthTask, TaskConfig
 
 #: The networks' settings (the recipe's ``cfg.model``): :class:`~dyna_geom.models.DynaDepthNetConfig`.
@@ -58,19 +58,7 @@ class DynaDepthFormerConfig:
 
 def build_task(cfg: DynaDepthFormerConfig) -> SelfSupervisedDepthTask:
     """The Dyna-DepthFormer task from its config."""
-    depth_net = DynaDepthNet(cfg.model, cfg.task.min_depth, cfg.task.max_depth)
-    motion_net = build_motion_net(cfg.model)
-    motion_net.checkpoint_refinement = cfg.model.checkpoint_refinement
-    objective = build_objective(cfg.loss, cfg.task.use_motion)
-    return SelfSupervisedDepthTask(
-        depth_net,
-        motion_net,
-        objective,
-        cfg.task,
-        cfg.data.frame_ids,
-        cfg.data.test_frame_ids,
-        evaluator=functools.partial(build_evaluator, cfg.eval),
-    )
+    return build_depth_task(cfg, DynaDepthNet)
 
 
 PRESETS = PresetRegistry("dyna_depthformer")
@@ -134,7 +122,7 @@ def paper_cityscapes() -> DynaDepthFormerConfig:
 @PRESETS.register("cpu")
 def cpu() -> DynaDepthFormerConfig:
     """The main job, sized for 2 CPU cores and trained from scratch: ResNet-18 at half width
-    (32), a half-width HR-Depth decoder, 64x224, 4 heads x 4 points on 64 channels at stride 16,
+    (32), a half-width HR-Depth decoder (:func:`~dyna_geom.selfsup.configs.cpu_widths`), 64x224, 4 heads x 4 points on 64 channels at stride 16,
     one refinement iteration, Adam 5e-4 (x0.1 for the sixth epoch, the paper's 15-of-25 drop
     in miniature); photometric pose alignment refines the pose network's pose at every step
     and at test time (:func:`~dyna_geom.selfsup.configs.cpu_alignment`), the rotation only for
@@ -154,10 +142,7 @@ def cpu() -> DynaDepthFormerConfig:
         run_dir="runs/dyna_depthformer_cpu",
         model=ModelConfig(
             encoder_layers=18,
-            encoder_width=32,
-            pose_width=32,
-            decoder_channels=(8, 16, 32, 64, 128),
-            pose_init_translation=(0.0, 0.0, -0.02),
+            **cpu_widths(),
             num_heads=4,
             num_points=4,
             attention_dim=64,

@@ -16,7 +16,6 @@ scenes), ``smoke``.
 
 from __future__ import annotations
 
-import functools
 import sys
 from dataclasses import dataclass, field
 from typing import Any
@@ -24,7 +23,6 @@ from typing import Any
 from dyna_geom.engine.config import PresetRegistry
 from dyna_geom.engine.trainer import TrainerConfig
 from dyna_geom.models import SingleFrameDepthNet
-from dyna_geom.selfsup.builders import build_evaluator, build_motion_net, build_objective
 from dyna_geom.selfsup.cli import RecipeSpec, main
 from dyna_geom.selfsup.configs import (
     DataConfig,
@@ -33,8 +31,10 @@ from dyna_geom.selfsup.configs import (
     LossConfig,
     cpu_alignment,
     cpu_budget,
+    cpu_widths,
     smoke_budget,
 )
+from dyna_geom.selfsup.loader import build_task as build_depth_task
 from dyna_geom.selfsup.task import SelfSupervisedDepthTask, TaskConfig
 
 
@@ -67,16 +67,7 @@ def build_task(cfg: Monodepth2Config) -> SelfSupervisedDepthTask:
         raise ValueError(
             "task.use_motion must be false for the Monodepth2 baseline (no motion field)"
         )
-    motion_net = build_motion_net(cfg.model)
-    return SelfSupervisedDepthTask(
-        SingleFrameDepthNet(cfg.model, cfg.task.min_depth, cfg.task.max_depth),
-        motion_net,
-        build_objective(cfg.loss, use_motion=False),
-        cfg.task,
-        cfg.data.frame_ids,
-        cfg.data.test_frame_ids,
-        evaluator=functools.partial(build_evaluator, cfg.eval),
-    )
+    return build_depth_task(cfg, SingleFrameDepthNet)
 
 
 PRESETS = PresetRegistry("monodepth2")
@@ -103,8 +94,8 @@ def paper() -> Monodepth2Config:
 
 @PRESETS.register("cpu")
 def cpu() -> Monodepth2Config:
-    """The same data, loop, step budget, widths, learning rate and pose alignment
-    (:func:`~dyna_geom.selfsup.configs.cpu_alignment`) as Dyna-DepthFormer's ``cpu`` preset."""
+    """The same data, loop, step budget, widths (:func:`~dyna_geom.selfsup.configs.cpu_widths`),
+    learning rate and pose alignment (:func:`~dyna_geom.selfsup.configs.cpu_alignment`) as Dyna-DepthFormer's ``cpu`` preset."""
     data, train, ev = cpu_budget()
     assert train.max_steps is not None
     data.test_frame_ids = (0,)
@@ -112,12 +103,7 @@ def cpu() -> Monodepth2Config:
         preset="cpu",
         run_dir="runs/monodepth2_cpu",
         data=data,
-        model=ModelConfig(
-            encoder_width=32,
-            pose_width=32,
-            decoder_channels=(8, 16, 32, 64, 128),
-            pose_init_translation=(0.0, 0.0, -0.02),
-        ),
+        model=ModelConfig(**cpu_widths()),
         task=_task(
             lr=5e-4, lr_drop_epoch=5, freeze_pose_epoch=None, **cpu_alignment(train.max_steps)
         ),

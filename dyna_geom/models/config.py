@@ -4,7 +4,9 @@ from __future__ import annotations
 
 from dataclasses import dataclass
 
-__all__ = ["DepthModelConfig"]
+from dyna_geom.nn import depth_to_sigmoid
+
+__all__ = ["DepthModelConfig", "init_disparity"]
 
 
 @dataclass
@@ -34,6 +36,12 @@ class DepthModelConfig:
             (motion per frame / typical depth) and their size such that the scene's near and
             far depths fit inside ``[min_depth, max_depth]``.
         decoder_channels: HR-Depth decoder channels per level (HR-Depth: 16 .. 256).
+        checkpoint_encoder: gradient-checkpoint the depth encoder's residual blocks
+            (:class:`~dyna_geom.nn.ResNetEncoder` ``checkpoint_blocks``), and
+        checkpoint_refinement: MotionNet's refinement passes (``MotionNet``'s
+            ``checkpoint_refinement``): the same loss and gradients with less memory, for one
+            more forward of what they checkpoint (see ``docs/training.md``, "Memory-lean
+            training").
     """
 
     encoder_layers: int = 18
@@ -47,3 +55,27 @@ class DepthModelConfig:
     pose_init_translation: tuple[float, float, float] = (0.0, 0.0, 0.0)
     init_depth: float | None = None
     decoder_channels: tuple[int, int, int, int, int] = (16, 32, 64, 128, 256)
+    checkpoint_encoder: bool = False
+    checkpoint_refinement: bool = False
+
+
+def init_disparity(m: DepthModelConfig, min_depth: float, max_depth: float) -> float | None:
+    """The sigmoid output a decoder starts at for ``m.init_depth`` (``None``: the default
+    initialisation, about ``2 * min_depth``).
+
+    Args:
+        m: the model settings.
+        min_depth, max_depth: the range of :func:`~dyna_geom.nn.disp_to_depth`.
+
+    Returns:
+        ``init_disp`` of :class:`~dyna_geom.nn.HRDepthDecoder`, or ``None``.
+
+    Example:
+        >>> init_disparity(DepthModelConfig(), 0.1, 100.0) is None
+        True
+        >>> round(init_disparity(DepthModelConfig(init_depth=10.0), 0.1, 100.0), 4)
+        0.009
+    """
+    if m.init_depth is None:
+        return None
+    return depth_to_sigmoid(m.init_depth, min_depth, max_depth)

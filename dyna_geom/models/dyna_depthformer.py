@@ -3,20 +3,19 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Any
 
 import torch
 from torch import nn
 
 from dyna_geom.geometry import scale_intrinsics
-from dyna_geom.models.config import DepthModelConfig
+from dyna_geom.models.config import DepthModelConfig, init_disparity
+from dyna_geom.models.protocol import DepthNetOutput
 from dyna_geom.nn import (
     CoarseDepthHead,
     DeformableSelfAttention,
     HRDepthDecoder,
     ResNetEncoder,
     TemporalCrossAttention,
-    depth_to_sigmoid,
 )
 
 __all__ = ["DynaDepthNetConfig", "DynaDepthNet"]
@@ -25,7 +24,7 @@ __all__ = ["DynaDepthNetConfig", "DynaDepthNet"]
 @dataclass
 class DynaDepthNetConfig(DepthModelConfig):
     """The networks: the fields both recipes share (:class:`~dyna_geom.models.DepthModelConfig`:
-    depth encoder, pose network, decoder, initial depth) and the attention's. Defaults are the
+    depth encoder, pose network, decoder, initial depth, memory-lean training) and the attention's. Defaults are the
     paper's (section IV-B) unless marked "ours".
 
     Attributes:
@@ -42,12 +41,6 @@ class DynaDepthNetConfig(DepthModelConfig):
             are projected in and added back through a zero-initialised projection).
         ffn_dim: feed-forward width of the attention blocks (ours: 4 x attention_dim).
         detach_geometry: stop gradients from the attention into coarse depth and pose.
-        checkpoint_encoder: gradient-checkpoint the depth encoder's residual blocks
-            (:class:`~dyna_geom.nn.ResNetEncoder` ``checkpoint_blocks``), and
-        checkpoint_refinement: MotionNet's refinement passes (``MotionNet.checkpoint_refinement``):
-            the same loss and gradients with less memory, for one more forward of what they
-            checkpoint (ours: on in the ``paper`` presets; see ``docs/training.md``,
-            "Memory-lean training").
     """
 
     encoder_layers: int = 50
@@ -59,8 +52,6 @@ class DynaDepthNetConfig(DepthModelConfig):
     attention_dim: int = 256
     ffn_dim: int | None = None
     detach_geometry: bool = False
-    checkpoint_encoder: bool = False
-    checkpoint_refinement: bool = False
 
     def __post_init__(self) -> None:
         if self.attention_stride not in (4, 8, 16, 32):
@@ -78,12 +69,37 @@ class DynaDepthNetConfig(DepthModelConfig):
 
 
 class DynaDepthNet(nn.Module):
-    """The depth network of Dyna-DepthFormer (section III-B), wiring only.
+    """The depth network of Dyna-DepthFormer (section III-B), wiring only: a
+    :class:`~dyna_geom.models.DepthNet`.
 
-    ``forward(image_tgt, images_src, src_T_tgt, K)`` follows the depth-network protocol of
-    :mod:`dyna_geom.selfsup.task`; with both attentions off it is the baseline
-    encoder-decoder and uses no source frame.
+    ResNet encoder on every frame -> coarse depth head on the target's features at
+    ``attention_stride`` -> temporal cross-attention to the sources' features at the coarse
+    depth's reference points -> deformable self-attention -> HR-Depth decoder. With the
+    cross-attention off (``uses_sources = False``) it uses no source frame; with both attentions
+    off it is the baseline encoder-decoder.
+
+    Args:
+        m: the model settings (:class:`DynaDepthNetConfig`).
+        min_depth, max_depth: the range of :func:`~dyna_geom.nn.disp_to_depth` (coarse head,
+            ``init_depth``).
+
+    Shape:
+        - image_tgt, images_src[i]: ``(B, 3, H, W)``, ``H`` and ``W`` multiples of 32.
+        - src_T_tgt[i]: ``(B, 4, 4)``; K: ``(B, 3, 3)`` at ``H x W``.
+        - Output ``"disp"``: ``{s: (B, 1, H / 2^s, W / 2^s)}`` for ``s`` in 0..3;
+          ``"coarse_disp"``: ``(B, 1, H / stride, W / stride)`` or ``None``.
+
+    Example:
+        >>> cfg = DynaDepthNetConfig(encoder_layers=18, encoder_width=8,
+        ...     decoder_channels=(4, 4, 8, 8, 16), num_heads=2, num_points=2, attention_dim=8)
+        >>> net = DynaDepthNet(cfg, 0.1, 100.0).eval()
+        >>> img, K, T = torch.rand(1, 3, 64, 96), torch.eye(3)[None] * 50, torch.eye(4)[None]
+        >>> out = net(img, [img], [T], K)
+        >>> net.uses_sources, tuple(out["disp"][0].shape), tuple(out["coarse_disp"].shape)
+        (True, (1, 1, 64, 96), (1, 1, 4, 6))
     """
+
+    uses_sources: bool
 
     def __init__(self, m: DynaDepthNetConfig, min_depth: float, max_depth: float) -> None:
         super().__init__()
@@ -123,9 +139,7 @@ class DynaDepthNet(nn.Module):
             self.refine = DeformableSelfAttention(
                 m.attention_dim, m.num_heads, m.num_points, ffn_dim=ffn
             )
-        init_disp = (
-            None if m.init_depth is None else depth_to_sigmoid(m.init_depth, min_depth, max_depth)
-        )
+        init_disp = init_disparity(m, min_depth, max_depth)
         self.decoder = HRDepthDecoder(channels, num_ch_dec=m.decoder_channels, init_disp=init_disp)
 
     def forward(
@@ -134,19 +148,21 @@ class DynaDepthNet(nn.Module):
         images_src: list[torch.Tensor],
         src_T_tgt: list[torch.Tensor],
         K: torch.Tensor,
-    ) -> dict[str, Any]:
+    ) -> DepthNetOutput:
+        """The disparities of ``image_tgt`` (the sources are used where given and
+        ``uses_sources``)."""
         B = image_tgt.shape[0]
         use_sources = self.cross is not None and len(images_src) > 0
         frames = torch.cat([image_tgt, *images_src], 0) if use_sources else image_tgt
         feats = self.encoder(frames)
         feats_tgt = [f[:B] for f in feats]
-        out: dict[str, Any] = {"coarse_disp": None}
+        coarse_out: torch.Tensor | None = None
         if self.uses_attention:
             f = feats_tgt[self.level]
             x = self.proj_in(f)
             if self.cross is not None and self.coarse is not None:
                 coarse_disp, coarse_depth = self.coarse(f)
-                out["coarse_disp"] = coarse_disp
+                coarse_out = coarse_disp
                 sources = feats[self.level][B:]
                 feats_src = [self.proj_in(g) for g in sources.split(B)] if use_sources else []
                 K_level = scale_intrinsics(K, 1.0 / self.stride)
@@ -156,5 +172,4 @@ class DynaDepthNet(nn.Module):
             if self.refine is not None:
                 x = self.refine(x)
             feats_tgt[self.level] = f + self.proj_out(x)
-        out["disp"] = self.decoder(feats_tgt)
-        return out
+        return {"disp": self.decoder(feats_tgt), "coarse_disp": coarse_out}

@@ -2,34 +2,54 @@
 
 from __future__ import annotations
 
-from typing import Any
-
 import torch
 from torch import nn
 
-from dyna_geom.models.config import DepthModelConfig
-from dyna_geom.nn import HRDepthDecoder, ResNetEncoder, depth_to_sigmoid
+from dyna_geom.models.config import DepthModelConfig, init_disparity
+from dyna_geom.models.protocol import DepthNetOutput
+from dyna_geom.nn import HRDepthDecoder, ResNetEncoder
 
 __all__ = ["SingleFrameDepthNet"]
 
 
 class SingleFrameDepthNet(nn.Module):
-    """Encoder + decoder on the target frame only (the sources and poses are ignored)."""
+    """Encoder + decoder on the target frame only: the Monodepth2-style baseline's depth network
+    (a :class:`~dyna_geom.models.DepthNet` with ``uses_sources = False``; the sources and poses
+    are ignored).
 
-    uses_sources = False
+    Args:
+        m: the model settings (``encoder_*``, ``decoder_channels``, ``init_depth``,
+            ``checkpoint_encoder``).
+        min_depth, max_depth: the range of :func:`~dyna_geom.nn.disp_to_depth` (``init_depth``).
+
+    Shape:
+        - image_tgt: ``(B, 3, H, W)``, ``H`` and ``W`` multiples of 32.
+        - Output ``"disp"``: ``{s: (B, 1, H / 2^s, W / 2^s)}`` for ``s`` in 0..3.
+
+    Example:
+        >>> cfg = DepthModelConfig(encoder_width=8, decoder_channels=(4, 4, 8, 8, 16))
+        >>> net = SingleFrameDepthNet(cfg).eval()
+        >>> out = net(torch.rand(1, 3, 64, 96), [], [], torch.eye(3)[None])
+        >>> sorted(out["disp"]), tuple(out["disp"][0].shape), out["coarse_disp"]
+        ([0, 1, 2, 3], (1, 1, 64, 96), None)
+    """
+
+    uses_sources: bool = False
 
     def __init__(
         self, m: DepthModelConfig, min_depth: float = 0.1, max_depth: float = 100.0
     ) -> None:
         super().__init__()
         self.encoder = ResNetEncoder(
-            m.encoder_layers, weights=m.encoder_weights, width=m.encoder_width
-        )
-        init_disp = (
-            None if m.init_depth is None else depth_to_sigmoid(m.init_depth, min_depth, max_depth)
+            m.encoder_layers,
+            weights=m.encoder_weights,
+            width=m.encoder_width,
+            checkpoint_blocks=m.checkpoint_encoder,
         )
         self.decoder = HRDepthDecoder(
-            self.encoder.num_channels, num_ch_dec=m.decoder_channels, init_disp=init_disp
+            self.encoder.num_channels,
+            num_ch_dec=m.decoder_channels,
+            init_disp=init_disparity(m, min_depth, max_depth),
         )
 
     def forward(
@@ -38,5 +58,6 @@ class SingleFrameDepthNet(nn.Module):
         images_src: list[torch.Tensor],
         src_T_tgt: list[torch.Tensor],
         K: torch.Tensor,
-    ) -> dict[str, Any]:
+    ) -> DepthNetOutput:
+        """The disparities of ``image_tgt`` (the other arguments are ignored)."""
         return {"disp": self.decoder(self.encoder(image_tgt)), "coarse_disp": None}

@@ -1,7 +1,7 @@
 """The self-supervised depth application both recipes share, on top of the engine and the layers.
 
-A recipe (``recipes/dyna_depthformer.py``, ``recipes/monodepth2.py``) defines its model config,
-its depth network and ``build_task(cfg)``; everything else comes from here:
+A recipe (``recipes/dyna_depthformer.py``, ``recipes/monodepth2.py``) names its config, its
+presets and its depth network (from :mod:`dyna_geom.models`); everything else comes from here:
 
 - :mod:`.task`        :class:`SelfSupervisedDepthTask` (poses, depth, motion field, objective),
   the task the engine's :class:`~dyna_geom.engine.Trainer` trains, and its :class:`TaskConfig`
@@ -9,7 +9,8 @@ its depth network and ``build_task(cfg)``; everything else comes from here:
   :class:`EvalConfig`, the ``cpu`` / ``smoke`` budgets
 - :mod:`.builders`    settings -> objects: dataset, objective, pose network, evaluator
 - :mod:`.evaluation`  depth and ego-motion on the test split, the row prior, the results table
-- :mod:`.loader`      :class:`RecipeSpec`, :func:`load_task` (a trained model back from its file)
+- :mod:`.loader`      :class:`RecipeSpec`, :func:`build_task` (config -> task),
+  :func:`load_task` (a trained model back from its file)
 - :mod:`.predict`     depth for an image, a folder or a video
 - :mod:`.export`      the ONNX graph, checked with onnxruntime
 - :mod:`.cli`         ``train | evaluate | predict | export``
@@ -30,6 +31,7 @@ from dyna_geom.selfsup.configs import (
     LossConfig,
     cpu_alignment,
     cpu_budget,
+    cpu_widths,
     smoke_budget,
 )
 from dyna_geom.selfsup.evaluation import (
@@ -39,7 +41,7 @@ from dyna_geom.selfsup.evaluation import (
     format_results_table,
     pose_test_dataset,
 )
-from dyna_geom.selfsup.loader import RecipeSpec, load_task, resolve_model_file
+from dyna_geom.selfsup.loader import RecipeSpec, build_task, load_task, resolve_model_file
 from dyna_geom.selfsup.task import SelfSupervisedDepthTask, TaskConfig, split_frames
 
 __all__ = [
@@ -51,6 +53,7 @@ __all__ = [
     "EvalConfig",
     "cpu_alignment",
     "cpu_budget",
+    "cpu_widths",
     "smoke_budget",
     "build_dataset",
     "build_evaluator",
@@ -62,6 +65,7 @@ __all__ = [
     "format_results_table",
     "pose_test_dataset",
     "RecipeSpec",
+    "build_task",
     "load_task",
     "resolve_model_file",
 ]

@@ -115,7 +115,14 @@ def build_objective(loss: LossConfig, use_motion: bool) -> SelfSupervisedObjecti
 
 
 def build_motion_net(m: DepthModelConfig) -> MotionNet:
-    """The pose (and motion-field) network from a recipe's model config."""
+    """The pose (and motion-field) network from a recipe's model config (the pair encoder, the
+    pose head's scales and prior, memory-lean refinement).
+
+    Example:
+        >>> net = build_motion_net(DepthModelConfig(pose_width=8, checkpoint_refinement=True))
+        >>> net.checkpoint_refinement
+        True
+    """
     return MotionNet(
         m.pose_layers,
         weights=m.pose_weights,
@@ -123,4 +130,5 @@ def build_motion_net(m: DepthModelConfig) -> MotionNet:
         pose_scale=m.pose_scale,
         init_translation=m.pose_init_translation,
         translation_scale=m.pose_translation_scale,
+        checkpoint_refinement=m.checkpoint_refinement,
     )

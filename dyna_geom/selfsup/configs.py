@@ -23,6 +23,7 @@ __all__ = [
     "LossConfig",
     "EvalConfig",
     "cpu_budget",
+    "cpu_widths",
     "cpu_alignment",
     "smoke_budget",
 ]
@@ -182,6 +183,25 @@ def cpu_budget() -> tuple[DataConfig, TrainerConfig, EvalConfig]:
         picture_items=2,
     )
     return data, train, EvalConfig(batch_size=8)
+
+
+def cpu_widths() -> dict[str, Any]:
+    """The network widths of both recipes' ``cpu`` presets (fields of
+    :class:`~dyna_geom.models.DepthModelConfig`): depth and pose encoders at half width (32),
+    a half-width HR-Depth decoder, and the pose head's forward-motion prior (translation
+    ``(0, 0, -0.02)``), without which a pose network trained from scratch settled on a sideways
+    motion (docs/results.md).
+
+    Example:
+        >>> DepthModelConfig(**cpu_widths()).decoder_channels
+        (8, 16, 32, 64, 128)
+    """
+    return {
+        "encoder_width": 32,
+        "pose_width": 32,
+        "decoder_channels": (8, 16, 32, 64, 128),
+        "pose_init_translation": (0.0, 0.0, -0.02),
+    }
 
 
 def cpu_alignment(max_steps: int) -> dict[str, Any]:

@@ -32,6 +32,7 @@ from torch import nn
 
 from dyna_geom.data import SyntheticScenes
 from dyna_geom.selfsup.predict import CameraModel, is_multi_frame
+from dyna_geom.selfsup.task import SelfSupervisedDepthTask
 
 __all__ = [
     "InferenceGraph",
@@ -57,7 +58,9 @@ class InferenceGraph(nn.Module):
         - Output: ``(B, 1, H, W)`` depth.
     """
 
-    def __init__(self, task: nn.Module, multi_frame: bool, network_hw: tuple[int, int]) -> None:
+    def __init__(
+        self, task: SelfSupervisedDepthTask, multi_frame: bool, network_hw: tuple[int, int]
+    ) -> None:
         super().__init__()
         self.task = task
         self.multi_frame = multi_frame
@@ -92,7 +95,7 @@ def _synthetic_pair(cfg: Any, network_hw: tuple[int, int]) -> tuple[torch.Tensor
 
 
 def export_onnx(
-    task: nn.Module,
+    task: SelfSupervisedDepthTask,
     cfg: Any,
     output: str,
     opset: int = 18,

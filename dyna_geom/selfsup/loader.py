@@ -14,6 +14,7 @@ Example:
 
 from __future__ import annotations
 
+import functools
 from collections.abc import Callable, Sequence
 from dataclasses import dataclass
 from pathlib import Path
@@ -21,9 +22,15 @@ from typing import Any
 
 from dyna_geom.engine.checkpoint import CheckpointError, load_checkpoint
 from dyna_geom.engine.config import PresetRegistry, apply_overrides, from_dict
+from dyna_geom.models import DepthNet
+from dyna_geom.selfsup.builders import build_evaluator, build_motion_net, build_objective
 from dyna_geom.selfsup.task import SelfSupervisedDepthTask
 
-__all__ = ["RecipeSpec", "load_task", "resolve_model_file"]
+__all__ = ["RecipeSpec", "DepthNetFactory", "build_task", "load_task", "resolve_model_file"]
+
+#: ``(cfg.model, min_depth, max_depth) -> DepthNet``: how a recipe makes its depth network
+#: (:class:`~dyna_geom.models.DynaDepthNet`, :class:`~dyna_geom.models.SingleFrameDepthNet`).
+DepthNetFactory = Callable[[Any, float, float], DepthNet]
 
 
 @dataclass
@@ -44,6 +51,32 @@ class RecipeSpec:
     presets: PresetRegistry
     default_preset: str
     build_task: Callable[[Any], SelfSupervisedDepthTask]
+
+
+def build_task(cfg: Any, depth_net: DepthNetFactory) -> SelfSupervisedDepthTask:
+    """The task of a recipe's config, the one assembly both recipes share.
+
+    ``depth_net(cfg.model, cfg.task.min_depth, cfg.task.max_depth)``, the pose and motion-field
+    network of ``cfg.model`` (:func:`~dyna_geom.selfsup.builders.build_motion_net`), the
+    objective of ``cfg.loss`` (the motion terms on with ``cfg.task.use_motion``), the frames of
+    ``cfg.data`` and the validation metrics of ``cfg.eval``.
+
+    Args:
+        cfg: a recipe config (fields ``model``, ``data``, ``task``, ``loss``, ``eval``).
+        depth_net: the recipe's depth network class or factory.
+
+    Returns:
+        The untrained :class:`~dyna_geom.selfsup.SelfSupervisedDepthTask`.
+    """
+    return SelfSupervisedDepthTask(
+        depth_net(cfg.model, cfg.task.min_depth, cfg.task.max_depth),
+        build_motion_net(cfg.model),
+        build_objective(cfg.loss, cfg.task.use_motion),
+        cfg.task,
+        cfg.data.frame_ids,
+        cfg.data.test_frame_ids,
+        evaluator=functools.partial(build_evaluator, cfg.eval),
+    )
 
 
 def resolve_model_file(checkpoint: str) -> Path:

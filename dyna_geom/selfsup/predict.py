@@ -29,15 +29,15 @@ Convention:
       ``fx = 0.58 W, fy = 1.92 H``, principal point at the centre (:data:`DEFAULT_NORMALIZED_K`).
       A focal length that is not positive, a non-finite value or a wrong shape is a one-line
       error.
-    - **Source frames and the first-frame policy.** A multi-frame model (its
-      ``test_frame_ids`` hold a source, e.g. ``(0, -1)``) gets the *previous* frame as its source
+    - **Source frames and the first-frame policy.** A multi-frame model (its depth
+      network ``uses_sources``, :class:`~dyna_geom.models.DepthNet`) gets the *previous* frame as its source
       (offset ``-1``): the previous image of a folder sorted by file name, or the previous frame
       of a video (streamed, never held in memory as a whole). The first frame has no previous
       frame: ``--first-frame repeat`` (default) uses the frame itself as its own previous frame
       (a static camera: pose near identity, the attention sees a consistent pair),
       ``--first-frame skip`` writes nothing for it. One image alone is always its own previous
-      frame. A single-frame model (``test_frame_ids == (0,)`` or a depth network with
-      ``uses_sources = False``) gets no source and every frame is predicted (the policy is moot).
+      frame. A single-frame model (a depth network with ``uses_sources = False``,
+      :class:`~dyna_geom.models.DepthNet`) gets no source and every frame is predicted (the policy is moot).
     - **Batches.** ``--batch-size`` (target, source) pairs run together; a video is batched
       while streaming.
 
@@ -64,11 +64,11 @@ import cv2
 import numpy as np
 import torch
 import torch.nn.functional as F
-from torch import nn
 from tqdm.auto import tqdm
 
 from dyna_geom.engine.visualize import colorize_depth, save_png
 from dyna_geom.geometry import intrinsics_from_normalized, scale_intrinsics
+from dyna_geom.selfsup.task import SelfSupervisedDepthTask
 
 __all__ = [
     "DEFAULT_NORMALIZED_K",
@@ -274,16 +274,10 @@ def _to_network(rgb: np.ndarray, network_hw: tuple[int, int]) -> torch.Tensor:
 
 
 # ---------------------------------------------------------------------------- models
-def is_multi_frame(task: nn.Module) -> bool:
-    """True if the task's depth network uses a source frame at test time.
-
-    ``task.depth_net.uses_sources`` decides where the network defines it; otherwise a task whose
-    ``test_frame_ids`` hold more than the target (e.g. ``(0, -1)``) is multi-frame.
-    """
-    flag = getattr(getattr(task, "depth_net", None), "uses_sources", None)
-    if flag is not None:
-        return bool(flag)
-    return len(tuple(getattr(task, "test_frame_ids", (0,)))) > 1
+def is_multi_frame(task: SelfSupervisedDepthTask) -> bool:
+    """True if the task's depth network uses a source frame at test time: its
+    :class:`~dyna_geom.models.DepthNet` ``uses_sources``."""
+    return bool(task.depth_net.uses_sources)
 
 
 def _device(name: str) -> torch.device:
@@ -363,7 +357,7 @@ def _batches(pairs: Iterator[_Pair], batch_size: int) -> Iterator[list[_Pair]]:
 
 @torch.no_grad()
 def _depth_of(
-    task: nn.Module, batch: list[_Pair], device: torch.device, multi: bool
+    task: SelfSupervisedDepthTask, batch: list[_Pair], device: torch.device, multi: bool
 ) -> list[np.ndarray]:
     """The model on one batch: float32 depth of each frame at its original resolution
     (bilinear from the network size, ``align_corners=False``)."""
@@ -427,7 +421,7 @@ def _check_predict_args(batch_size: int, first_frame: str) -> None:
 
 
 def predict(
-    task: nn.Module,
+    task: SelfSupervisedDepthTask,
     network_hw: tuple[int, int],
     input_path: str,
     output: str,

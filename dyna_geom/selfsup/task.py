@@ -13,12 +13,13 @@ A recipe builds a *depth network* and a :class:`~dyna_geom.nn.MotionNet` and han
    iterations on the finest depth, giving ``T_res`` per source;
 5. :func:`~dyna_geom.objective.self_supervised_objective`.
 
-The depth-network protocol::
+The depth network follows :class:`~dyna_geom.models.DepthNet`::
 
     depth_net(image_tgt (B,3,H,W), images_src [ (B,3,H,W) ], src_T_tgt [ (B,4,4) ], K (B,3,3))
-        -> {"disp": {scale: (B,1,H/2^s,W/2^s) sigmoid}, optional "coarse_disp": (B,1,h,w)}
+        -> {"disp": {scale: (B,1,H/2^s,W/2^s) sigmoid}, "coarse_disp": (B,1,h,w) or None}
 
-A single-frame network (the Monodepth2 baseline) simply ignores the sources.
+and says with ``uses_sources`` whether its depth reads the sources (a single-frame network,
+the Monodepth2 baseline's, ignores them).
 
 Convention:
     - batches are dataset items (``docs/conventions.md``, "Datasets") collated: ``"image"``
@@ -54,6 +55,7 @@ from dyna_geom.engine.visualize import (
 )
 from dyna_geom.losses import silog_loss
 from dyna_geom.metrics import DepthEvaluator
+from dyna_geom.models import DepthNet
 from dyna_geom.nn import MotionNet, disp_to_depth
 from dyna_geom.objective import ObjectiveOutput, SelfSupervisedObjective
 from dyna_geom.selfsup.builders import build_evaluator
@@ -184,7 +186,8 @@ class SelfSupervisedDepthTask(nn.Module):
     """Depth network + motion network + objective, as a task for :class:`~dyna_geom.engine.Trainer`.
 
     Args:
-        depth_net: the depth network (protocol in the module docstring).
+        depth_net: the depth network, an ``nn.Module`` following
+            :class:`~dyna_geom.models.DepthNet`.
         motion_net: pose (and motion-field) network.
         objective: the loss.
         cfg: :class:`TaskConfig`.
@@ -198,7 +201,7 @@ class SelfSupervisedDepthTask(nn.Module):
 
     def __init__(
         self,
-        depth_net: nn.Module,
+        depth_net: DepthNet,
         motion_net: MotionNet,
         objective: SelfSupervisedObjective,
         cfg: TaskConfig,
@@ -207,6 +210,11 @@ class SelfSupervisedDepthTask(nn.Module):
         evaluator: Callable[[], DepthEvaluator] | None = None,
     ) -> None:
         super().__init__()
+        if not isinstance(depth_net, nn.Module) or not isinstance(depth_net, DepthNet):
+            raise TypeError(
+                "depth_net must be an nn.Module following dyna_geom.models.DepthNet (with a "
+                f"uses_sources attribute), got {type(depth_net).__name__}"
+            )
         self.depth_net = depth_net
         self.motion_net = motion_net
         self.objective = objective
@@ -250,8 +258,9 @@ class SelfSupervisedDepthTask(nn.Module):
         pixel apart at 224 columns)."""
         out = self.depth_net(image_tgt, list(images_src), list(src_T_tgt), K)
         disps = [out["disp"][s] for s in sorted(out["disp"])]
-        if out.get("coarse_disp") is not None:
-            disps.append(out["coarse_disp"])
+        coarse = out.get("coarse_disp")
+        if coarse is not None:
+            disps.append(coarse)
         return [d.float() for d in disps]
 
     def _to_depth(self, disp: torch.Tensor, size: tuple[int, ...]) -> torch.Tensor:
@@ -271,16 +280,12 @@ class SelfSupervisedDepthTask(nn.Module):
         src_T_tgt = self.poses(image_tgt, images_src, offsets) if len(images_src) else []
         size = tuple(image_tgt.shape[-2:])
         depth = self._to_depth(self.disparities(image_tgt, images_src, src_T_tgt, K)[0], size)
-        if self.cfg.test_alignment and len(images_src) and self._depth_uses_sources:
+        if self.cfg.test_alignment and len(images_src) and self.depth_net.uses_sources:
             refined = self.align(
                 image_tgt, images_src, depth, K, src_T_tgt, self.cfg.alignment_translation
             )
             depth = self._to_depth(self.disparities(image_tgt, images_src, refined, K)[0], size)
         return depth
-
-    @property
-    def _depth_uses_sources(self) -> bool:
-        return bool(getattr(self.depth_net, "uses_sources", True))
 
     def align(
         self,

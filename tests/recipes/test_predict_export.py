@@ -17,7 +17,7 @@ from __future__ import annotations
 
 import json
 from pathlib import Path
-from types import ModuleType
+from types import ModuleType, SimpleNamespace
 from typing import Any
 
 import cv2
@@ -233,6 +233,9 @@ class _Recorder(torch.nn.Module):
     def __init__(self, test_frame_ids: tuple[int, ...]) -> None:
         super().__init__()
         self.test_frame_ids = test_frame_ids
+        self.depth_net = SimpleNamespace(
+            uses_sources=len(test_frame_ids) > 1
+        )  # the protocol's flag
         self.calls: list[tuple[torch.Tensor, list[torch.Tensor], torch.Tensor, Any]] = []
 
     def forward(self, image_tgt, images_src, K, offsets=None):  # type: ignore[no-untyped-def]
