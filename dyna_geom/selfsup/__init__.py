@@ -5,6 +5,8 @@ presets and its depth network (from :mod:`dyna_geom.models`); everything else co
 
 - :mod:`.task`        :class:`SelfSupervisedDepthTask` (poses, depth, motion field, objective),
   the task the engine's :class:`~dyna_geom.engine.Trainer` trains, and its :class:`TaskConfig`
+- :mod:`.schedule`    :func:`schedule_at`: what a step does (motion field, rotation-only
+  alignment), a pure function of the step and the :class:`TaskConfig`
 - :mod:`.configs`     the shared settings: :class:`DataConfig`, :class:`LossConfig`,
   :class:`EvalConfig`, the ``cpu`` / ``smoke`` budgets
 - :mod:`.builders`    settings -> objects: dataset, objective, pose network, evaluator
@@ -42,12 +44,15 @@ from dyna_geom.selfsup.evaluation import (
     pose_test_dataset,
 )
 from dyna_geom.selfsup.loader import RecipeSpec, build_task, load_task, resolve_model_file
+from dyna_geom.selfsup.schedule import Schedule, schedule_at
 from dyna_geom.selfsup.task import SelfSupervisedDepthTask, TaskConfig, split_frames
 
 __all__ = [
     "SelfSupervisedDepthTask",
     "TaskConfig",
     "split_frames",
+    "Schedule",
+    "schedule_at",
     "DataConfig",
     "LossConfig",
     "EvalConfig",

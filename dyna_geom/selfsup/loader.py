@@ -95,7 +95,9 @@ def resolve_model_file(checkpoint: str) -> Path:
 def load_task(
     spec: RecipeSpec, checkpoint: str, overrides: Sequence[str] = ()
 ) -> tuple[SelfSupervisedDepthTask, Any]:
-    """Rebuild the task from the config stored in a checkpoint and load its weights."""
+    """Rebuild the task from the config stored in a checkpoint and load its weights and its
+    step (so it predicts at the schedule it was saved at,
+    :func:`~dyna_geom.selfsup.schedule.schedule_at`)."""
     path = resolve_model_file(checkpoint)
     try:  # verified read: a corrupt or truncated file is refused, naming the path
         state = load_checkpoint(path, weights_only=False)
@@ -111,5 +113,6 @@ def load_task(
             f"checkpoint {path} does not match the {spec.name} model of its config: "
             f"{len(missing)} missing and {len(unexpected)} unexpected keys (e.g. {(missing + unexpected)[:3]})"
         )
+    task.step = int(state.get("step", 0))  # the schedule it was saved at (schedule_at)
     task.eval()
     return task, cfg

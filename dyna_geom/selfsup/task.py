@@ -60,6 +60,7 @@ from dyna_geom.nn import MotionNet, disp_to_depth
 from dyna_geom.objective import ObjectiveOutput, SelfSupervisedObjective
 from dyna_geom.selfsup.builders import build_evaluator
 from dyna_geom.selfsup.configs import EvalConfig
+from dyna_geom.selfsup.schedule import Schedule, schedule_at
 from dyna_geom.warping import reproject
 
 __all__ = ["TaskConfig", "SelfSupervisedDepthTask", "split_frames"]
@@ -223,8 +224,15 @@ class SelfSupervisedDepthTask(nn.Module):
         self.test_frame_ids = tuple(test_frame_ids)
         self.evaluator = evaluator or functools.partial(build_evaluator, EvalConfig())
         self.pose_frozen = False
-        self.motion_active = cfg.use_motion and cfg.motion_start_step == 0
-        self.align_rotation_only = cfg.alignment_rotation_steps > 0
+        self.step = 0
+
+    @property
+    def schedule(self) -> Schedule:
+        """What the task does now: :func:`~dyna_geom.selfsup.schedule.schedule_at` of
+        :attr:`step`, the number of training steps completed (``training_step`` advances it,
+        :func:`~dyna_geom.selfsup.load_task` sets it from the checkpoint). Validation, pictures
+        and prediction follow it."""
+        return schedule_at(self.step, self.cfg)
 
     # ------------------------------------------------------------------ inference graph
     def poses(
@@ -281,9 +289,8 @@ class SelfSupervisedDepthTask(nn.Module):
         size = tuple(image_tgt.shape[-2:])
         depth = self._to_depth(self.disparities(image_tgt, images_src, src_T_tgt, K)[0], size)
         if self.cfg.test_alignment and len(images_src) and self.depth_net.uses_sources:
-            refined = self.align(
-                image_tgt, images_src, depth, K, src_T_tgt, self.cfg.alignment_translation
-            )
+            mode = self.schedule.alignment_translation
+            refined = self.align(image_tgt, images_src, depth, K, src_T_tgt, mode)
             depth = self._to_depth(self.disparities(image_tgt, images_src, refined, K)[0], size)
         return depth
 
@@ -352,15 +359,15 @@ class SelfSupervisedDepthTask(nn.Module):
         self, image_tgt: torch.Tensor, image_src: torch.Tensor, K: torch.Tensor, offset: int = -1
     ) -> torch.Tensor:
         """The ``src_T_tgt`` ``(B, 4, 4)`` the model uses at test time for one source: the pose
-        network's, refined by alignment on the predicted depth if ``test_alignment`` is on."""
+        network's, refined by alignment on the predicted depth if ``test_alignment`` is on (in
+        the translation mode of :attr:`schedule`)."""
         src_T_tgt = self.poses(image_tgt, [image_src], [offset])
         if not self.cfg.test_alignment:
             return src_T_tgt[0]
         disp = self.disparities(image_tgt, [image_src], src_T_tgt, K)[0]
         depth = self._to_depth(disp, tuple(image_tgt.shape[-2:]))
-        return self.align(
-            image_tgt, [image_src], depth, K, src_T_tgt, self.cfg.alignment_translation
-        )[0]
+        mode = self.schedule.alignment_translation
+        return self.align(image_tgt, [image_src], depth, K, src_T_tgt, mode)[0]
 
     @staticmethod
     def pose_distillation(
@@ -383,8 +390,12 @@ class SelfSupervisedDepthTask(nn.Module):
         return torch.stack(terms).mean()
 
     # ------------------------------------------------------------------ training
-    def compute(self, batch: Mapping[str, Any]) -> tuple[ObjectiveOutput, dict[str, Any]]:
-        """The full training forward pass; returns the objective and intermediate tensors."""
+    def compute(
+        self, batch: Mapping[str, Any], schedule: Schedule | None = None
+    ) -> tuple[ObjectiveOutput, dict[str, Any]]:
+        """The full training forward pass at ``schedule`` (default: :attr:`schedule`, the
+        task's current step); returns the objective and intermediate tensors."""
+        sched = self.schedule if schedule is None else schedule
         image_tgt, images_src = split_frames(batch["image"])
         if not images_src:
             raise ValueError("training needs at least one source frame: batch['image'] has S = 1")
@@ -416,7 +427,7 @@ class SelfSupervisedDepthTask(nn.Module):
             return sup, {"depth": depths[0], "motions": none, "src_T_tgt": src_T_tgt}
         network_poses, distill = src_T_tgt, None
         if self.cfg.pose_alignment and self.cfg.pose_source == "network":
-            mode = "none" if self.align_rotation_only else self.cfg.alignment_translation
+            mode = sched.alignment_translation
             src_T_tgt = self.align(image_tgt, images_src, depths[0], K, network_poses, mode)
             if self.cfg.alignment_direction_grad:
                 src_T_tgt = [
@@ -427,7 +438,7 @@ class SelfSupervisedDepthTask(nn.Module):
                 src_T_tgt = self.keep_scale(src_T_tgt, network_poses)
             distill = self.pose_distillation(depths[0], K, network_poses, src_T_tgt)
         motions: list[torch.Tensor | None] = [None] * len(images_src)
-        if self.cfg.use_motion and self.motion_active:
+        if sched.motion_active:
             motions = [
                 self.motion_net.refine(image_tgt, src, depths[0], T, K, self.cfg.refine_iterations)[
                     0
@@ -444,12 +455,11 @@ class SelfSupervisedDepthTask(nn.Module):
     def training_step(
         self, batch: Mapping[str, Any], step_info: StepInfo
     ) -> tuple[torch.Tensor, dict[str, torch.Tensor]]:
-        """One training step: the loss and its terms as detached 0-d tensors (the trainer
-        reads them on the host only at its log rows)."""
-        step = step_info.step
-        self.motion_active = self.cfg.use_motion and step >= self.cfg.motion_start_step
-        self.align_rotation_only = step < self.cfg.alignment_rotation_steps
-        out, _ = self.compute(batch)
+        """One training step at the schedule of ``step_info.step`` (the steps completed before
+        it); :attr:`step` then counts it. Returns the loss and its terms as detached 0-d
+        tensors (the trainer reads them on the host only at its log rows)."""
+        out, _ = self.compute(batch, schedule_at(step_info.step, self.cfg))
+        self.step = step_info.step + 1
         terms = {k: torch.as_tensor(v).detach() for k, v in out.terms.items()}
         terms["loss"] = out.loss.detach()
         return out.loss, terms
@@ -479,6 +489,7 @@ class SelfSupervisedDepthTask(nn.Module):
     # ------------------------------------------------------------------ evaluation
     @torch.no_grad()
     def validation_step(self, batch: Mapping[str, Any]) -> dict[str, float]:
+        """The loss terms and depth metrics of a batch, at :attr:`schedule`."""
         out, extra = self.compute(batch)
         metrics = {"val_loss": float(out.loss)}
         if "photometric" in out.terms:
@@ -507,7 +518,7 @@ class SelfSupervisedDepthTask(nn.Module):
     @torch.no_grad()
     def make_picture(self, batch: Mapping[str, Any]) -> np.ndarray:
         """Input, predicted depth, ground truth, error, motion magnitude, auto-mask: one row per
-        item."""
+        item, at :attr:`schedule`."""
         out, extra = self.compute(batch)
         rows = []
         for i in range(batch["image"].shape[0]):

@@ -106,12 +106,12 @@ def test_rotation_only_warm_up_keeps_the_network_translation_length() -> None:
     task = MONO.build_task(cfg)
     batch = _batch(cfg)
     task.training_step(batch, _step(0))
-    assert task.align_rotation_only
+    assert task.step == 1 and task.schedule.align_rotation_only
     _, extra = task.compute(batch)
     for used, net in zip(extra["src_T_tgt"], extra["network_src_T_tgt"]):
         torch.testing.assert_close(used[:, :3, 3].norm(dim=1), net[:, :3, 3].detach().norm(dim=1))
     task.training_step(batch, _step(5))
-    assert not task.align_rotation_only
+    assert task.step == 6 and not task.schedule.align_rotation_only
 
 
 def test_test_pose_is_the_network_pose_unless_test_alignment() -> None:
@@ -144,7 +144,7 @@ def test_direction_grad_trains_what_the_alignment_kept(mode: str) -> None:
     )  # fmt: skip
     task = MONO.build_task(cfg)
     batch = _batch(cfg)
-    task.align_rotation_only = mode == "none"
+    assert task.schedule.align_rotation_only == (mode == "none")  # at step 0
     out, extra = task.compute(batch)
     for used, net in zip(extra["src_T_tgt"], extra["network_src_T_tgt"]):
         assert used.requires_grad

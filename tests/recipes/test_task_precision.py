@@ -40,7 +40,7 @@ def test_geometry_runs_in_float32_under_bf16(monkeypatch: pytest.MonkeyPatch) ->
     torch.manual_seed(0)
     cfg = apply_overrides(DYNA.smoke(), ["task.pose_alignment=true", "task.motion_start_step=0"])
     task = DYNA.build_task(cfg).train()
-    task.motion_active = True
+    assert task.schedule.motion_active
     ds = build_dataset(cfg.data, "train")
     batch = {k: torch.stack([ds[i][k] for i in range(2)]) for k in ("image", "K")}
     seen: list[tuple] = []
