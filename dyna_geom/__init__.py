@@ -9,10 +9,28 @@ value checks (NaN/Inf inputs, singular intrinsics), which read tensor data and s
 accelerator, run while :func:`checks_enabled` is true (the default) and are switched off with
 :func:`set_checks` (``dyna_geom.set_checks(False)``, or ``with dyna_geom.set_checks(False):``)
 or the environment variable ``DYNA_GEOM_CHECKS=0``.
+
+A trained model on your own frames: :class:`dyna_geom.DepthPredictor` (``docs/predictor.md``).
 """
 
+from __future__ import annotations
+
+from typing import TYPE_CHECKING, Any
+
 from dyna_geom._checks import checks_enabled, set_checks
+from dyna_geom._version import __version__
 
-__version__ = "0.1.0"
+if TYPE_CHECKING:
+    from dyna_geom.selfsup.predictor import DepthPredictor
 
-__all__ = ["__version__", "set_checks", "checks_enabled"]
+__all__ = ["__version__", "set_checks", "checks_enabled", "DepthPredictor"]
+
+
+def __getattr__(name: str) -> Any:
+    """``dyna_geom.DepthPredictor`` (:mod:`dyna_geom.selfsup.predictor`), imported on first use
+    so that ``import dyna_geom.geometry`` stays light."""
+    if name == "DepthPredictor":
+        from dyna_geom.selfsup.predictor import DepthPredictor
+
+        return DepthPredictor
+    raise AttributeError(f"module 'dyna_geom' has no attribute {name!r}")

@@ -591,7 +591,7 @@ class Trainer:
         return self.run_dir / CHECKPOINT_DIR / LATEST
 
     def _meta(self) -> dict[str, Any]:
-        from .. import __version__
+        from .._version import __version__
 
         return {
             "format": 1,

@@ -60,7 +60,7 @@ def _versions() -> dict[str, str]:
     import kornia
     import numpy
 
-    from dyna_geom import __version__
+    from dyna_geom._version import __version__
 
     return {
         "dyna_geom": __version__,

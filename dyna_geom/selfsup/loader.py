@@ -15,7 +15,7 @@ Example:
 from __future__ import annotations
 
 import functools
-from collections.abc import Callable, Sequence
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
@@ -26,7 +26,14 @@ from dyna_geom.models import DepthNet
 from dyna_geom.selfsup.builders import build_evaluator, build_motion_net, build_objective
 from dyna_geom.selfsup.task import SelfSupervisedDepthTask
 
-__all__ = ["RecipeSpec", "DepthNetFactory", "build_task", "load_task", "resolve_model_file"]
+__all__ = [
+    "RecipeSpec",
+    "DepthNetFactory",
+    "build_task",
+    "load_task",
+    "load_weights",
+    "resolve_model_file",
+]
 
 #: ``(cfg.model, min_depth, max_depth) -> DepthNet``: how a recipe makes its depth network
 #: (:class:`~dyna_geom.models.DynaDepthNet`, :class:`~dyna_geom.models.SingleFrameDepthNet`).
@@ -107,12 +114,21 @@ def load_task(
         raise ValueError(f"checkpoint {path} is not a {spec.name} model file (no 'model'/'config')")
     cfg: Any = apply_overrides(from_dict(spec.config_cls, state["config"]), list(overrides))
     task = spec.build_task(cfg)
+    load_weights(task, state, str(path), spec.name)
+    return task, cfg
+
+
+def load_weights(
+    task: SelfSupervisedDepthTask, state: Mapping[str, Any], path: str, name: str
+) -> None:
+    """Load a model file's weights (every key, or a one-line ``ValueError`` naming ``path`` and
+    the ``name`` of the model) and its step (so the task runs at the schedule it was saved at,
+    :func:`~dyna_geom.selfsup.schedule.schedule_at`); the task is left in eval mode."""
     missing, unexpected = task.load_state_dict(state["model"], strict=False)
     if missing or unexpected:
         raise ValueError(
-            f"checkpoint {path} does not match the {spec.name} model of its config: "
+            f"checkpoint {path} does not match the {name} model of its config: "
             f"{len(missing)} missing and {len(unexpected)} unexpected keys (e.g. {(missing + unexpected)[:3]})"
         )
-    task.step = int(state.get("step", 0))  # the schedule it was saved at (schedule_at)
+    task.step = int(state.get("step", 0))
     task.eval()
-    return task, cfg

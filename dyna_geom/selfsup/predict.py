@@ -63,17 +63,16 @@ from typing import Any, Literal
 import cv2
 import numpy as np
 import torch
-import torch.nn.functional as F
 from tqdm.auto import tqdm
 
 from dyna_geom.engine.visualize import colorize_depth, save_png
 from dyna_geom.selfsup.camera import (
     DEFAULT_NORMALIZED_K,
     CameraModel,
-    _to_network,
     parse_intrinsics,
     parse_normalized_intrinsics,
 )
+from dyna_geom.selfsup.predictor import DepthPredictor
 from dyna_geom.selfsup.task import SelfSupervisedDepthTask
 
 __all__ = [
@@ -217,19 +216,18 @@ class _PairLog:
 
 def _pairs(
     frames: Iterator[_Frame],
-    network_hw: tuple[int, int],
-    camera: CameraModel,
-    multi: bool,
+    predictor: DepthPredictor,
     first_frame: Literal["repeat", "skip"],
     log: _PairLog,
 ) -> Iterator[_Pair]:
     """Frame source -> network inputs: every frame with its previous frame as the source (the
     first frame: itself, or skipped under ``first_frame="skip"`` for a multi-frame model)."""
     prev: torch.Tensor | None = None
+    multi = predictor.multi_frame
     for frame in frames:
         h, w = frame.rgb.shape[:2]
-        x = _to_network(frame.rgb, network_hw)
-        K = camera.at((h, w), network_hw)
+        x = predictor.network_input(frame.rgb)
+        K = predictor.network_K((h, w))
         if not log.first_K:
             log.first_K = K[0].tolist()
         if multi and prev is None and first_frame == "skip":
@@ -251,25 +249,14 @@ def _batches(pairs: Iterator[_Pair], batch_size: int) -> Iterator[list[_Pair]]:
         yield batch
 
 
-@torch.no_grad()
-def _depth_of(
-    task: SelfSupervisedDepthTask, batch: list[_Pair], device: torch.device, multi: bool
-) -> list[np.ndarray]:
-    """The model on one batch: float32 depth of each frame at its original resolution
-    (bilinear from the network size, ``align_corners=False``)."""
-    tgt = torch.stack([p.image_tgt for p in batch]).to(device)
-    K = torch.cat([p.K for p in batch]).to(device)
-    if multi:
-        src = torch.stack([p.image_src for p in batch]).to(device)
-        depth = task(tgt, [src], K, offsets=[-1])
-    else:
-        depth = task(tgt, [], K)
-    out = []
-    for pair, d in zip(batch, depth):
-        size = pair.frame.rgb.shape[:2]
-        full = F.interpolate(d[None].float(), size=size, mode="bilinear", align_corners=False)
-        out.append(full[0, 0].cpu().numpy().astype(np.float32))
-    return out
+def _depth_of(predictor: DepthPredictor, batch: list[_Pair]) -> list[np.ndarray]:
+    """The model on one batch (:meth:`DepthPredictor.depth_batch`): float32 depth of each
+    frame at its original resolution (bilinear from the network size, ``align_corners=False``)."""
+    tgt = torch.stack([p.image_tgt for p in batch])
+    src = torch.stack([p.image_src for p in batch])
+    K = torch.cat([p.K for p in batch])
+    sizes = [(int(p.frame.rgb.shape[0]), int(p.frame.rgb.shape[1])) for p in batch]
+    return [d.numpy().astype(np.float32) for d in predictor.depth_batch(tgt, src, K, sizes)]
 
 
 class _DepthFiles:
@@ -330,7 +317,8 @@ def predict(
     """Depth of an image, a folder of images (a sequence, sorted by name) or a video.
 
     The frames stream through frame source -> (target, previous frame) pairs -> batches -> the
-    model -> the output sinks (depth files; for a video, the side-by-side video), then
+    model (:class:`~dyna_geom.selfsup.predictor.DepthPredictor`: the resize, ``K`` and depth of
+    the Python API) -> the output sinks (depth files; for a video, the side-by-side video), then
     ``predict.json`` records the run.
 
     Args:
@@ -349,16 +337,16 @@ def predict(
     """
     _check_predict_args(batch_size, first_frame)
     camera = camera or CameraModel()
-    dev = _device(device)
+    predictor = DepthPredictor(task, network_hw, _device(device))
+    predictor.camera = camera
     source = _open_input(input_path)
-    multi = is_multi_frame(task)
+    multi = predictor.multi_frame
     if source.kind == "image" and first_frame == "skip" and multi:
         if source.close is not None:
             source.close()
         raise ValueError("--first-frame skip leaves nothing to predict for a single --input image")
     out_dir = Path(output)
     out_dir.mkdir(parents=True, exist_ok=True)
-    task = task.to(dev).eval()
     t0 = time.perf_counter()
     video_path = out_dir / f"{source.stem}_depth.mp4" if source.kind == "video" else None
     sinks: list[Any] = [_DepthFiles(out_dir)]
@@ -369,10 +357,8 @@ def predict(
     bar = tqdm(total=source.total, desc=desc, unit="frame", disable=not progress)
     try:
         frames = _counted(source.frames, bar)
-        for batch in _batches(
-            _pairs(frames, network_hw, camera, multi, first_frame, log), batch_size
-        ):
-            for pair, depth in zip(batch, _depth_of(task, batch, dev, multi)):
+        for batch in _batches(_pairs(frames, predictor, first_frame, log), batch_size):
+            for pair, depth in zip(batch, _depth_of(predictor, batch)):
                 colour = colorize_depth(depth)
                 for sink in sinks:
                     sink.write(pair.frame, depth, colour)
