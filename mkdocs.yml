@@ -32,6 +32,7 @@ nav:
   - Training on KITTI and Cityscapes: training.md
   - Photometric pose alignment: alignment.md
   - Evaluation protocols: evaluation.md
+  - Predicting from Python: predictor.md
   - Parity with the references: parity.md
   - API reference: api.md
   - Benchmarks: benchmarks.md
