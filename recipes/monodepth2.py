@@ -16,18 +16,13 @@ scenes), ``smoke``.
 
 from __future__ import annotations
 
-import functools
 import sys
 from dataclasses import dataclass, field
 from typing import Any
 
-import torch
-from torch import nn
-
 from dyna_geom.engine.config import PresetRegistry
 from dyna_geom.engine.trainer import TrainerConfig
-from dyna_geom.nn import HRDepthDecoder, ResNetEncoder, depth_to_sigmoid
-from dyna_geom.selfsup.builders import build_evaluator, build_motion_net, build_objective
+from dyna_geom.models import SingleFrameDepthNet
 from dyna_geom.selfsup.cli import RecipeSpec, main
 from dyna_geom.selfsup.configs import (
     DataConfig,
@@ -36,8 +31,10 @@ from dyna_geom.selfsup.configs import (
     LossConfig,
     cpu_alignment,
     cpu_budget,
+    cpu_widths,
     smoke_budget,
 )
+from dyna_geom.selfsup.loader import build_task as build_depth_task
 from dyna_geom.selfsup.task import SelfSupervisedDepthTask, TaskConfig
 
 
@@ -64,49 +61,13 @@ class Monodepth2Config:
     eval: EvalConfig = field(default_factory=EvalConfig)
 
 
-class SingleFrameDepthNet(nn.Module):
-    """Encoder + decoder on the target frame only (the sources and poses are ignored)."""
-
-    uses_sources = False
-
-    def __init__(self, m: ModelConfig, min_depth: float = 0.1, max_depth: float = 100.0) -> None:
-        super().__init__()
-        self.encoder = ResNetEncoder(
-            m.encoder_layers, weights=m.encoder_weights, width=m.encoder_width
-        )
-        init_disp = (
-            None if m.init_depth is None else depth_to_sigmoid(m.init_depth, min_depth, max_depth)
-        )
-        self.decoder = HRDepthDecoder(
-            self.encoder.num_channels, num_ch_dec=m.decoder_channels, init_disp=init_disp
-        )
-
-    def forward(
-        self,
-        image_tgt: torch.Tensor,
-        images_src: list[torch.Tensor],
-        src_T_tgt: list[torch.Tensor],
-        K: torch.Tensor,
-    ) -> dict[str, Any]:
-        return {"disp": self.decoder(self.encoder(image_tgt)), "coarse_disp": None}
-
-
 def build_task(cfg: Monodepth2Config) -> SelfSupervisedDepthTask:
     """The baseline task from its config (the motion terms are always off)."""
     if cfg.task.use_motion:
         raise ValueError(
             "task.use_motion must be false for the Monodepth2 baseline (no motion field)"
         )
-    motion_net = build_motion_net(cfg.model)
-    return SelfSupervisedDepthTask(
-        SingleFrameDepthNet(cfg.model, cfg.task.min_depth, cfg.task.max_depth),
-        motion_net,
-        build_objective(cfg.loss, use_motion=False),
-        cfg.task,
-        cfg.data.frame_ids,
-        cfg.data.test_frame_ids,
-        evaluator=functools.partial(build_evaluator, cfg.eval),
-    )
+    return build_depth_task(cfg, SingleFrameDepthNet)
 
 
 PRESETS = PresetRegistry("monodepth2")
@@ -133,8 +94,8 @@ def paper() -> Monodepth2Config:
 
 @PRESETS.register("cpu")
 def cpu() -> Monodepth2Config:
-    """The same data, loop, step budget, widths, learning rate and pose alignment
-    (:func:`~dyna_geom.selfsup.configs.cpu_alignment`) as Dyna-DepthFormer's ``cpu`` preset."""
+    """The same data, loop, step budget, widths (:func:`~dyna_geom.selfsup.configs.cpu_widths`),
+    learning rate and pose alignment (:func:`~dyna_geom.selfsup.configs.cpu_alignment`) as Dyna-DepthFormer's ``cpu`` preset."""
     data, train, ev = cpu_budget()
     assert train.max_steps is not None
     data.test_frame_ids = (0,)
@@ -142,12 +103,7 @@ def cpu() -> Monodepth2Config:
         preset="cpu",
         run_dir="runs/monodepth2_cpu",
         data=data,
-        model=ModelConfig(
-            encoder_width=32,
-            pose_width=32,
-            decoder_channels=(8, 16, 32, 64, 128),
-            pose_init_translation=(0.0, 0.0, -0.02),
-        ),
+        model=ModelConfig(**cpu_widths()),
         task=_task(
             lr=5e-4, lr_drop_epoch=5, freeze_pose_epoch=None, **cpu_alignment(train.max_steps)
         ),

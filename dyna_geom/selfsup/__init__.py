@@ -1,15 +1,18 @@
 """The self-supervised depth application both recipes share, on top of the engine and the layers.
 
-A recipe (``recipes/dyna_depthformer.py``, ``recipes/monodepth2.py``) defines its model config,
-its depth network and ``build_task(cfg)``; everything else comes from here:
+A recipe (``recipes/dyna_depthformer.py``, ``recipes/monodepth2.py``) names its config, its
+presets and its depth network (from :mod:`dyna_geom.models`); everything else comes from here:
 
 - :mod:`.task`        :class:`SelfSupervisedDepthTask` (poses, depth, motion field, objective),
   the task the engine's :class:`~dyna_geom.engine.Trainer` trains, and its :class:`TaskConfig`
+- :mod:`.schedule`    :func:`schedule_at`: what a step does (motion field, rotation-only
+  alignment), a pure function of the step and the :class:`TaskConfig`
 - :mod:`.configs`     the shared settings: :class:`DataConfig`, :class:`LossConfig`,
   :class:`EvalConfig`, the ``cpu`` / ``smoke`` budgets
 - :mod:`.builders`    settings -> objects: dataset, objective, pose network, evaluator
 - :mod:`.evaluation`  depth and ego-motion on the test split, the row prior, the results table
-- :mod:`.loader`      :class:`RecipeSpec`, :func:`load_task` (a trained model back from its file)
+- :mod:`.loader`      :class:`RecipeSpec`, :func:`build_task` (config -> task),
+  :func:`load_task` (a trained model back from its file)
 - :mod:`.predict`     depth for an image, a folder or a video
 - :mod:`.export`      the ONNX graph, checked with onnxruntime
 - :mod:`.cli`         ``train | evaluate | predict | export``
@@ -30,6 +33,7 @@ from dyna_geom.selfsup.configs import (
     LossConfig,
     cpu_alignment,
     cpu_budget,
+    cpu_widths,
     smoke_budget,
 )
 from dyna_geom.selfsup.evaluation import (
@@ -39,18 +43,22 @@ from dyna_geom.selfsup.evaluation import (
     format_results_table,
     pose_test_dataset,
 )
-from dyna_geom.selfsup.loader import RecipeSpec, load_task, resolve_model_file
+from dyna_geom.selfsup.loader import RecipeSpec, build_task, load_task, resolve_model_file
+from dyna_geom.selfsup.schedule import Schedule, schedule_at
 from dyna_geom.selfsup.task import SelfSupervisedDepthTask, TaskConfig, split_frames
 
 __all__ = [
     "SelfSupervisedDepthTask",
     "TaskConfig",
     "split_frames",
+    "Schedule",
+    "schedule_at",
     "DataConfig",
     "LossConfig",
     "EvalConfig",
     "cpu_alignment",
     "cpu_budget",
+    "cpu_widths",
     "smoke_budget",
     "build_dataset",
     "build_evaluator",
@@ -62,6 +70,7 @@ __all__ = [
     "format_results_table",
     "pose_test_dataset",
     "RecipeSpec",
+    "build_task",
     "load_task",
     "resolve_model_file",
 ]

@@ -116,7 +116,14 @@ def build_objective(loss: LossConfig, use_motion: bool) -> SelfSupervisedObjecti
 
 
 def build_motion_net(m: DepthModelConfig) -> MotionNet:
-    """The pose (and motion-field) network from a recipe's model config."""
+    """The pose (and motion-field) network from a recipe's model config (the pair encoder, the
+    pose head's scales and prior, memory-lean refinement).
+
+    Example:
+        >>> net = build_motion_net(DepthModelConfig(pose_width=8, checkpoint_refinement=True))
+        >>> net.checkpoint_refinement
+        True
+    """
     return MotionNet(
         m.pose_layers,
         weights=m.pose_weights,
@@ -126,4 +133,5 @@ def build_motion_net(m: DepthModelConfig) -> MotionNet:
         translation_scale=m.pose_translation_scale,
         motion_scale=m.motion_scale,
         field_scaling=m.motion_field_scaling,
+        checkpoint_refinement=m.checkpoint_refinement,
     )

@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any, Literal
 
 from dyna_geom.engine.trainer import TrainerConfig
+from dyna_geom.models.config import DepthModelConfig
 from dyna_geom.objective import LossWeights, SelfSupervisedObjective
 
 __all__ = [
@@ -22,58 +23,10 @@ __all__ = [
     "LossConfig",
     "EvalConfig",
     "cpu_budget",
+    "cpu_widths",
     "cpu_alignment",
     "smoke_budget",
 ]
-
-
-@dataclass
-class DepthModelConfig:
-    """The model fields every depth recipe shares (its ``ModelConfig`` subclasses this and adds
-    its own): the depth encoder, the pose network (:class:`~dyna_geom.nn.MotionNet`, built by
-    :func:`~dyna_geom.selfsup.builders.build_motion_net`), the decoder widths and the initial
-    depth. Defaults: Monodepth2's (ResNet-18 encoders at torchvision's width 64).
-
-    Attributes:
-        encoder_layers: depth-encoder ResNet (18, 34 or 50).
-        encoder_weights: local torchvision checkpoint for the depth encoder (nothing is
-            downloaded; ``None`` trains from scratch).
-        encoder_width: base width of the depth encoder (torchvision: 64).
-        pose_layers: MotionNet's shared pair encoder (Monodepth2's pose network: 18).
-        pose_weights: local torchvision checkpoint for it.
-        pose_width: base width of the pair encoder (torchvision: 64).
-        pose_scale: output scale of the pose head (Monodepth2: 0.01, tuned for
-            ImageNet-initialised encoders).
-        pose_translation_scale: output scale of the pose head's translation (``None``: as
-            ``pose_scale``; see :class:`~dyna_geom.nn.PoseHead`).
-        pose_init_translation: initial pose-head translation, a forward-motion prior for
-            training from scratch (Monodepth2: zero).
-        init_depth: the depth the untrained depth network starts around (``None``: the sigmoid
-            midpoint, about ``2 * min_depth``). With ``pose_init_translation`` it sets the
-            scale the self-supervised depth starts at: keep their ratio near the scene's
-            (motion per frame / typical depth) and their size such that the scene's near and
-            far depths fit inside ``[min_depth, max_depth]``.
-        decoder_channels: HR-Depth decoder channels per level (HR-Depth: 16 .. 256).
-        motion_scale: output scale of MotionNet's motion-field head (0.01, like the pose
-            head's).
-        motion_field_scaling: ``"metric"`` (the paper: the head gives metres) or ``"depth"``
-            (the head gives a translation relative to the target depth; see
-            :class:`~dyna_geom.nn.MotionNet` ``field_scaling``).
-    """
-
-    encoder_layers: int = 18
-    encoder_weights: str | None = None
-    encoder_width: int = 64
-    pose_layers: int = 18
-    pose_weights: str | None = None
-    pose_width: int = 64
-    pose_scale: float = 0.01
-    pose_translation_scale: float | None = None
-    pose_init_translation: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    init_depth: float | None = None
-    decoder_channels: tuple[int, int, int, int, int] = (16, 32, 64, 128, 256)
-    motion_scale: float = 0.01
-    motion_field_scaling: Literal["metric", "depth"] = "metric"
 
 
 @dataclass
@@ -233,6 +186,25 @@ def cpu_budget() -> tuple[DataConfig, TrainerConfig, EvalConfig]:
         picture_items=2,
     )
     return data, train, EvalConfig(batch_size=8)
+
+
+def cpu_widths() -> dict[str, Any]:
+    """The network widths of both recipes' ``cpu`` presets (fields of
+    :class:`~dyna_geom.models.DepthModelConfig`): depth and pose encoders at half width (32),
+    a half-width HR-Depth decoder, and the pose head's forward-motion prior (translation
+    ``(0, 0, -0.02)``), without which a pose network trained from scratch settled on a sideways
+    motion (docs/results.md).
+
+    Example:
+        >>> DepthModelConfig(**cpu_widths()).decoder_channels
+        (8, 16, 32, 64, 128)
+    """
+    return {
+        "encoder_width": 32,
+        "pose_width": 32,
+        "decoder_channels": (8, 16, 32, 64, 128),
+        "pose_init_translation": (0.0, 0.0, -0.02),
+    }
 
 
 def cpu_alignment(max_steps: int) -> dict[str, Any]:

@@ -14,16 +14,30 @@ Example:
 
 from __future__ import annotations
 
-from collections.abc import Callable, Sequence
+import functools
+from collections.abc import Callable, Mapping, Sequence
 from dataclasses import dataclass
 from pathlib import Path
 from typing import Any
 
 from dyna_geom.engine.checkpoint import CheckpointError, load_checkpoint
 from dyna_geom.engine.config import PresetRegistry, apply_overrides, from_dict
+from dyna_geom.models import DepthNet
+from dyna_geom.selfsup.builders import build_evaluator, build_motion_net, build_objective
 from dyna_geom.selfsup.task import SelfSupervisedDepthTask
 
-__all__ = ["RecipeSpec", "load_task", "resolve_model_file"]
+__all__ = [
+    "RecipeSpec",
+    "DepthNetFactory",
+    "build_task",
+    "load_task",
+    "load_weights",
+    "resolve_model_file",
+]
+
+#: ``(cfg.model, min_depth, max_depth) -> DepthNet``: how a recipe makes its depth network
+#: (:class:`~dyna_geom.models.DynaDepthNet`, :class:`~dyna_geom.models.SingleFrameDepthNet`).
+DepthNetFactory = Callable[[Any, float, float], DepthNet]
 
 
 @dataclass
@@ -46,6 +60,32 @@ class RecipeSpec:
     build_task: Callable[[Any], SelfSupervisedDepthTask]
 
 
+def build_task(cfg: Any, depth_net: DepthNetFactory) -> SelfSupervisedDepthTask:
+    """The task of a recipe's config, the one assembly both recipes share.
+
+    ``depth_net(cfg.model, cfg.task.min_depth, cfg.task.max_depth)``, the pose and motion-field
+    network of ``cfg.model`` (:func:`~dyna_geom.selfsup.builders.build_motion_net`), the
+    objective of ``cfg.loss`` (the motion terms on with ``cfg.task.use_motion``), the frames of
+    ``cfg.data`` and the validation metrics of ``cfg.eval``.
+
+    Args:
+        cfg: a recipe config (fields ``model``, ``data``, ``task``, ``loss``, ``eval``).
+        depth_net: the recipe's depth network class or factory.
+
+    Returns:
+        The untrained :class:`~dyna_geom.selfsup.SelfSupervisedDepthTask`.
+    """
+    return SelfSupervisedDepthTask(
+        depth_net(cfg.model, cfg.task.min_depth, cfg.task.max_depth),
+        build_motion_net(cfg.model),
+        build_objective(cfg.loss, cfg.task.use_motion),
+        cfg.task,
+        cfg.data.frame_ids,
+        cfg.data.test_frame_ids,
+        evaluator=functools.partial(build_evaluator, cfg.eval),
+    )
+
+
 def resolve_model_file(checkpoint: str) -> Path:
     """A run folder (its ``final.pt``, else ``checkpoints/latest.pt``) or a file path."""
     p = Path(checkpoint)
@@ -62,7 +102,9 @@ def resolve_model_file(checkpoint: str) -> Path:
 def load_task(
     spec: RecipeSpec, checkpoint: str, overrides: Sequence[str] = ()
 ) -> tuple[SelfSupervisedDepthTask, Any]:
-    """Rebuild the task from the config stored in a checkpoint and load its weights."""
+    """Rebuild the task from the config stored in a checkpoint and load its weights and its
+    step (so it predicts at the schedule it was saved at,
+    :func:`~dyna_geom.selfsup.schedule.schedule_at`)."""
     path = resolve_model_file(checkpoint)
     try:  # verified read: a corrupt or truncated file is refused, naming the path
         state = load_checkpoint(path, weights_only=False)
@@ -72,11 +114,21 @@ def load_task(
         raise ValueError(f"checkpoint {path} is not a {spec.name} model file (no 'model'/'config')")
     cfg: Any = apply_overrides(from_dict(spec.config_cls, state["config"]), list(overrides))
     task = spec.build_task(cfg)
+    load_weights(task, state, str(path), spec.name)
+    return task, cfg
+
+
+def load_weights(
+    task: SelfSupervisedDepthTask, state: Mapping[str, Any], path: str, name: str
+) -> None:
+    """Load a model file's weights (every key, or a one-line ``ValueError`` naming ``path`` and
+    the ``name`` of the model) and its step (so the task runs at the schedule it was saved at,
+    :func:`~dyna_geom.selfsup.schedule.schedule_at`); the task is left in eval mode."""
     missing, unexpected = task.load_state_dict(state["model"], strict=False)
     if missing or unexpected:
         raise ValueError(
-            f"checkpoint {path} does not match the {spec.name} model of its config: "
+            f"checkpoint {path} does not match the {name} model of its config: "
             f"{len(missing)} missing and {len(unexpected)} unexpected keys (e.g. {(missing + unexpected)[:3]})"
         )
+    task.step = int(state.get("step", 0))
     task.eval()
-    return task, cfg

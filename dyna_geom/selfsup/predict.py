@@ -29,15 +29,15 @@ Convention:
       ``fx = 0.58 W, fy = 1.92 H``, principal point at the centre (:data:`DEFAULT_NORMALIZED_K`).
       A focal length that is not positive, a non-finite value or a wrong shape is a one-line
       error.
-    - **Source frames and the first-frame policy.** A multi-frame model (its
-      ``test_frame_ids`` hold a source, e.g. ``(0, -1)``) gets the *previous* frame as its source
+    - **Source frames and the first-frame policy.** A multi-frame model (its depth
+      network ``uses_sources``, :class:`~dyna_geom.models.DepthNet`) gets the *previous* frame as its source
       (offset ``-1``): the previous image of a folder sorted by file name, or the previous frame
       of a video (streamed, never held in memory as a whole). The first frame has no previous
       frame: ``--first-frame repeat`` (default) uses the frame itself as its own previous frame
       (a static camera: pose near identity, the attention sees a consistent pair),
       ``--first-frame skip`` writes nothing for it. One image alone is always its own previous
-      frame. A single-frame model (``test_frame_ids == (0,)`` or a depth network with
-      ``uses_sources = False``) gets no source and every frame is predicted (the policy is moot).
+      frame. A single-frame model (a depth network with ``uses_sources = False``,
+      :class:`~dyna_geom.models.DepthNet`) gets no source and every frame is predicted (the policy is moot).
     - **Batches.** ``--batch-size`` (target, source) pairs run together; a video is batched
       while streaming.
 
@@ -63,12 +63,17 @@ from typing import Any, Literal
 import cv2
 import numpy as np
 import torch
-import torch.nn.functional as F
-from torch import nn
 from tqdm.auto import tqdm
 
 from dyna_geom.engine.visualize import colorize_depth, save_png
-from dyna_geom.geometry import intrinsics_from_normalized, scale_intrinsics
+from dyna_geom.selfsup.camera import (
+    DEFAULT_NORMALIZED_K,
+    CameraModel,
+    parse_intrinsics,
+    parse_normalized_intrinsics,
+)
+from dyna_geom.selfsup.predictor import DepthPredictor
+from dyna_geom.selfsup.task import SelfSupervisedDepthTask
 
 __all__ = [
     "DEFAULT_NORMALIZED_K",
@@ -82,109 +87,8 @@ __all__ = [
     "predict",
 ]
 
-#: The default camera: normalised ``(fx/W, fy/H, cx/W, cy/H)`` of the synthetic scenes and of
-#: the KITTI-like setting (Monodepth2's KITTI intrinsics), centred principal point.
-DEFAULT_NORMALIZED_K: tuple[float, float, float, float] = (0.58, 1.92, 0.5, 0.5)
 IMAGE_SUFFIXES = (".png", ".jpg", ".jpeg", ".bmp", ".tif", ".tiff", ".webp", ".ppm", ".pgm")
 VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv")
-
-
-# ---------------------------------------------------------------------------- intrinsics
-def _numbers(text: str, name: str, count: int) -> list[float]:
-    parts = [p for p in text.replace(";", ",").replace(" ", ",").split(",") if p]
-    try:
-        values = [float(p) for p in parts]
-    except ValueError:
-        raise ValueError(f"{name} must be {count} comma-separated numbers, got {text!r}") from None
-    if len(values) != count:
-        raise ValueError(
-            f"{name} must have shape (4,) 'fx,fy,cx,cy' (or be a .txt/.npy file holding a 3x3 "
-            f"matrix), got {len(values)} values {text!r}"
-        )
-    return values
-
-
-def _check_pixel_K(K: np.ndarray, name: str) -> np.ndarray:
-    if K.shape != (3, 3):
-        raise ValueError(f"{name} must be a 3x3 matrix, got shape {K.shape}")
-    if not np.isfinite(K).all():
-        raise ValueError(f"{name} must be finite, got {K.tolist()}")
-    if not (K[0, 0] > 0 and K[1, 1] > 0):
-        raise ValueError(f"{name}: focal lengths must be positive, got fx={K[0, 0]}, fy={K[1, 1]}")
-    if not np.allclose(K[2], [0.0, 0.0, 1.0]) or abs(K[1, 0]) > 0:
-        raise ValueError(
-            f"{name} must be upper triangular with last row (0, 0, 1), got {K.tolist()}"
-        )
-    return K
-
-
-def parse_intrinsics(value: str, name: str = "--intrinsics") -> np.ndarray:
-    """Pixel intrinsics from ``"fx,fy,cx,cy"`` or a ``.txt``/``.npy`` file holding a 3x3 matrix.
-
-    Args:
-        value: the option's text.
-        name: the option's name (for messages).
-
-    Returns:
-        ``(3, 3)`` float64 pixel intrinsics at the input's original resolution.
-
-    Raises:
-        FileNotFoundError: a path that does not exist.
-        ValueError: wrong shape, non-finite values, non-positive focal length, bad last row.
-    """
-    path = Path(value)
-    if path.suffix.lower() in (".txt", ".npy", ".csv") or path.is_file():
-        if not path.is_file():
-            raise FileNotFoundError(f"{name} file not found: {path}")
-        try:
-            raw = np.load(path) if path.suffix.lower() == ".npy" else np.loadtxt(path, ndmin=2)
-        except Exception as err:  # noqa: BLE001 - any parse failure is a bad file
-            raise ValueError(
-                f"{name} file {path} cannot be read ({type(err).__name__}: {err})"
-            ) from None
-        K = np.asarray(raw, dtype=np.float64)
-        if K.shape != (3, 3):
-            raise ValueError(f"{name} file {path} must hold a 3x3 matrix, got shape {K.shape}")
-        return _check_pixel_K(K, name)
-    fx, fy, cx, cy = _numbers(value, name, 4)
-    return _check_pixel_K(np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]]), name)
-
-
-def parse_normalized_intrinsics(value: str, name: str = "--normalized-intrinsics") -> np.ndarray:
-    """Normalised ``"fx,fy,cx,cy"`` (row 0 over the width, row 1 over the height) as a 3x3."""
-    fx, fy, cx, cy = _numbers(value, name, 4)
-    K = np.array([[fx, 0.0, cx], [0.0, fy, cy], [0.0, 0.0, 1.0]])
-    return _check_pixel_K(K, name)
-
-
-@dataclass
-class CameraModel:
-    """The camera of the input frames: pixel intrinsics at the original size, or normalised.
-
-    Attributes:
-        pixel_K: ``(3, 3)`` pixel intrinsics at the input's original resolution, or ``None``.
-        normalized_K: ``(3, 3)`` normalised intrinsics (used when ``pixel_K`` is ``None``;
-            default :data:`DEFAULT_NORMALIZED_K`).
-        source: how the intrinsics were given (recorded in ``predict.json``).
-    """
-
-    pixel_K: np.ndarray | None = None
-    normalized_K: np.ndarray = field(
-        default_factory=lambda: parse_normalized_intrinsics(
-            ",".join(map(str, DEFAULT_NORMALIZED_K))
-        )
-    )
-    source: str = "default (normalised fx=0.58, fy=1.92, centred)"
-
-    def at(self, original_hw: tuple[int, int], network_hw: tuple[int, int]) -> torch.Tensor:
-        """``(1, 3, 3)`` float32 pixel intrinsics of a frame of ``original_hw`` resized to
-        ``network_hw`` (exact for the integer-pixel-centre rule)."""
-        h, w = original_hw
-        H, W = network_hw
-        if self.pixel_K is not None:
-            K = torch.as_tensor(self.pixel_K, dtype=torch.float64)[None]
-            return scale_intrinsics(K, W / w, H / h).float()
-        return intrinsics_from_normalized(torch.as_tensor(self.normalized_K), H, W).float()
 
 
 # ---------------------------------------------------------------------------- frames
@@ -264,26 +168,11 @@ def _open_input(value: str) -> _Source:
     )
 
 
-def _to_network(rgb: np.ndarray, network_hw: tuple[int, int]) -> torch.Tensor:
-    H, W = network_hw
-    h, w = rgb.shape[:2]
-    if (h, w) != (H, W):
-        interp = cv2.INTER_AREA if h > H and w > W else cv2.INTER_LINEAR
-        rgb = cv2.resize(rgb, (W, H), interpolation=interp)
-    return torch.from_numpy(np.ascontiguousarray(rgb)).permute(2, 0, 1).float() / 255.0
-
-
 # ---------------------------------------------------------------------------- models
-def is_multi_frame(task: nn.Module) -> bool:
-    """True if the task's depth network uses a source frame at test time.
-
-    ``task.depth_net.uses_sources`` decides where the network defines it; otherwise a task whose
-    ``test_frame_ids`` hold more than the target (e.g. ``(0, -1)``) is multi-frame.
-    """
-    flag = getattr(getattr(task, "depth_net", None), "uses_sources", None)
-    if flag is not None:
-        return bool(flag)
-    return len(tuple(getattr(task, "test_frame_ids", (0,)))) > 1
+def is_multi_frame(task: SelfSupervisedDepthTask) -> bool:
+    """True if the task's depth network uses a source frame at test time: its
+    :class:`~dyna_geom.models.DepthNet` ``uses_sources``."""
+    return bool(task.depth_net.uses_sources)
 
 
 def _device(name: str) -> torch.device:
@@ -327,19 +216,18 @@ class _PairLog:
 
 def _pairs(
     frames: Iterator[_Frame],
-    network_hw: tuple[int, int],
-    camera: CameraModel,
-    multi: bool,
+    predictor: DepthPredictor,
     first_frame: Literal["repeat", "skip"],
     log: _PairLog,
 ) -> Iterator[_Pair]:
     """Frame source -> network inputs: every frame with its previous frame as the source (the
     first frame: itself, or skipped under ``first_frame="skip"`` for a multi-frame model)."""
     prev: torch.Tensor | None = None
+    multi = predictor.multi_frame
     for frame in frames:
         h, w = frame.rgb.shape[:2]
-        x = _to_network(frame.rgb, network_hw)
-        K = camera.at((h, w), network_hw)
+        x = predictor.network_input(frame.rgb)
+        K = predictor.network_K((h, w))
         if not log.first_K:
             log.first_K = K[0].tolist()
         if multi and prev is None and first_frame == "skip":
@@ -361,25 +249,14 @@ def _batches(pairs: Iterator[_Pair], batch_size: int) -> Iterator[list[_Pair]]:
         yield batch
 
 
-@torch.no_grad()
-def _depth_of(
-    task: nn.Module, batch: list[_Pair], device: torch.device, multi: bool
-) -> list[np.ndarray]:
-    """The model on one batch: float32 depth of each frame at its original resolution
-    (bilinear from the network size, ``align_corners=False``)."""
-    tgt = torch.stack([p.image_tgt for p in batch]).to(device)
-    K = torch.cat([p.K for p in batch]).to(device)
-    if multi:
-        src = torch.stack([p.image_src for p in batch]).to(device)
-        depth = task(tgt, [src], K, offsets=[-1])
-    else:
-        depth = task(tgt, [], K)
-    out = []
-    for pair, d in zip(batch, depth):
-        size = pair.frame.rgb.shape[:2]
-        full = F.interpolate(d[None].float(), size=size, mode="bilinear", align_corners=False)
-        out.append(full[0, 0].cpu().numpy().astype(np.float32))
-    return out
+def _depth_of(predictor: DepthPredictor, batch: list[_Pair]) -> list[np.ndarray]:
+    """The model on one batch (:meth:`DepthPredictor.depth_batch`): float32 depth of each
+    frame at its original resolution (bilinear from the network size, ``align_corners=False``)."""
+    tgt = torch.stack([p.image_tgt for p in batch])
+    src = torch.stack([p.image_src for p in batch])
+    K = torch.cat([p.K for p in batch])
+    sizes = [(int(p.frame.rgb.shape[0]), int(p.frame.rgb.shape[1])) for p in batch]
+    return [d.numpy().astype(np.float32) for d in predictor.depth_batch(tgt, src, K, sizes)]
 
 
 class _DepthFiles:
@@ -427,7 +304,7 @@ def _check_predict_args(batch_size: int, first_frame: str) -> None:
 
 
 def predict(
-    task: nn.Module,
+    task: SelfSupervisedDepthTask,
     network_hw: tuple[int, int],
     input_path: str,
     output: str,
@@ -440,7 +317,8 @@ def predict(
     """Depth of an image, a folder of images (a sequence, sorted by name) or a video.
 
     The frames stream through frame source -> (target, previous frame) pairs -> batches -> the
-    model -> the output sinks (depth files; for a video, the side-by-side video), then
+    model (:class:`~dyna_geom.selfsup.predictor.DepthPredictor`: the resize, ``K`` and depth of
+    the Python API) -> the output sinks (depth files; for a video, the side-by-side video), then
     ``predict.json`` records the run.
 
     Args:
@@ -459,16 +337,16 @@ def predict(
     """
     _check_predict_args(batch_size, first_frame)
     camera = camera or CameraModel()
-    dev = _device(device)
+    predictor = DepthPredictor(task, network_hw, _device(device))
+    predictor.camera = camera
     source = _open_input(input_path)
-    multi = is_multi_frame(task)
+    multi = predictor.multi_frame
     if source.kind == "image" and first_frame == "skip" and multi:
         if source.close is not None:
             source.close()
         raise ValueError("--first-frame skip leaves nothing to predict for a single --input image")
     out_dir = Path(output)
     out_dir.mkdir(parents=True, exist_ok=True)
-    task = task.to(dev).eval()
     t0 = time.perf_counter()
     video_path = out_dir / f"{source.stem}_depth.mp4" if source.kind == "video" else None
     sinks: list[Any] = [_DepthFiles(out_dir)]
@@ -479,10 +357,8 @@ def predict(
     bar = tqdm(total=source.total, desc=desc, unit="frame", disable=not progress)
     try:
         frames = _counted(source.frames, bar)
-        for batch in _batches(
-            _pairs(frames, network_hw, camera, multi, first_frame, log), batch_size
-        ):
-            for pair, depth in zip(batch, _depth_of(task, batch, dev, multi)):
+        for batch in _batches(_pairs(frames, predictor, first_frame, log), batch_size):
+            for pair, depth in zip(batch, _depth_of(predictor, batch)):
                 colour = colorize_depth(depth)
                 for sink in sinks:
                     sink.write(pair.frame, depth, colour)
