@@ -123,7 +123,10 @@ ROUTES: dict[str, RungConfig] = {
         description="field relative to the depth, head scale 0.1, 3 coarser levels, auto-mask off, no sparsity",
     ),
     "depth_s0.1_pyr3_sparsity0.1": RungConfig(
-        field_scaling="depth", motion_scale=0.1, pyramid_levels=3, sparsity=0.1,
+        field_scaling="depth",
+        motion_scale=0.1,
+        pyramid_levels=3,
+        sparsity=0.1,
         description="field relative to the depth, head scale 0.1, 3 coarser levels, sparsity weight 0.1",
     ),
 }

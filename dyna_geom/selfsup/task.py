@@ -294,7 +294,12 @@ class SelfSupervisedDepthTask(nn.Module):
             src_T_tgt = self.poses(image_tgt, images_src, offsets) if len(images_src) else []
         size = tuple(image_tgt.shape[-2:])
         depth = self._to_depth(self.disparities(image_tgt, images_src, src_T_tgt, K)[0], size)
-        if self.cfg.test_alignment and not given and len(images_src) and self.depth_net.uses_sources:
+        if (
+            self.cfg.test_alignment
+            and not given
+            and len(images_src)
+            and self.depth_net.uses_sources
+        ):
             mode = self.schedule.alignment_translation
             refined = self.align(image_tgt, images_src, depth, K, src_T_tgt, mode)
             depth = self._to_depth(self.disparities(image_tgt, images_src, refined, K)[0], size)
