@@ -21,7 +21,8 @@ preset=name).fit(resume=...)``. Modules:
 - :mod:`.distributed` torchrun setup, rank helpers, reductions, SyncBatchNorm
 - :mod:`.trainer`     the loop
 - :mod:`.logging`     CSV (+ TensorBoard when installed)
-- :mod:`.visualize`   colour maps, labelled tiles, PNG
+- :mod:`.visualize`   colour maps, labelled tiles and panel grids, a depth scale bar, PNG
+- :mod:`.plots`       line charts drawn with OpenCV (axes, ticks, legend)
 """
 
 from .checkpoint import (
@@ -60,6 +61,7 @@ from .distributed import (
     teardown_distributed,
 )
 from .logging import CSVLogger, RunLogger
+from .plots import line_chart
 from .sampler import ResumableSampler
 from .trainer import (
     FitResult,
@@ -72,12 +74,15 @@ from .trainer import (
     seed_everything,
 )
 from .visualize import (
+    PanelGrid,
     colorize,
     colorize_depth,
     colorize_error,
     colorize_mask,
     colorize_motion,
+    depth_scale_bar,
     image_to_rgb,
+    panel_grid,
     save_png,
     tile,
 )
@@ -131,4 +136,8 @@ __all__ = [
     "image_to_rgb",
     "save_png",
     "tile",
+    "PanelGrid",
+    "panel_grid",
+    "depth_scale_bar",
+    "line_chart",
 ]

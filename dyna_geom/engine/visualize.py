@@ -11,6 +11,9 @@ Convention:
     - Depth is shown as disparity (``1/depth``, near = bright), as monodepth2 does, with
       ``cv2.COLORMAP_MAGMA``; errors with ``COLORMAP_JET`` from 0; motion as the magnitude of
       the ``(3, H, W)`` field with ``COLORMAP_VIRIDIS``.
+    - A fixed ``depth_range=(near, far)`` in metres gives every panel the same colours (and
+      :func:`depth_scale_bar` their key); without it each map is scaled on its own.
+    - Figures (:func:`panel_grid`, :func:`depth_scale_bar`) are black text on white.
 
 Example:
     >>> import numpy as np
@@ -28,6 +31,7 @@ import math
 import os
 import pathlib
 from collections.abc import Sequence
+from dataclasses import dataclass
 from typing import Any
 
 import cv2
@@ -43,6 +47,9 @@ __all__ = [
     "colorize_mask",
     "image_to_rgb",
     "tile",
+    "PanelGrid",
+    "panel_grid",
+    "depth_scale_bar",
     "save_png",
 ]
 
@@ -105,17 +112,47 @@ def colorize(values01: np.ndarray, colormap: int = cv2.COLORMAP_MAGMA) -> np.nda
     return rgb
 
 
+def _depth_limits(depth_range: tuple[float, float], as_disparity: bool) -> tuple[float, float]:
+    near, far = float(depth_range[0]), float(depth_range[1])
+    if not 0.0 < near < far:
+        raise ValueError(f"depth_range must be (near, far) with 0 < near < far, got {depth_range}")
+    return (1.0 / far, 1.0 / near) if as_disparity else (near, far)
+
+
 def colorize_depth(
-    depth: Any, *, valid: Any = None, as_disparity: bool = True, lo: float = 1.0, hi: float = 99.0
+    depth: Any,
+    *,
+    valid: Any = None,
+    as_disparity: bool = True,
+    lo: float = 1.0,
+    hi: float = 99.0,
+    depth_range: tuple[float, float] | None = None,
+    colormap: int = cv2.COLORMAP_MAGMA,
 ) -> np.ndarray:
-    """Depth (positive) -> colour, shown as disparity by default (near = bright)."""
+    """Depth (positive) -> colour, shown as disparity by default (near = bright).
+
+    Depth ``<= 0`` (sky) and invalid pixels are black. ``depth_range=(near, far)`` (metres) fixes
+    the colours: ``near`` and closer is the brightest, ``far`` and beyond the darkest, for every
+    map drawn with it; otherwise the ``lo``/``hi`` percentiles of this map set them.
+    ``colormap``: an OpenCV colour map (``cv2.COLORMAP_VIRIDIS`` keeps the far end apart from
+    the black of the sky).
+
+    Example:
+        >>> a = colorize_depth(np.full((2, 2), 5.0), depth_range=(1.0, 50.0))
+        >>> b = colorize_depth(np.array([[5.0, 0.0]]), depth_range=(1.0, 50.0))
+        >>> bool((a[0, 0] == b[0, 0]).all()), b[0, 1].tolist()
+        (True, [0, 0, 0])
+    """
     arr = _as_map(depth, "depth").astype(np.float64)
     if as_disparity:
         with np.errstate(divide="ignore", invalid="ignore"):
             arr = np.where(arr > 0, 1.0 / arr, np.nan)
     else:
         arr = np.where(arr > 0, arr, np.nan)
-    return colorize(normalize(arr, valid=valid, lo=lo, hi=hi), cv2.COLORMAP_MAGMA)
+    if depth_range is None:
+        return colorize(normalize(arr, valid=valid, lo=lo, hi=hi), colormap)
+    vmin, vmax = _depth_limits(depth_range, as_disparity)
+    return colorize(normalize(arr, valid=valid, vmin=vmin, vmax=vmax), colormap)
 
 
 def colorize_error(
@@ -210,6 +247,149 @@ def tile(
             )
         r, c = divmod(i, ncols)
         canvas[r * h : (r + 1) * h, c * w : (c + 1) * w] = rgb
+    return canvas
+
+
+_FONT = cv2.FONT_HERSHEY_SIMPLEX
+_INK = (0, 0, 0)
+_PAPER = 255
+
+
+def _text(canvas: np.ndarray, text: str, centre_x: int, top: int, scale: float) -> int:
+    """Write ``text`` centred on ``centre_x`` below ``top``; returns the y below it."""
+    (tw, th), base = cv2.getTextSize(text, _FONT, scale, 1)
+    cv2.putText(canvas, text, (centre_x - tw // 2, top + th), _FONT, scale, _INK, 1, cv2.LINE_AA)
+    return top + th + base
+
+
+@dataclass
+class PanelGrid:
+    """What :func:`panel_grid` returns.
+
+    Attributes:
+        image: the ``(H, W, 3)`` uint8 RGB figure.
+        boxes: ``boxes[r][c] = (y0, x0, y1, x1)``, where panel ``(r, c)`` lies in ``image``.
+    """
+
+    image: np.ndarray
+    boxes: list[list[tuple[int, int, int, int]]]
+
+
+def panel_grid(
+    rows: Sequence[Sequence[Any]],
+    column_titles: Sequence[str],
+    *,
+    row_titles: Sequence[str] | None = None,
+    zoom: int = 1,
+    gap: int = 6,
+    font_scale: float = 0.5,
+    footer: np.ndarray | None = None,
+) -> PanelGrid:
+    """A figure of panels in rows and columns, with column titles above and row titles left.
+
+    Every panel (anything :func:`image_to_rgb` takes) is resized to the first one's size, then
+    enlarged ``zoom`` times (nearest neighbour, so pixels stay sharp); ``footer`` (e.g. a
+    :func:`depth_scale_bar`) is centred below the grid.
+
+    Example:
+        >>> red = np.zeros((4, 6, 3), np.uint8)
+        >>> grid = panel_grid([[red, red], [red, red]], ["a", "b"], zoom=2)
+        >>> y0, x0, y1, x1 = grid.boxes[1][1]
+        >>> (y1 - y0, x1 - x0), grid.image[y0, x0].tolist()
+        ((8, 12), [0, 0, 0])
+    """
+    if not rows or any(len(r) != len(column_titles) for r in rows):
+        raise ValueError(
+            f"rows must be non-empty lists of one panel per column title ({len(column_titles)}), "
+            f"got row lengths {[len(r) for r in rows]}"
+        )
+    if row_titles is not None and len(row_titles) != len(rows):
+        raise ValueError(f"row_titles must have {len(rows)} entries, got {len(row_titles)}")
+    h, w = image_to_rgb(rows[0][0]).shape[:2]
+    ph, pw = h * zoom, w * zoom
+    (_, th), base = cv2.getTextSize("Ag", _FONT, font_scale, 1)
+    left = gap + max(
+        (cv2.getTextSize(t, _FONT, font_scale, 1)[0][0] for t in row_titles or []), default=0
+    )
+    top = th + base + 2 * gap
+    grid_w = left + len(column_titles) * (pw + gap)
+    foot_h = 0 if footer is None else footer.shape[0] + gap
+    canvas = np.full((top + len(rows) * (ph + gap) + foot_h, grid_w, 3), _PAPER, np.uint8)
+    boxes: list[list[tuple[int, int, int, int]]] = []
+    for c, title in enumerate(column_titles):
+        _text(canvas, title, left + c * (pw + gap) + pw // 2, gap, font_scale)
+    for r, row in enumerate(rows):
+        y0 = top + r * (ph + gap)
+        if row_titles is not None:
+            _text(canvas, row_titles[r], left // 2, y0 + ph // 2 - th // 2, font_scale)
+        boxes.append([])
+        for c, panel in enumerate(row):
+            rgb = cv2.resize(image_to_rgb(panel), (pw, ph), interpolation=cv2.INTER_NEAREST)
+            x0 = left + c * (pw + gap)
+            canvas[y0 : y0 + ph, x0 : x0 + pw] = rgb
+            boxes[-1].append((y0, x0, y0 + ph, x0 + pw))
+    if footer is not None:
+        fh, fw = footer.shape[:2]
+        if fw > grid_w:
+            raise ValueError(f"footer is {fw} px wide, wider than the grid ({grid_w} px)")
+        y0, x0 = canvas.shape[0] - fh - gap // 2, (grid_w - fw) // 2
+        canvas[y0 : y0 + fh, x0 : x0 + fw] = image_to_rgb(footer)
+    return PanelGrid(canvas, boxes)
+
+
+def depth_scale_bar(
+    width: int,
+    depth_range: tuple[float, float],
+    ticks: Sequence[float] | None = None,
+    *,
+    as_disparity: bool = True,
+    bar_height: int = 14,
+    font_scale: float = 0.45,
+    label: str = "depth [m]",
+    colormap: int = cv2.COLORMAP_MAGMA,
+) -> np.ndarray:
+    """The colour key of :func:`colorize_depth` with ``depth_range``: a horizontal bar, near
+    (left) to far (right), with a tick and its value in metres at each of ``ticks``
+    (``colormap`` as the maps').
+
+    With ``as_disparity`` the bar is linear in ``1/depth``, so the metre ticks crowd towards
+    ``far``. ``ticks`` default to 1-2-5 steps inside the range plus its two ends.
+
+    Example:
+        >>> bar = depth_scale_bar(300, (2.0, 50.0))
+        >>> bar.shape[1], bar.dtype
+        (300, dtype('uint8'))
+    """
+    near, far = float(depth_range[0]), float(depth_range[1])
+    vmin, vmax = _depth_limits(depth_range, as_disparity)
+    if ticks is None:
+        steps = [m * 10.0**e for e in range(-2, 4) for m in (1.0, 2.0, 5.0)]
+        ticks = [near, *(t for t in steps if near * 1.25 < t < far / 1.25), far]
+    margin = 24
+    inner = width - 2 * margin
+    if inner < 20:
+        raise ValueError(f"width must be at least {2 * margin + 20} px, got {width}")
+    shown = vmax - np.linspace(0.0, 1.0, inner) * (vmax - vmin)  # near (left) to far (right)
+    column_depth = 1.0 / shown if as_disparity else shown
+    strip = colorize_depth(
+        np.repeat(column_depth[None], bar_height, axis=0),
+        as_disparity=as_disparity,
+        depth_range=depth_range,
+        colormap=colormap,
+    )
+    (_, th), base = cv2.getTextSize("0", _FONT, font_scale, 1)
+    canvas = np.full((bar_height + 2 * (th + base) + 16, width, 3), _PAPER, np.uint8)
+    canvas[2 : 2 + bar_height, margin : margin + inner] = strip
+    labelled: list[int] = []
+    ends_first = sorted(ticks, key=lambda t: (t not in (near, far), t))
+    for t in ends_first:
+        t_shown = 1.0 / t if as_disparity else t
+        x = margin + int(round((vmax - t_shown) / (vmax - vmin) * (inner - 1)))
+        cv2.line(canvas, (x, 2 + bar_height), (x, 6 + bar_height), _INK, 1)
+        if all(abs(x - other) >= 30 for other in labelled):  # no overlapping labels
+            _text(canvas, f"{t:.3g}", x, 8 + bar_height, font_scale)
+            labelled.append(x)
+    _text(canvas, label, width // 2, 12 + bar_height + th + base, font_scale)
     return canvas
 
 

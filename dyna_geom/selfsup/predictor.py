@@ -42,6 +42,7 @@ import torch.nn.functional as F
 
 from dyna_geom.engine.checkpoint import CheckpointError, load_checkpoint
 from dyna_geom.engine.config import from_dict
+from dyna_geom.engine.trainer import seed_everything
 from dyna_geom.models import DepthModelConfig, DynaDepthNet, DynaDepthNetConfig, SingleFrameDepthNet
 from dyna_geom.selfsup.camera import CameraModel, _check_pixel_K, _to_network
 from dyna_geom.selfsup.configs import DataConfig, EvalConfig, LossConfig
@@ -77,8 +78,11 @@ def _model_config(model: Mapping[str, Any]) -> tuple[Any, Any]:
     return SingleFrameDepthNet, from_dict(DepthModelConfig, model)
 
 
-def _task_of(state: Mapping[str, Any], path: str) -> tuple[SelfSupervisedDepthTask, Any]:
-    """The task of a model file's config (no recipe module needed), with its weights and step."""
+def _task_of(
+    state: Mapping[str, Any], path: str, untrained: bool = False
+) -> tuple[SelfSupervisedDepthTask, Any]:
+    """The task of a model file's config (no recipe module needed), with its weights and step;
+    ``untrained``: freshly initialised after seeding with ``train.seed``, as the main job's."""
     if not isinstance(state, Mapping) or "model" not in state or "config" not in state:
         raise ValueError(f"checkpoint {path} is not a dyna_geom model file (no 'model'/'config')")
     stored = state["config"]
@@ -90,6 +94,9 @@ def _task_of(state: Mapping[str, Any], path: str) -> tuple[SelfSupervisedDepthTa
         loss=from_dict(LossConfig, stored.get("loss", {})),
         eval=from_dict(EvalConfig, stored.get("eval", {})),
     )
+    if untrained:
+        seed_everything(int(stored.get("train", {}).get("seed", 0)))
+        return build_task(cfg, net).eval(), cfg
     task = build_task(cfg, net)
     load_weights(task, state, path, net.__name__)
     return task, cfg
@@ -165,10 +172,18 @@ class DepthPredictor:
 
     @classmethod
     def from_checkpoint(
-        cls, path: str | os.PathLike[str], device: str | torch.device | None = None
+        cls,
+        path: str | os.PathLike[str],
+        device: str | torch.device | None = None,
+        *,
+        untrained: bool = False,
     ) -> DepthPredictor:
         """The model of a run folder (its ``final.pt``, else ``checkpoints/latest.pt``) or of a
         model file, either recipe's, at the step it was saved at.
+
+        ``untrained=True`` gives the same network freshly initialised instead (step 0, seeded
+        with the run's ``train.seed`` as ``train`` seeds it before building the network: the
+        main job's "untrained (same network)").
 
         Raises:
             FileNotFoundError: no such file or run folder.
@@ -179,7 +194,7 @@ class DepthPredictor:
             state = load_checkpoint(file, map_location="cpu", weights_only=False)
         except CheckpointError as err:
             raise ValueError(str(err)) from None
-        task, cfg = _task_of(state, str(file))
+        task, cfg = _task_of(state, str(file), untrained)
         return cls(task, (cfg.data.height, cfg.data.width), device)
 
     @property

@@ -1,0 +1,167 @@
+"""The figures script (``benchmarks/make_figures.py``) on two smoke runs trained here.
+
+One module fixture trains the smoke presets of both recipes (3 steps each, a log row and a
+validation every step, so the curves have several points); the script's ``main`` then writes
+both PNGs. Checked: sizes and panel counts, that the three networks' depth panels differ, that
+every depth panel and the scale bar use one colour range, and that the untrained column is the
+main job's "untrained (same network)".
+"""
+
+from __future__ import annotations
+
+import importlib.util
+import json
+import sys
+from pathlib import Path
+from types import ModuleType
+
+import cv2
+import numpy as np
+import pytest
+import torch
+from helpers import load_recipe
+
+from dyna_geom import DepthPredictor
+from dyna_geom.engine.plots import PALETTE
+from dyna_geom.engine.visualize import colorize_depth
+from dyna_geom.selfsup.builders import build_dataset
+from dyna_geom.selfsup.configs import EvalConfig
+from dyna_geom.selfsup.evaluation import evaluate_depth
+
+ROOT = Path(__file__).resolve().parents[1]
+FRAMES = [0, 1, 2, 3]
+
+
+def _script() -> ModuleType:
+    name = "_make_figures"
+    if name not in sys.modules:
+        spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / "make_figures.py")
+        assert spec is not None and spec.loader is not None
+        module = importlib.util.module_from_spec(spec)
+        sys.modules[name] = module
+        spec.loader.exec_module(module)
+    return sys.modules[name]
+
+
+FIG = _script()
+
+
+@pytest.fixture(scope="module")
+def runs(tmp_path_factory: pytest.TempPathFactory) -> tuple[Path, Path]:
+    """A Dyna-DepthFormer and a Monodepth2 smoke run folder."""
+    root = tmp_path_factory.mktemp("figure_runs")
+    out = []
+    for name in ("dyna_depthformer", "monodepth2"):
+        recipe, run = load_recipe(name), root / name
+        argv = ["train", "--preset", "smoke", "--run-dir", str(run)]
+        argv += ["train.log_every=1", "train.val_every_steps=1"]
+        assert recipe.main(recipe.SPEC, argv) == 0
+        out.append(run)
+    return out[0], out[1]
+
+
+@pytest.fixture(scope="module")
+def figure(runs: tuple[Path, Path]) -> object:
+    return FIG.depth_comparison(runs[0], runs[1], FRAMES, device="cpu")
+
+
+@pytest.mark.timeout(180)
+def test_main_writes_both_pngs(runs: tuple[Path, Path], figure: object, tmp_path: Path) -> None:
+    argv = ["--dyna", str(runs[0]), "--baseline", str(runs[1]), "--output", str(tmp_path)]
+    assert FIG.main([*argv, "--device", "cpu"]) == 0
+    depth = cv2.imread(str(tmp_path / "depth_comparison.png"))
+    curves = cv2.imread(str(tmp_path / "learning_curves.png"))
+    assert depth is not None and curves is not None
+    assert depth.shape == figure.image.shape  # type: ignore[attr-defined]
+    h, w = FIG.CHART_SIZE
+    assert curves.shape == (h, 2 * w + 12, 3)
+
+
+def test_depth_figure_has_a_panel_per_frame_and_column(figure: object) -> None:
+    boxes, zoom = figure.boxes, figure.zoom  # type: ignore[attr-defined]
+    assert len(boxes) == len(FRAMES) and all(len(r) == len(FIG.COLUMNS) == 5 for r in boxes)
+    for row in boxes:
+        for y0, x0, y1, x1 in row:
+            assert (y1 - y0, x1 - x0) == (64 * zoom, 96 * zoom)  # the smoke size, enlarged
+    image_h, image_w = figure.image.shape[:2]  # type: ignore[attr-defined]
+    assert boxes[-1][-1][2] < image_h and boxes[-1][-1][3] <= image_w
+
+
+def _panel(figure: object, r: int, c: int) -> np.ndarray:
+    y0, x0, y1, x1 = figure.boxes[r][c]  # type: ignore[attr-defined]
+    return figure.image[y0:y1, x0:x1]  # type: ignore[attr-defined]
+
+
+def test_depth_panels_differ_between_models(figure: object) -> None:
+    # after 3 steps the median-scaled depths of the smoke runs are nearly flat: they differ in
+    # value in every frame, and in colour (8 bits) in some frames
+    coloured = 0
+    for r in range(len(FRAMES)):
+        true, dyna, base, untrained = figure.depths[r]  # type: ignore[attr-defined]
+        assert not np.allclose(dyna, base) and not np.allclose(dyna, untrained)
+        assert not np.allclose(base, untrained)
+        assert np.isfinite(dyna).all() and (dyna > 0).all()
+        panels = [_panel(figure, r, c) for c in (2, 3, 4)]
+        coloured += sum((a != b).any() for a, b in zip(panels, panels[1:] + panels[:1]))
+        assert not (_panel(figure, r, 1) == panels[0]).all()  # the true depth is no flat map
+    assert coloured >= 1
+
+
+def test_one_colour_range_for_every_depth_panel_and_the_bar(figure: object) -> None:
+    near, far = figure.depth_range  # type: ignore[attr-defined]
+    assert 0 < near < far
+    zoom = figure.zoom  # type: ignore[attr-defined]
+    for r in range(len(FRAMES)):
+        for c in range(1, 5):
+            depth = figure.depths[r][c - 1]  # type: ignore[attr-defined]
+            expected = colorize_depth(depth, depth_range=(near, far), colormap=FIG.COLORMAP)
+            shown = _panel(figure, r, c)[::zoom, ::zoom]
+            np.testing.assert_array_equal(shown, expected)
+    # the same depth gets the same colour in every panel: the sky is black, and the colours of
+    # the range's ends are the ends of the scale bar below the grid
+    true = figure.depths[2][0]  # type: ignore[attr-defined]
+    assert (_panel(figure, 2, 1)[::zoom, ::zoom][true == 0] == 0).all()
+    below = figure.image[figure.boxes[-1][0][2] :]  # type: ignore[attr-defined]
+    for end in (near, far):
+        colour = colorize_depth(np.array([[end]]), depth_range=(near, far), colormap=FIG.COLORMAP)
+        assert (below == colour[0, 0]).all(axis=-1).sum() >= 10
+
+
+def test_untrained_column_is_the_main_jobs_untrained_network(runs: tuple[Path, Path]) -> None:
+    data, protocol = FIG.run_config(runs[0])
+    predictor = DepthPredictor.from_checkpoint(runs[0], device="cpu", untrained=True)
+    assert predictor.task.step == 0
+    summary = evaluate_depth(predictor.task.predict_batch, build_dataset(data, "test"), protocol)
+    stored = json.loads((runs[0] / "results.json").read_text())["untrained"]["metrics"]
+    assert summary.summary()["metrics"]["abs_rel"] == pytest.approx(stored["abs_rel"], rel=1e-9)
+
+
+def test_learning_curves_draw_every_loss_term_and_the_val_abs_rel(runs: tuple[Path, Path]) -> None:
+    train = FIG.read_csv(runs[0] / "train.csv")
+    val = FIG.read_csv(runs[0] / "val.csv")
+    assert len(train["step"]) >= 3 and len(val["val_abs_rel"]) >= 3
+    image = FIG.learning_curves(runs[0])
+    w = FIG.CHART_SIZE[1]
+    left, right = image[:, :w], image[:, w + 12 :]
+
+    def has(img: np.ndarray, colour: tuple[int, int, int]) -> bool:
+        return bool((img == np.array(colour, np.uint8)).all(axis=-1).any())
+
+    terms = [k for k in FIG.LOSS_TERMS if k in train]
+    assert len(terms) == 5
+    assert all(has(left, PALETTE[i]) for i in range(len(terms)))
+    assert has(right, PALETTE[0]) and not has(right, PALETTE[1])
+
+
+def test_median_scaled_undoes_a_global_scale_and_clamps() -> None:
+    gt = torch.tensor([[2.0, 4.0], [0.0, 90.0]])
+    out = FIG.median_scaled(3.0 * gt + 1e-3, gt, EvalConfig(min_depth=1e-3, max_depth=80.0))
+    np.testing.assert_allclose(out[0], [2.0, 4.0], rtol=1e-3)
+    assert out[1, 1] == 80.0 and out[1, 0] > 0
+
+
+def test_bad_frames_are_one_line_errors(runs: tuple[Path, Path]) -> None:
+    with pytest.raises(ValueError, match="has 4 items"):
+        FIG.depth_comparison(runs[0], runs[1], [0, 9], device="cpu")
+    with pytest.raises(SystemExit):
+        FIG.parse_args(["--dyna", "a", "--baseline", "b", "--output", "c", "--frames", "x"])
