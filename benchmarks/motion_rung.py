@@ -30,6 +30,7 @@ from typing import Any
 import torch
 
 from dyna_geom.data import SyntheticScenes
+from dyna_geom.geometry import backproject, transform_points
 from dyna_geom.losses import photometric_error
 from dyna_geom.metrics.motion import MotionFieldEvaluator
 from dyna_geom.nn import MotionNet
@@ -232,13 +233,32 @@ def _image_flow(b: dict[str, torch.Tensor], s: int) -> torch.Tensor:
 
 
 @torch.no_grad()
-def evaluate(net: MotionNet, data: dict[str, torch.Tensor], cfg: RungConfig) -> dict[str, Any]:
+def min_norm_field(b: dict[str, torch.Tensor], s: int) -> torch.Tensor:
+    """The smallest field that sends every pixel exactly where the true field does: the true
+    ``T_res`` less its component along the ray of the true source point (that component moves
+    the point along its own ray, so the photometric loss cannot see it)."""
+    points = transform_points(b["pose"][:, s], backproject(b["depth"], b["K"])) + b["motion"][:, s]
+    ray = points / points.norm(dim=1, keepdim=True).clamp(min=1e-9)
+    gt = b["motion"][:, s]
+    return gt - (gt * ray).sum(1, keepdim=True) * ray
+
+
+ORACLES = {
+    "oracle_true": ("the true field (the photometric floor)", lambda b, s: b["motion"][:, s]),
+    "oracle_min_norm": ("the smallest photometrically exact field (oracle)", min_norm_field),
+}
+
+
+def evaluate(
+    net: MotionNet | None, data: dict[str, torch.Tensor], cfg: RungConfig, oracle: str | None = None
+) -> dict[str, Any]:
     """The rung's figures on the test split (both sources of every item); ``moving`` pixels
     are split into those that move by under 1 px in the image (``image_static``: co-moving
     cars, the auto-mask's case) and the rest. ``image_epe``: the distance in pixels between
     where the predicted and the true field send a moving pixel in the source (the part of
     the field the photometric loss can see)."""
-    net.eval()
+    if net is not None:
+        net.eval()
     evs = {k: MotionFieldEvaluator() for k in ("all", "image_static", "image_moving")}
     photo: dict[str, list[torch.Tensor]] = {
         k: [] for k in ("moving_field", "moving_rigid", "static_field", "static_rigid")
@@ -248,7 +268,10 @@ def evaluate(net: MotionNet, data: dict[str, torch.Tensor], cfg: RungConfig) -> 
     for start in range(0, n, 8):
         b = batch_of(data, torch.arange(start, min(start + 8, n)))
         image = b["image"]
-        motions = fields(net, b, cfg.refine_iterations)
+        if net is None:
+            motions = [ORACLES[str(oracle)][1](b, s) for s in range(image.shape[1] - 1)]
+        else:
+            motions = fields(net, b, cfg.refine_iterations)
         for s, motion in enumerate(motions):
             T, gt = b["pose"][:, s], b["motion"][:, s]
             _, valid_true = warp(image[:, s + 1], b["depth"], T, b["K"], motion=gt)
@@ -304,6 +327,16 @@ def run_route(
 
 def reevaluate(name: str, out_dir: Path, test_data: dict[str, torch.Tensor]) -> dict[str, Any]:
     """Evaluate a route's saved network again (after the evaluation changed)."""
+    if name in ORACLES:
+        res = {
+            "route": name,
+            "config": {"description": ORACLES[name][0]},
+            "train_seconds": 0.0,
+            "test": evaluate(None, test_data, RungConfig(), oracle=name),
+        }
+        (out_dir / name).mkdir(parents=True, exist_ok=True)
+        (out_dir / name / "results.json").write_text(json.dumps(res, indent=2) + "\n")
+        return res["test"]
     cfg = ROUTES[name]
     saved = torch.load(out_dir / name / "motion_net.pt")
     net = MotionNet(
@@ -332,7 +365,7 @@ def table(out_dir: Path) -> str:
         "| photometric static: field / rigid | minutes |",
         "|---|---|---|---|---|---|---|---|",
     ]
-    for name in ROUTES:
+    for name in [*ROUTES, *ORACLES]:
         path = out_dir / name / "results.json"
         if not path.is_file():
             continue

@@ -69,6 +69,8 @@ RUNS: dict[str, tuple[str, list[str], str]] = {
                      "Dyna-DepthFormer in bf16 + channels-last, seed 2"),
     "dyna_truepose_s0": ("dyna_depthformer", ["train.seed=0", "task.pose_source=ground_truth"],
                          "Dyna-DepthFormer, true poses, the paper's field (true-pose rung)"),
+    "dyna_truepose_s1": ("dyna_depthformer", ["train.seed=1", "task.pose_source=ground_truth"],
+                         "Dyna-DepthFormer, true poses, the paper's field, seed 1"),
     "dyna_truepose_field_s0": ("dyna_depthformer", ["train.seed=0", "task.pose_source=ground_truth", *FIELD],
                                "Dyna-DepthFormer, true poses, the rung-1 field (true-pose rung)"),
     "dyna_field_s0": ("dyna_depthformer", ["train.seed=0", *FIELD],
