@@ -244,6 +244,7 @@ def min_norm_field(b: dict[str, torch.Tensor], s: int) -> torch.Tensor:
 
 
 ORACLES = {
+    "oracle_zero": ("no field (the rigid warp)", lambda b, s: torch.zeros_like(b["motion"][:, s])),
     "oracle_true": ("the true field (the photometric floor)", lambda b, s: b["motion"][:, s]),
     "oracle_min_norm": ("the smallest photometrically exact field (oracle)", min_norm_field),
 }

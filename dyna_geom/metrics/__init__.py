@@ -1,8 +1,10 @@
 """Depth evaluation: the seven standard metrics, the protocols' crops, a dataset evaluator;
-and the ego-motion figures of frame pairs (:class:`PoseEvaluator`)."""
+the ego-motion figures of frame pairs (:class:`PoseEvaluator`); and a motion field against the
+true one (:class:`MotionFieldEvaluator`)."""
 
 from dyna_geom.metrics.depth import METRIC_KEYS, compute_errors, depth_metrics, median
 from dyna_geom.metrics.evaluator import DepthEvaluator
+from dyna_geom.metrics.motion import MotionFieldEvaluator, motion_field_errors
 from dyna_geom.metrics.pose import PoseEvaluator, pose_errors
 from dyna_geom.metrics.protocols import (
     GARG_CROP,
@@ -25,6 +27,8 @@ __all__ = [
     "cityscapes_gt_height",
     "evaluation_mask",
     "DepthEvaluator",
+    "MotionFieldEvaluator",
+    "motion_field_errors",
     "PoseEvaluator",
     "pose_errors",
 ]
