@@ -66,24 +66,6 @@ class RungConfig:
 ROUTES: dict[str, RungConfig] = {
     "paper": RungConfig(),
     "no_automask": RungConfig(automask=False, description="auto-mask off"),
-    "scale0.1": RungConfig(motion_scale=0.1, description="motion head scale 0.1 (not 0.01)"),
-    "no_automask_scale0.1": RungConfig(
-        automask=False, motion_scale=0.1, description="auto-mask off, motion head scale 0.1"
-    ),
-    "depth_scaled": RungConfig(
-        field_scaling="depth", description="field relative to the depth (Delta T = D head)"
-    ),
-    "depth_scaled_no_automask": RungConfig(
-        field_scaling="depth",
-        automask=False,
-        description="field relative to the depth, auto-mask off",
-    ),
-    "pyramid3": RungConfig(pyramid_levels=3, description="photometric also on 3 coarser levels"),
-    "depth_scaled_pyramid3": RungConfig(
-        field_scaling="depth",
-        pyramid_levels=3,
-        description="field relative to the depth, photometric also on 3 coarser levels",
-    ),
     "depth_s0.1_pyr3": RungConfig(
         field_scaling="depth",
         motion_scale=0.1,
@@ -96,16 +78,6 @@ ROUTES: dict[str, RungConfig] = {
         pyramid_levels=3,
         automask=False,
         description="the same, auto-mask off",
-    ),
-    "metric_s0.1_pyr3": RungConfig(
-        motion_scale=0.1,
-        pyramid_levels=3,
-        description="head scale 0.1, photometric on 3 coarser levels (metric field)",
-    ),
-    "depth_s0.1": RungConfig(
-        field_scaling="depth",
-        motion_scale=0.1,
-        description="field relative to the depth, head scale 0.1 (no pyramid)",
     ),
     "depth_s0.1_pyr3_noam_stride8": RungConfig(
         field_scaling="depth",
@@ -232,7 +204,6 @@ def _image_flow(b: dict[str, torch.Tensor], s: int) -> torch.Tensor:
     return (uv - torch.stack([u, v]).to(uv)).norm(dim=1, keepdim=True)
 
 
-@torch.no_grad()
 def min_norm_field(b: dict[str, torch.Tensor], s: int) -> torch.Tensor:
     """The smallest field that sends every pixel exactly where the true field does: the true
     ``T_res`` less its component along the ray of the true source point (that component moves
@@ -250,6 +221,7 @@ ORACLES = {
 }
 
 
+@torch.no_grad()
 def evaluate(
     net: MotionNet | None, data: dict[str, torch.Tensor], cfg: RungConfig, oracle: str | None = None
 ) -> dict[str, Any]:

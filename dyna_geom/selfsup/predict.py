@@ -41,13 +41,8 @@ Convention:
     - **Batches.** ``--batch-size`` (target, source) pairs run together; a video is batched
       while streaming.
 
-Example:
-    >>> parse_intrinsics("100,110,47.5,31.5").tolist()
-    [[100.0, 0.0, 47.5], [0.0, 110.0, 31.5], [0.0, 0.0, 1.0]]
-    >>> CameraModel().at(original_hw=(128, 192), network_hw=(64, 96))[0]
-    tensor([[ 55.6800,   0.0000,  47.5000],
-            [  0.0000, 122.8800,  31.5000],
-            [  0.0000,   0.0000,   1.0000]])
+The camera helpers (default intrinsics, ``--intrinsics`` parsers, :class:`CameraModel`) live
+in :mod:`dyna_geom.selfsup.camera`, with their examples.
 """
 
 from __future__ import annotations
