@@ -22,7 +22,7 @@ from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 
-#: the motion field of the motion rung (benchmarks/motion_rung.py): the head's output relative
+#: the rung-1 field of docs/results.md (benchmarks/motion_rung.py): the head's output relative
 #: to the depth, at 10x the paper's scale, the photometric term also on 3 coarser levels
 FIELD = ["model.motion_field_scaling=depth", "model.motion_scale=0.1", "loss.pyramid_levels=3"]
 
@@ -69,12 +69,8 @@ RUNS: dict[str, tuple[str, list[str], str]] = {
                      "Dyna-DepthFormer in bf16 + channels-last, seed 2"),
     "dyna_truepose_s0": ("dyna_depthformer", ["train.seed=0", "task.pose_source=ground_truth"],
                          "Dyna-DepthFormer, true poses, the paper's field (true-pose rung)"),
-    "dyna_truepose_s1": ("dyna_depthformer", ["train.seed=1", "task.pose_source=ground_truth"],
-                         "Dyna-DepthFormer, true poses, the paper's field, seed 1"),
     "dyna_truepose_field_s0": ("dyna_depthformer", ["train.seed=0", "task.pose_source=ground_truth", *FIELD],
                                "Dyna-DepthFormer, true poses, the rung-1 field (true-pose rung)"),
-    "dyna_field_s0": ("dyna_depthformer", ["train.seed=0", *FIELD],
-                      "Dyna-DepthFormer, the rung-1 field (main job), seed 0"),
     "mono_s0": ("monodepth2", ["train.seed=0"], "Monodepth2 baseline (fully self-supervised)"),
     "mono_noalign_s0": ("monodepth2", ["train.seed=0", "task.pose_alignment=false",
                                        "task.test_alignment=false"],
