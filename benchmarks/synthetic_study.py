@@ -33,6 +33,8 @@ RUNS: dict[str, tuple[str, list[str], str]] = {
     "dyna_s2": ("dyna_depthformer", ["train.seed=2"], "Dyna-DepthFormer, seed 2"),
     "dyna_nomotion_s0": ("dyna_depthformer", ["train.seed=0", "task.use_motion=false"],
                          "Dyna-DepthFormer without the motion field"),
+    "dyna_nomotion_s1": ("dyna_depthformer", ["train.seed=1", "task.use_motion=false"],
+                         "Dyna-DepthFormer without the motion field, seed 1"),
     "dyna_noalign_s0": ("dyna_depthformer", ["train.seed=0", "task.pose_alignment=false",
                                              "task.test_alignment=false"],
                         "Dyna-DepthFormer, the pose network alone (no alignment)"),
