@@ -43,7 +43,6 @@ import torch.nn.functional as F
 from torch import nn
 
 from dyna_geom._checks import deferred_checks
-from dyna_geom.alignment import align_pose
 from dyna_geom.engine.optim import adam
 from dyna_geom.engine.trainer import StepInfo, TrainerConfig
 from dyna_geom.engine.visualize import (
@@ -59,10 +58,10 @@ from dyna_geom.metrics import DepthEvaluator
 from dyna_geom.models import DepthNet
 from dyna_geom.nn import MotionNet, disp_to_depth
 from dyna_geom.objective import ObjectiveOutput, SelfSupervisedObjective
+from dyna_geom.selfsup import pose
 from dyna_geom.selfsup.builders import build_evaluator
 from dyna_geom.selfsup.configs import EvalConfig
 from dyna_geom.selfsup.schedule import Schedule, schedule_at
-from dyna_geom.warping import reproject
 
 __all__ = ["TaskConfig", "SelfSupervisedDepthTask", "split_frames"]
 
@@ -314,57 +313,17 @@ class SelfSupervisedDepthTask(nn.Module):
         src_T_tgt: Sequence[torch.Tensor],
         translation: str = "full",
     ) -> list[torch.Tensor]:
-        """The poses refined by :func:`~dyna_geom.alignment.align_pose` on ``depth_tgt``
-        (detached), all sources in one batched solve on the grey images."""
-        S, B = len(images_src), image_tgt.shape[0]
-        gray_tgt = image_tgt.detach().mean(1, keepdim=True).repeat(S, 1, 1, 1)
-        gray_src = torch.cat([s.detach().mean(1, keepdim=True) for s in images_src])
-        iters = self.cfg.alignment_iterations
-        refined, _ = align_pose(
-            gray_tgt,
-            gray_src,
-            depth_tgt.detach().repeat(S, 1, 1, 1),
-            K.repeat(S, 1, 1),
-            torch.cat([T.detach() for T in src_T_tgt]),
-            levels=len(iters),
-            iterations=iters,
-            huber_delta=self.cfg.alignment_huber,
-            translation=translation,
-            translation_hypotheses=self.cfg.alignment_hypotheses or None,
-        )
-        return list(refined.split(B))
+        """The poses refined on ``depth_tgt`` with the task's alignment settings
+        (:func:`~dyna_geom.selfsup.pose.align_sources`)."""
+        return pose.align_sources(
+            image_tgt, images_src, depth_tgt, K, src_T_tgt, self.cfg.alignment_iterations,
+            self.cfg.alignment_huber, translation, self.cfg.alignment_hypotheses,
+        )  # fmt: skip
 
-    @staticmethod
-    def attach_unrefined(
-        refined: torch.Tensor, network: torch.Tensor, translation: str
-    ) -> torch.Tensor:
-        """``refined`` ``(B, 4, 4)`` with the translation's parts that an alignment in mode
-        ``translation`` kept taken from ``network`` with its gradient: the direction
-        (``"speed"``: ``|t_refined| * t_net / |t_net|``) or the whole translation
-        (``"none"``); ``"full"`` returns ``refined``."""
-        if translation == "full":
-            return refined
-        t_net = network[:, :3, 3:]
-        if translation == "speed":
-            length = refined[:, :3, 3:].detach().norm(dim=1, keepdim=True)
-            t_net = t_net / t_net.norm(dim=1, keepdim=True).clamp(min=1e-12) * length
-        top = torch.cat((refined[:, :3, :3].detach(), t_net), 2)
-        return torch.cat((top, refined[:, 3:].detach()), 1)
-
-    @staticmethod
-    def keep_scale(
-        refined: Sequence[torch.Tensor], reference: Sequence[torch.Tensor]
-    ) -> list[torch.Tensor]:
-        """``refined`` poses with their translations scaled so that their median norm over all
-        items and sources equals that of ``reference`` (the factor is detached; a gradient of
-        ``refined`` passes through)."""
-        norm_ref = torch.cat([T[:, :3, 3].detach().norm(dim=1) for T in reference]).median()
-        norm = torch.cat([T[:, :3, 3].detach().norm(dim=1) for T in refined]).median()
-        ratio = norm_ref / norm.clamp(min=1e-12)
-        return [
-            torch.cat((torch.cat((T[:, :3, :3], T[:, :3, 3:] * ratio), 2), T[:, 3:]), 1)
-            for T in refined
-        ]
+    # the pose path's parts, as they were reached before they moved to selfsup.pose
+    attach_unrefined = staticmethod(pose.attach_unrefined)
+    keep_scale = staticmethod(pose.keep_scale)
+    pose_distillation = staticmethod(pose.pose_distillation)
 
     def test_pose(
         self, image_tgt: torch.Tensor, image_src: torch.Tensor, K: torch.Tensor, offset: int = -1
@@ -379,26 +338,6 @@ class SelfSupervisedDepthTask(nn.Module):
         depth = self._to_depth(disp, tuple(image_tgt.shape[-2:]))
         mode = self.schedule.alignment_translation
         return self.align(image_tgt, [image_src], depth, K, src_T_tgt, mode)[0]
-
-    @staticmethod
-    def pose_distillation(
-        depth_tgt: torch.Tensor,
-        K: torch.Tensor,
-        src_T_tgt: Sequence[torch.Tensor],
-        targets: Sequence[torch.Tensor],
-    ) -> torch.Tensor:
-        """Mean L1 distance in pixels between the target pixels reprojected with ``src_T_tgt``
-        and with ``targets`` (detached) on the detached depth, over the pixels valid under the
-        targets: the pose network's distillation loss."""
-        depth = depth_tgt.detach()
-        terms = []
-        for T, T_ref in zip(src_T_tgt, targets):
-            uv, _ = reproject(depth, T, K)
-            uv_ref, valid = reproject(depth, T_ref.detach(), K)
-            m = valid.to(uv.dtype)
-            dist = (uv - uv_ref).abs().sum(1, keepdim=True)
-            terms.append((dist * m).sum() / m.sum().clamp(min=1.0))
-        return torch.stack(terms).mean()
 
     # ------------------------------------------------------------------ training
     def compute(
@@ -438,16 +377,12 @@ class SelfSupervisedDepthTask(nn.Module):
             return sup, {"depth": depths[0], "motions": none, "src_T_tgt": src_T_tgt}
         network_poses, distill = src_T_tgt, None
         if self.cfg.pose_alignment and self.cfg.pose_source == "network":
-            mode = sched.alignment_translation
-            src_T_tgt = self.align(image_tgt, images_src, depths[0], K, network_poses, mode)
-            if self.cfg.alignment_direction_grad:
-                src_T_tgt = [
-                    self.attach_unrefined(T, T_net, mode)
-                    for T, T_net in zip(src_T_tgt, network_poses)
-                ]
-            if self.cfg.alignment_keep_scale:
-                src_T_tgt = self.keep_scale(src_T_tgt, network_poses)
-            distill = self.pose_distillation(depths[0], K, network_poses, src_T_tgt)
+            src_T_tgt, distill = pose.training_poses(
+                image_tgt, images_src, depths[0], K, network_poses, sched.alignment_translation,
+                self.cfg.alignment_iterations, self.cfg.alignment_huber,
+                self.cfg.alignment_hypotheses, self.cfg.alignment_direction_grad,
+                self.cfg.alignment_keep_scale,
+            )  # fmt: skip
         motions: list[torch.Tensor | None] = [None] * len(images_src)
         if sched.motion_active:
             motions = [

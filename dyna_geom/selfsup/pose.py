@@ -1,0 +1,151 @@
+"""The depth task's pose path: photometric alignment of the pose network's poses, the scale
+gauge, the direction gradient and the distillation loss that teaches the pose network the
+refined pose (docs/alignment.md, "In training").
+
+:func:`training_poses` is what one training step does with the network's poses; the other
+functions are its parts, usable on their own.
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+
+from dyna_geom.alignment import align_pose
+from dyna_geom.warping import reproject
+
+__all__ = ["align_sources", "attach_unrefined", "keep_scale", "pose_distillation", "training_poses"]
+
+
+def align_sources(
+    image_tgt: torch.Tensor,
+    images_src: Sequence[torch.Tensor],
+    depth_tgt: torch.Tensor,
+    K: torch.Tensor,
+    src_T_tgt: Sequence[torch.Tensor],
+    iterations: tuple[int, ...],
+    huber_delta: float,
+    translation: str = "full",
+    hypotheses: tuple[float, ...] = (),
+) -> list[torch.Tensor]:
+    """The poses refined by :func:`~dyna_geom.alignment.align_pose` on ``depth_tgt``
+    (detached), all sources in one batched solve on the grey images.
+
+    Args:
+        image_tgt: ``(B, 3, H, W)`` target frame.
+        images_src: the source frames, each ``(B, 3, H, W)``.
+        depth_tgt: ``(B, 1, H, W)`` target depth.
+        K: ``(B, 3, 3)`` pixel intrinsics.
+        src_T_tgt: per source, the ``(B, 4, 4)`` starting pose.
+        iterations: Levenberg-Marquardt iterations per pyramid level, coarsest first (its
+            length is the number of levels).
+        huber_delta: the Huber threshold of the photometric residual.
+        translation: ``"full"``, ``"speed"`` or ``"none"`` (see ``align_pose``).
+        hypotheses: ``translation_hypotheses`` of ``align_pose`` (empty: none).
+
+    Returns:
+        per source, the refined ``(B, 4, 4)`` pose (detached).
+    """
+    S, B = len(images_src), image_tgt.shape[0]
+    gray_tgt = image_tgt.detach().mean(1, keepdim=True).repeat(S, 1, 1, 1)
+    gray_src = torch.cat([s.detach().mean(1, keepdim=True) for s in images_src])
+    refined, _ = align_pose(
+        gray_tgt,
+        gray_src,
+        depth_tgt.detach().repeat(S, 1, 1, 1),
+        K.repeat(S, 1, 1),
+        torch.cat([T.detach() for T in src_T_tgt]),
+        levels=len(iterations),
+        iterations=iterations,
+        huber_delta=huber_delta,
+        translation=translation,
+        translation_hypotheses=hypotheses or None,
+    )
+    return list(refined.split(B))
+
+
+def attach_unrefined(
+    refined: torch.Tensor, network: torch.Tensor, translation: str
+) -> torch.Tensor:
+    """``refined`` ``(B, 4, 4)`` with the translation's parts that an alignment in mode
+    ``translation`` kept taken from ``network`` with its gradient: the direction
+    (``"speed"``: ``|t_refined| * t_net / |t_net|``) or the whole translation
+    (``"none"``); ``"full"`` returns ``refined``."""
+    if translation == "full":
+        return refined
+    t_net = network[:, :3, 3:]
+    if translation == "speed":
+        length = refined[:, :3, 3:].detach().norm(dim=1, keepdim=True)
+        t_net = t_net / t_net.norm(dim=1, keepdim=True).clamp(min=1e-12) * length
+    top = torch.cat((refined[:, :3, :3].detach(), t_net), 2)
+    return torch.cat((top, refined[:, 3:].detach()), 1)
+
+
+def keep_scale(
+    refined: Sequence[torch.Tensor], reference: Sequence[torch.Tensor]
+) -> list[torch.Tensor]:
+    """``refined`` poses with their translations scaled so that their median norm over all
+    items and sources equals that of ``reference`` (the factor is detached; a gradient of
+    ``refined`` passes through)."""
+    norm_ref = torch.cat([T[:, :3, 3].detach().norm(dim=1) for T in reference]).median()
+    norm = torch.cat([T[:, :3, 3].detach().norm(dim=1) for T in refined]).median()
+    ratio = norm_ref / norm.clamp(min=1e-12)
+    return [
+        torch.cat((torch.cat((T[:, :3, :3], T[:, :3, 3:] * ratio), 2), T[:, 3:]), 1)
+        for T in refined
+    ]
+
+
+def pose_distillation(
+    depth_tgt: torch.Tensor,
+    K: torch.Tensor,
+    src_T_tgt: Sequence[torch.Tensor],
+    targets: Sequence[torch.Tensor],
+) -> torch.Tensor:
+    """Mean L1 distance in pixels between the target pixels reprojected with ``src_T_tgt``
+    and with ``targets`` (detached) on the detached depth, over the pixels valid under the
+    targets: the pose network's distillation loss."""
+    depth = depth_tgt.detach()
+    terms = []
+    for T, T_ref in zip(src_T_tgt, targets):
+        uv, _ = reproject(depth, T, K)
+        uv_ref, valid = reproject(depth, T_ref.detach(), K)
+        m = valid.to(uv.dtype)
+        dist = (uv - uv_ref).abs().sum(1, keepdim=True)
+        terms.append((dist * m).sum() / m.sum().clamp(min=1.0))
+    return torch.stack(terms).mean()
+
+
+def training_poses(
+    image_tgt: torch.Tensor,
+    images_src: Sequence[torch.Tensor],
+    depth_tgt: torch.Tensor,
+    K: torch.Tensor,
+    network_poses: Sequence[torch.Tensor],
+    translation: str,
+    iterations: tuple[int, ...],
+    huber_delta: float,
+    hypotheses: tuple[float, ...] = (),
+    direction_grad: bool = False,
+    keep_network_scale: bool = True,
+) -> tuple[list[torch.Tensor], torch.Tensor]:
+    """One training step's pose path: align the network's poses on the current depth, attach
+    the unrefined parts with their gradient (``direction_grad``), fix the scale gauge
+    (``keep_network_scale``), and the distillation loss toward the result.
+
+    Returns:
+        ``(src_T_tgt, distillation)``: the poses the photometric loss uses, and the scalar
+        :func:`pose_distillation` of the network's poses toward them.
+    """
+    refined = align_sources(
+        image_tgt, images_src, depth_tgt, K, network_poses, iterations, huber_delta,
+        translation, hypotheses,
+    )  # fmt: skip
+    if direction_grad:
+        refined = [
+            attach_unrefined(T, T_net, translation) for T, T_net in zip(refined, network_poses)
+        ]
+    if keep_network_scale:
+        refined = keep_scale(refined, network_poses)
+    return refined, pose_distillation(depth_tgt, K, network_poses, refined)
