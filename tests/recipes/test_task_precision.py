@@ -12,7 +12,7 @@ from helpers import load_recipe
 import dyna_geom.nn.motion
 import dyna_geom.nn.temporal
 import dyna_geom.objective
-import dyna_geom.selfsup.task
+import dyna_geom.selfsup.pose
 from dyna_geom.engine.config import apply_overrides
 from dyna_geom.engine.precision import autocast_context
 from dyna_geom.selfsup.builders import build_dataset
@@ -47,7 +47,7 @@ def test_geometry_runs_in_float32_under_bf16(monkeypatch: pytest.MonkeyPatch) ->
     for module, name in (
         (dyna_geom.objective, "warp"),
         (dyna_geom.nn.motion, "warp"),
-        (dyna_geom.selfsup.task, "reproject"),
+        (dyna_geom.selfsup.pose, "reproject"),
         (dyna_geom.nn.temporal, "reproject"),
     ):
         _spy(monkeypatch, module, name, seen)
@@ -63,7 +63,7 @@ def test_geometry_runs_in_float32_under_bf16(monkeypatch: pytest.MonkeyPatch) ->
     assert where == {
         "dyna_geom.objective.warp",
         "dyna_geom.nn.motion.warp",
-        "dyna_geom.selfsup.task.reproject",
+        "dyna_geom.selfsup.pose.reproject",
         "dyna_geom.nn.temporal.reproject",
     }
     for w, dtypes, result in seen:
