@@ -23,7 +23,7 @@ from __future__ import annotations
 import argparse
 import json
 import time
-from dataclasses import asdict, dataclass
+from dataclasses import asdict, dataclass, replace
 from pathlib import Path
 from typing import Any
 
@@ -63,44 +63,32 @@ class RungConfig:
     description: str = "the paper's objective and the cpu preset's MotionNet"
 
 
+#: the rung-1 field: relative to the depth, head scale 0.1, photometric on 3 coarser levels
+_FIELD = RungConfig(field_scaling="depth", motion_scale=0.1, pyramid_levels=3)
+_FIELD_TEXT = "field relative to the depth, head scale 0.1, 3 coarser levels"
+
 ROUTES: dict[str, RungConfig] = {
     "paper": RungConfig(),
     "no_automask": RungConfig(automask=False, description="auto-mask off"),
-    "depth_s0.1_pyr3": RungConfig(
-        field_scaling="depth",
-        motion_scale=0.1,
-        pyramid_levels=3,
+    "depth_s0.1_pyr3": replace(
+        _FIELD,
         description="field relative to the depth, head scale 0.1, photometric on 3 coarser levels",
     ),
-    "depth_s0.1_pyr3_noam": RungConfig(
-        field_scaling="depth",
-        motion_scale=0.1,
-        pyramid_levels=3,
-        automask=False,
-        description="the same, auto-mask off",
-    ),
-    "depth_s0.1_pyr3_noam_stride8": RungConfig(
-        field_scaling="depth",
-        motion_scale=0.1,
-        pyramid_levels=3,
+    "depth_s0.1_pyr3_noam": replace(_FIELD, automask=False, description="the same, auto-mask off"),
+    "depth_s0.1_pyr3_noam_stride8": replace(
+        _FIELD,
         automask=False,
         field_stride=8,
-        description="field relative to the depth, head scale 0.1, 3 coarser levels, auto-mask off, one translation per 8x8 cell",
+        description=f"{_FIELD_TEXT}, auto-mask off, one translation per 8x8 cell",
     ),
-    "depth_s0.1_pyr3_noam_nosparsity": RungConfig(
-        field_scaling="depth",
-        motion_scale=0.1,
-        pyramid_levels=3,
+    "depth_s0.1_pyr3_noam_nosparsity": replace(
+        _FIELD,
         automask=False,
         sparsity=0.0,
-        description="field relative to the depth, head scale 0.1, 3 coarser levels, auto-mask off, no sparsity",
+        description=f"{_FIELD_TEXT}, auto-mask off, no sparsity",
     ),
-    "depth_s0.1_pyr3_sparsity0.1": RungConfig(
-        field_scaling="depth",
-        motion_scale=0.1,
-        pyramid_levels=3,
-        sparsity=0.1,
-        description="field relative to the depth, head scale 0.1, 3 coarser levels, sparsity weight 0.1",
+    "depth_s0.1_pyr3_sparsity0.1": replace(
+        _FIELD, sparsity=0.1, description=f"{_FIELD_TEXT}, sparsity weight 0.1"
     ),
 }
 
@@ -140,16 +128,21 @@ def fields(net: MotionNet, b: dict[str, torch.Tensor], iterations: int) -> list[
     ]
 
 
-def train(cfg: RungConfig, data: dict[str, torch.Tensor], log: Path) -> MotionNet:
-    """Train MotionNet's field (the pose head is unused) for ``cfg.steps`` steps."""
-    torch.manual_seed(cfg.seed)
-    net = MotionNet(
+def build_net(cfg: RungConfig) -> MotionNet:
+    """The route's MotionNet (ResNet-18 pair encoder at ``cfg.width``)."""
+    return MotionNet(
         18,
         width=cfg.width,
         motion_scale=cfg.motion_scale,
         field_scaling=cfg.field_scaling,
         field_stride=cfg.field_stride,
     )
+
+
+def train(cfg: RungConfig, data: dict[str, torch.Tensor], log: Path) -> MotionNet:
+    """Train MotionNet's field (the pose head is unused) for ``cfg.steps`` steps."""
+    torch.manual_seed(cfg.seed)
+    net = build_net(cfg)
     params = [*net.encoder.parameters(), *net.motion_head.parameters()]
     opt = torch.optim.Adam(params, lr=cfg.lr)
     weights = LossWeights(sparsity=cfg.sparsity, motion_smoothness=cfg.motion_smoothness)
@@ -196,12 +189,11 @@ def train(cfg: RungConfig, data: dict[str, torch.Tensor], log: Path) -> MotionNe
     return net
 
 
-def _image_flow(b: dict[str, torch.Tensor], s: int) -> torch.Tensor:
-    """``(B, 1, H, W)`` pixels each target pixel moves to in source ``s`` under the true motion."""
-    uv, _ = reproject(b["depth"], b["pose"][:, s], b["K"], motion=b["motion"][:, s])
+def _pixel_grid(uv: torch.Tensor) -> torch.Tensor:
+    """``(1, 2, H, W)`` the pixel coordinates ``(u, v)`` of ``uv``'s lattice."""
     h, w = uv.shape[-2:]
     v, u = torch.meshgrid(torch.arange(h), torch.arange(w), indexing="ij")
-    return (uv - torch.stack([u, v]).to(uv)).norm(dim=1, keepdim=True)
+    return torch.stack([u, v]).to(uv).unsqueeze(0)
 
 
 def min_norm_field(b: dict[str, torch.Tensor], s: int) -> torch.Tensor:
@@ -250,10 +242,10 @@ def evaluate(
             _, valid_true = warp(image[:, s + 1], b["depth"], T, b["K"], motion=gt)
             moving = (b["dynamic_mask"] > 0) & b["has_depth"] & valid_true
             static = (b["dynamic_mask"] == 0) & b["has_depth"]
-            slow = _image_flow(b, s) < 1.0
+            uv_true, _ = reproject(b["depth"], T, b["K"], motion=gt)
+            slow = (uv_true - _pixel_grid(uv_true)).norm(dim=1, keepdim=True) < 1.0
             evs["all"].update(motion, gt, moving, static)
             uv_pred, _ = reproject(b["depth"], T, b["K"], motion=motion)
-            uv_true, _ = reproject(b["depth"], T, b["K"], motion=gt)
             image_epe.append((uv_pred - uv_true).norm(dim=1, keepdim=True)[moving])
             evs["image_static"].update(motion, gt, moving & slow, static)
             evs["image_moving"].update(motion, gt, moving & ~slow, static)
@@ -312,13 +304,7 @@ def reevaluate(name: str, out_dir: Path, test_data: dict[str, torch.Tensor]) -> 
         return res["test"]
     cfg = ROUTES[name]
     saved = torch.load(out_dir / name / "motion_net.pt")
-    net = MotionNet(
-        18,
-        width=cfg.width,
-        motion_scale=cfg.motion_scale,
-        field_scaling=cfg.field_scaling,
-        field_stride=cfg.field_stride,
-    )
+    net = build_net(cfg)
     net.load_state_dict(saved["state_dict"])
     res = {
         "route": name,

@@ -88,17 +88,23 @@ def make_image(
     ).to(device)
 
 
-def load_recipe(name: str) -> ModuleType:
-    """The recipe script ``recipes/<name>.py`` as a module (loaded once per test session)."""
-    module_name = f"_test_recipe_{name}"
+def load_script(relative: str) -> ModuleType:
+    """The repository's script at ``relative`` (e.g. ``"benchmarks/motion_rung.py"``) as a
+    module, loaded once per test session."""
+    module_name = "_test_script_" + relative.replace("/", "_").removesuffix(".py")
     if module_name not in sys.modules:
-        path = Path(__file__).resolve().parents[1] / "recipes" / f"{name}.py"
+        path = Path(__file__).resolve().parents[1] / relative
         spec = importlib.util.spec_from_file_location(module_name, path)
         assert spec is not None and spec.loader is not None
         module = importlib.util.module_from_spec(spec)
         sys.modules[module_name] = module
         spec.loader.exec_module(module)
     return sys.modules[module_name]
+
+
+def load_recipe(name: str) -> ModuleType:
+    """The recipe script ``recipes/<name>.py`` as a module (loaded once per test session)."""
+    return load_script(f"recipes/{name}.py")
 
 
 def saved_tensor_bytes(forward: Callable[[], torch.Tensor]) -> int:

@@ -9,17 +9,14 @@ main job's "untrained (same network)".
 
 from __future__ import annotations
 
-import importlib.util
 import json
-import sys
 from pathlib import Path
-from types import ModuleType
 
 import cv2
 import numpy as np
 import pytest
 import torch
-from helpers import load_recipe
+from helpers import load_recipe, load_script
 
 from dyna_geom import DepthPredictor
 from dyna_geom.engine.plots import PALETTE
@@ -32,18 +29,7 @@ ROOT = Path(__file__).resolve().parents[1]
 FRAMES = [0, 1, 2, 3]
 
 
-def _script() -> ModuleType:
-    name = "_make_figures"
-    if name not in sys.modules:
-        spec = importlib.util.spec_from_file_location(name, ROOT / "benchmarks" / "make_figures.py")
-        assert spec is not None and spec.loader is not None
-        module = importlib.util.module_from_spec(spec)
-        sys.modules[name] = module
-        spec.loader.exec_module(module)
-    return sys.modules[name]
-
-
-FIG = _script()
+FIG = load_script("benchmarks/make_figures.py")
 
 
 @pytest.fixture(scope="module")
