@@ -254,8 +254,8 @@ class _Trainee(NamedTuple):
     batch: dict[str, torch.Tensor]
 
     def forward_backward(self) -> None:
-        # a step after the rigid warm-up (task.motion_start_step), when the motion field is on
-        step = int(getattr(self.cfg.task, "motion_start_step", 0))
+        # a step after the rigid warm-up (task.schedule.motion_start_step), when the motion field is on
+        step = int(self.cfg.task.schedule.motion_start_step)
         info = StepInfo(
             epoch=0, step=step, batch_in_epoch=0, steps_per_epoch=1, rank=0, world_size=1
         )

@@ -461,7 +461,7 @@ def _step(t: Any, precision: str, device_type: str) -> torch.Tensor:
     """One optimiser step as the Trainer takes it: forward and loss under the autocast,
     backward and Adam outside it."""
     info = StepInfo(  # after the rigid warm-up, as bench_models' trainees
-        epoch=0, step=int(getattr(t.cfg.task, "motion_start_step", 0)), batch_in_epoch=0,
+        epoch=0, step=int(t.cfg.task.schedule.motion_start_step), batch_in_epoch=0,
         steps_per_epoch=1, rank=0, world_size=1,
     )  # fmt: skip
     t.opt.zero_grad(set_to_none=True)

@@ -94,9 +94,8 @@ def run_config(run_dir: str | Path) -> tuple[DataConfig, EvalConfig]:
     if not path.is_file():
         raise FileNotFoundError(f"{run_dir} is not a run folder: no config.yaml")
     stored = yaml.safe_load(path.read_text(encoding="utf-8"))
-    return from_dict(DataConfig, stored.get("data", {})), from_dict(
-        EvalConfig, stored.get("eval", {})
-    )
+    data = from_dict(DataConfig, stored.get("data", {}), upgrade=True)
+    return data, from_dict(EvalConfig, stored.get("eval", {}), upgrade=True)
 
 
 def median_scaled(pred: torch.Tensor, gt: torch.Tensor, protocol: EvalConfig) -> np.ndarray:

@@ -32,11 +32,14 @@ from dyna_geom.selfsup.configs import (
     LossConfig,
     cpu_alignment,
     cpu_budget,
+    cpu_optim,
+    cpu_schedule,
     cpu_widths,
     smoke_budget,
 )
 from dyna_geom.selfsup.loader import build_task as build_depth_task
-from dyna_geom.selfsup.task import SelfSupervisedDepthTask, TaskConfig
+from dyna_geom.selfsup.task import SelfSupervisedDepthTask
+from dyna_geom.selfsup.task_config import ScheduleConfig, TaskConfig
 
 #: The networks' settings (the recipe's ``cfg.model``): :class:`~dyna_geom.models.DynaDepthNetConfig`.
 ModelConfig = DynaDepthNetConfig
@@ -69,7 +72,7 @@ def paper() -> DynaDepthFormerConfig:
     """The paper's settings (section IV-B) at 192x640, on the synthetic scenes.
 
     Batch 4 per GPU on 4 GPUs = a global batch of 16 (``train.batch_size`` is global; on one
-    GPU use ``train.batch_size=4`` and, by the linear scaling rule, ``task.lr=5e-5``).
+    GPU use ``train.batch_size=4`` and, by the linear scaling rule, ``task.optim.lr=5e-5``).
     """
     return DynaDepthFormerConfig(
         preset="paper",
@@ -150,11 +153,9 @@ def cpu() -> DynaDepthFormerConfig:
         data=data,
         task=TaskConfig(
             refine_iterations=1,
-            lr=5e-4,
-            lr_drop_epoch=5,
-            freeze_pose_epoch=None,
-            motion_start_step=train.max_steps // 5,
-            **cpu_alignment(train.max_steps),
+            optim=cpu_optim(),
+            schedule=cpu_schedule(train.max_steps, motion_start_step=train.max_steps // 5),
+            alignment=cpu_alignment(),
         ),
         train=train,
         eval=ev,
@@ -172,7 +173,7 @@ def smoke() -> DynaDepthFormerConfig:
             encoder_layers=18, num_heads=2, num_points=2, attention_dim=16, ffn_dim=32
         ),
         data=data,
-        task=TaskConfig(refine_iterations=1, freeze_pose_epoch=None),
+        task=TaskConfig(refine_iterations=1, schedule=ScheduleConfig(freeze_pose_epoch=None)),
         train=train,
         eval=ev,
     )

@@ -31,11 +31,14 @@ from dyna_geom.selfsup.configs import (
     LossConfig,
     cpu_alignment,
     cpu_budget,
+    cpu_optim,
+    cpu_schedule,
     cpu_widths,
     smoke_budget,
 )
 from dyna_geom.selfsup.loader import build_task as build_depth_task
-from dyna_geom.selfsup.task import SelfSupervisedDepthTask, TaskConfig
+from dyna_geom.selfsup.task import SelfSupervisedDepthTask
+from dyna_geom.selfsup.task_config import OptimConfig, ScheduleConfig, TaskConfig
 
 
 @dataclass
@@ -85,7 +88,10 @@ def paper() -> Monodepth2Config:
         preset="paper",
         run_dir="runs/monodepth2_paper",
         data=DataConfig(height=192, width=640, test_frame_ids=(0,), train_length=40000),
-        task=_task(lr=1e-4, lr_drop_epoch=15, freeze_pose_epoch=None),
+        task=_task(
+            optim=OptimConfig(lr=1e-4, lr_drop_epoch=15),
+            schedule=ScheduleConfig(freeze_pose_epoch=None),
+        ),
         train=TrainerConfig(
             epochs=20, batch_size=12, ckpt_every_steps=2000, val_every_steps=2000, num_workers=4
         ),
@@ -105,7 +111,9 @@ def cpu() -> Monodepth2Config:
         data=data,
         model=ModelConfig(**cpu_widths()),
         task=_task(
-            lr=5e-4, lr_drop_epoch=5, freeze_pose_epoch=None, **cpu_alignment(train.max_steps)
+            optim=cpu_optim(),
+            schedule=cpu_schedule(train.max_steps),
+            alignment=cpu_alignment(),
         ),
         train=train,
         eval=ev,
@@ -121,7 +129,7 @@ def smoke() -> Monodepth2Config:
         preset="smoke",
         run_dir="runs/monodepth2_smoke",
         data=data,
-        task=_task(freeze_pose_epoch=None),
+        task=_task(schedule=ScheduleConfig(freeze_pose_epoch=None)),
         train=train,
         eval=ev,
     )

@@ -46,6 +46,7 @@ from .config import (
     register_preset,
     to_dict,
     to_yaml,
+    upgrade_dict,
 )
 from .distributed import (
     DistInfo,
@@ -101,6 +102,7 @@ __all__ = [
     "config_fingerprint",
     "from_dict",
     "from_yaml",
+    "upgrade_dict",
     "get_preset",
     "list_presets",
     "register_preset",

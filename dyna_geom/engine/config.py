@@ -15,6 +15,11 @@ Convention:
       ``0,-1``.
     - Every error is a one-line :class:`ConfigError` (a ``ValueError``) naming the key, with
       close matches for an unknown key (``difflib``).
+    - A config class may name the keys it retired: ``MOVED_KEYS`` (a ``ClassVar`` mapping an old
+      field name to its new dotted place, e.g. ``{"lr": "optim.lr"}``) and ``REMOVED_KEYS``
+      (old name -> ``(value that behaves as today, why it went)``). On the command line and in
+      a YAML file an old key is an error naming the new one; :func:`upgrade_dict` moves them
+      in stored configs (checkpoints), so files written before the move still load.
     - Configs are treated as values: :func:`apply_overrides` returns a new object and never
       mutates its input.
     - :func:`config_fingerprint` is the SHA-256 of the canonical YAML of the config, so two
@@ -56,6 +61,7 @@ __all__ = [
     "ConfigError",
     "to_dict",
     "from_dict",
+    "upgrade_dict",
     "to_yaml",
     "from_yaml",
     "dump_yaml",
@@ -196,10 +202,15 @@ def _is_union(annotation: Any) -> bool:
     return origin is Union or origin is types.UnionType
 
 
-def from_dict(cls: type[T], data: Mapping[str, Any], *, _prefix: str = "") -> T:
+def from_dict(
+    cls: type[T], data: Mapping[str, Any], *, upgrade: bool = False, _prefix: str = ""
+) -> T:
     """Build a ``cls`` instance from nested plain data, coercing each value to its annotation.
 
-    Missing keys keep their defaults; unknown keys raise :class:`ConfigError` with suggestions.
+    Missing keys keep their defaults; unknown keys raise :class:`ConfigError` with suggestions,
+    a retired key (``MOVED_KEYS`` / ``REMOVED_KEYS``) one naming where it went. ``upgrade``:
+    ``data`` is a stored config (a checkpoint's, a run folder's), read through
+    :func:`upgrade_dict` first.
 
     Example:
         >>> from dataclasses import dataclass
@@ -215,6 +226,8 @@ def from_dict(cls: type[T], data: Mapping[str, Any], *, _prefix: str = "") -> T:
     if not isinstance(data, Mapping):
         where = _prefix.rstrip(".") or "<root>"
         raise ConfigError(f"config section '{where}' must be a mapping, got {type(data).__name__}")
+    if upgrade:
+        data = upgrade_dict(cls, data, _prefix=_prefix)
     hints = _hints(cls)
     names = {f.name for f in dataclasses.fields(cls) if f.init}
     kwargs: dict[str, Any] = {}
@@ -222,7 +235,8 @@ def from_dict(cls: type[T], data: Mapping[str, Any], *, _prefix: str = "") -> T:
         full = _prefix + str(key)
         if key not in names:
             raise ConfigError(
-                f"unknown config key '{full}'"
+                _retired_message(cls, str(key), _prefix)
+                or f"unknown config key '{full}'"
                 + _suggest(full, [_prefix + n for n in names] + _all_keys(cls, _prefix))
             )
         annotation = hints.get(key, Any)
@@ -232,6 +246,73 @@ def from_dict(cls: type[T], data: Mapping[str, Any], *, _prefix: str = "") -> T:
         else:
             kwargs[key] = _coerce(value, annotation, full)
     return cls(**kwargs)
+
+
+def _retired_message(cls: type, key: str, prefix: str) -> str | None:
+    """The one-line error of a key ``cls`` retired (``MOVED_KEYS`` / ``REMOVED_KEYS``), else
+    ``None``."""
+    moved = getattr(cls, "MOVED_KEYS", {})
+    if key in moved:
+        return f"config key '{prefix}{key}' moved to '{prefix}{moved[key]}'"
+    removed = getattr(cls, "REMOVED_KEYS", {})
+    if key in removed:
+        return f"config key '{prefix}{key}' was removed: {removed[key][1]}"
+    return None
+
+
+def upgrade_dict(cls: type, data: Mapping[str, Any], *, _prefix: str = "") -> dict[str, Any]:
+    """A stored config (plain data, e.g. a checkpoint's) with the keys ``cls`` retired
+    upgraded: each of ``MOVED_KEYS`` put at its new place, each of ``REMOVED_KEYS`` dropped
+    where it holds the value that behaves as today. Nested sections are upgraded by their own
+    classes. Read the result with :func:`from_dict`.
+
+    Args:
+        cls: the config's dataclass type.
+        data: the stored config (not modified).
+
+    Returns:
+        A new nested ``dict``.
+
+    Raises:
+        ConfigError: a removed key set to another value (the stored run used an option that
+            no longer exists), naming it and why it went.
+
+    Example:
+        >>> from dataclasses import dataclass, field
+        >>> @dataclass
+        ... class Optim:
+        ...     lr: float = 1e-3
+        >>> @dataclass
+        ... class Task:
+        ...     optim: Optim = field(default_factory=Optim)
+        >>> Task.MOVED_KEYS = {"lr": "optim.lr"}  # in a module: ClassVar fields
+        >>> Task.REMOVED_KEYS = {"knob": (False, "measured worse")}
+        >>> upgrade_dict(Task, {"lr": 0.1, "knob": False})
+        {'optim': {'lr': 0.1}}
+        >>> from_dict(Task, {"lr": 0.1})
+        Traceback (most recent call last):
+        ...
+        dyna_geom.engine.config.ConfigError: config key 'lr' moved to 'optim.lr'
+    """
+    out = dict(data)
+    for old, new in getattr(cls, "MOVED_KEYS", {}).items():
+        if old in out:
+            *sections, leaf = new.split(".")
+            place = out
+            for section in sections:
+                inner = dict(place.get(section) or {})
+                place[section] = inner
+                place = inner
+            place.setdefault(leaf, out.pop(old))
+    for old, (same, why) in getattr(cls, "REMOVED_KEYS", {}).items():
+        if old in out and out.pop(old) != same:
+            raise ConfigError(f"the stored config sets '{_prefix}{old}', which was removed: {why}")
+    hints = _hints(cls)
+    for f in dataclasses.fields(cls):
+        sub = _dataclass_type(hints.get(f.name))
+        if sub is not None and isinstance(out.get(f.name), Mapping):
+            out[f.name] = upgrade_dict(sub, out[f.name], _prefix=f"{_prefix}{f.name}.")
+    return out
 
 
 # --------------------------------------------------------------------------- coercion
@@ -488,7 +569,11 @@ def _set_path(obj: Any, parts: list[str], text: str, full: str, root: Any) -> An
     name = parts[0]
     names = [f.name for f in dataclasses.fields(obj)]
     if name not in names:
-        raise ConfigError(f"unknown config key '{full}'" + _suggest(full, _all_keys(type(root))))
+        prefix = full[: len(full) - len(".".join(parts))]
+        raise ConfigError(
+            _retired_message(type(obj), name, prefix)
+            or f"unknown config key '{full}'" + _suggest(full, _all_keys(type(root)))
+        )
     annotation = _hints(type(obj)).get(name, Any)
     current = getattr(obj, name)
     if len(parts) == 1:

@@ -14,6 +14,7 @@ The task protocol (:class:`TrainingTask`; the optional hooks are looked up with 
         def configure_optimizers(self, cfg: TrainerConfig) -> tuple[Optimizer, LRScheduler | None]:
             ...
         # optional
+        def on_train_start(self, step: int) -> None: ...           # steps done (resume: > 0)
         def on_epoch_start(self, epoch: int) -> None: ...          # e.g. freeze pose after 15
         def validation_step(self, batch) -> dict[str, float]: ...  # batch means; averaged by items
         def evaluate(self, dataset) -> dict[str, float]: ...        # whole-dataset metrics, rank 0
@@ -110,7 +111,7 @@ from .checkpoint import (
     restore_rng_state,
     save_checkpoint,
 )
-from .config import config_diff, config_fingerprint, to_dict, to_yaml
+from .config import config_diff, config_fingerprint, to_dict, to_yaml, upgrade_dict
 from .distributed import (
     DistInfo,
     all_gather_object,
@@ -763,7 +764,10 @@ class Trainer:
     def _check_same_config(self, path: pathlib.Path, state: Mapping[str, Any]) -> None:
         if state.get("meta", {}).get("config_fingerprint") == self.fingerprint:
             return
-        stored = self._with_trainer_defaults(state.get("config") or {})
+        stored = dict(state.get("config") or {})
+        if stored and dataclasses.is_dataclass(self.config) and not isinstance(self.config, type):
+            stored = upgrade_dict(type(self.config), stored)  # keys moved since it was written
+        stored = self._with_trainer_defaults(stored)
         if stored:
             diff = [
                 line
@@ -1010,6 +1014,8 @@ class Trainer:
         else:
             self._state = TrainState()
             seed_everything(cfg.seed + self.dist.rank)
+        if hasattr(self.task, "on_train_start"):  # before any step, validation or picture
+            self.task.on_train_start(self._state.step)
         if self.is_main:
             self.run_dir.mkdir(parents=True, exist_ok=True)
             if dataclasses.is_dataclass(self.config) and not isinstance(self.config, type):

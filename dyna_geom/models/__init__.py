@@ -10,7 +10,7 @@ Layers point one way: this package imports the layers (:mod:`dyna_geom.nn`,
 :mod:`dyna_geom.geometry`); the application (:mod:`dyna_geom.selfsup`) imports it.
 """
 
-from dyna_geom.models.config import DepthModelConfig, init_disparity
+from dyna_geom.models.config import DepthModelConfig
 from dyna_geom.models.dyna_depthformer import DynaDepthNet, DynaDepthNetConfig
 from dyna_geom.models.protocol import DepthNet, DepthNetOutput
 from dyna_geom.models.single_frame import SingleFrameDepthNet
@@ -19,7 +19,6 @@ __all__ = [
     "DepthNet",
     "DepthNetOutput",
     "DepthModelConfig",
-    "init_disparity",
     "DynaDepthNet",
     "DynaDepthNetConfig",
     "SingleFrameDepthNet",

@@ -3,11 +3,9 @@
 from __future__ import annotations
 
 from dataclasses import dataclass
-from typing import Literal
+from typing import Any, ClassVar, Literal
 
-from dyna_geom.nn import depth_to_sigmoid
-
-__all__ = ["DepthModelConfig", "init_disparity"]
+__all__ = ["DepthModelConfig"]
 
 
 @dataclass
@@ -27,15 +25,8 @@ class DepthModelConfig:
         pose_width: base width of the pair encoder (torchvision: 64).
         pose_scale: output scale of the pose head (Monodepth2: 0.01, tuned for
             ImageNet-initialised encoders).
-        pose_translation_scale: output scale of the pose head's translation (``None``: as
-            ``pose_scale``; see :class:`~dyna_geom.nn.PoseHead`).
         pose_init_translation: initial pose-head translation, a forward-motion prior for
             training from scratch (Monodepth2: zero).
-        init_depth: the depth the untrained depth network starts around (``None``: the sigmoid
-            midpoint, about ``2 * min_depth``). With ``pose_init_translation`` it sets the
-            scale the self-supervised depth starts at: keep their ratio near the scene's
-            (motion per frame / typical depth) and their size such that the scene's near and
-            far depths fit inside ``[min_depth, max_depth]``.
         decoder_channels: HR-Depth decoder channels per level (HR-Depth: 16 .. 256).
         checkpoint_encoder: gradient-checkpoint the depth encoder's residual blocks
             (:class:`~dyna_geom.nn.ResNetEncoder` ``checkpoint_blocks``), and
@@ -50,6 +41,20 @@ class DepthModelConfig:
             :class:`~dyna_geom.nn.MotionNet` ``field_scaling``).
     """
 
+    #: Options removed after their study measured them worse (docs/results.md keeps the rows).
+    REMOVED_KEYS: ClassVar[dict[str, tuple[Any, str]]] = {
+        "pose_translation_scale": (
+            None,
+            "a knob for experiments that measured no better (docs/results.md); "
+            "dyna_geom.nn.PoseHead(translation_scale=...) remains",
+        ),
+        "init_depth": (
+            None,
+            "one run, not adopted (docs/results.md); "
+            "HRDepthDecoder(init_disp=...) and CoarseDepthHead(init_depth=...) remain",
+        ),
+    }
+
     encoder_layers: int = 18
     encoder_weights: str | None = None
     encoder_width: int = 64
@@ -57,33 +62,9 @@ class DepthModelConfig:
     pose_weights: str | None = None
     pose_width: int = 64
     pose_scale: float = 0.01
-    pose_translation_scale: float | None = None
     pose_init_translation: tuple[float, float, float] = (0.0, 0.0, 0.0)
-    init_depth: float | None = None
     decoder_channels: tuple[int, int, int, int, int] = (16, 32, 64, 128, 256)
     checkpoint_encoder: bool = False
     checkpoint_refinement: bool = False
     motion_scale: float = 0.01
     motion_field_scaling: Literal["metric", "depth"] = "metric"
-
-
-def init_disparity(m: DepthModelConfig, min_depth: float, max_depth: float) -> float | None:
-    """The sigmoid output a decoder starts at for ``m.init_depth`` (``None``: the default
-    initialisation, about ``2 * min_depth``).
-
-    Args:
-        m: the model settings.
-        min_depth, max_depth: the range of :func:`~dyna_geom.nn.disp_to_depth`.
-
-    Returns:
-        ``init_disp`` of :class:`~dyna_geom.nn.HRDepthDecoder`, or ``None``.
-
-    Example:
-        >>> init_disparity(DepthModelConfig(), 0.1, 100.0) is None
-        True
-        >>> round(init_disparity(DepthModelConfig(init_depth=10.0), 0.1, 100.0), 4)
-        0.009
-    """
-    if m.init_depth is None:
-        return None
-    return depth_to_sigmoid(m.init_depth, min_depth, max_depth)

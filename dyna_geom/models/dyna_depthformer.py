@@ -8,7 +8,7 @@ import torch
 from torch import nn
 
 from dyna_geom.geometry import scale_intrinsics
-from dyna_geom.models.config import DepthModelConfig, init_disparity
+from dyna_geom.models.config import DepthModelConfig
 from dyna_geom.models.protocol import DepthNetOutput
 from dyna_geom.nn import (
     CoarseDepthHead,
@@ -80,8 +80,8 @@ class DynaDepthNet(nn.Module):
 
     Args:
         m: the model settings (:class:`DynaDepthNetConfig`).
-        min_depth, max_depth: the range of :func:`~dyna_geom.nn.disp_to_depth` (coarse head,
-            ``init_depth``).
+        min_depth, max_depth: the range of :func:`~dyna_geom.nn.disp_to_depth` (the coarse
+            head's).
 
     Shape:
         - image_tgt, images_src[i]: ``(B, 3, H, W)``, ``H`` and ``W`` multiples of 32.
@@ -125,9 +125,7 @@ class DynaDepthNet(nn.Module):
                 nn.init.zeros_(p)
         ffn = m.ffn_dim or 4 * m.attention_dim
         if m.cross_attention:
-            self.coarse = CoarseDepthHead(
-                c, min_depth=min_depth, max_depth=max_depth, init_depth=m.init_depth
-            )
+            self.coarse = CoarseDepthHead(c, min_depth=min_depth, max_depth=max_depth)
             self.cross = TemporalCrossAttention(
                 m.attention_dim,
                 m.num_heads,
@@ -139,8 +137,7 @@ class DynaDepthNet(nn.Module):
             self.refine = DeformableSelfAttention(
                 m.attention_dim, m.num_heads, m.num_points, ffn_dim=ffn
             )
-        init_disp = init_disparity(m, min_depth, max_depth)
-        self.decoder = HRDepthDecoder(channels, num_ch_dec=m.decoder_channels, init_disp=init_disp)
+        self.decoder = HRDepthDecoder(channels, num_ch_dec=m.decoder_channels)
 
     def forward(
         self,

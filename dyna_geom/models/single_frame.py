@@ -5,7 +5,7 @@ from __future__ import annotations
 import torch
 from torch import nn
 
-from dyna_geom.models.config import DepthModelConfig, init_disparity
+from dyna_geom.models.config import DepthModelConfig
 from dyna_geom.models.protocol import DepthNetOutput
 from dyna_geom.nn import HRDepthDecoder, ResNetEncoder
 
@@ -18,9 +18,10 @@ class SingleFrameDepthNet(nn.Module):
     are ignored).
 
     Args:
-        m: the model settings (``encoder_*``, ``decoder_channels``, ``init_depth``,
-            ``checkpoint_encoder``).
-        min_depth, max_depth: the range of :func:`~dyna_geom.nn.disp_to_depth` (``init_depth``).
+        m: the model settings (``encoder_*``, ``decoder_channels``, ``checkpoint_encoder``).
+        min_depth, max_depth: the depth range of the recipes' network factory
+            (:data:`~dyna_geom.selfsup.loader.DepthNetFactory`); the sigmoid output does not
+            depend on it.
 
     Shape:
         - image_tgt: ``(B, 3, H, W)``, ``H`` and ``W`` multiples of 32.
@@ -40,17 +41,14 @@ class SingleFrameDepthNet(nn.Module):
         self, m: DepthModelConfig, min_depth: float = 0.1, max_depth: float = 100.0
     ) -> None:
         super().__init__()
+        del min_depth, max_depth  # the factory's signature; the sigmoid needs no range
         self.encoder = ResNetEncoder(
             m.encoder_layers,
             weights=m.encoder_weights,
             width=m.encoder_width,
             checkpoint_blocks=m.checkpoint_encoder,
         )
-        self.decoder = HRDepthDecoder(
-            self.encoder.num_channels,
-            num_ch_dec=m.decoder_channels,
-            init_disp=init_disparity(m, min_depth, max_depth),
-        )
+        self.decoder = HRDepthDecoder(self.encoder.num_channels, num_ch_dec=m.decoder_channels)
 
     def forward(
         self,

@@ -4,7 +4,9 @@ A recipe (``recipes/dyna_depthformer.py``, ``recipes/monodepth2.py``) names its 
 presets and its depth network (from :mod:`dyna_geom.models`); everything else comes from here:
 
 - :mod:`.task`        :class:`SelfSupervisedDepthTask` (poses, depth, motion field, objective),
-  the task the engine's :class:`~dyna_geom.engine.Trainer` trains, and its :class:`TaskConfig`
+  the task the engine's :class:`~dyna_geom.engine.Trainer` trains
+- :mod:`.task_config` :class:`TaskConfig` and its groups :class:`OptimConfig`,
+  :class:`ScheduleConfig`, :class:`AlignmentConfig`
 - :mod:`.schedule`    :func:`schedule_at`: what a step does (motion field, rotation-only
   alignment), a pure function of the step and the :class:`TaskConfig`
 - :mod:`.configs`     the shared settings: :class:`DataConfig`, :class:`LossConfig`,
@@ -33,6 +35,8 @@ from dyna_geom.selfsup.configs import (
     LossConfig,
     cpu_alignment,
     cpu_budget,
+    cpu_optim,
+    cpu_schedule,
     cpu_widths,
     smoke_budget,
 )
@@ -45,11 +49,15 @@ from dyna_geom.selfsup.evaluation import (
 )
 from dyna_geom.selfsup.loader import RecipeSpec, build_task, load_task, resolve_model_file
 from dyna_geom.selfsup.schedule import Schedule, schedule_at
-from dyna_geom.selfsup.task import SelfSupervisedDepthTask, TaskConfig, split_frames
+from dyna_geom.selfsup.task import SelfSupervisedDepthTask, split_frames
+from dyna_geom.selfsup.task_config import AlignmentConfig, OptimConfig, ScheduleConfig, TaskConfig
 
 __all__ = [
     "SelfSupervisedDepthTask",
     "TaskConfig",
+    "OptimConfig",
+    "ScheduleConfig",
+    "AlignmentConfig",
     "split_frames",
     "Schedule",
     "schedule_at",
@@ -58,6 +66,8 @@ __all__ = [
     "EvalConfig",
     "cpu_alignment",
     "cpu_budget",
+    "cpu_optim",
+    "cpu_schedule",
     "cpu_widths",
     "smoke_budget",
     "build_dataset",

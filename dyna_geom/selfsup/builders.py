@@ -9,7 +9,6 @@ from typing import Any, Literal
 from torch.utils.data import Dataset
 
 from dyna_geom.data import CityscapesSequences, KITTIRaw, SyntheticScenes
-from dyna_geom.data.transforms import RandomWidthCrop
 from dyna_geom.metrics import DepthEvaluator
 from dyna_geom.nn import MotionNet
 from dyna_geom.objective import SelfSupervisedObjective
@@ -40,16 +39,8 @@ def build_evaluator(cfg: EvalConfig) -> DepthEvaluator:
 
 
 def build_dataset(data: DataConfig, split: Literal["train", "val", "test"]) -> Dataset[Any]:
-    """The dataset of ``split`` with the frames of that split (test: ``test_frame_ids``); the
-    training split cropped to ``data.train_crop_width`` columns if set."""
+    """The dataset of ``split`` with the frames of that split (test: ``test_frame_ids``)."""
     data.check_paths()
-    dataset = _split_dataset(data, split)
-    if split == "train" and data.train_crop_width is not None:
-        return RandomWidthCrop(dataset, data.train_crop_width)
-    return dataset
-
-
-def _split_dataset(data: DataConfig, split: Literal["train", "val", "test"]) -> Dataset[Any]:
     frame_ids = data.test_frame_ids if split == "test" else data.frame_ids
     augment = data.augment and split == "train"
     if data.dataset == "synthetic":
@@ -130,7 +121,6 @@ def build_motion_net(m: DepthModelConfig) -> MotionNet:
         width=m.pose_width,
         pose_scale=m.pose_scale,
         init_translation=m.pose_init_translation,
-        translation_scale=m.pose_translation_scale,
         motion_scale=m.motion_scale,
         field_scaling=m.motion_field_scaling,
         checkpoint_refinement=m.checkpoint_refinement,

@@ -11,11 +11,12 @@ from __future__ import annotations
 import inspect
 from dataclasses import dataclass, fields
 from pathlib import Path
-from typing import Any, Literal
+from typing import Any, ClassVar, Literal
 
 from dyna_geom.engine.trainer import TrainerConfig
 from dyna_geom.models.config import DepthModelConfig
 from dyna_geom.objective import LossWeights, SelfSupervisedObjective
+from dyna_geom.selfsup.task_config import AlignmentConfig, OptimConfig, ScheduleConfig
 
 __all__ = [
     "DataConfig",
@@ -24,6 +25,8 @@ __all__ = [
     "EvalConfig",
     "cpu_budget",
     "cpu_widths",
+    "cpu_optim",
+    "cpu_schedule",
     "cpu_alignment",
     "smoke_budget",
 ]
@@ -47,11 +50,16 @@ class DataConfig:
         cache: keep rendered synthetic items in memory.
         gt: KITTI ground truth for evaluation: ``"velodyne"`` (eigen) or ``"improved"``
             (eigen_benchmark).
-        train_crop_width: train on crops of this many columns (a multiple of 32, at most
-            ``width``) at a random position of each ``height x width`` training item
-            (:class:`~dyna_geom.data.transforms.RandomWidthCrop`; ``K`` follows); validation
-            and test keep the whole frame. ``None``: no crop.
     """
+
+    #: Options removed after their study measured them worse (docs/results.md keeps the rows).
+    REMOVED_KEYS: ClassVar[dict[str, tuple[Any, str]]] = {
+        "train_crop_width": (
+            None,
+            "training crops were not adopted (1.7-1.8x faster, not better, docs/results.md); "
+            "dyna_geom.data.transforms.RandomWidthCrop remains for your own loaders",
+        ),
+    }
 
     dataset: Literal["synthetic", "kitti", "cityscapes"] = "synthetic"
     root: str | None = None
@@ -69,15 +77,8 @@ class DataConfig:
     augment: bool = True
     cache: bool = True
     gt: Literal["velodyne", "improved"] = "velodyne"
-    train_crop_width: int | None = None
 
     def __post_init__(self) -> None:
-        crop = self.train_crop_width
-        if crop is not None and (crop <= 0 or crop % 32 or crop > self.width):
-            raise ValueError(
-                f"data.train_crop_width must be a positive multiple of 32 and at most "
-                f"data.width={self.width}, got {crop}"
-            )
         if self.height % 32 or self.width % 32 or self.height <= 0 or self.width <= 0:
             raise ValueError(
                 f"data.height and data.width must be positive multiples of 32, got "
@@ -207,18 +208,31 @@ def cpu_widths() -> dict[str, Any]:
     }
 
 
-def cpu_alignment(max_steps: int) -> dict[str, Any]:
-    """The photometric pose-alignment settings of both recipes' ``cpu`` presets (task fields,
-    see :class:`~dyna_geom.selfsup.task.TaskConfig`): every training step refines the
-    pose network's pose by :func:`~dyna_geom.alignment.align_pose` on the current depth, the
-    rotation only for the first fifth of the steps, then the rotation and the speed along the
-    network's direction; test time refines it too. See docs/alignment.md."""
-    return {
-        "pose_alignment": True,
-        "test_alignment": True,
-        "alignment_translation": "speed",
-        "alignment_rotation_steps": max_steps // 5,
-    }
+def cpu_optim() -> OptimConfig:
+    """The optimiser of both recipes' ``cpu`` presets (``task.optim``): Adam at 5e-4, dropped
+    x0.1 for the sixth epoch (the paper's 15-of-25 drop in miniature)."""
+    return OptimConfig(lr=5e-4, lr_drop_epoch=5)
+
+
+def cpu_schedule(max_steps: int, motion_start_step: int = 0) -> ScheduleConfig:
+    """The schedule of both recipes' ``cpu`` presets (``task.schedule``): the pose alignment
+    refines the rotation only for the first fifth of the ``max_steps``, the pose network is
+    never frozen, and the motion field (where there is one) joins at ``motion_start_step``."""
+    return ScheduleConfig(
+        motion_start_step=motion_start_step,
+        rotation_only_steps=max_steps // 5,
+        freeze_pose_epoch=None,
+    )
+
+
+def cpu_alignment() -> AlignmentConfig:
+    """The photometric pose alignment of both recipes' ``cpu`` presets (``task.alignment``,
+    see :class:`~dyna_geom.selfsup.task_config.AlignmentConfig`): every training step refines
+    the pose network's pose by :func:`~dyna_geom.alignment.align_pose` on the current depth,
+    the rotation and the speed along the network's direction (``"speed"``; the rotation only
+    during :func:`cpu_schedule`'s first phase); test time refines it too. See
+    docs/alignment.md."""
+    return AlignmentConfig(train=True, test=True, translation="speed")
 
 
 def smoke_budget() -> tuple[DataConfig, TrainerConfig, EvalConfig]:

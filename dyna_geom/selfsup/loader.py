@@ -112,7 +112,8 @@ def load_task(
         raise ValueError(str(err)) from None
     if not isinstance(state, dict) or "model" not in state or "config" not in state:
         raise ValueError(f"checkpoint {path} is not a {spec.name} model file (no 'model'/'config')")
-    cfg: Any = apply_overrides(from_dict(spec.config_cls, state["config"]), list(overrides))
+    stored: Any = from_dict(spec.config_cls, state["config"], upgrade=True)  # older keys too
+    cfg: Any = apply_overrides(stored, list(overrides))
     task = spec.build_task(cfg)
     load_weights(task, state, str(path), spec.name)
     return task, cfg

@@ -1,5 +1,5 @@
 """The depth task's pose path: photometric alignment of the pose network's poses, the scale
-gauge, the direction gradient and the distillation loss that teaches the pose network the
+gauge and the distillation loss that teaches the pose network the
 refined pose (docs/alignment.md, "In training").
 
 :func:`training_poses` is what one training step does with the network's poses; the other
@@ -15,7 +15,7 @@ import torch
 from dyna_geom.alignment import align_pose
 from dyna_geom.warping import reproject
 
-__all__ = ["align_sources", "attach_unrefined", "keep_scale", "pose_distillation", "training_poses"]
+__all__ = ["align_sources", "keep_scale", "pose_distillation", "training_poses"]
 
 
 def align_sources(
@@ -65,23 +65,6 @@ def align_sources(
     return list(refined.split(B))
 
 
-def attach_unrefined(
-    refined: torch.Tensor, network: torch.Tensor, translation: str
-) -> torch.Tensor:
-    """``refined`` ``(B, 4, 4)`` with the translation's parts that an alignment in mode
-    ``translation`` kept taken from ``network`` with its gradient: the direction
-    (``"speed"``: ``|t_refined| * t_net / |t_net|``) or the whole translation
-    (``"none"``); ``"full"`` returns ``refined``."""
-    if translation == "full":
-        return refined
-    t_net = network[:, :3, 3:]
-    if translation == "speed":
-        length = refined[:, :3, 3:].detach().norm(dim=1, keepdim=True)
-        t_net = t_net / t_net.norm(dim=1, keepdim=True).clamp(min=1e-12) * length
-    top = torch.cat((refined[:, :3, :3].detach(), t_net), 2)
-    return torch.cat((top, refined[:, 3:].detach()), 1)
-
-
 def keep_scale(
     refined: Sequence[torch.Tensor], reference: Sequence[torch.Tensor]
 ) -> list[torch.Tensor]:
@@ -127,12 +110,10 @@ def training_poses(
     iterations: tuple[int, ...],
     huber_delta: float,
     hypotheses: tuple[float, ...] = (),
-    direction_grad: bool = False,
     keep_network_scale: bool = True,
 ) -> tuple[list[torch.Tensor], torch.Tensor]:
-    """One training step's pose path: align the network's poses on the current depth, attach
-    the unrefined parts with their gradient (``direction_grad``), fix the scale gauge
-    (``keep_network_scale``), and the distillation loss toward the result.
+    """One training step's pose path: align the network's poses on the current depth (detached),
+    fix the scale gauge (``keep_network_scale``), and the distillation loss toward the result.
 
     Returns:
         ``(src_T_tgt, distillation)``: the poses the photometric loss uses, and the scalar
@@ -142,10 +123,6 @@ def training_poses(
         image_tgt, images_src, depth_tgt, K, network_poses, iterations, huber_delta,
         translation, hypotheses,
     )  # fmt: skip
-    if direction_grad:
-        refined = [
-            attach_unrefined(T, T_net, translation) for T, T_net in zip(refined, network_poses)
-        ]
     if keep_network_scale:
         refined = keep_scale(refined, network_poses)
     return refined, pose_distillation(depth_tgt, K, network_poses, refined)

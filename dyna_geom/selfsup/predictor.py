@@ -74,8 +74,8 @@ def _model_config(model: Mapping[str, Any]) -> tuple[Any, Any]:
     """The depth network class and its config of a stored ``model`` section: the attention's
     fields mark Dyna-DepthFormer's."""
     if "cross_attention" in model:
-        return DynaDepthNet, from_dict(DynaDepthNetConfig, model)
-    return SingleFrameDepthNet, from_dict(DepthModelConfig, model)
+        return DynaDepthNet, from_dict(DynaDepthNetConfig, model, upgrade=True)
+    return SingleFrameDepthNet, from_dict(DepthModelConfig, model, upgrade=True)
 
 
 def _task_of(
@@ -89,10 +89,10 @@ def _task_of(
     net, model = _model_config(stored.get("model", {}))
     cfg = SimpleNamespace(
         model=model,
-        data=from_dict(DataConfig, stored.get("data", {})),
-        task=from_dict(TaskConfig, stored.get("task", {})),
-        loss=from_dict(LossConfig, stored.get("loss", {})),
-        eval=from_dict(EvalConfig, stored.get("eval", {})),
+        data=from_dict(DataConfig, stored.get("data", {}), upgrade=True),
+        task=from_dict(TaskConfig, stored.get("task", {}), upgrade=True),
+        loss=from_dict(LossConfig, stored.get("loss", {}), upgrade=True),
+        eval=from_dict(EvalConfig, stored.get("eval", {}), upgrade=True),
     )
     if untrained:
         seed_everything(int(stored.get("train", {}).get("seed", 0)))

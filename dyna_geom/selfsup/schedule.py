@@ -7,9 +7,9 @@ ask it, with the number of steps the task has completed
 earlier call left behind.
 
 Example:
-    >>> from dyna_geom.selfsup import TaskConfig
-    >>> cfg = TaskConfig(motion_start_step=300, alignment_rotation_steps=300,
-    ...                  alignment_translation="speed")
+    >>> from dyna_geom.selfsup import AlignmentConfig, ScheduleConfig, TaskConfig
+    >>> cfg = TaskConfig(schedule=ScheduleConfig(motion_start_step=300, rotation_only_steps=300),
+    ...                  alignment=AlignmentConfig(translation="speed"))
     >>> schedule_at(0, cfg)
     Schedule(motion_active=False, align_rotation_only=True, alignment_translation='none')
     >>> schedule_at(300, cfg)
@@ -21,16 +21,22 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal, Protocol
 
+from dyna_geom.selfsup.task_config import AlignmentConfig, ScheduleConfig
+
 __all__ = ["Schedule", "ScheduleSettings", "schedule_at"]
 
 
 class ScheduleSettings(Protocol):
-    """The settings :func:`schedule_at` reads (a :class:`~dyna_geom.selfsup.TaskConfig`)."""
+    """The settings :func:`schedule_at` reads (a :class:`~dyna_geom.selfsup.TaskConfig`):
+    ``use_motion``, ``schedule.motion_start_step``, ``schedule.rotation_only_steps`` and
+    ``alignment.translation``."""
 
-    use_motion: bool
-    motion_start_step: int
-    alignment_rotation_steps: int
-    alignment_translation: Literal["full", "speed", "none"]
+    @property
+    def use_motion(self) -> bool: ...
+    @property
+    def schedule(self) -> ScheduleConfig: ...
+    @property
+    def alignment(self) -> AlignmentConfig: ...
 
 
 @dataclass(frozen=True)
@@ -39,11 +45,11 @@ class Schedule:
 
     Attributes:
         motion_active: the motion field refines the warps (``use_motion`` and the step has
-            reached ``motion_start_step``).
+            reached ``schedule.motion_start_step``).
         align_rotation_only: the pose alignment refines the rotation only (the step is before
-            ``alignment_rotation_steps``).
+            ``schedule.rotation_only_steps``).
         alignment_translation: the alignment's translation mode at this step, in training and at
-            test time: ``"none"`` while ``align_rotation_only``, else ``alignment_translation``.
+            test time: ``"none"`` while ``align_rotation_only``, else ``alignment.translation``.
     """
 
     motion_active: bool
@@ -67,9 +73,9 @@ def schedule_at(step: int, cfg: ScheduleSettings) -> Schedule:
     """
     if step < 0:
         raise ValueError(f"step must be >= 0, got {step}")
-    rotation_only = step < cfg.alignment_rotation_steps
+    rotation_only = step < cfg.schedule.rotation_only_steps
     return Schedule(
-        motion_active=cfg.use_motion and step >= cfg.motion_start_step,
+        motion_active=cfg.use_motion and step >= cfg.schedule.motion_start_step,
         align_rotation_only=rotation_only,
-        alignment_translation="none" if rotation_only else cfg.alignment_translation,
+        alignment_translation="none" if rotation_only else cfg.alignment.translation,
     )

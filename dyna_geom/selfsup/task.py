@@ -34,8 +34,7 @@ from __future__ import annotations
 
 import functools
 from collections.abc import Callable, Mapping, Sequence
-from dataclasses import dataclass
-from typing import Any, Literal
+from typing import Any
 
 import numpy as np
 import torch
@@ -62,116 +61,9 @@ from dyna_geom.selfsup import pose
 from dyna_geom.selfsup.builders import build_evaluator
 from dyna_geom.selfsup.configs import EvalConfig
 from dyna_geom.selfsup.schedule import Schedule, schedule_at
+from dyna_geom.selfsup.task_config import TaskConfig
 
 __all__ = ["TaskConfig", "SelfSupervisedDepthTask", "split_frames"]
-
-
-@dataclass
-class TaskConfig:
-    """Settings of the task (a recipe nests it as ``cfg.task``); defaults are the paper's.
-
-    Attributes:
-        min_depth, max_depth: range of the depth decoder's ``disp_to_depth`` (Monodepth2).
-        use_motion: predict the residual motion field (paper section III-C; ablation
-            "Motion").
-        refine_iterations: the paper's iterative refinement ``n`` (6); ``1`` = a single
-            motion-head pass (Table IV's "Motion" without "Refine"); ``0`` = no motion-head
-            pass at all (rigid warps, the same as ``use_motion=False``).
-        lr: Adam learning rate (2e-4).
-        betas: Adam betas (0.9, 0.999).
-        lr_drop_epoch: the epoch at which the learning rate drops (15).
-        lr_drop_factor: the factor of that drop (0.1: 2e-4 -> 2e-5).
-        freeze_pose_epoch: freeze the pose network from this epoch on (15); ``None``: never.
-        weight_decay: Adam weight decay (0).
-        motion_start_step: train rigid-only (no motion field) for this many steps first
-            (0 = the paper: motion from the start). A staged schedule keeps the motion field
-            from explaining the static world before the depth has any structure.
-        pose_source: ``"network"`` (self-supervised), or ``"ground_truth"``: the batch's true
-            ``"pose"`` replaces the pose network (a rung of the sanity ladder).
-        supervision: ``"self"`` (the photometric objective) or ``"depth"``: the same network
-            trained on the true depth with :func:`~dyna_geom.losses.silog_loss` over its
-            scales (the ladder's ceiling).
-        pose_alignment: refine the pose network's output at every training step with
-            :func:`~dyna_geom.alignment.align_pose` on the current (detached) depth; the
-            photometric loss and the motion field use the refined pose, and the pose network
-            learns toward it (``pose_distillation``). See docs/training.md.
-        test_alignment: also refine the pose at test time (``test_pose``, ``forward``); a
-            multi-frame depth network then runs again with the refined pose.
-        alignment_iterations: Levenberg-Marquardt iterations per pyramid level, coarsest
-            first (its length is the number of levels).
-        alignment_huber: the Huber threshold of the alignment's photometric residual.
-        alignment_translation: what the alignment may change of the translation (see
-            :func:`~dyna_geom.alignment.align_pose`): ``"full"``, ``"speed"`` (its length
-            along the network's direction) or ``"none"``.
-        alignment_rotation_steps: for this many first steps the training alignment refines
-            the rotation only (the translation stays the network's), while the depth is too
-            crude to tell the translation.
-        alignment_keep_scale: rescale the refined translations of a training batch so that
-            their median norm is the pose network's (the relative speeds stay the alignment's):
-            this fixes the global scale, which the photometric loss cannot see once the pose
-            follows the depth.
-        alignment_hypotheses: factors of the network's translation length from which the
-            alignment's coarsest level starts, the best kept per item (``translation_hypotheses``
-            of :func:`~dyna_geom.alignment.align_pose`); empty: the network's pose only.
-        alignment_direction_grad: what the training alignment does not refine stays the pose
-            network's, with its gradient: in ``"speed"`` mode the translation's direction, in
-            ``"none"`` mode the whole translation (detached otherwise), so the photometric loss
-            trains it as in Monodepth2 while the refined rotation and speed come from the
-            solver. Off: the network's pose learns only by ``pose_distillation``.
-        pose_distillation: weight of the distillation term: the mean distance in pixels
-            between the target pixels reprojected with the network's pose and with the refined
-            pose (on the detached depth; only the pose network gets its gradient).
-    """
-
-    min_depth: float = 0.1
-    max_depth: float = 100.0
-    use_motion: bool = True
-    refine_iterations: int = 6
-    lr: float = 2e-4
-    betas: tuple[float, float] = (0.9, 0.999)
-    lr_drop_epoch: int = 15
-    lr_drop_factor: float = 0.1
-    freeze_pose_epoch: int | None = 15
-    weight_decay: float = 0.0
-    motion_start_step: int = 0
-    pose_source: Literal["network", "ground_truth"] = "network"
-    supervision: Literal["self", "depth"] = "self"
-    pose_alignment: bool = False
-    test_alignment: bool = False
-    alignment_iterations: tuple[int, ...] = (10, 10, 5)
-    alignment_huber: float = 0.01
-    alignment_translation: Literal["full", "speed", "none"] = "full"
-    alignment_rotation_steps: int = 0
-    alignment_keep_scale: bool = True
-    alignment_hypotheses: tuple[float, ...] = ()
-    alignment_direction_grad: bool = False
-    pose_distillation: float = 0.01
-
-    def __post_init__(self) -> None:
-        if not 0 < self.min_depth < self.max_depth:
-            raise ValueError(
-                f"task.min_depth and task.max_depth must satisfy 0 < min < max, got "
-                f"{self.min_depth} and {self.max_depth}"
-            )
-        if self.refine_iterations < 0:
-            raise ValueError(f"task.refine_iterations must be >= 0, got {self.refine_iterations}")
-        if self.lr <= 0:
-            raise ValueError(f"task.lr must be > 0, got {self.lr}")
-        iters = tuple(self.alignment_iterations)
-        if not iters or min(iters) < 0:
-            raise ValueError(
-                f"task.alignment_iterations must be a non-empty list of counts >= 0, got {iters}"
-            )
-        self.alignment_iterations = iters
-        hyp = tuple(float(f) for f in self.alignment_hypotheses)
-        if not all(f > 0 and f < float("inf") for f in hyp):
-            raise ValueError(f"task.alignment_hypotheses must be factors > 0, got {hyp}")
-        self.alignment_hypotheses = hyp
-        if self.alignment_huber <= 0 or self.pose_distillation < 0:
-            raise ValueError(
-                f"task.alignment_huber must be > 0 and task.pose_distillation >= 0, got "
-                f"{self.alignment_huber} and {self.pose_distillation}"
-            )
 
 
 def split_frames(images: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]]:
@@ -294,7 +186,7 @@ class SelfSupervisedDepthTask(nn.Module):
         size = tuple(image_tgt.shape[-2:])
         depth = self._to_depth(self.disparities(image_tgt, images_src, src_T_tgt, K)[0], size)
         if (
-            self.cfg.test_alignment
+            self.cfg.alignment.test
             and not given
             and len(images_src)
             and self.depth_net.uses_sources
@@ -316,12 +208,11 @@ class SelfSupervisedDepthTask(nn.Module):
         """The poses refined on ``depth_tgt`` with the task's alignment settings
         (:func:`~dyna_geom.selfsup.pose.align_sources`)."""
         return pose.align_sources(
-            image_tgt, images_src, depth_tgt, K, src_T_tgt, self.cfg.alignment_iterations,
-            self.cfg.alignment_huber, translation, self.cfg.alignment_hypotheses,
+            image_tgt, images_src, depth_tgt, K, src_T_tgt, self.cfg.alignment.iterations,
+            self.cfg.alignment.huber, translation, self.cfg.alignment.hypotheses,
         )  # fmt: skip
 
     # the pose path's parts, as they were reached before they moved to selfsup.pose
-    attach_unrefined = staticmethod(pose.attach_unrefined)
     keep_scale = staticmethod(pose.keep_scale)
     pose_distillation = staticmethod(pose.pose_distillation)
 
@@ -332,7 +223,7 @@ class SelfSupervisedDepthTask(nn.Module):
         network's, refined by alignment on the predicted depth if ``test_alignment`` is on (in
         the translation mode of :attr:`schedule`)."""
         src_T_tgt = self.poses(image_tgt, [image_src], [offset])
-        if not self.cfg.test_alignment:
+        if not self.cfg.alignment.test:
             return src_T_tgt[0]
         disp = self.disparities(image_tgt, [image_src], src_T_tgt, K)[0]
         depth = self._to_depth(disp, tuple(image_tgt.shape[-2:]))
@@ -376,12 +267,11 @@ class SelfSupervisedDepthTask(nn.Module):
             )
             return sup, {"depth": depths[0], "motions": none, "src_T_tgt": src_T_tgt}
         network_poses, distill = src_T_tgt, None
-        if self.cfg.pose_alignment and self.cfg.pose_source == "network":
+        if self.cfg.alignment.train and self.cfg.pose_source == "network":
             src_T_tgt, distill = pose.training_poses(
                 image_tgt, images_src, depths[0], K, network_poses, sched.alignment_translation,
-                self.cfg.alignment_iterations, self.cfg.alignment_huber,
-                self.cfg.alignment_hypotheses, self.cfg.alignment_direction_grad,
-                self.cfg.alignment_keep_scale,
+                self.cfg.alignment.iterations, self.cfg.alignment.huber,
+                self.cfg.alignment.hypotheses, self.cfg.alignment.keep_scale,
             )  # fmt: skip
         motions: list[torch.Tensor | None] = [None] * len(images_src)
         if sched.motion_active:
@@ -393,7 +283,7 @@ class SelfSupervisedDepthTask(nn.Module):
             ]
         out = self.objective(image_tgt, images_src, depths, disps, src_T_tgt, K, motions)
         if distill is not None:
-            out.loss = out.loss + self.cfg.pose_distillation * distill
+            out.loss = out.loss + self.cfg.alignment.distillation * distill
             out.terms["pose_distillation"] = distill.detach()
         extra = {"depth": depths[0], "motions": motions, "src_T_tgt": src_T_tgt}
         return out, {**extra, "network_src_T_tgt": network_poses}
@@ -416,18 +306,26 @@ class SelfSupervisedDepthTask(nn.Module):
     ) -> tuple[torch.optim.Optimizer, torch.optim.lr_scheduler.LRScheduler | None]:
         opt = adam(
             self.parameters(),
-            lr=self.cfg.lr,
-            betas=self.cfg.betas,
-            weight_decay=self.cfg.weight_decay,
+            lr=self.cfg.optim.lr,
+            betas=self.cfg.optim.betas,
+            weight_decay=self.cfg.optim.weight_decay,
         )
         sched = torch.optim.lr_scheduler.MultiStepLR(
-            opt, milestones=[self.cfg.lr_drop_epoch], gamma=self.cfg.lr_drop_factor
+            opt, milestones=[self.cfg.optim.lr_drop_epoch], gamma=self.cfg.optim.lr_drop_factor
         )
         return opt, sched
 
+    def on_train_start(self, step: int) -> None:
+        """The trainer's hook before its first step: :attr:`step` is the steps already done
+        (a resumed run's), so validation and pictures before the next step use its schedule."""
+        self.step = step
+
     def on_epoch_start(self, epoch: int) -> None:
         """Freeze the pose network from ``freeze_pose_epoch`` on (paper: after 15 epochs)."""
-        frozen = self.cfg.freeze_pose_epoch is not None and epoch >= self.cfg.freeze_pose_epoch
+        frozen = (
+            self.cfg.schedule.freeze_pose_epoch is not None
+            and epoch >= self.cfg.schedule.freeze_pose_epoch
+        )
         # the pose network = the shared pair encoder + the pose head; the motion head trains on
         for p in [*self.motion_net.encoder.parameters(), *self.motion_net.pose_head.parameters()]:
             p.requires_grad_(not frozen)

@@ -4,7 +4,7 @@ from __future__ import annotations
 
 import pathlib
 from dataclasses import dataclass, field
-from typing import Literal
+from typing import Any, ClassVar, Literal
 
 import pytest
 
@@ -22,6 +22,7 @@ from dyna_geom.engine import (
     register_preset,
     to_dict,
     to_yaml,
+    upgrade_dict,
 )
 
 
@@ -181,3 +182,80 @@ def test_trainer_config_validates() -> None:
         TrainerConfig(batch_size=0)
     with pytest.raises(ValueError, match="train.grad_clip_norm"):
         TrainerConfig(grad_clip_norm=-1.0)
+
+
+@dataclass
+class OptimCfg:
+    lr: float = 1e-3
+    betas: tuple[float, float] = (0.9, 0.999)
+
+
+@dataclass
+class GroupedCfg:
+    """A section that grouped two of its flat keys and removed one."""
+
+    MOVED_KEYS: ClassVar[dict[str, str]] = {"lr": "optim.lr", "beta_pair": "optim.betas"}
+    REMOVED_KEYS: ClassVar[dict[str, tuple[Any, str]]] = {"knob": (False, "measured worse")}
+
+    depth: float = 1.0
+    optim: OptimCfg = field(default_factory=OptimCfg)
+
+
+@dataclass
+class RootCfg:
+    task: GroupedCfg = field(default_factory=GroupedCfg)
+    name: str = "run"
+
+
+def test_a_moved_key_is_an_error_naming_its_new_place(tmp_path: pathlib.Path) -> None:
+    with pytest.raises(ConfigError, match=r"^config key 'task.lr' moved to 'task.optim.lr'$"):
+        apply_overrides(RootCfg(), ["task.lr=0.1"])
+    with pytest.raises(ConfigError, match=r"^config key 'task.knob' was removed: measured worse$"):
+        apply_overrides(RootCfg(), ["task.knob=true"])
+    path = tmp_path / "c.yaml"
+    path.write_text("task:\n  beta_pair: [0.5, 0.9]\n")
+    with pytest.raises(
+        ConfigError, match=r"^config key 'task.beta_pair' moved to 'task.optim.betas'$"
+    ):
+        from_yaml(RootCfg, path)
+    assert apply_overrides(RootCfg(), ["task.optim.lr=0.1"]).task.optim.lr == 0.1
+
+
+def test_upgrade_dict_moves_stored_keys_and_drops_removed_no_ops() -> None:
+    stored = {
+        "name": "old",
+        "task": {"depth": 2.0, "lr": 0.1, "beta_pair": [0.5, 0.9], "knob": False},
+    }
+    up = upgrade_dict(RootCfg, stored)
+    assert up == {"name": "old", "task": {"depth": 2.0, "optim": {"lr": 0.1, "betas": [0.5, 0.9]}}}
+    assert stored["task"]["lr"] == 0.1  # the input is not modified
+    cfg = from_dict(RootCfg, stored, upgrade=True)
+    assert cfg == RootCfg(name="old", task=GroupedCfg(2.0, OptimCfg(0.1, (0.5, 0.9))))
+    both = {"task": {"lr": 0.1, "optim": {"lr": 0.2}}}  # a value at the new place wins
+    assert from_dict(RootCfg, both, upgrade=True).task.optim.lr == 0.2
+    with pytest.raises(ConfigError, match="the stored config sets 'task.knob', which was removed"):
+        upgrade_dict(RootCfg, {"task": {"knob": True}})
+
+
+def test_resume_reads_a_checkpoint_whose_config_had_the_old_keys(tmp_path: pathlib.Path) -> None:
+    from dyna_geom.engine import Trainer
+    from dyna_geom.engine.checkpoint import load_checkpoint, save_checkpoint
+
+    from .engine_toy import ToyDataset, ToyTask
+
+    train = TrainerConfig(epochs=1, batch_size=4, progress=False, ckpt_every_steps=2)
+    cfg = RootCfg()
+    Trainer(ToyTask(), ToyDataset(8), None, train, tmp_path, config=cfg).fit()
+    path = tmp_path / "checkpoints" / "latest.pt"
+    state = load_checkpoint(path, weights_only=False)
+    task = state["config"]["task"]
+    task["lr"] = task.pop("optim")["lr"]  # as an older version wrote it
+    task["beta_pair"], task["knob"] = [0.9, 0.999], False
+    state["meta"]["config_fingerprint"] = "older"
+    save_checkpoint(path, state)
+    resumed = Trainer(ToyTask(), ToyDataset(8), None, train, tmp_path, config=cfg)
+    assert resumed.fit(resume="latest").step == 2  # the same config once upgraded: no refusal
+    task["knob"] = True  # a run that used the removed option is not resumed as if it had not
+    save_checkpoint(path, state)
+    with pytest.raises(ConfigError, match="'task.knob', which was removed"):
+        Trainer(ToyTask(), ToyDataset(8), None, train, tmp_path, config=cfg).fit(resume="latest")

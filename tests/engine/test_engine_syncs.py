@@ -190,10 +190,10 @@ def test_full_model_step_makes_at_most_two_host_reads(overrides: list[str]) -> N
 
 
 def test_full_model_step_with_alignment_reads_only_the_cpu_early_exit() -> None:
-    """With ``task.pose_alignment``, the only further reads are align_pose's early exit on CPU
+    """With ``task.alignment.train``, the only further reads are align_pose's early exit on CPU
     (a read of a CPU tensor, no device sync; on an accelerator the levels run all their
     iterations and make none)."""
-    sites = _dyna_step_reads(["task.pose_alignment=true"])
+    sites = _dyna_step_reads(["task.alignment.train=true"])
     other = [(f, fn) for f, fn in sites if (f, fn) != (ALIGNMENT_FILE, "_align_level")]
     assert len(other) <= 2 and all(fn == "deferred_checks" for _, fn in other), other
     assert len(sites) > len(other)  # the early exit is there on CPU: the check is not vacuous

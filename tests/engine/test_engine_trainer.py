@@ -118,6 +118,27 @@ def test_nonfinite_gradient_is_skipped_with_clipping(tmp_path: pathlib.Path) -> 
     assert all(float(r["grad_norm"]) <= 1e6 for r in rows[1:])
 
 
+def test_on_train_start_gets_the_steps_done_before_the_first_step(
+    tmp_path: pathlib.Path,
+) -> None:
+    class Counting(ToyTask):
+        def __init__(self) -> None:
+            super().__init__()
+            self.started: list[tuple[int, int]] = []  # (step given, steps run before)
+
+        def on_train_start(self, step: int) -> None:
+            self.started.append((step, len(self.seen)))
+
+    first = Counting()
+    Trainer(first, ToyDataset(16), None, _cfg(epochs=1), tmp_path).fit()
+    assert first.started == [(0, 0)]
+    again = Counting()
+    Trainer(again, ToyDataset(16), None, _cfg(epochs=2), tmp_path).fit(
+        resume="latest", allow_config_change=True
+    )
+    assert again.started == [(4, 0)] and len(again.seen) == 4
+
+
 def test_resume_refuses_other_preset_and_changed_config(tmp_path: pathlib.Path) -> None:
     cfg = ToyConfig(train=_cfg(epochs=1))
     Trainer(_task(), ToyDataset(16), None, cfg.train, tmp_path, config=cfg, preset="toy").fit()

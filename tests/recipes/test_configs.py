@@ -76,20 +76,3 @@ def test_the_task_takes_its_evaluation_range_from_eval_config() -> None:
     )
     source = (ROOT / "dyna_geom" / "selfsup" / "task.py").read_text()
     assert "DepthEvaluator(" not in source
-
-
-def test_train_crop_crops_the_training_split_only() -> None:
-    from dyna_geom.selfsup.builders import build_dataset
-    from dyna_geom.selfsup.configs import DataConfig
-
-    data = DataConfig(height=64, width=96, train_length=2, val_length=1, test_length=1,
-                      augment=False, cache=False, train_crop_width=64)  # fmt: skip
-    train, val = build_dataset(data, "train")[0], build_dataset(data, "val")[0]
-    assert train["image"].shape[-1] == train["depth"].shape[-1] == 64
-    assert val["image"].shape[-1] == 96
-    full = build_dataset(dataclasses.replace(data, train_crop_width=None), "train")[0]
-    left = round(float(full["K"][0, 2] - train["K"][0, 2]))
-    assert 0 <= left <= 32 and bool((full["image"][..., left : left + 64] == train["image"]).all())
-    for bad in (0, 48, 128):
-        with pytest.raises(ValueError, match="data.train_crop_width"):
-            DataConfig(height=64, width=96, train_crop_width=bad)

@@ -1,4 +1,4 @@
-"""The task's photometric pose alignment (``task.pose_alignment``): the photometric loss uses the
+"""The task's photometric pose alignment (``task.alignment.train``): the photometric loss uses the
 refined pose, the pose network learns only through the distillation term, the scale gauge, the
 rotation-only warm-up, and the test-time pose."""
 
@@ -15,14 +15,15 @@ from dyna_geom.engine.config import apply_overrides
 from dyna_geom.engine.trainer import StepInfo
 from dyna_geom.geometry import pose_from_axis_angle
 from dyna_geom.selfsup.builders import build_dataset
-from dyna_geom.selfsup.task import SelfSupervisedDepthTask, TaskConfig
+from dyna_geom.selfsup.task import SelfSupervisedDepthTask
+from dyna_geom.selfsup.task_config import AlignmentConfig
 
 ROOT = Path(__file__).resolve().parents[2]
 
 
 MONO = load_recipe("monodepth2")
 DYNA = load_recipe("dyna_depthformer")
-ALIGN = ["task.pose_alignment=true", "task.alignment_iterations=[3,3]"]
+ALIGN = ["task.alignment.train=true", "task.alignment.iterations=[3,3]"]
 
 
 def _batch(cfg: Any, n: int = 2) -> dict[str, torch.Tensor]:
@@ -57,7 +58,7 @@ def test_loss_uses_the_refined_pose_and_adds_distillation() -> None:
 @pytest.mark.parametrize("weight", [0.0, 0.01])
 def test_pose_network_learns_only_through_distillation(weight: float) -> None:
     torch.manual_seed(0)
-    cfg = apply_overrides(MONO.smoke(), [*ALIGN, f"task.pose_distillation={weight}"])
+    cfg = apply_overrides(MONO.smoke(), [*ALIGN, f"task.alignment.distillation={weight}"])
     task = MONO.build_task(cfg)
     out, _ = task.compute(_batch(cfg))
     out.loss.backward()
@@ -101,7 +102,8 @@ def test_keep_scale_matches_the_median_length_and_keeps_ratios() -> None:
 def test_rotation_only_warm_up_keeps_the_network_translation_length() -> None:
     torch.manual_seed(0)
     cfg = apply_overrides(
-        MONO.smoke(), [*ALIGN, "task.alignment_rotation_steps=5", "task.alignment_keep_scale=false"]
+        MONO.smoke(),
+        [*ALIGN, "task.schedule.rotation_only_steps=5", "task.alignment.keep_scale=false"],
     )
     task = MONO.build_task(cfg)
     batch = _batch(cfg)
@@ -123,69 +125,23 @@ def test_test_pose_is_the_network_pose_unless_test_alignment() -> None:
     with torch.no_grad():
         net = task.motion_net.pose(img[:, 0], img[:, 1], source_before_target=True)
         torch.testing.assert_close(task.test_pose(img[:, 0], img[:, 1], batch["K"], -1), net)
-        task.cfg.test_alignment = True
+        task.cfg.alignment.test = True
         refined = task.test_pose(img[:, 0], img[:, 1], batch["K"], -1)
         depth = task(img[:, 0], [img[:, 1]], batch["K"], [-1])
     assert not torch.allclose(refined, net)
     assert torch.isfinite(refined).all() and torch.isfinite(depth).all() and depth.shape[1] == 1
 
 
-@pytest.mark.parametrize("mode", ["speed", "none"])
-def test_direction_grad_trains_what_the_alignment_kept(mode: str) -> None:
-    """``alignment_direction_grad``: the photometric loss reaches the pose network through
-    the translation's direction (``"speed"``) or the whole translation (``"none"``); the
-    rotation and the speed stay the solver's."""
-    torch.manual_seed(0)
-    steps = "5" if mode == "none" else "0"
-    cfg = apply_overrides(
-        MONO.smoke(),
-        [*ALIGN, "task.alignment_translation=speed", f"task.alignment_rotation_steps={steps}",
-         "task.alignment_direction_grad=true", "task.pose_distillation=0.0"],
-    )  # fmt: skip
-    task = MONO.build_task(cfg)
-    batch = _batch(cfg)
-    assert task.schedule.align_rotation_only == (mode == "none")  # at step 0
-    out, extra = task.compute(batch)
-    for used, net in zip(extra["src_T_tgt"], extra["network_src_T_tgt"]):
-        assert used.requires_grad
-        net = net.detach()
-        t, t_net = used[:, :3, 3].detach(), net[:, :3, 3]
-        cos = torch.nn.functional.cosine_similarity(t, t_net, dim=1)
-        torch.testing.assert_close(cos, torch.ones_like(cos))
-        if mode == "none":
-            torch.testing.assert_close(t, t_net)
-    out.loss.backward()
-    grads = [p.grad for p in task.motion_net.pose_head.parameters() if p.grad is not None]
-    assert grads and sum(float(g.abs().sum()) for g in grads) > 0
-
-
-def test_attach_unrefined_takes_the_direction_and_keeps_the_rest() -> None:
-    net = pose_from_axis_angle(torch.tensor([[0.0, 0.01, 0.0]]), torch.tensor([[0.0, 0.6, 0.8]]))
-    net.requires_grad_(True)
-    refined = pose_from_axis_angle(
-        torch.tensor([[0.02, 0.0, 0.0]]), torch.tensor([[0.0, 0.0, 2.0]])
-    )
-    out = SelfSupervisedDepthTask.attach_unrefined(refined, net, "speed")
-    torch.testing.assert_close(out[:, :3, 3].detach(), torch.tensor([[0.0, 1.2, 1.6]]))
-    torch.testing.assert_close(out[:, :3, :3].detach(), refined[:, :3, :3])
-    torch.testing.assert_close(out[:, 3].detach(), torch.tensor([[0.0, 0.0, 0.0, 1.0]]))
-    out[:, :3, 3].sum().backward()
-    assert net.grad is not None and float(net.grad[:, :3, :3].abs().sum()) == 0.0
-    assert SelfSupervisedDepthTask.attach_unrefined(refined, net, "full") is refined
-    whole = SelfSupervisedDepthTask.attach_unrefined(refined, net, "none")
-    torch.testing.assert_close(whole[:, :3, 3].detach(), net[:, :3, 3].detach())
-
-
 @pytest.mark.parametrize(
     "kwargs, match",
     [
-        ({"alignment_iterations": ()}, "alignment_iterations"),
-        ({"alignment_iterations": (3, -1)}, "alignment_iterations"),
-        ({"alignment_huber": 0.0}, "alignment_huber"),
-        ({"pose_distillation": -1.0}, "pose_distillation"),
-        ({"alignment_hypotheses": (1.0, 0.0)}, "alignment_hypotheses"),
+        ({"iterations": ()}, "task.alignment.iterations"),
+        ({"iterations": (3, -1)}, "task.alignment.iterations"),
+        ({"huber": 0.0}, "task.alignment.huber"),
+        ({"distillation": -1.0}, "task.alignment.distillation"),
+        ({"hypotheses": (1.0, 0.0)}, "task.alignment.hypotheses"),
     ],
 )
 def test_bad_alignment_settings_name_the_key(kwargs: dict[str, Any], match: str) -> None:
     with pytest.raises(ValueError, match=match):
-        TaskConfig(**kwargs)
+        AlignmentConfig(**kwargs)

@@ -194,7 +194,7 @@ def test_memory_lean_options_give_the_same_loss_gradients_and_buffers() -> None:
         assert task.motion_net.checkpoint_refinement == (flag == "true")
         batch = _batch(cfg)
         torch.manual_seed(1)
-        at_motion = dataclasses.replace(STEP0, step=cfg.task.motion_start_step)
+        at_motion = dataclasses.replace(STEP0, step=cfg.task.schedule.motion_start_step)
         loss, terms = task.training_step(batch, at_motion)
         loss.backward()
         grads = {n: p.grad for n, p in task.named_parameters() if p.grad is not None}

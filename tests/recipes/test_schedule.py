@@ -12,24 +12,34 @@ from helpers import load_recipe
 
 from dyna_geom.engine.config import apply_overrides
 from dyna_geom.engine.trainer import Trainer
-from dyna_geom.selfsup import TaskConfig, build_dataset, load_task, schedule_at
+from dyna_geom.selfsup import (
+    AlignmentConfig,
+    ScheduleConfig,
+    TaskConfig,
+    build_dataset,
+    load_task,
+    schedule_at,
+)
 
 DYNA = load_recipe("dyna_depthformer")
 # motion from step 2 and the rotation-only alignment for 3 steps: after the smoke preset's
 # 3 steps the schedule differs from the one the constructor's step 0 gives
 STAGED = [
-    "task.motion_start_step=2",
-    "task.pose_alignment=true",
-    "task.test_alignment=true",
-    "task.alignment_translation=speed",
-    "task.alignment_rotation_steps=3",
-    "task.alignment_iterations=[2,2]",
+    "task.schedule.motion_start_step=2",
+    "task.alignment.train=true",
+    "task.alignment.test=true",
+    "task.alignment.translation=speed",
+    "task.schedule.rotation_only_steps=3",
+    "task.alignment.iterations=[2,2]",
 ]
 
 
 @pytest.mark.parametrize("step", [0, 1, 2, 3, 4, 10])
 def test_schedule_at_is_the_staged_schedule(step: int) -> None:
-    cfg = TaskConfig(motion_start_step=2, alignment_rotation_steps=3, alignment_translation="speed")
+    cfg = TaskConfig(
+        schedule=ScheduleConfig(motion_start_step=2, rotation_only_steps=3),
+        alignment=AlignmentConfig(translation="speed"),
+    )
     s = schedule_at(step, cfg)
     assert s.motion_active == (step >= 2)
     assert s.align_rotation_only == (step < 3)
@@ -73,3 +83,8 @@ def test_a_model_loaded_at_step_n_predicts_as_the_training_task_did_at_step_n(
         test_batch = {"image": batch["image"][:, :2], "K": batch["K"]}
         torch.testing.assert_close(loaded.predict_batch(test_batch), task.predict_batch(test_batch))
         np.testing.assert_array_equal(loaded.make_picture(batch), task.make_picture(batch))
+    # resumed by the trainer (a fresh task, no step left to run): the checkpoint's schedule
+    resumed = DYNA.build_task(cfg)
+    again = Trainer(resumed, train_set, val_set, cfg.train, tmp_path, config=cfg, preset="smoke")
+    assert again.fit(resume="latest").step == n
+    assert resumed.step == n and resumed.schedule == task.schedule

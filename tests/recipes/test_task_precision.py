@@ -38,7 +38,9 @@ def test_geometry_runs_in_float32_under_bf16(monkeypatch: pytest.MonkeyPatch) ->
     on) receives float32 depth, poses and motion and returns float32, and the objective's
     terms are float32, while the depth network's convolutions ran in bfloat16."""
     torch.manual_seed(0)
-    cfg = apply_overrides(DYNA.smoke(), ["task.pose_alignment=true", "task.motion_start_step=0"])
+    cfg = apply_overrides(
+        DYNA.smoke(), ["task.alignment.train=true", "task.schedule.motion_start_step=0"]
+    )
     task = DYNA.build_task(cfg).train()
     assert task.schedule.motion_active
     ds = build_dataset(cfg.data, "train")
