@@ -107,12 +107,16 @@ class _Level:
     K: torch.Tensor  # (B, 3, 3)
     N: torch.Tensor  # (3, 3) pixel -> grid normalisation
     size: tuple[int, int]
+    jsq: torch.Tensor | None = None  # (B, 1, C*N): |J|^2 per sample (inverse, with a subset)
+    subset: torch.Tensor | None = None  # (B, 1, C*M): the Hessian's samples (inverse)
 
     @property
     def inverse(self) -> bool:
         return self.jacobian_tgt is not None
 
-    def linearise(self, src_T_tgt: torch.Tensor, delta: float, hessian: bool) -> _Linearisation:
+    def linearise(
+        self, src_T_tgt: torch.Tensor, delta: float, hessian: bool, trace: bool = False
+    ) -> _Linearisation:
         return _linearise(self, src_T_tgt, delta)
 
     def repeat(self, n: int) -> _Level:
@@ -124,22 +128,30 @@ class _FastLevel:
     """One pyramid level of the fast inverse-compositional path (no autograd graph).
 
     The projection ``N K [R | t]`` is one batched matmul on the target points; the Jacobian of
-    the target image is fixed, stored with a spare row that receives the residual, so that
-    ``[J^T W J | J^T W r]`` is one ``(6, CN) x (CN, 7)`` product per item.
+    the target image is fixed, so that ``J^T W r`` is one ``(1, CN) x (CN, 6)`` product per
+    item. ``J^T W J`` is formed on a fixed subset of the samples (:func:`_hessian_subset`)
+    and scaled to the trace of the full product, which is exact (``jsq``: ``|J|^2`` of every
+    sample). Built and evaluated in chunks of items whose samples fit in cache (:data:`_CHUNK`).
     """
 
     image_tgt: torch.Tensor  # (B, C, N)
     image_src: torch.Tensor  # (B, C, h, w)
     points_tgt: torch.Tensor  # (B, 3, N)
-    jacobian: torch.Tensor  # (B, 7, C*N): rows 0-5 the target's Jacobian, row 6 a residual slot
+    jacobian: torch.Tensor  # (B, 6, C*N): the target's Jacobian
+    jsq: torch.Tensor  # (B, 1, C*N): |J|^2 of every sample
+    subset: torch.Tensor | None  # (B, 1, C*M) int64: the Hessian's samples (None: all)
+    jacobian_subset: torch.Tensor  # (B, 6, C*M): their columns of ``jacobian``
+    jsq_subset: torch.Tensor  # (B, 1, C*M)
     weights: torch.Tensor  # (B, 1, N)
     NK: torch.Tensor  # (B, 3, 3): pixel -> grid normalisation times K
     size: tuple[int, int]
 
     inverse = True
 
-    def linearise(self, src_T_tgt: torch.Tensor, delta: float, hessian: bool) -> _Linearisation:
-        return _linearise_fast(self, src_T_tgt, delta, hessian)
+    def linearise(
+        self, src_T_tgt: torch.Tensor, delta: float, hessian: bool, trace: bool = False
+    ) -> _Linearisation:
+        return _linearise_fast(self, src_T_tgt, delta, hessian, trace)
 
     def repeat(self, n: int) -> _FastLevel:
         return _repeat_fields(self, n, ("size",))
@@ -171,32 +183,43 @@ def _image_gradients(x: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
     return gx, gy
 
 
-def _downsampled(
+_Down = tuple[torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor, torch.Tensor]
+"""One pyramid level's target, source, weights, depth and K."""
+
+
+def _pooled(x: torch.Tensor) -> torch.Tensor:
+    """2x2 average (``avg_pool2d(x, 2)`` for even sizes, summed in two strided passes)."""
+    y = x[..., 0::2, :] + x[..., 1::2, :]
+    return (y[..., 0::2] + y[..., 1::2]).mul_(0.25)
+
+
+def _pyramid(
     image_tgt: torch.Tensor,
     image_src: torch.Tensor,
     depth_tgt: torch.Tensor,
     K: torch.Tensor,
     weights: torch.Tensor,
-    level: int,
-) -> tuple[torch.Tensor, ...]:
-    """Level ``level`` of the area-averaged pyramid: target, source, weights, depth, K."""
+    levels: int,
+) -> list[_Down]:
+    """The area-averaged pyramid, finest first: ``(target, source, weights, depth, K)`` per
+    level. Level ``k`` is ``2^k`` times smaller; where ``2^k`` divides both sizes it is built
+    from level ``k - 1`` by a 2x2 average (the same area average), otherwise from the finest
+    level by ``F.interpolate(mode="area")``."""
     H, W = image_tgt.shape[-2:]
-    h, w = max(H >> level, 1), max(W >> level, 1)
-    if (h, w) == (H, W):
-        return image_tgt, image_src, weights, depth_tgt, K
-
-    C = image_tgt.shape[1]
-    stack = torch.cat(
-        (image_tgt, image_src, weights, (weights > 0).to(weights.dtype), depth_tgt), 1
-    )
-    if H % h == 0 and W % w == 0:  # area averaging by an integer factor: a plain average pool
-        stack = F.avg_pool2d(stack, (H // h, W // w))
-    else:
-        stack = F.interpolate(stack, size=(h, w), mode="area")
-    tgt, src, wts, full, depth = stack.split((C, C, 1, 1, 1), 1)
-    # a coarse pixel is valid only where all the fine pixels it covers are
-    wts = torch.where(full > 0.999, wts, torch.zeros_like(wts))
-    return tgt, src, wts, depth, scale_intrinsics(K, w / W, h / H)
+    full = [image_tgt, image_src, weights, (weights > 0).to(weights.dtype), depth_tgt]
+    stack = full
+    out: list[_Down] = [(image_tgt, image_src, weights, depth_tgt, K)]
+    for k in range(1, levels):
+        h, w = max(H >> k, 1), max(W >> k, 1)
+        if H % (1 << k) == 0 and W % (1 << k) == 0 and stack[0].shape[-2:] == (2 * h, 2 * w):
+            stack = [_pooled(x) for x in stack]
+        else:
+            stack = [F.interpolate(x, size=(h, w), mode="area") for x in full]
+        tgt, src, wts, inside, depth = stack
+        # a coarse pixel is valid only where all the fine pixels it covers are
+        wts = torch.where(inside > 0.999, wts, torch.zeros_like(wts))
+        out.append((tgt, src, wts, depth, scale_intrinsics(K, w / W, h / H)))
+    return out
 
 
 def _normalisation(h: int, w: int, like: torch.Tensor) -> torch.Tensor:
@@ -218,31 +241,89 @@ def _pyramid_level(
     inverse: bool,
     fast: bool = False,
 ) -> _AnyLevel:
-    tgt, src, wts, depth, K_l = _downsampled(image_tgt, image_src, depth_tgt, K, weights, level)
+    """Level ``level`` of the pyramid of these inputs, as the solver's level object."""
+    down = _pyramid(image_tgt, image_src, depth_tgt, K, weights, level + 1)[level]
+    return _build_level(*down, inverse, fast)
+
+
+def _build_level(
+    tgt: torch.Tensor,
+    src: torch.Tensor,
+    wts: torch.Tensor,
+    depth: torch.Tensor,
+    K_l: torch.Tensor,
+    inverse: bool,
+    fast: bool,
+) -> _AnyLevel:
     (B, C, h, w), n = src.shape, src.shape[-2] * src.shape[-1]
     points = _rays(K_l, h, w) * depth.reshape(B, 1, n)
-    norm = _normalisation(h, w, K)
+    norm = _normalisation(h, w, K_l)
     gx, gy = _image_gradients(tgt if inverse else src)
     if not inverse:
         stack = torch.cat((src, gx, gy), 1)
         return _Level(tgt.reshape(B, C, n), stack, None, points, wts.reshape(B, 1, n), K_l, norm, (h, w))  # fmt: skip
-    uv = _homogeneous_pixels(h, w, K.device, K.dtype)[..., :2].transpose(1, 2)
+    uv = _homogeneous_pixels(h, w, K_l.device, K_l.dtype)[..., :2].transpose(1, 2)
     z = points[:, 2:].clamp(min=_EPS)
+    gx, gy = gx.reshape(B, C, n), gy.reshape(B, C, n)
     if not fast:
-        J = _jacobian(points, uv, z, K_l, gx.reshape(B, C, n), gy.reshape(B, C, n))
-        J = J.reshape(B, 6, C * n)
-        return _Level(tgt.reshape(B, C, n), src, J, points, wts.reshape(B, 1, n), K_l, norm, (h, w))  # fmt: skip
-    jacobian = torch.empty(B, 7, C, n, device=K.device, dtype=K.dtype)
-    _jacobian(points, uv, z, K_l, gx.reshape(B, C, n), gy.reshape(B, C, n), out=jacobian)
+        J = _jacobian(points, uv, z, K_l, gx, gy).view(B, 6, C * n)
+        jsq = J.square().sum(1, keepdim=True)  # (B, 1, CN)
+        subset = _hessian_subset(jsq.detach().view(B, C, n), wts.detach())
+        return _Level(tgt.reshape(B, C, n), src, J, points, wts.reshape(B, 1, n), K_l, norm, (h, w), jsq, subset)  # fmt: skip
+    J = torch.empty(B, 6, C, n, device=K_l.device, dtype=K_l.dtype)
+    jsq = torch.empty(B, 1, C * n, device=K_l.device, dtype=K_l.dtype)
+    step = max(1, _CHUNK // (C * n))
+    for b0 in range(0, B, step):  # in chunks of items, as the linearisation
+        b = slice(b0, min(b0 + step, B))
+        _jacobian(points[b], uv, z[b], K_l[b], gx[b], gy[b], out=J[b])
+        torch.sum(J[b].view(-1, 6, C * n).square(), 1, keepdim=True, out=jsq[b])
+    J = J.view(B, 6, C * n)
+    subset = _hessian_subset(jsq.view(B, C, n), wts)
+    J_sub, jsq_sub = J, jsq
+    if subset is not None:
+        J_sub = torch.gather(J, 2, subset.expand(B, 6, subset.shape[-1]))
+        jsq_sub = torch.gather(jsq, 2, subset)
     return _FastLevel(
         tgt.reshape(B, C, n).contiguous(),
         src.contiguous(),
         points,
-        jacobian.view(B, 7, C * n),
+        J,
+        jsq,
+        subset,
+        J_sub,
+        jsq_sub,
         wts.reshape(B, 1, n),
         torch.matmul(norm, K_l),
         (h, w),
     )
+
+
+_SUBSET_PIXELS = 768  # the Hessian's subset keeps at least this many pixels per item
+
+
+def _hessian_subset(jsq: torch.Tensor, wts: torch.Tensor) -> torch.Tensor | None:
+    """The samples whose ``J^T W J`` stands for the level's: in every ``s x s`` block of
+    pixels, the pixel of largest ``weight * sum_c |J_c|^2`` (the first on ties), all channels;
+    ``s`` the largest power of two that divides both sizes and keeps at least
+    :data:`_SUBSET_PIXELS` pixels. ``None``: ``s = 1`` (every sample).
+
+    Returns ``(B, 1, C*M)`` int64 indices into the flattened samples ``(C, N)``.
+    """
+    B, C, n = jsq.shape
+    h, w = wts.shape[-2:]
+    s = 1
+    while h % (2 * s) == 0 and w % (2 * s) == 0 and (h // (2 * s)) * (w // (2 * s)) >= _SUBSET_PIXELS:  # fmt: skip
+        s *= 2
+    if s == 1:
+        return None
+    energy = (jsq.sum(1, keepdim=True) * wts.reshape(B, 1, n)).view(B, h // s, s, w // s, s)
+    energy = energy.permute(0, 1, 3, 2, 4).reshape(B, h // s, w // s, s * s)
+    pick = energy.argmax(-1)  # (B, h/s, w/s): position inside the block
+    rows = torch.arange(h // s, device=jsq.device)[:, None] * s + pick // s
+    cols = torch.arange(w // s, device=jsq.device)[None, :] * s + pick % s
+    index = (rows * w + cols).view(B, 1, -1)
+    channels = torch.arange(C, device=jsq.device).view(1, C, 1) * n
+    return (index + channels).view(B, 1, -1)
 
 
 def _huber(r: torch.Tensor, delta: float) -> tuple[torch.Tensor, torch.Tensor]:
@@ -280,47 +361,63 @@ def _linearise(lv: _Level, src_T_tgt: torch.Tensor, delta: float) -> _Linearisat
     else:
         J = lv.jacobian_tgt
     Wr = (irls * weight_px).reshape(B, 1, C * n)
-    hessian = torch.bmm(J * Wr, J.transpose(1, 2)) / norm[:, None, None]
     gradient = torch.bmm(J, (Wr * r.reshape(B, 1, C * n)).transpose(1, 2))[..., 0] / norm[:, None]
+    if lv.subset is None:
+        hessian = torch.bmm(J * Wr, J.transpose(1, 2)) / norm[:, None, None]
+    else:  # the subset's J^T W J scaled to the exact trace (as the fast path)
+        assert lv.jsq is not None
+        J_sub = torch.gather(J, 2, lv.subset.expand(B, 6, lv.subset.shape[-1]))
+        W_sub = torch.gather(Wr, 2, lv.subset)
+        trace = (lv.jsq * Wr).sum((1, 2)) / norm
+        trace_sub = (torch.gather(lv.jsq, 2, lv.subset) * W_sub).sum((1, 2))
+        hessian = torch.bmm(J_sub * W_sub, J_sub.transpose(1, 2))
+        hessian = hessian * (trace / trace_sub.clamp(min=1e-30))[:, None, None]
     trace = torch.diagonal(hessian, dim1=1, dim2=2).sum(1)
     return _Linearisation(cost, hessian, gradient, count, trace)
 
 
 def _linearise_fast(
-    lv: _FastLevel, src_T_tgt: torch.Tensor, delta: float, hessian: bool
+    lv: _FastLevel, src_T_tgt: torch.Tensor, delta: float, hessian: bool, trace: bool = False
 ) -> _Linearisation:
-    """:func:`_linearise` on a :class:`_FastLevel`: the same cost, ``J^T W J`` and ``J^T W r``
-    with a fraction of the passes over the pixels, in chunks of items that fit in cache;
-    ``hessian=False``: the cost only."""
+    """:func:`_linearise` on a :class:`_FastLevel`, in chunks of items whose samples fit in
+    cache (:data:`_CHUNK`): the same cost and ``J^T W r``, and ``J^T W J`` on the level's
+    subset of samples scaled to the exact trace (the plain path's, which forms it the same
+    way); ``hessian=False``: the cost only, and the trace if ``trace`` (else zeros)."""
     B, C, n = lv.image_tgt.shape
     A = torch.matmul(lv.NK, src_T_tgt[:, :3])  # (B, 3, 4): pixel grid of N K [R | t]
     step = max(1, _CHUNK // (C * n))
-    parts = [_chunk_fast(lv, A, delta, hessian, b, min(b + step, B)) for b in range(0, B, step)]
-    cost, count, out = (torch.cat(x) if x[0] is not None else None for x in zip(*parts))
+    parts = [
+        _chunk_fast(lv, A, delta, hessian, hessian or trace, b, min(b + step, B))
+        for b in range(0, B, step)
+    ]
+    cost, count, tr, gradient, H = (torch.cat(x) if x[0] is not None else None for x in zip(*parts))
     assert cost is not None and count is not None
     norm = count.clamp(min=1e-12)
-    if out is None:
-        return _Linearisation(cost / norm, None, None, count, torch.zeros_like(cost))
-    out = out / norm[:, None, None]
-    trace = torch.diagonal(out, dim1=1, dim2=2).sum(1)
-    return _Linearisation(cost / norm, out[..., :6], out[..., 6], count, trace)
+    cost, trace_ = cost / norm, (torch.zeros_like(cost) if tr is None else tr / norm)
+    if gradient is None or H is None:
+        return _Linearisation(cost, None, None, count, trace_)
+    if lv.subset is None:
+        H = H / norm[:, None, None]
+    else:  # scaled to the exact trace (H carries the subset's trace on its last row)
+        H = H[:, :6] * (trace_ / H[:, 6, 0].clamp(min=1e-30))[:, None, None]
+    return _Linearisation(cost, H, gradient / norm[:, None], count, trace_)
 
 
 _CHUNK = 1 << 17  # samples (C * N * items) per chunk of :func:`_linearise_fast`
 
 
 def _chunk_fast(
-    lv: _FastLevel, A: torch.Tensor, delta: float, hessian: bool, b0: int, b1: int
-) -> tuple[torch.Tensor, torch.Tensor, torch.Tensor | None]:
-    """Items ``b0:b1`` of :func:`_linearise_fast`: unnormalised cost, count and
-    ``[J^T W J | J^T W r]`` (``None`` for the cost only)."""
+    lv: _FastLevel, A: torch.Tensor, delta: float, hessian: bool, trace: bool, b0: int, b1: int
+) -> tuple[torch.Tensor | None, ...]:
+    """Items ``b0:b1`` of :func:`_linearise_fast`, unnormalised: cost, count, trace (``None``
+    unless ``trace``), and (``None`` for the cost only) ``J^T W r`` and ``J^T W J`` (with the
+    subset's trace below it)."""
     _, C, n = lv.image_tgt.shape
     B = b1 - b0
     A = A[b0:b1]
     g = torch.baddbmm(A[..., 3:], A[..., :3], lv.points_tgt[b0:b1])  # (B, 3, N)
     z = g[:, 2:]
-    zc = z.clamp(min=_EPS)
-    grid = g[:, :2].div_(zc)
+    grid = g[:, :2].div_(z.clamp(min=_EPS))
     inside = (z > _EPS) & (grid.abs().amax(1, keepdim=True) <= 1.0)  # (B, 1, N)
     grid = grid.clamp_(-_GRID_LIMIT, _GRID_LIMIT).transpose(1, 2).unflatten(1, lv.size)
     sampled = F.grid_sample(
@@ -334,15 +431,26 @@ def _chunk_fast(
     weight_px = lv.weights[b0:b1] * inside  # (B, 1, N)
     a = r.abs()
     a_in = a.clamp(max=delta)
-    penalty = (a - 0.5 * a_in).mul_(a_in)  # Huber: 0.5 a^2 inside delta, delta (a - delta / 2) out
+    # Huber: a_in (a - a_in / 2), i.e. 0.5 a^2 inside delta, delta (a - delta / 2) outside
+    penalty = torch.add(a, a_in, alpha=-0.5).mul_(a_in)
     count = weight_px.sum((1, 2)) * C
-    cost = torch.bmm(penalty, weight_px.transpose(1, 2)).sum((1, 2))
+    cost = torch.bmm(weight_px, penalty.transpose(1, 2)).sum((1, 2))  # (1, N) x (N, C)
+    if not trace:
+        return cost, count, None, None, None
+    W = torch.div(weight_px * delta, a.clamp_(min=delta)).view(B, 1, C * n)  # IRLS weights
+    tr = torch.bmm(W, lv.jsq[b0:b1].transpose(1, 2)).view(B)
     if not hessian:
-        return cost, count, None
-    W = a.clamp_(min=delta).reciprocal_().mul_(weight_px).mul_(delta).view(B, 1, C * n)
+        return cost, count, tr, None, None
+    # (1, CN) x (CN, 6) with the Jacobian as a transposed view: a fast GEMM shape
     J = lv.jacobian[b0:b1]
-    J[:, 6] = r.view(B, C * n)
-    return cost, count, torch.bmm(J[:, :6] * W, J.transpose(1, 2))
+    gradient = torch.bmm(r.view(B, 1, C * n).mul_(W), J.transpose(1, 2)).view(B, 6)
+    J_sub = lv.jacobian_subset[b0:b1]
+    if lv.subset is None:
+        return cost, count, tr, gradient, torch.bmm(J_sub * W, J_sub.transpose(1, 2))
+    W_sub = torch.gather(W, 2, lv.subset[b0:b1])
+    H = torch.bmm(J_sub * W_sub, J_sub.transpose(1, 2))
+    trace_sub = torch.bmm(W_sub, lv.jsq_subset[b0:b1].transpose(1, 2)).view(B, 1, 1)
+    return cost, count, tr, gradient, torch.cat((H, trace_sub.expand(B, 1, 6)), 1)
 
 
 def _jacobian(
@@ -399,7 +507,7 @@ def _solve(lin: _Linearisation, damping: torch.Tensor, basis: torch.Tensor | Non
     diag = torch.diagonal(H, dim1=1, dim2=2)
     scale = diag.amax(1, keepdim=True).clamp(min=1e-30)
     A = H + torch.diag_embed(damping.double()[:, None] * diag + 1e-9 * scale)
-    eta = -torch.linalg.solve(A, g)
+    eta = -torch.linalg.solve_ex(A, g)[0]  # no error check (A is regularised): no host read
     if basis is not None:
         eta = Bm @ eta
     return eta[..., 0].to(lin.gradient.dtype)
@@ -535,15 +643,17 @@ def _search_length(
     lv: _AnyLevel, init: torch.Tensor, factors: Sequence[float], active: torch.Tensor, delta: float
 ) -> torch.Tensor:
     """``init`` with its translation scaled, per item, by the factor of lowest cost at ``lv``
-    (cost only, no step; one batched evaluation; the first factor wins ties)."""
-    n, B = len(factors), init.shape[0]
+    (cost only, no step; one evaluation of the batch per factor, so that the level's tensors
+    are not repeated; the first factor wins ties)."""
     factor = torch.tensor(factors, device=init.device, dtype=init.dtype)
     with torch.no_grad():
-        starts = init.detach().repeat(n, 1, 1)
-        starts[:, :3, 3] *= factor.repeat_interleave(B)[:, None]
-        lin = lv.repeat(n).linearise(starts, delta, False)
-        cost, seen = lin.cost.view(n, B), lin.count.view(n, B) > 0
-        cost = torch.where(seen, cost, torch.full_like(cost, math.inf))
+        costs = []
+        for f in factors:
+            start = init.detach().clone()
+            start[:, :3, 3] *= f
+            lin = lv.linearise(start, delta, False)
+            costs.append(torch.where(lin.count > 0, lin.cost, torch.full_like(lin.cost, math.inf)))
+        cost = torch.stack(costs)  # (factors, B)
         best = torch.where(active, factor[cost.argmin(0)], torch.ones_like(factor[:1]))
     scaled = torch.cat((init[:, :3, :3], init[:, :3, 3:] * best[:, None, None]), 2)
     return torch.cat((scaled, init[:, 3:]), 1)
@@ -660,6 +770,11 @@ def align_pose(
         iterations (the stopped items frozen), so the solve makes no host synchronisation.
         The default runs a fast inverse-compositional path without an autograd graph;
         ``differentiable=True`` (and ``method="forward"``) run the plain path, which keeps one.
+        With ``method="inverse"``, a level of at least ``4 x 768`` pixels forms the
+        Gauss-Newton Hessian on one pixel per ``s x s`` block (``s`` a power of two, the
+        largest that keeps 768 pixels and divides both sizes; the pixel of largest weighted
+        ``|J|^2``, all channels), scaled to the trace of the full one; the cost and the
+        gradient use every pixel, so the accepted steps and the optimum are the full cost's.
 
     Example:
         >>> from dyna_geom.geometry import pose_from_axis_angle
@@ -760,14 +875,14 @@ def _align(
     B = init.shape[0]
     positive = torch.where(depth_tgt > 0, depth_tgt, torch.full_like(depth_tgt, float("nan")))
     translation_scale = positive.flatten(1).nanmedian(1).values.nan_to_num(1.0).clamp(min=1e-6)
-    pyramid = (image_tgt, image_src, depth_tgt, K, wts)
-    finest = _pyramid_level(*pyramid, 0, inverse, fast)
-    start = finest.linearise(init, delta, True)
+    pyramid = _pyramid(image_tgt, image_src, depth_tgt, K, wts, len(iters))
+    finest = _build_level(*pyramid[0], inverse, fast)
+    start = finest.linearise(init, delta, False, trace=True)  # the cost and the trace
     usable = ((wts > 0).flatten(1).sum(1) >= min_pixels) & (start.trace > 1e-12)
     pose, spent = init, torch.zeros(B, dtype=torch.long, device=init.device)
     history: list[torch.Tensor] = []
     for k, n in zip(range(len(iters) - 1, -1, -1), iters):
-        lv = finest if k == 0 else _pyramid_level(*pyramid, k, inverse, fast)
+        lv = finest if k == 0 else _build_level(*pyramid[k], inverse, fast)
         args = (usable, n, delta, step_tol, cost_tol, translation_scale, translation)
         if search is not None and k == len(iters) - 1 and n > 0:
             pose = _search_length(lv, pose, search, usable, delta)

@@ -906,3 +906,126 @@ def test_fast_linearisation_matches_the_plain_one() -> None:
         c = fast.linearise(pose, 0.01, False)
         assert c.hessian is None
         torch.testing.assert_close(c.cost, a.cost, rtol=1e-9, atol=0)
+
+
+# ---------------------------------------------------------------- the Hessian's pixel subset
+def _block_argmax_reference(energy: torch.Tensor, s: int) -> list[int]:
+    """The subset rule written out with loops: in every ``s x s`` block (row-major order), the
+    flat index of the pixel of largest energy, the first in row-major order on ties."""
+    h, w = energy.shape
+    out = []
+    for by in range(0, h, s):
+        for bx in range(0, w, s):
+            best, where = -math.inf, -1
+            for y in range(by, by + s):
+                for x in range(bx, bx + s):
+                    if float(energy[y, x]) > best:
+                        best, where = float(energy[y, x]), y * w + x
+            out.append(where)
+    return out
+
+
+def test_hessian_subset_picks_the_strongest_pixel_of_every_block(
+    monkeypatch: pytest.MonkeyPatch,
+) -> None:
+    """The block size is the largest power of two that divides both sizes and keeps at least
+    ``_SUBSET_PIXELS`` pixels; the pick is the largest ``weight * sum_c |J_c|^2`` of the block
+    (ties: the first, so a flat block gives its top-left pixel); small levels get none."""
+    from dyna_geom import alignment as al
+
+    g = torch.Generator().manual_seed(0)
+    B, C, h, w = 2, 3, 8, 12
+    jsq = torch.rand(B, C, h * w, generator=g, dtype=torch.float64)
+    wts = (torch.rand(B, 1, h, w, generator=g) > 0.3).double()
+    wts[1, :, :4, :4] = 0.0  # a block of nothing: its first pixel
+    monkeypatch.setattr(al, "_SUBSET_PIXELS", 6)  # 8x12: s = 2 (24 px) and 4 (6 px); 8 (no)
+    index = al._hessian_subset(jsq, wts)  # sample indices: the pixels, once per channel
+    assert index is not None and index.shape == (B, 1, C * 6)
+    for b in range(B):
+        energy = (jsq[b].sum(0) * wts[b, 0].flatten()).view(h, w)
+        pixels = _block_argmax_reference(energy, 4)
+        assert index[b, 0].tolist() == [c * h * w + p for c in range(C) for p in pixels]
+    assert index[1, 0, 0] == 0
+    monkeypatch.setattr(al, "_SUBSET_PIXELS", 25)  # s = 2 keeps only 24 pixels: every pixel
+    assert al._hessian_subset(jsq, wts) is None
+    monkeypatch.setattr(al, "_SUBSET_PIXELS", 24)
+    index = al._hessian_subset(jsq, wts)
+    assert index is not None and index.shape == (B, 1, C * 24)
+    energy = (jsq[0].sum(0) * wts[0, 0].flatten()).view(h, w)
+    assert index[0, 0, :24].tolist() == _block_argmax_reference(energy, 2)
+
+
+@pytest.mark.parametrize("subset_pixels", [10**9, 61])
+def test_subset_linearisation_matches_the_plain_one(
+    monkeypatch: pytest.MonkeyPatch, subset_pixels: int
+) -> None:
+    """With and without a subset (24x40 with 61: blocks of 2, 240 pixels), the fast and the plain
+    level code give the same cost, gradient, Hessian and trace to round-off (float64); with a
+    subset, the Hessian's trace is that of the full ``J^T W J`` (exact), its gradient is the
+    full one, and the Hessian is not the full one (the subset is in use)."""
+    from dyna_geom import alignment as al
+
+    true = _pose([0.02, -0.03, 0.01], [0.4, -0.2, 0.3])
+    s = _scene("step", true, H=24, W=40, seed=3, C=3)
+    weights = torch.rand(1, 1, 24, 40, generator=torch.Generator().manual_seed(1), dtype=torch.float64)  # fmt: skip
+    args = (s["image_tgt"], s["image_src"], s["depth_tgt"], s["K"], weights)
+    pose = _rough_start(true)
+    full = {}
+    for pixels in (10**9, subset_pixels):
+        monkeypatch.setattr(al, "_SUBSET_PIXELS", pixels)
+        plain = al._pyramid_level(*args, 0, True, False).linearise(pose, 0.01, True)
+        fast_level = al._pyramid_level(*args, 0, True, True)
+        fast = fast_level.linearise(pose, 0.01, True)
+        for name in ("cost", "count", "hessian", "gradient", "trace"):
+            torch.testing.assert_close(getattr(fast, name), getattr(plain, name), rtol=1e-9, atol=1e-14)  # fmt: skip
+        full = full or {"level": fast_level, "lin": fast}
+    if subset_pixels < 10**9:
+        assert fast_level.subset is not None and fast_level.subset.shape == (1, 1, 3 * 240)
+        torch.testing.assert_close(fast.trace, full["lin"].trace, rtol=1e-12, atol=0)
+        torch.testing.assert_close(fast.gradient, full["lin"].gradient, rtol=1e-12, atol=0)
+        assert fast.hessian is not None and full["lin"].hessian is not None
+        assert not torch.allclose(fast.hessian, full["lin"].hessian, rtol=1e-3)
+
+
+def test_gradcheck_with_the_subset(monkeypatch: pytest.MonkeyPatch) -> None:
+    """The differentiable path forms the subset's Hessian too (10x14, blocks of 2)."""
+    from dyna_geom import alignment as al
+
+    monkeypatch.setattr(al, "_SUBSET_PIXELS", 8)
+    s, init = _tiny()
+    kw: dict[str, Any] = {"levels": 1, "iterations": 3, "min_pixels": 8, "differentiable": True}
+    level = al._pyramid_level(s["image_tgt"], s["image_src"], s["depth_tgt"], s["K"], torch.ones_like(s["depth_tgt"]), 0, True, False)  # fmt: skip
+    assert level.subset is not None
+
+    def of_depth(depth: torch.Tensor) -> torch.Tensor:
+        return align_pose(s["image_tgt"], s["image_src"], depth, s["K"], init, **kw)[0]
+
+    depth = s["depth_tgt"].clone().requires_grad_(True)
+    opts = {"eps": 1e-6, "atol": 1e-5, "rtol": 1e-3, "fast_mode": True}
+    assert torch.autograd.gradcheck(of_depth, (depth,), **opts)  # type: ignore[arg-type]
+
+
+@pytest.mark.parametrize("H, W", [(64, 96), (24, 20), (10, 14)])
+def test_pyramid_is_the_area_average(H: int, W: int) -> None:
+    """The pyramid built level from level (2x2 averages) equals the area average of the finest
+    level by ``2^k`` (``avg_pool2d``), and ``F.interpolate(mode="area")`` where ``2^k`` does not
+    divide the sizes; a coarse pixel keeps its weight only where all its fine pixels have one."""
+    from dyna_geom import alignment as al
+    from dyna_geom.geometry import scale_intrinsics
+
+    g = torch.Generator().manual_seed(0)
+    tgt, src = torch.rand(2, 3, H, W, generator=g), torch.rand(2, 3, H, W, generator=g)
+    depth = 1 + torch.rand(2, 1, H, W, generator=g)
+    wts = torch.rand(2, 1, H, W, generator=g) * (torch.rand(2, 1, H, W, generator=g) > 0.1)
+    K = torch.tensor([[[50.0, 0.0, W / 2], [0.0, 50.0, H / 2], [0.0, 0.0, 1.0]]]).repeat(2, 1, 1)
+    levels = al._pyramid(tgt, src, depth, K, wts, 3)
+    for k, (t_k, s_k, w_k, d_k, K_k) in enumerate(levels):
+        h, w = max(H >> k, 1), max(W >> k, 1)
+        if H % (1 << k) == 0 and W % (1 << k) == 0:
+            ref = [F.avg_pool2d(x, 1 << k) for x in (tgt, src, wts, (wts > 0).float(), depth)]
+        else:
+            ref = [F.interpolate(x, size=(h, w), mode="area") for x in (tgt, src, wts, (wts > 0).float(), depth)]  # fmt: skip
+        for got, want in zip((t_k, s_k, d_k), (ref[0], ref[1], ref[4])):
+            torch.testing.assert_close(got, want, rtol=1e-6, atol=1e-6)
+        torch.testing.assert_close(w_k, torch.where(ref[3] > 0.999, ref[2], 0.0), rtol=1e-6, atol=1e-6)  # fmt: skip
+        torch.testing.assert_close(K_k, scale_intrinsics(K, w / W, h / H))
