@@ -5,9 +5,11 @@ dynamic_mask``, sky masked by ``valid``), ``levels=3, iterations=(10, 10, 5), hu
 translation="full"``, start: identity rotation and 60 % of the true translation turned 10 deg
 (as ``bench_alignment.py``). The old ``dyna_geom/alignment.py`` is loaded from
 ``git show 14e5630:dyna_geom/alignment.py`` into a temporary module; both run on the same
-tensors, interleaved, best of ``--repeats``. The solver's floor: one linearisation of the
-finest level (warp, robust cost, ``J^T W J`` and ``J^T W r``) and one cost-only evaluation of it,
-on the fast path. Also the new one without its default length search, and at its defaults.
+tensors, interleaved, best of ``--repeats``; so is the version before the Hessian's pixel
+subset (``PREV_COMMIT``). The solver's floor: one linearisation of the finest level (warp, robust
+cost, ``J^T W J`` and ``J^T W r``) and one cost-only evaluation of it, on the fast path. Also the
+new one without its default length search, at its defaults, and with the full Hessian at every
+level (``_SUBSET_PIXELS`` out of reach: the subset route's share).
 
 Run: ``python benchmarks/alignment_speed.py [--threads 1] [--repeats 7]``.
 """
@@ -34,18 +36,19 @@ from dyna_geom import alignment as new  # noqa: E402
 from dyna_geom.metrics import pose_errors  # noqa: E402
 
 OLD_COMMIT = "14e5630"
+PREV_COMMIT = "2e8a16e"  # main before the Hessian's subset and the chunked level construction
 SETTINGS: dict[str, Any] = dict(levels=3, iterations=(10, 10, 5), huber_delta=0.01, translation="full")  # fmt: skip
 
 
-def _old_module() -> ModuleType:
+def _old_module(commit: str = OLD_COMMIT) -> ModuleType:
     root = Path(__file__).resolve().parents[1]
     text = subprocess.run(
-        ["git", "show", f"{OLD_COMMIT}:dyna_geom/alignment.py"],
+        ["git", "show", f"{commit}:dyna_geom/alignment.py"],
         cwd=root, check=True, capture_output=True, text=True,
     ).stdout  # fmt: skip
-    path = Path(tempfile.mkdtemp()) / "alignment_14e5630.py"
+    path = Path(tempfile.mkdtemp()) / f"alignment_{commit}.py"
     path.write_text(text)
-    spec = importlib.util.spec_from_file_location("alignment_14e5630", path)
+    spec = importlib.util.spec_from_file_location(f"alignment_{commit}", path)
     assert spec is not None and spec.loader is not None
     module = importlib.util.module_from_spec(spec)
     sys.modules[spec.name] = module
@@ -74,18 +77,27 @@ def _errors(pose: torch.Tensor, true: torch.Tensor) -> dict[str, float]:
     }
 
 
-def run(height: int, width: int, repeats: int, old: ModuleType) -> dict[str, Any]:
+def run(height: int, width: int, repeats: int, old: ModuleType, prev: ModuleType) -> dict[str, Any]:
     p = _pairs(16, height, width)
     init = _rough_start(p["pose"])
     args = (p["image_tgt"], p["image_src"], p["depth_tgt"], p["K"], init)
     kw = dict(valid=p["depth_tgt"] > 0, weights=p["static"], **SETTINGS)
     row: dict[str, Any] = {"size": f"16 pairs {height}x{width}"}
-    for name, mod in (("old", old), ("new", new), ("old", old), ("new", new)):  # interleaved
+    runs = (("old", old), ("prev", prev), ("new", new)) * 2  # interleaved
+    for name, mod in runs:
         ms, (pose, info) = _best(lambda mod=mod: mod.align_pose(*args, **kw), repeats)
         row[f"{name}_ms"] = round(min(ms, row.get(f"{name}_ms", ms)), 1)
         row[f"{name}_errors"] = _errors(pose, p["pose"])
         row[f"{name}_cost"] = float(info.cost.mean())
     row["speedup"] = round(row["old_ms"] / row["new_ms"], 2)
+    row["speedup_prev"] = round(row["old_ms"] / row["prev_ms"], 2)
+    subset_pixels = new._SUBSET_PIXELS
+    try:  # the full Hessian at every level: what the subset route gives
+        new._SUBSET_PIXELS = 1 << 40
+        ms, (pose, _) = _best(lambda: new.align_pose(*args, **kw), repeats)
+    finally:
+        new._SUBSET_PIXELS = subset_pixels
+    row["new_full_hessian_ms"], row["new_full_hessian_errors"] = round(ms, 1), _errors(pose, p["pose"])  # fmt: skip
     # the new one without its default length search, and at its defaults (iterations 10, 10, 20,
     # huber_delta 0.05) with the same valid and weights
     masks = {"valid": kw["valid"], "weights": kw["weights"]}
@@ -100,16 +112,26 @@ def run(height: int, width: int, repeats: int, old: ModuleType) -> dict[str, Any
     return row
 
 
+def _cpu() -> str:
+    """The CPU's model name and whether it has AVX512-BF16 (from ``/proc/cpuinfo``)."""
+    try:
+        info = Path("/proc/cpuinfo").read_text()
+    except OSError:
+        return "unknown"
+    name = next((ln.split(":", 1)[1].strip() for ln in info.splitlines() if ln.startswith("model name")), "?")  # fmt: skip
+    return f"{name}{' with AVX512-BF16' if 'avx512_bf16' in info else ''}"
+
+
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=7)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
-    print(machine_info())
-    old = _old_module()
+    print({**machine_info(), "cpu": _cpu()})
+    old, prev = _old_module(), _old_module(PREV_COMMIT)
     for h, w in ((64, 224), (192, 640)):
-        print(run(h, w, a.repeats if h == 64 else max(1, a.repeats // 3), old))
+        print(run(h, w, a.repeats if h == 64 else max(1, a.repeats // 3), old, prev))
 
 
 if __name__ == "__main__":
