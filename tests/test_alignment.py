@@ -855,12 +855,17 @@ def test_fast_path_matches_the_plain_path(
     synthetic_pairs: dict[str, torch.Tensor], translation: str, hypotheses: Any
 ) -> None:
     """The default (inverse compositional, no graph) runs the fast level code
-    (``_FastLevel``: one matmul projection, the Jacobian with a residual row, chunked); with
-    ``differentiable=True`` the same solve runs the plain ``_linearise`` path. Both must give
-    the same poses and costs (float32; reductions in a different order)."""
+    (``_FastLevel``: one matmul projection, chunked, the Hessian on a pixel subset at the two
+    finer levels of 64x224); with ``differentiable=True`` the same solve runs the plain
+    ``_linearise`` path, which forms the same subset Hessian. Both must give the same poses and
+    costs (float32; reductions in a different order)."""
+    from dyna_geom import alignment as al
+
     p = synthetic_pairs
     B = 6
     args = (p["image_tgt"][:B], p["image_src"][:B], p["depth_tgt"][:B], p["K"][:B])
+    for level in (0, 1):  # the subset is in use (the test is not only the full Hessian's)
+        assert al._pyramid_level(*args, p["static"][:B], level, True, True).subset is not None
     init = _rough_start(p["pose"][:B])
     kw: dict[str, Any] = dict(
         valid=args[2] > 0, weights=p["static"][:B], levels=3, iterations=(10, 10, 5),
