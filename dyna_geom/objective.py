@@ -125,17 +125,15 @@ def _photometric_at_scale(
         valids.append(valid)
         warped_all.append(warped)
     error = torch.cat(errors, 1)
-    per_pixel, mask = min_reprojection(
-        error, identity, torch.cat(valids, 1) if use_validity else None
-    )
+    eligible = None
     if use_validity:
         # a pixel that no source sees validly falls back to the unmasked (border-padded)
-        # minimum, so that a pose or depth that makes (almost) everything invalid cannot zero
-        # the loss and its gradient
-        seen = torch.cat(valids, 1).any(1, keepdim=True)
-        fallback, fallback_mask = min_reprojection(error, identity)
-        per_pixel = torch.where(seen, per_pixel, fallback)
-        mask = torch.where(seen, mask, fallback_mask)
+        # minimum over all sources, so that a pose or depth that makes (almost) everything
+        # invalid cannot zero the loss and its gradient: one minimum over the sources that are
+        # valid there, or over all of them where none is
+        valid = torch.cat(valids, 1)
+        eligible = valid | ~valid.any(1, keepdim=True)
+    per_pixel, mask = min_reprojection(error, identity, eligible)
     return masked_mean(per_pixel, mask), mask, warped_all
 
 

@@ -679,3 +679,26 @@ def test_photometric_error_is_layout_independent() -> None:
     expected = photometric_error(x, y)
     got = photometric_error(x.to(memory_format=cl), y.to(memory_format=cl))
     torch.testing.assert_close(got, expected, rtol=0, atol=1e-6)
+
+
+@pytest.mark.parametrize("sources", [1, 2, 3])
+def test_min_reprojection_gradient_goes_to_the_first_minimal_source_as_torch_min(sources) -> None:
+    """The minimum's fast path (``amin`` with a hand-written backward) gives the values and
+    the gradient of ``torch.min(dim=1)``, whose index is the first minimal source: checked on
+    errors with many exact ties (rounded values) and with invalid sources."""
+    torch.manual_seed(0)
+    reproj = (torch.rand(2, sources, 5, 7, dtype=torch.float64) * 4).round() / 4
+    valid = torch.rand(2, sources, 5, 7) > 0.3
+    grad = torch.rand(2, 1, 5, 7, dtype=torch.float64)
+    for ok in (None, valid):
+        r1 = reproj.clone().requires_grad_(True)
+        loss, _ = min_reprojection(r1, valid=ok)
+        loss.backward(grad)
+        r2 = reproj.clone().requires_grad_(True)
+        masked = r2 if ok is None else torch.where(ok, r2, torch.finfo(r2.dtype).max)
+        best = masked.min(dim=1, keepdim=True).values
+        mask = torch.ones_like(best, dtype=torch.bool) if ok is None else ok.any(1, keepdim=True)
+        torch.where(mask, best, 0.0).backward(grad)
+        assert torch.equal(loss, torch.where(mask, best, 0.0).detach())
+        assert torch.equal(r1.grad, r2.grad)
+    assert sources == 1 or bool((reproj[:, :1] == reproj[:, 1:2]).any())  # ties occurred

@@ -278,3 +278,82 @@ def test_pyramid_levels_reach_a_displacement_the_full_level_cannot() -> None:
         grads[levels] = g[0, 0, 0, 0].item()
     # the right direction decreases x (motion -true_shift): a descent step is -grad
     assert grads[3] > 0 and abs(grads[3]) > abs(grads[0])
+
+
+def _two_pass_photometric(item, depth, motions, use_automask):
+    """The scale-0 photometric term as the objective computed it before the one-pass minimum
+    (commit 2e8a16e): min over the valid sources, then a second unmasked minimum for the pixels
+    no source sees, merged with two ``where``; the minima with ``torch.min`` (indices)."""
+    args = _args(item, depth)
+    tgt, srcs = args["image_tgt"], args["images_src"]
+    errors, valids = [], []
+    for src, T, m in zip(srcs, args["src_T_tgt"], motions):
+        warped, valid = warp(src, depth, T, args["K"], motion=m)
+        errors.append(photometric_error(warped, tgt))
+        valids.append(valid)
+    error, valid = torch.cat(errors, 1), torch.cat(valids, 1)
+    identity = torch.cat([photometric_error(s, tgt) for s in srcs], 1) if use_automask else None
+
+    def min_reproj(err, ok):
+        big = torch.finfo(err.dtype).max
+        best = (err if ok is None else torch.where(ok, err, big)).min(1, keepdim=True).values
+        mask = torch.ones_like(best, dtype=torch.bool) if ok is None else ok.any(1, keepdim=True)
+        if identity is not None:
+            mask = mask & (best < identity.min(1, keepdim=True).values + 1e-5)
+        return torch.where(mask, best, torch.zeros(())), mask
+
+    per_pixel, mask = min_reproj(error, valid)
+    fallback, fallback_mask = min_reproj(error, None)
+    seen = valid.any(1, keepdim=True)
+    per_pixel = torch.where(seen, per_pixel, fallback)
+    mask = torch.where(seen, mask, fallback_mask)
+    return masked_mean(per_pixel, mask), mask
+
+
+@pytest.mark.parametrize("use_automask", [True, False])
+def test_one_pass_minimum_equals_the_two_pass_fallback(item, use_automask: bool) -> None:
+    """The objective's single minimum over "valid sources, or all where none is valid" gives
+    the loss, mask and gradients (depth, motion) of the former two-pass formulation, on a depth
+    and pose for which some pixels are valid in one source, some in both and some in none."""
+    depth0 = _true_depth(item).double()
+    # a near band of rows: the first source (moved 2 m sideways) sees it outside the image,
+    # the second (which drives forward past it) behind its camera; nearer pixels leave the
+    # first source's image alone
+    depth0[:, :, 20:28] = 0.05
+    poses = [item["pose"][:, 0].double().clone(), item["pose"][:, 1].double().clone()]
+    poses[0][:, 0, 3] += 2.0
+    motions0 = [item["motion"][:, 0].double(), item["motion"][:, 1].double()]
+    item64 = {**{k: v.double() for k, v in item.items()}, "pose": torch.stack(poses, 1)}
+
+    def run(fn):
+        depth = depth0.clone().requires_grad_(True)
+        motions = [m.clone().requires_grad_(True) for m in motions0]
+        loss, mask = fn(depth, motions)
+        loss.backward()
+        return loss.detach(), mask, depth.grad, [m.grad for m in motions]
+
+    def reference(depth, motions):
+        return _two_pass_photometric(item64, depth, motions, use_automask)
+
+    # the objective's loss carries the other terms too: compare the photometric term alone
+    weights = LossWeights(motion_smoothness=0.0, depth_smoothness=0.0, sparsity=0.0)
+    ours = functools.partial(_photometric_only, item64, weights, use_automask)
+    valid = torch.cat(
+        [warp(s, depth0, T, item64["K"], motion=m)[1] for s, T, m in
+         zip(item64["image"][:, 1:].unbind(1), poses, motions0)], 1
+    )  # fmt: skip
+    seen_by = valid.sum(1)
+    assert all(bool((seen_by == n).any()) for n in (0, 1, 2))  # every case occurs
+    got, want = run(ours), run(reference)
+    torch.testing.assert_close(got[0], want[0], rtol=1e-12, atol=0)
+    assert torch.equal(got[1], want[1])
+    torch.testing.assert_close(got[2], want[2], rtol=1e-10, atol=1e-14)
+    for g, w in zip(got[3], want[3]):
+        torch.testing.assert_close(g, w, rtol=1e-10, atol=1e-14)
+
+
+def _photometric_only(item, weights, use_automask, depth, motions):
+    out = self_supervised_objective(
+        **_args(item, depth), motions=motions, use_automask=use_automask, weights=weights
+    )
+    return out.loss, out.mask

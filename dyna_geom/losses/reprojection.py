@@ -46,15 +46,40 @@ def _check_errors(
             )
 
 
+class _SourceMin(torch.autograd.Function):
+    """``x (B, S, H, W) -> min over S (B, 1, H, W)`` with the gradient of ``torch.min(x, 1)``.
+
+    The value is ``amin`` (a vectorised reduction; ``torch.min`` with indices over dim 1 of an
+    NCHW tensor is some 40x slower on a CPU); the gradient goes to the first source that
+    attains the minimum, as ``torch.min``'s indices (the first minimal value) route it. The
+    errors it sees are finite (NaN would take no gradient here).
+    """
+
+    @staticmethod
+    def forward(ctx, x):  # type: ignore[override]
+        best = x.amin(dim=1, keepdim=True)
+        winner = x == best
+        if x.shape[1] > 1:  # ties: only the first minimal source wins
+            winner &= winner.cumsum(1) == 1
+        ctx.save_for_backward(winner)
+        return best
+
+    @staticmethod
+    @torch.autograd.function.once_differentiable
+    def backward(ctx, grad):  # type: ignore[override]
+        (winner,) = ctx.saved_tensors
+        return torch.where(winner, grad, torch.zeros((), dtype=grad.dtype, device=grad.device))
+
+
 def _min_valid(
     reprojection: torch.Tensor, valid: torch.Tensor | None
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """(min over valid sources (B,1,H,W), any source valid (B,1,H,W)); invalid never wins."""
     if valid is None:
-        best = reprojection.min(dim=1, keepdim=True).values
+        best = _SourceMin.apply(reprojection)
         return best, torch.ones_like(best, dtype=torch.bool)
     big = torch.finfo(reprojection.dtype).max
-    best = torch.where(valid, reprojection, big).min(dim=1, keepdim=True).values
+    best = _SourceMin.apply(torch.where(valid, reprojection, big))
     return best, valid.any(dim=1, keepdim=True)
 
 
@@ -67,7 +92,7 @@ def _automask_from(
     best: torch.Tensor, any_valid: torch.Tensor, identity: torch.Tensor
 ) -> torch.Tensor:
     # ties (and near-ties) count, see min_reprojection
-    return any_valid & (best < identity.min(dim=1, keepdim=True).values + AUTOMASK_TIE_BREAK)
+    return any_valid & (best < identity.amin(dim=1, keepdim=True) + AUTOMASK_TIE_BREAK)
 
 
 def min_reprojection(
