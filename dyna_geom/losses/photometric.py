@@ -16,6 +16,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from dyna_geom._checks import check_bchw
+from dyna_geom._reflect import reflection_pad1_backward
 
 __all__ = ["dssim", "photometric_error", "DSSIM", "PhotometricError", "SSIM_C1", "SSIM_C2"]
 
@@ -187,17 +188,16 @@ class _PhotometricFn(torch.autograd.Function):
         g_s2 = torch.where(inside, grad_out * scale, 0.0)
         need_x, need_y = ctx.needs_input_grad[0], ctx.needs_input_grad[1]
         g_xp, g_yp = _dssim_backward(g_s2, xy_pad, mx, my, (a, bn, cd, d, ssim), need_x, need_y)
-        pad = [1, 1, 1, 1]
         g_x = g_y = None
         g_l1 = None
         if alpha is not None and alpha < 1.0:
             g_l1 = torch.sub(x, y).sign_().mul_(grad_out * ((1.0 - alpha) / c))
         if g_xp is not None:
-            g_x = torch.ops.aten.reflection_pad2d_backward(g_xp, x, pad)
+            g_x = reflection_pad1_backward(g_xp)
             if g_l1 is not None:
                 g_x.add_(g_l1)
         if g_yp is not None:
-            g_y = torch.ops.aten.reflection_pad2d_backward(g_yp, y, pad)
+            g_y = reflection_pad1_backward(g_yp)
             if g_l1 is not None:
                 g_y.sub_(g_l1)
         return g_x, g_y, None

@@ -15,6 +15,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from dyna_geom._checks import check_bchw, check_tensor
+from dyna_geom._reflect import ReflectionPad1
 
 __all__ = [
     "HRDepthDecoder",
@@ -94,12 +95,12 @@ class ConvBlock(nn.Sequential):
     """Reflection-padded 3x3 convolution followed by ELU (monodepth2's ``ConvBlock``)."""
 
     def __init__(self, cin: int, cout: int) -> None:
-        super().__init__(nn.ReflectionPad2d(1), nn.Conv2d(cin, cout, 3), nn.ELU(inplace=True))
+        super().__init__(ReflectionPad1(), nn.Conv2d(cin, cout, 3), nn.ELU(inplace=True))
 
 
 class _Conv3x3(nn.Sequential):
     def __init__(self, cin: int, cout: int) -> None:
-        super().__init__(nn.ReflectionPad2d(1), nn.Conv2d(cin, cout, 3))
+        super().__init__(ReflectionPad1(), nn.Conv2d(cin, cout, 3))
 
 
 def _upsample_to(x: torch.Tensor, ref: torch.Tensor) -> torch.Tensor:

@@ -16,6 +16,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from dyna_geom._checks import check_bchw, check_same_batch, check_same_hw
+from dyna_geom._reflect import ReflectionPad1
 from dyna_geom.geometry import pose_from_axis_angle
 from dyna_geom.nn._checkpoint import checkpoint_bn
 from dyna_geom.nn.decoders import ConvBlock
@@ -101,7 +102,7 @@ class MotionFieldHead(nn.Module):
         nn.init.zeros_(last.weight)
         assert last.bias is not None
         nn.init.zeros_(last.bias)
-        self.out = nn.Sequential(nn.ReflectionPad2d(1), last)
+        self.out = nn.Sequential(ReflectionPad1(), last)
 
     def forward(self, features: list[torch.Tensor], size: tuple[int, int]) -> torch.Tensor:
         x = features[4]
