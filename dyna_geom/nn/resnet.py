@@ -263,11 +263,20 @@ class ResNetEncoder(nn.Module):
         check_bchw(image, "image", channels=3 * self.num_input_images)
         x = (image - self.mean.to(image.dtype)) / self.std.to(image.dtype)
         f0 = self.relu(self.bn1(self.conv1(x)))
-        f1 = self._stage(self.layer1, self.maxpool(f0))
+        f1 = self._stage(self.layer1, self._max_pool(f0))
         f2 = self._stage(self.layer2, f1)
         f3 = self._stage(self.layer3, f2)
         f4 = self._stage(self.layer4, f3)
         return [f0, f1, f2, f3, f4]
+
+    def _max_pool(self, x: torch.Tensor) -> torch.Tensor:
+        """``self.maxpool(x)``, on a CPU computed channels-last and returned in ``x``'s layout:
+        ATen's channels-last max pool is about 10x faster there than its NCHW kernel, with the
+        same values, the same (first-maximum) indices and so the same gradient."""
+        cl = torch.channels_last
+        if x.device.type != "cpu" or x.is_contiguous(memory_format=cl):
+            return self.maxpool(x)  # type: ignore[no-any-return]
+        return self.maxpool(x.contiguous(memory_format=cl)).contiguous()  # type: ignore[no-any-return]
 
     def _stage(self, layer: nn.Sequential, x: torch.Tensor) -> torch.Tensor:
         """``layer(x)``, with :attr:`checkpoint_blocks` one checkpoint per residual block."""

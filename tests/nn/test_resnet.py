@@ -186,3 +186,18 @@ def test_width_scales_every_stage_and_refuses_torchvision_weights(tmp_path) -> N
         ResNetEncoder(18, weights=path, width=32)
     with pytest.raises(ValueError, match="width must be >= 8"):
         ResNetEncoder(18, width=4)
+
+
+def test_max_pool_channels_last_route_equals_nchw() -> None:
+    """The stem's max pool, computed channels-last on a CPU for speed, gives the NCHW pool's
+    values, layout and gradient (ties included: a ReLU output is zero over whole windows)."""
+    torch.manual_seed(0)
+    enc = ResNetEncoder(18, width=8)
+    x = torch.relu(torch.randn(2, 8, 10, 14, dtype=torch.float64)).requires_grad_(True)
+    g = torch.rand(2, 8, 5, 7, dtype=torch.float64)
+    out = enc._max_pool(x)
+    (grad,) = torch.autograd.grad(out, x, g)
+    ref = enc.maxpool(x)
+    (ref_grad,) = torch.autograd.grad(ref, x, g)
+    assert torch.equal(out, ref) and out.is_contiguous()
+    assert torch.equal(grad, ref_grad)
