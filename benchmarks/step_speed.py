@@ -102,10 +102,12 @@ def _load_recipe(tree: Path) -> Any:
     return mod
 
 
-def _build_dataset(cfg: Any) -> Any:
-    try:  # today's layout, then the one before the selfsup package
+def _build_dataset(cfg: Any, tree: Path) -> Any:
+    # today's layout, else the one before the selfsup package; decided by the tree's files, not
+    # by a failed import (an editable install would resolve a module the tree lacks elsewhere)
+    if (tree / "dyna_geom" / "selfsup" / "builders.py").exists():
         from dyna_geom.selfsup.builders import build_dataset
-    except ImportError:
+    else:
         from dyna_geom.engine.recipe import build_dataset  # type: ignore[no-redef]
     return build_dataset(cfg.data, "train")
 
@@ -135,7 +137,7 @@ def make_step(args: argparse.Namespace) -> Any:
     if not hasattr(cfg.train, "precision"):
         over = over[:-1]
     cfg = apply_overrides(cfg, [*over, *args.override])
-    ds = _build_dataset(cfg)
+    ds = _build_dataset(cfg, tree)
     batch = {k: torch.stack([ds[i][k] for i in range(BATCH)]) for k in ("image", "K")}
     step = args.step if args.step is not None else getattr(cfg.task, "alignment_rotation_steps", 0)
     info = StepInfo(epoch=0, step=step, batch_in_epoch=0, steps_per_epoch=1, rank=0, world_size=1)
@@ -148,6 +150,13 @@ def make_step(args: argparse.Namespace) -> Any:
         batch = channels_last(batch)
     opt, _ = task.configure_optimizers(cfg.train)
     params = list(task.parameters())
+    stray = [
+        m.__file__
+        for k, m in list(sys.modules.items())
+        if k.split(".")[0] == "dyna_geom" and m.__file__ and not m.__file__.startswith(str(tree))
+    ]
+    if stray:  # e.g. an editable install's finder filling in a module the tree lacks
+        raise RuntimeError(f"modules from outside {tree} were imported: {stray[:3]}")
 
     def run() -> float:
         opt.zero_grad(set_to_none=True)
