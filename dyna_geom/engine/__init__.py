@@ -20,6 +20,7 @@ preset=name).fit(resume=...)``. Modules:
 - :mod:`.sampler`     resumable seeded sharded sampler
 - :mod:`.distributed` torchrun setup, rank helpers, reductions, SyncBatchNorm
 - :mod:`.trainer`     the loop
+- :mod:`.memory`      the C allocator's reuse of freed host memory (CPU steps)
 - :mod:`.logging`     CSV (+ TensorBoard when installed)
 - :mod:`.visualize`   colour maps, labelled tiles and panel grids, a depth scale bar, PNG
 - :mod:`.plots`       line charts drawn with OpenCV (axes, ticks, legend)

@@ -122,6 +122,7 @@ from .distributed import (
     per_rank_batch,
 )
 from .logging import RunLogger
+from .memory import keep_freed_host_memory
 from .precision import (
     PRECISIONS,
     autocast_context,
@@ -181,6 +182,11 @@ class TrainerConfig:
             trainer's ``precision`` attribute holds what runs); see :mod:`.precision`.
         channels_last: model and image batches in the ``torch.channels_last`` memory format.
         compile: compile the task's networks with ``torch.compile`` (in place, same state dict).
+        keep_host_memory: let the C allocator keep freed host memory for reuse
+            (:func:`~dyna_geom.engine.memory.keep_freed_host_memory`, set when :meth:`Trainer.fit`
+            starts; Linux with glibc only): a CPU step then reuses its large temporaries instead
+            of mapping and zeroing them anew. The same computation; not part of the resume
+            check.
     """
 
     epochs: int = 1
@@ -211,6 +217,7 @@ class TrainerConfig:
     precision: Literal["32", "bf16", "16-mixed", "auto"] = "32"
     channels_last: bool = False
     compile: bool = False
+    keep_host_memory: bool = True
 
     def __post_init__(self) -> None:
         positive = [
@@ -515,7 +522,7 @@ class Trainer:
     :class:`CheckpointError` listing the differing keys, unless ``allow_config_change``), except
     for keys that do not change the computation, named in :attr:`resume_ignored_keys` (matched
     on the last dotted component: ``run_dir``, ``progress``, ``num_workers``, ``tensorboard``,
-    ``device``).
+    ``device``, ``keep_host_memory``).
 
     Args:
         task: an ``nn.Module`` implementing :class:`TrainingTask` (+ optional hooks).
@@ -531,7 +538,7 @@ class Trainer:
     """
 
     resume_ignored_keys: frozenset[str] = frozenset(
-        {"run_dir", "progress", "num_workers", "tensorboard", "device"}
+        {"run_dir", "progress", "num_workers", "tensorboard", "device", "keep_host_memory"}
     )
 
     def __init__(
@@ -947,6 +954,8 @@ class Trainer:
             CheckpointError: nothing to resume, a corrupt checkpoint, or another preset/config.
             NonFiniteLossError: ``max_consecutive_nonfinite`` non-finite steps in a row.
         """
+        if self.cfg.keep_host_memory:
+            keep_freed_host_memory()
         if self.cfg.deterministic:
             os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
             torch.use_deterministic_algorithms(True)
