@@ -59,6 +59,7 @@ SETTINGS: dict[str, tuple[str, str, bool, int | None, tuple[str, ...]]] = {
     "fp32 2 threads": ("new", "32", False, 2, ()),
     "fp32 motion off": ("new", "32", False, None, ("task.motion_start_step=1000000000",)),
     "fp32 alignment off": ("new", "32", False, None, ("task.pose_alignment=false",)),
+    "fp32 malloc default": ("new", "32", False, None, ("train.keep_host_memory=false",)),
 }
 DEFAULT_SETTINGS = "old fp32,fp32,bf16+channels_last"
 
@@ -137,6 +138,10 @@ def make_step(args: argparse.Namespace) -> Any:
     if not hasattr(cfg.train, "precision"):
         over = over[:-1]
     cfg = apply_overrides(cfg, [*over, *args.override])
+    if getattr(cfg.train, "keep_host_memory", False):  # what the tree's Trainer.fit does
+        from dyna_geom.engine.memory import keep_freed_host_memory
+
+        keep_freed_host_memory()
     ds = _build_dataset(cfg, tree)
     batch = {k: torch.stack([ds[i][k] for i in range(BATCH)]) for k in ("image", "K")}
     step = args.step if args.step is not None else getattr(cfg.task, "alignment_rotation_steps", 0)
