@@ -121,6 +121,24 @@ def _autocast(precision: str) -> Any:
     return autocast_context(precision, "cpu")
 
 
+def _moved(override: str, moved: dict[str, str]) -> str:
+    """``task.KEY=...`` written with the tree's key where its ``TaskConfig.MOVED_KEYS`` moved
+    the flat key (e.g. ``task.schedule.motion_start_step``); other overrides unchanged."""
+    key, sep, value = override.partition("=")
+    parts = key.split(".")
+    if len(parts) == 2 and parts[0] == "task" and parts[1] in moved:
+        key = "task." + moved[parts[1]]
+    return key + sep + value
+
+
+def _attr(obj: Any, path: list[str], default: Any) -> Any:
+    for name in path:
+        obj = getattr(obj, name, None)
+        if obj is None:
+            return default
+    return obj
+
+
 def make_step(args: argparse.Namespace) -> Any:
     """The step function of the tree on ``sys.path`` (a worker's)."""
     import torch
@@ -137,14 +155,16 @@ def make_step(args: argparse.Namespace) -> Any:
     ]
     if not hasattr(cfg.train, "precision"):
         over = over[:-1]
-    cfg = apply_overrides(cfg, [*over, *args.override])
+    moved = getattr(type(cfg.task), "MOVED_KEYS", {})  # a tree with grouped task settings
+    cfg = apply_overrides(cfg, [_moved(o, moved) for o in [*over, *args.override]])
     if getattr(cfg.train, "keep_host_memory", False):  # what the tree's Trainer.fit does
         from dyna_geom.engine.memory import keep_freed_host_memory
 
         keep_freed_host_memory()
     ds = _build_dataset(cfg, tree)
     batch = {k: torch.stack([ds[i][k] for i in range(BATCH)]) for k in ("image", "K")}
-    step = args.step if args.step is not None else getattr(cfg.task, "alignment_rotation_steps", 0)
+    rotation = _moved("task.alignment_rotation_steps", moved).split(".")[1:]
+    step = args.step if args.step is not None else _attr(cfg.task, rotation, 0)
     info = StepInfo(epoch=0, step=step, batch_in_epoch=0, steps_per_epoch=1, rank=0, world_size=1)
     torch.manual_seed(0)
     task = dd.build_task(cfg).train()

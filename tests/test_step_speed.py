@@ -34,3 +34,11 @@ def test_table_ratios() -> None:
     out = SS.table({"old": [200.0, 220.0], "new": [100.0, 100.0]}, {"old": 0.5, "new": 0.5})
     row = out.splitlines()[-1].split("|")
     assert row[1].strip() == "new" and row[5].strip() == "2.10x" and row[6].strip() == "2.10x"
+
+
+def test_flat_task_keys_follow_the_trees_moved_keys() -> None:
+    moved = {"motion_start_step": "schedule.motion_start_step", "pose_alignment": "alignment.train"}
+    assert SS._moved("task.motion_start_step=0", moved) == "task.schedule.motion_start_step=0"
+    assert SS._moved("task.pose_alignment=false", moved) == "task.alignment.train=false"
+    assert SS._moved("task.motion_start_step=0", {}) == "task.motion_start_step=0"
+    assert SS._moved("data.train_length=4", moved) == "data.train_length=4"
