@@ -4,10 +4,12 @@ today against an older commit's, timed interleaved at one thread.
 One step is what :class:`~dyna_geom.engine.Trainer` does per batch: ``zero_grad``,
 ``task.training_step`` (under the precision's autocast), ``backward``, clipping at the preset's
 norm, the optimiser's step; on one batch of 4 synthetic clips of the preset (64x224), with the
-motion field on (``task.motion_start_step=0``) and, for today's tree, the pose alignment at its
-main phase (step ``--step``, default the preset's ``alignment_rotation_steps``: rotation and
-speed refined). Only the cached clip count changes (``data.train_length=4``: the clips are
-rendered once, before timing; the step does not depend on it).
+motion field on (``task.schedule.motion_start_step=0``) and, for today's tree, the pose
+alignment at its main phase (step ``--step``, default the preset's
+``schedule.rotation_only_steps``: rotation and speed refined). Only the cached clip count
+changes (``data.train_length=4``: the clips are rendered once, before timing; the step does not
+depend on it). Task overrides are written with the flat keys of older trees and translated
+through a tree's ``TaskConfig.MOVED_KEYS`` where it has them.
 
 Both trees import a package named ``dyna_geom``, so each setting runs in its own worker
 process (this file with ``--worker``, ``PYTHONPATH`` pointing at its tree, one thread); the
