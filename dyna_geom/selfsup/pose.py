@@ -13,6 +13,7 @@ from collections.abc import Sequence
 import torch
 
 from dyna_geom.alignment import align_pose
+from dyna_geom.selfsup.task_config import AlignmentConfig
 from dyna_geom.warping import reproject
 
 __all__ = ["align_sources", "keep_scale", "pose_distillation", "training_poses"]
@@ -24,10 +25,8 @@ def align_sources(
     depth_tgt: torch.Tensor,
     K: torch.Tensor,
     src_T_tgt: Sequence[torch.Tensor],
-    iterations: tuple[int, ...],
-    huber_delta: float,
-    translation: str = "full",
-    hypotheses: tuple[float, ...] = (),
+    translation: str,
+    settings: AlignmentConfig,
 ) -> list[torch.Tensor]:
     """The poses refined by :func:`~dyna_geom.alignment.align_pose` on ``depth_tgt``
     (detached), all sources in one batched solve on the grey images.
@@ -38,11 +37,11 @@ def align_sources(
         depth_tgt: ``(B, 1, H, W)`` target depth.
         K: ``(B, 3, 3)`` pixel intrinsics.
         src_T_tgt: per source, the ``(B, 4, 4)`` starting pose.
-        iterations: Levenberg-Marquardt iterations per pyramid level, coarsest first (its
-            length is the number of levels).
-        huber_delta: the Huber threshold of the photometric residual.
-        translation: ``"full"``, ``"speed"`` or ``"none"`` (see ``align_pose``).
-        hypotheses: ``translation_hypotheses`` of ``align_pose`` (empty: none).
+        translation: ``"full"``, ``"speed"`` or ``"none"`` (see ``align_pose``; the
+            schedule's mode, which may differ from ``settings.translation``).
+        settings: the solver's ``iterations`` per level (coarsest first; their number is the
+            number of levels), ``huber`` threshold and ``hypotheses``
+            (``translation_hypotheses`` of ``align_pose``; empty: none).
 
     Returns:
         per source, the refined ``(B, 4, 4)`` pose (detached).
@@ -56,11 +55,11 @@ def align_sources(
         depth_tgt.detach().repeat(S, 1, 1, 1),
         K.repeat(S, 1, 1),
         torch.cat([T.detach() for T in src_T_tgt]),
-        levels=len(iterations),
-        iterations=iterations,
-        huber_delta=huber_delta,
+        levels=len(settings.iterations),
+        iterations=settings.iterations,
+        huber_delta=settings.huber,
         translation=translation,
-        translation_hypotheses=hypotheses or None,
+        translation_hypotheses=settings.hypotheses or None,
     )
     return list(refined.split(B))
 
@@ -107,22 +106,19 @@ def training_poses(
     K: torch.Tensor,
     network_poses: Sequence[torch.Tensor],
     translation: str,
-    iterations: tuple[int, ...],
-    huber_delta: float,
-    hypotheses: tuple[float, ...] = (),
-    keep_network_scale: bool = True,
+    settings: AlignmentConfig,
 ) -> tuple[list[torch.Tensor], torch.Tensor]:
-    """One training step's pose path: align the network's poses on the current depth (detached),
-    fix the scale gauge (``keep_network_scale``), and the distillation loss toward the result.
+    """One training step's pose path: align the network's poses on the current depth (detached,
+    :func:`align_sources`), fix the scale gauge (``settings.keep_scale``, :func:`keep_scale`),
+    and the distillation loss toward the result.
 
     Returns:
         ``(src_T_tgt, distillation)``: the poses the photometric loss uses, and the scalar
         :func:`pose_distillation` of the network's poses toward them.
     """
     refined = align_sources(
-        image_tgt, images_src, depth_tgt, K, network_poses, iterations, huber_delta,
-        translation, hypotheses,
-    )  # fmt: skip
-    if keep_network_scale:
+        image_tgt, images_src, depth_tgt, K, network_poses, translation, settings
+    )
+    if settings.keep_scale:
         refined = keep_scale(refined, network_poses)
     return refined, pose_distillation(depth_tgt, K, network_poses, refined)

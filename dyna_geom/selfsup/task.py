@@ -208,9 +208,8 @@ class SelfSupervisedDepthTask(nn.Module):
         """The poses refined on ``depth_tgt`` with the task's alignment settings
         (:func:`~dyna_geom.selfsup.pose.align_sources`)."""
         return pose.align_sources(
-            image_tgt, images_src, depth_tgt, K, src_T_tgt, self.cfg.alignment.iterations,
-            self.cfg.alignment.huber, translation, self.cfg.alignment.hypotheses,
-        )  # fmt: skip
+            image_tgt, images_src, depth_tgt, K, src_T_tgt, translation, self.cfg.alignment
+        )
 
     # the pose path's parts, as they were reached before they moved to selfsup.pose
     keep_scale = staticmethod(pose.keep_scale)
@@ -268,11 +267,10 @@ class SelfSupervisedDepthTask(nn.Module):
             return sup, {"depth": depths[0], "motions": none, "src_T_tgt": src_T_tgt}
         network_poses, distill = src_T_tgt, None
         if self.cfg.alignment.train and self.cfg.pose_source == "network":
+            mode = sched.alignment_translation
             src_T_tgt, distill = pose.training_poses(
-                image_tgt, images_src, depths[0], K, network_poses, sched.alignment_translation,
-                self.cfg.alignment.iterations, self.cfg.alignment.huber,
-                self.cfg.alignment.hypotheses, self.cfg.alignment.keep_scale,
-            )  # fmt: skip
+                image_tgt, images_src, depths[0], K, network_poses, mode, self.cfg.alignment
+            )
         motions: list[torch.Tensor | None] = [None] * len(images_src)
         if sched.motion_active:
             motions = [
