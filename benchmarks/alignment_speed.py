@@ -29,7 +29,7 @@ from typing import Any
 import torch
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _timing import machine_info  # noqa: E402
+from _timing import cpu_name, machine_info  # noqa: E402
 from bench_alignment import _pairs, _rough_start  # noqa: E402
 
 from dyna_geom import alignment as new  # noqa: E402
@@ -112,23 +112,13 @@ def run(height: int, width: int, repeats: int, old: ModuleType, prev: ModuleType
     return row
 
 
-def _cpu() -> str:
-    """The CPU's model name and whether it has AVX512-BF16 (from ``/proc/cpuinfo``)."""
-    try:
-        info = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return "unknown"
-    name = next((ln.split(":", 1)[1].strip() for ln in info.splitlines() if ln.startswith("model name")), "?")  # fmt: skip
-    return f"{name}{' with AVX512-BF16' if 'avx512_bf16' in info else ''}"
-
-
 def main() -> None:
     ap = argparse.ArgumentParser(description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter)  # fmt: skip
     ap.add_argument("--threads", type=int, default=1)
     ap.add_argument("--repeats", type=int, default=7)
     a = ap.parse_args()
     torch.set_num_threads(a.threads)
-    print({**machine_info(), "cpu": _cpu()})
+    print({**machine_info(), "cpu": cpu_name()})
     old, prev = _old_module(), _old_module(PREV_COMMIT)
     for h, w in ((64, 224), (192, 640)):
         print(run(h, w, a.repeats if h == 64 else max(1, a.repeats // 3), old, prev))

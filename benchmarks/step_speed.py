@@ -38,7 +38,6 @@ import contextlib
 import importlib.util
 import json
 import os
-import platform
 import statistics
 import subprocess
 import sys
@@ -47,6 +46,9 @@ import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
+
+sys.path.insert(0, str(Path(__file__).parent))
+from _timing import cpu_name  # noqa: E402
 
 ROOT = Path(__file__).resolve().parents[1]
 BATCH = 4
@@ -206,7 +208,7 @@ def worker(args: argparse.Namespace) -> None:
     first = run()  # the loss at the initialisation: comparable across trees and settings
     for _ in range(args.warmup - 1):
         run()
-    print(json.dumps({"ready": _cpu_name(), "loss": first}), flush=True)
+    print(json.dumps({"ready": cpu_name(), "loss": first}), flush=True)
     for line in sys.stdin:
         if line.strip() != "step":
             break
@@ -214,23 +216,6 @@ def worker(args: argparse.Namespace) -> None:
         loss = run()
         ms, cpu_ms = (time.perf_counter() - t0) * 1e3, (time.process_time() - c0) * 1e3
         print(json.dumps({"ms": ms, "cpu_ms": cpu_ms, "loss": loss}), flush=True)
-
-
-def _cpu_name() -> str:
-    """The CPU's model name (``/proc/cpuinfo`` where there is one) and its bf16 flags."""
-    try:
-        info = Path("/proc/cpuinfo").read_text()
-    except OSError:
-        return platform.processor() or platform.machine()
-    name = next(
-        (ln.split(":", 1)[1].strip() for ln in info.splitlines() if ln.startswith("model name")),
-        "?",
-    )
-    flags = next(
-        (ln.split(":", 1)[1].split() for ln in info.splitlines() if ln.startswith("flags")), []
-    )
-    bf16 = [f for f in ("avx512_bf16", "amx_bf16") if f in flags]
-    return f"{name} ({', '.join(bf16) or 'no bf16 instructions'})"
 
 
 # ---------------------------------------------------------------------------------- parent
