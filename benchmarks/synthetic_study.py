@@ -26,6 +26,14 @@ ROOT = Path(__file__).resolve().parents[1]
 #: to the depth, at 10x the paper's scale, the photometric term also on 3 coarser levels
 FIELD = ["model.motion_field_scaling=depth", "model.motion_scale=0.1", "loss.pyramid_levels=3"]
 
+#: the long runs of the depth-gate study: 4500 steps, the learning-rate drop at epoch 15 of 18
+LONG = ["train.max_steps=4500", "task.optim.lr_drop_epoch=15"]
+#: the true-pose rung: the true poses and a start at their scale (8 m; docs/results.md)
+TRUEPOSE = ["task.pose_source=ground_truth", "model.init_depth=8"]
+#: the outlier gate and the ground-contact term of the gated pixels
+OUTLIERS = ["task.gate.kind=outliers"]
+GROUND = ["loss.ground_contact=0.05"]
+
 #: name -> (recipe, overrides, description)
 RUNS: dict[str, tuple[str, list[str], str]] = {
     "dyna_s0": ("dyna_depthformer", ["train.seed=0"], "Dyna-DepthFormer, seed 0"),
@@ -72,6 +80,21 @@ RUNS: dict[str, tuple[str, list[str], str]] = {
                          "baseline network, self-supervised with the true poses"),
     "mono_supervised_s0": ("monodepth2", ["train.seed=0", "task.supervision=depth"],
                            "baseline network, supervised with the true depth (ceiling)"),
+    **{f"mono_truepose_long{tag}_s{seed}": ("monodepth2", [f"train.seed={seed}", *TRUEPOSE, *LONG, *extra],
+                                            f"baseline network, true poses, 4500 steps{what}, seed {seed}")
+       for seed in (0, 1)
+       for tag, extra, what in (
+           ("", [], ""),
+           ("_oracle", ["task.gate.kind=oracle"], ", moving pixels held back (true-mask oracle)"),
+           ("_oracle_ground", ["task.gate.kind=oracle", *GROUND],
+            ", true-mask oracle + ground contact"),
+           ("_gate", OUTLIERS, ", the outlier gate"),
+           ("_gate_ground", [*OUTLIERS, *GROUND], ", the outlier gate + ground contact"),
+       )},
+    **{f"dyna_truepose_long_gate_s{seed}": ("dyna_depthformer", [f"train.seed={seed}", *TRUEPOSE, *LONG,
+                                                                  "task.gate.kind=field"],
+                                             f"Dyna-DepthFormer, true poses, 4500 steps, the field gate, seed {seed}")
+       for seed in (0, 1)},
 }  # fmt: skip
 
 _KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")

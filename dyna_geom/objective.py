@@ -35,6 +35,8 @@ from dyna_geom._checks import check_bchw
 from dyna_geom.geometry import scale_intrinsics
 from dyna_geom.losses import (
     edge_aware_smoothness,
+    gate_depth,
+    ground_contact_loss,
     group_sparsity,
     masked_mean,
     min_reprojection,
@@ -43,17 +45,26 @@ from dyna_geom.losses import (
 )
 from dyna_geom.warping import warp
 
-__all__ = ["LossWeights", "ObjectiveOutput", "self_supervised_objective", "SelfSupervisedObjective"]
+__all__ = [
+    "LossWeights",
+    "ObjectiveOutput",
+    "reprojection_map",
+    "self_supervised_objective",
+    "SelfSupervisedObjective",
+]
 
 
 @dataclass(frozen=True)
 class LossWeights:
-    """The weights of the four terms; defaults are the paper's (section IV-B)."""
+    """The weights of the four terms, defaults the paper's (section IV-B), and of the
+    ground-contact term of gated pixels (:func:`~dyna_geom.losses.ground_contact_loss`; beyond
+    the paper, 0 by default)."""
 
     photometric: float = 1.0
     motion_smoothness: float = 0.01
     depth_smoothness: float = 0.001
     sparsity: float = 0.01
+    ground_contact: float = 0.0
 
 
 @dataclass
@@ -106,18 +117,35 @@ def _check_inputs(
     return out
 
 
-def _photometric_at_scale(
+def reprojection_map(
     image_tgt: torch.Tensor,
     images_src: Sequence[torch.Tensor],
     depth: torch.Tensor,
     src_T_tgt: Sequence[torch.Tensor],
     K: torch.Tensor,
     motions: Sequence[torch.Tensor | None],
-    identity: torch.Tensor | None,
-    use_validity: bool,
-    alpha: float,
+    identity: torch.Tensor | None = None,
+    use_validity: bool = True,
+    alpha: float = 0.85,
 ) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor]]:
-    """The min-reprojection term of one scale's depth: ``(term, mask (B,1,H,W), warped)``."""
+    """The per-pixel minimum reprojection of one depth, as the photometric term sees it.
+
+    Args:
+        image_tgt: ``(B, 3, H, W)`` target frame.
+        images_src: the source frames, each ``(B, 3, H, W)``.
+        depth: ``(B, 1, H, W)`` target depth.
+        src_T_tgt: per source, ``(B, 4, 4)``.
+        K: ``(B, 3, 3)`` pixel intrinsics at ``H x W``.
+        motions: per source, the residual motion field ``(B, 3, H, W)`` or ``None``.
+        identity: ``(B, S, H, W)`` errors of the un-warped sources (the auto-mask), or ``None``.
+        use_validity: mask the warps' invalid samples (a pixel valid in no source falls back
+            to the unmasked minimum over the sources).
+        alpha: SSIM weight of the photometric error.
+
+    Returns:
+        ``(per_pixel (B,1,H,W), counted (B,1,H,W) bool, warped sources)``, as
+        :func:`~dyna_geom.losses.min_reprojection` gives them.
+    """
     errors, valids, warped_all = [], [], []
     for src, T, motion in zip(images_src, src_T_tgt, motions):
         warped, valid = warp(src, depth, T, K, motion=motion)
@@ -134,7 +162,25 @@ def _photometric_at_scale(
         valid = torch.cat(valids, 1)
         eligible = valid | ~valid.any(1, keepdim=True)
     per_pixel, mask = min_reprojection(error, identity, eligible)
-    return masked_mean(per_pixel, mask), mask, warped_all
+    return per_pixel, mask, warped_all
+
+
+def _photometric_at_scale(
+    image_tgt: torch.Tensor,
+    images_src: Sequence[torch.Tensor],
+    depth: torch.Tensor,
+    src_T_tgt: Sequence[torch.Tensor],
+    K: torch.Tensor,
+    motions: Sequence[torch.Tensor | None],
+    identity: torch.Tensor | None,
+    use_validity: bool,
+    alpha: float,
+) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor]]:
+    """The min-reprojection term of one scale's depth: ``(term, mask (B,1,H,W), warped)``."""
+    per_pixel, mask, warped = reprojection_map(
+        image_tgt, images_src, depth, src_T_tgt, K, motions, identity, use_validity, alpha
+    )
+    return masked_mean(per_pixel, mask), mask, warped
 
 
 def _resized(image: torch.Tensor, size: tuple[int, ...] | torch.Size) -> torch.Tensor:
@@ -195,6 +241,7 @@ def self_supervised_objective(
     alpha: float = 0.85,
     smoothness: str = "monodepth2",
     pyramid_levels: int = 0,
+    depth_gate: torch.Tensor | None = None,
 ) -> ObjectiveOutput:
     """Multi-scale self-supervised loss of one training step.
 
@@ -219,11 +266,24 @@ def self_supervised_objective(
             fields, ``K`` scaled), averaged with the other scales' terms: a displacement of
             ``d`` pixels is ``d / 2**k`` pixels there, inside the reach of the bilinear
             sampler's gradient. ``0`` (default): the full-resolution terms only (Monodepth2).
+        depth_gate: ``(B, 1, H, W)`` weights in [0, 1] of the depth's share of the photometric
+            term (:func:`~dyna_geom.losses.gate_depth` on every scale's depth: the loss value,
+            the pose's and the field's gradients are unchanged); with
+            ``weights.ground_contact > 0`` the gated pixels also get the ground-contact term
+            on the finest depth. ``None`` (default): every pixel teaches the depth (the paper).
 
     Returns:
-        :class:`ObjectiveOutput`.
+        :class:`ObjectiveOutput`; with a gate, ``terms`` also holds ``gated`` (the mean of
+        ``1 - depth_gate``) and ``ground_contact``.
     """
     motions = _check_inputs(image_tgt, images_src, depths, disps, src_T_tgt, motions)
+    extra_terms: dict[str, torch.Tensor] = {}
+    L_gc = image_tgt.new_zeros(())
+    if depth_gate is not None:
+        if weights.ground_contact:
+            L_gc = ground_contact_loss(1.0 / depths[0], depth_gate)
+        extra_terms = {"gated": (1.0 - depth_gate).mean().detach(), "ground_contact": L_gc.detach()}
+        depths = [gate_depth(d, depth_gate) for d in depths]
     identity = None
     if use_automask:
         identity = torch.cat([photometric_error(src, image_tgt, alpha) for src in images_src], 1)
@@ -259,6 +319,7 @@ def self_supervised_objective(
         + weights.depth_smoothness * L_sd
         + weights.motion_smoothness * L_st
         + weights.sparsity * L_sp
+        + weights.ground_contact * L_gc
     )
     terms = {
         "photometric": L_p.detach(),
@@ -266,6 +327,7 @@ def self_supervised_objective(
         "motion_smoothness": L_st.detach(),
         "sparsity": L_sp.detach(),
         "counted": mask0.float().mean().detach(),
+        **extra_terms,
     }
     return ObjectiveOutput(loss=loss, terms=terms, mask=mask0, warped=warped0)
 
@@ -276,7 +338,7 @@ class SelfSupervisedObjective(nn.Module):
     Example:
         >>> obj = SelfSupervisedObjective()
         >>> obj
-        SelfSupervisedObjective(weights=LossWeights(photometric=1.0, motion_smoothness=0.01, depth_smoothness=0.001, sparsity=0.01), use_automask=True, use_validity=True, alpha=0.85, smoothness='monodepth2', pyramid_levels=0)
+        SelfSupervisedObjective(weights=LossWeights(photometric=1.0, motion_smoothness=0.01, depth_smoothness=0.001, sparsity=0.01, ground_contact=0.0), use_automask=True, use_validity=True, alpha=0.85, smoothness='monodepth2', pyramid_levels=0)
     """
 
     def __init__(
@@ -309,6 +371,7 @@ class SelfSupervisedObjective(nn.Module):
         src_T_tgt: Sequence[torch.Tensor],
         K: torch.Tensor,
         motions: Sequence[torch.Tensor | None] | None = None,
+        depth_gate: torch.Tensor | None = None,
     ) -> ObjectiveOutput:
         return self_supervised_objective(
             image_tgt,
@@ -324,7 +387,30 @@ class SelfSupervisedObjective(nn.Module):
             alpha=self.alpha,
             smoothness=self.smoothness,
             pyramid_levels=self.pyramid_levels,
+            depth_gate=depth_gate,
         )
+
+    def reprojection_map(
+        self,
+        image_tgt: torch.Tensor,
+        images_src: Sequence[torch.Tensor],
+        depth: torch.Tensor,
+        src_T_tgt: Sequence[torch.Tensor],
+        K: torch.Tensor,
+        motions: Sequence[torch.Tensor | None],
+    ) -> tuple[torch.Tensor, torch.Tensor]:
+        """:func:`reprojection_map` with this objective's auto-mask, validity and ``alpha``:
+        ``(per_pixel (B,1,H,W), counted (B,1,H,W) bool)`` of the finest scale."""
+        identity = None
+        if self.use_automask:
+            identity = torch.cat(
+                [photometric_error(src, image_tgt, self.alpha) for src in images_src], 1
+            )
+        per_pixel, counted, _ = reprojection_map(
+            image_tgt, images_src, depth, src_T_tgt, K, motions, identity,
+            self.use_validity, self.alpha,
+        )  # fmt: skip
+        return per_pixel, counted
 
     def extra_repr(self) -> str:
         return (

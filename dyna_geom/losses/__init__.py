@@ -8,8 +8,19 @@ The paper's total loss is ``1 * L_p + 0.01 * L_st + 0.001 * L_sd + 0.01 * L_sp``
 - ``L_st``: :func:`motion_smoothness` of the residual motion field;
 - ``L_sd``: :func:`edge_aware_smoothness` of the disparity;
 - ``L_sp``: :func:`group_sparsity` of the residual motion field.
+
+Beyond the paper, the depth gates (:mod:`dyna_geom.losses.gates`) decide which pixels may teach
+the depth (:func:`gate_depth`, :func:`outlier_gate`, :func:`field_gate`) and give the gated ones
+a depth (:func:`ground_contact_loss`).
 """
 
+from dyna_geom.losses.gates import (
+    MAD_TO_STD,
+    field_gate,
+    gate_depth,
+    ground_contact_loss,
+    outlier_gate,
+)
 from dyna_geom.losses.photometric import (
     DSSIM,
     SSIM_C1,
@@ -39,6 +50,11 @@ __all__ = [
     "group_sparsity",
     "normalize_motion",
     "silog_loss",
+    "gate_depth",
+    "outlier_gate",
+    "field_gate",
+    "ground_contact_loss",
+    "MAD_TO_STD",
     "SILogLoss",
     "DSSIM",
     "PhotometricError",

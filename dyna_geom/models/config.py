@@ -5,6 +5,8 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Any, ClassVar, Literal
 
+from dyna_geom.nn.decoders import depth_to_sigmoid
+
 __all__ = ["DepthModelConfig"]
 
 
@@ -36,6 +38,12 @@ class DepthModelConfig:
             training").
         motion_scale: output scale of MotionNet's motion-field head (0.01, like the pose
             head's).
+        init_depth: the depth in metres (inside ``task.min_depth .. task.max_depth``) the
+            untrained depth decoder starts around (:func:`~dyna_geom.nn.depth_to_sigmoid`
+            sets the bias of its disparity heads, and of the coarse head where there is one);
+            ``None``: PyTorch's default bias, a sigmoid of about 0.5 (0.2 m with Monodepth2's
+            range). Fixed poses (``task.pose_source=ground_truth``) need a start that fits
+            their scale, see docs/results.md.
         motion_field_scaling: ``"metric"`` (the paper: the head gives metres) or ``"depth"``
             (the head gives a translation relative to the target depth; see
             :class:`~dyna_geom.nn.MotionNet` ``field_scaling``).
@@ -47,11 +55,6 @@ class DepthModelConfig:
             None,
             "a knob for experiments that measured no better (docs/results.md); "
             "dyna_geom.nn.PoseHead(translation_scale=...) remains",
-        ),
-        "init_depth": (
-            None,
-            "one run, not adopted (docs/results.md); "
-            "HRDepthDecoder(init_disp=...) and CoarseDepthHead(init_depth=...) remain",
         ),
     }
 
@@ -68,3 +71,22 @@ class DepthModelConfig:
     checkpoint_refinement: bool = False
     motion_scale: float = 0.01
     motion_field_scaling: Literal["metric", "depth"] = "metric"
+    init_depth: float | None = None
+
+    def init_disp(self, min_depth: float, max_depth: float) -> float | None:
+        """The sigmoid output of :attr:`init_depth` in the depth range ``min_depth ..
+        max_depth`` (``init_disp`` of :class:`~dyna_geom.nn.HRDepthDecoder`); ``None`` without
+        one.
+
+        Example:
+            >>> round(DepthModelConfig(init_depth=8.0).init_disp(0.1, 100.0), 4)
+            0.0115
+        """
+        if self.init_depth is None:
+            return None
+        if not min_depth < self.init_depth < max_depth:
+            raise ValueError(
+                f"model.init_depth must lie strictly inside the task's depth range "
+                f"({min_depth}, {max_depth}), got {self.init_depth}"
+            )
+        return depth_to_sigmoid(self.init_depth, min_depth, max_depth)

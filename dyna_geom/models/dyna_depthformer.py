@@ -125,7 +125,9 @@ class DynaDepthNet(nn.Module):
                 nn.init.zeros_(p)
         ffn = m.ffn_dim or 4 * m.attention_dim
         if m.cross_attention:
-            self.coarse = CoarseDepthHead(c, min_depth=min_depth, max_depth=max_depth)
+            self.coarse = CoarseDepthHead(
+                c, min_depth=min_depth, max_depth=max_depth, init_depth=m.init_depth
+            )
             self.cross = TemporalCrossAttention(
                 m.attention_dim,
                 m.num_heads,
@@ -137,7 +139,9 @@ class DynaDepthNet(nn.Module):
             self.refine = DeformableSelfAttention(
                 m.attention_dim, m.num_heads, m.num_points, ffn_dim=ffn
             )
-        self.decoder = HRDepthDecoder(channels, num_ch_dec=m.decoder_channels)
+        self.decoder = HRDepthDecoder(
+            channels, num_ch_dec=m.decoder_channels, init_disp=m.init_disp(min_depth, max_depth)
+        )
 
     def forward(
         self,

@@ -41,14 +41,17 @@ class SingleFrameDepthNet(nn.Module):
         self, m: DepthModelConfig, min_depth: float = 0.1, max_depth: float = 100.0
     ) -> None:
         super().__init__()
-        del min_depth, max_depth  # the factory's signature; the sigmoid needs no range
         self.encoder = ResNetEncoder(
             m.encoder_layers,
             weights=m.encoder_weights,
             width=m.encoder_width,
             checkpoint_blocks=m.checkpoint_encoder,
         )
-        self.decoder = HRDepthDecoder(self.encoder.num_channels, num_ch_dec=m.decoder_channels)
+        self.decoder = HRDepthDecoder(
+            self.encoder.num_channels,
+            num_ch_dec=m.decoder_channels,
+            init_disp=m.init_disp(min_depth, max_depth),
+        )
 
     def forward(
         self,

@@ -129,7 +129,7 @@ class LossConfig(LossWeights):
 
     Example:
         >>> LossConfig(photometric=2.0).weights()
-        LossWeights(photometric=2.0, motion_smoothness=0.01, depth_smoothness=0.001, sparsity=0.01)
+        LossWeights(photometric=2.0, motion_smoothness=0.01, depth_smoothness=0.001, sparsity=0.01, ground_contact=0.0)
     """
 
     automask: bool = _objective_default("use_automask")

@@ -11,9 +11,9 @@ Example:
     >>> cfg = TaskConfig(schedule=ScheduleConfig(motion_start_step=300, rotation_only_steps=300),
     ...                  alignment=AlignmentConfig(translation="speed"))
     >>> schedule_at(0, cfg)
-    Schedule(motion_active=False, align_rotation_only=True, alignment_translation='none')
+    Schedule(motion_active=False, align_rotation_only=True, alignment_translation='none', gate_active=False)
     >>> schedule_at(300, cfg)
-    Schedule(motion_active=True, align_rotation_only=False, alignment_translation='speed')
+    Schedule(motion_active=True, align_rotation_only=False, alignment_translation='speed', gate_active=False)
 """
 
 from __future__ import annotations
@@ -21,7 +21,7 @@ from __future__ import annotations
 from dataclasses import dataclass
 from typing import Literal, Protocol
 
-from dyna_geom.selfsup.task_config import AlignmentConfig, ScheduleConfig
+from dyna_geom.selfsup.task_config import AlignmentConfig, GateConfig, ScheduleConfig
 
 __all__ = ["Schedule", "ScheduleSettings", "schedule_at"]
 
@@ -29,10 +29,12 @@ __all__ = ["Schedule", "ScheduleSettings", "schedule_at"]
 class ScheduleSettings(Protocol):
     """The settings :func:`schedule_at` reads (a :class:`~dyna_geom.selfsup.TaskConfig`):
     ``use_motion``, ``schedule.motion_start_step``, ``schedule.rotation_only_steps`` and
-    ``alignment.translation``."""
+    ``alignment.translation``, ``gate.kind`` and ``gate.start_step``."""
 
     @property
     def use_motion(self) -> bool: ...
+    @property
+    def gate(self) -> GateConfig: ...
     @property
     def schedule(self) -> ScheduleConfig: ...
     @property
@@ -50,11 +52,14 @@ class Schedule:
             ``schedule.rotation_only_steps``).
         alignment_translation: the alignment's translation mode at this step, in training and at
             test time: ``"none"`` while ``align_rotation_only``, else ``alignment.translation``.
+        gate_active: a depth gate holds pixels back (``gate.kind`` is not ``"none"`` and the
+            step has reached ``gate.start_step``).
     """
 
     motion_active: bool
     align_rotation_only: bool
     alignment_translation: Literal["full", "speed", "none"]
+    gate_active: bool = False
 
 
 def schedule_at(step: int, cfg: ScheduleSettings) -> Schedule:
@@ -78,4 +83,5 @@ def schedule_at(step: int, cfg: ScheduleSettings) -> Schedule:
         motion_active=cfg.use_motion and step >= cfg.schedule.motion_start_step,
         align_rotation_only=rotation_only,
         alignment_translation="none" if rotation_only else cfg.alignment.translation,
+        gate_active=cfg.gate.kind != "none" and step >= cfg.gate.start_step,
     )

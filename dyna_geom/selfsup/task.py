@@ -60,6 +60,7 @@ from dyna_geom.objective import ObjectiveOutput, SelfSupervisedObjective
 from dyna_geom.selfsup import pose
 from dyna_geom.selfsup.builders import build_evaluator
 from dyna_geom.selfsup.configs import EvalConfig
+from dyna_geom.selfsup.gate import depth_gate, gate_agreement
 from dyna_geom.selfsup.schedule import Schedule, schedule_at
 from dyna_geom.selfsup.task_config import TaskConfig
 
@@ -279,11 +280,19 @@ class SelfSupervisedDepthTask(nn.Module):
                 ]
                 for src, T in zip(images_src, src_T_tgt)
             ]
-        out = self.objective(image_tgt, images_src, depths, disps, src_T_tgt, K, motions)
+        gate = None
+        if sched.gate_active:
+            gate = depth_gate(
+                self.cfg.gate, self.objective, batch, image_tgt, images_src, depths[0],
+                src_T_tgt, K, motions,
+            )  # fmt: skip
+        out = self.objective(image_tgt, images_src, depths, disps, src_T_tgt, K, motions, gate)
+        if gate is not None and "dynamic_mask" in batch:
+            out.terms.update(gate_agreement(gate, batch["dynamic_mask"]))
         if distill is not None:
             out.loss = out.loss + self.cfg.alignment.distillation * distill
             out.terms["pose_distillation"] = distill.detach()
-        extra = {"depth": depths[0], "motions": motions, "src_T_tgt": src_T_tgt}
+        extra = {"depth": depths[0], "motions": motions, "src_T_tgt": src_T_tgt, "gate": gate}
         return out, {**extra, "network_src_T_tgt": network_poses}
 
     def training_step(
@@ -368,8 +377,8 @@ class SelfSupervisedDepthTask(nn.Module):
 
     @torch.no_grad()
     def make_picture(self, batch: Mapping[str, Any]) -> np.ndarray:
-        """Input, predicted depth, ground truth, error, motion magnitude, auto-mask: one row per
-        item, at :attr:`schedule`."""
+        """Input, predicted depth, ground truth, error, motion magnitude, auto-mask and the
+        depth gate (where one acts): one row per item, at :attr:`schedule`."""
         out, extra = self.compute(batch)
         rows = []
         for i in range(batch["image"].shape[0]):
@@ -391,5 +400,8 @@ class SelfSupervisedDepthTask(nn.Module):
                 labels.append("|T_res| (t-1)")
             panels.append(colorize_mask(out.mask[i, 0]))
             labels.append("auto-mask")
+            if extra.get("gate") is not None:
+                panels.append(colorize_mask(extra["gate"][i, 0] > 0.5))
+                labels.append("depth gate")
             rows.append(tile(panels, labels))
         return np.concatenate(rows, 0)

@@ -21,7 +21,7 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Literal
 
-__all__ = ["OptimConfig", "ScheduleConfig", "AlignmentConfig", "TaskConfig"]
+__all__ = ["OptimConfig", "ScheduleConfig", "AlignmentConfig", "GateConfig", "TaskConfig"]
 
 
 @dataclass
@@ -131,6 +131,39 @@ class AlignmentConfig:
 
 
 @dataclass
+class GateConfig:
+    """Which pixels may teach the depth (``cfg.task.gate``, beyond the paper; see
+    :mod:`dyna_geom.losses.gates` and docs/results.md): the per-pixel weight that
+    :func:`~dyna_geom.objective.self_supervised_objective` puts on the depth's share of the
+    photometric term (``depth_gate``). The ground-contact term of the gated pixels is the
+    loss weight ``loss.ground_contact``.
+
+    Attributes:
+        kind: ``"none"`` (the paper: every pixel teaches the depth); ``"outliers"``
+            (:func:`~dyna_geom.losses.outlier_gate` of the finest depth's reprojection
+            errors); ``"field"`` (:func:`~dyna_geom.losses.field_gate`: the pixels the motion
+            field moves, for a recipe with the field); or ``"oracle"``, a diagnostic switch
+            like ``pose_source``: the batch's true ``"dynamic_mask"`` is held back.
+        outlier_k: the outlier gate's threshold in robust standard deviations.
+        field_px: the field gate's threshold in pixels.
+        start_step: the gate acts from this training step on (before it: no gate).
+    """
+
+    kind: Literal["none", "outliers", "field", "oracle"] = "none"
+    outlier_k: float = 3.0
+    field_px: float = 1.0
+    start_step: int = 0
+
+    def __post_init__(self) -> None:
+        if not (self.outlier_k > 0 and self.field_px > 0 and self.start_step >= 0):
+            raise ValueError(
+                "task.gate.outlier_k and task.gate.field_px must be > 0 and "
+                f"task.gate.start_step >= 0, got {self.outlier_k}, {self.field_px} and "
+                f"{self.start_step}"
+            )
+
+
+@dataclass
 class TaskConfig:
     """Settings of the task (a recipe nests it as ``cfg.task``); defaults are the paper's.
 
@@ -150,6 +183,7 @@ class TaskConfig:
         optim: the optimiser (:class:`OptimConfig`).
         schedule: what changes with the step (:class:`ScheduleConfig`).
         alignment: the photometric pose alignment (:class:`AlignmentConfig`).
+        gate: which pixels may teach the depth (:class:`GateConfig`).
     """
 
     #: The flat keys of earlier versions -> where they are now (relative to ``task``).
@@ -188,6 +222,7 @@ class TaskConfig:
     optim: OptimConfig = field(default_factory=OptimConfig)
     schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
     alignment: AlignmentConfig = field(default_factory=AlignmentConfig)
+    gate: GateConfig = field(default_factory=GateConfig)
 
     def __post_init__(self) -> None:
         if not 0 < self.min_depth < self.max_depth:
@@ -197,3 +232,8 @@ class TaskConfig:
             )
         if self.refine_iterations < 0:
             raise ValueError(f"task.refine_iterations must be >= 0, got {self.refine_iterations}")
+        if self.gate.kind == "field" and not (self.use_motion and self.refine_iterations):
+            raise ValueError(
+                "task.gate.kind='field' needs the motion field (task.use_motion=true and "
+                "task.refine_iterations >= 1)"
+            )

@@ -91,7 +91,6 @@ def test_an_old_flat_key_in_a_yaml_file_names_the_new_one(tmp_path: Path) -> Non
         ("task.alignment_direction_grad=true", "direction gradient measured worse"),
         ("data.train_crop_width=128", "training crops were not adopted"),
         ("model.pose_translation_scale=1.0", "no better"),
-        ("model.init_depth=3", "one run"),
     ],
 )
 def test_a_removed_option_says_why_it_went(override: str, why: str) -> None:
@@ -113,8 +112,8 @@ def test_a_stored_config_that_used_a_removed_option_is_refused_by_name() -> None
     stored = dict(FLAT_CPU_TASK, alignment_direction_grad=True)
     with pytest.raises(ConfigError, match="'alignment_direction_grad', which was removed"):
         upgrade_dict(TaskConfig, stored)
-    model = {"init_depth": 3.0}
-    with pytest.raises(ConfigError, match="'init_depth', which was removed: one run"):
+    model = {"pose_translation_scale": 1.0}
+    with pytest.raises(ConfigError, match="'pose_translation_scale', which was removed"):
         from_dict(DepthModelConfig, model, upgrade=True)
     assert from_dict(DataConfig, {"train_crop_width": None}, upgrade=True) == DataConfig()
 

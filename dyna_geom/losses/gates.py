@@ -1,0 +1,199 @@
+"""Depth gates: which pixels may teach the depth, and a depth for the pixels they hold back.
+
+A *gate* is a per-pixel weight ``g`` in [0, 1] on the depth's share of the photometric term.
+:func:`gate_depth` makes the depth the warps see ``g * depth + (1 - g) * depth.detach()``: the
+same values, so the loss, the pose and the motion field are unchanged, while the gradient that
+reaches the depth at a pixel is scaled by ``g``. A moving object that the rigid warp cannot
+explain then stops pulling its depth towards the static explanation (far behind the street for
+a car that drives with the camera).
+
+The gates here need no ground truth:
+
+- :func:`outlier_gate`: pixels whose best reprojection error stays far above the image's typical
+  error (median + ``k`` robust standard deviations over the pixels that count);
+- :func:`field_gate`: pixels the residual motion field moves by more than a threshold in the
+  image, relative to the rigid warp (the field has taken them).
+
+:func:`ground_contact_loss` gives the gated pixels a depth of their own: an object stands on the
+ground, so its disparity is no smaller than that of the first ungated pixel below it in its
+column (its foot).
+
+Convention:
+    - gates are ``(B, 1, H, W)`` floats in [0, 1] (1: the pixel teaches the depth), computed
+      from detached inputs (they carry no gradient);
+    - errors are ``(B, 1, H, W)`` per-pixel minimum reprojection errors and ``counted`` the
+      ``(B, 1, H, W)`` bool mask of the pixels in the photometric term
+      (:func:`~dyna_geom.losses.min_reprojection`);
+    - disparity is ``1 / depth`` (any scale: the ground-contact term is relative).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Sequence
+
+import torch
+
+from dyna_geom._checks import check_bchw, check_same_batch, check_same_hw
+from dyna_geom.warping import reproject
+
+__all__ = ["gate_depth", "outlier_gate", "field_gate", "ground_contact_loss", "MAD_TO_STD"]
+
+#: The median absolute deviation of a normal distribution times this is its standard deviation.
+MAD_TO_STD = 1.4826
+
+
+def _check_gate(gate: torch.Tensor, like: torch.Tensor, name: str) -> None:
+    check_bchw(gate, "gate", channels=1)
+    check_same_batch([(name, like), ("gate", gate)])
+    check_same_hw([(name, like), ("gate", gate)])
+
+
+def gate_depth(depth: torch.Tensor, gate: torch.Tensor) -> torch.Tensor:
+    """The depth with its gradient scaled per pixel by ``gate``; the values are ``depth``'s.
+
+    Args:
+        depth: ``(B, 1, H, W)`` depth (or any per-pixel map).
+        gate: ``(B, 1, H, W)`` weights in [0, 1] (detached).
+
+    Returns:
+        ``gate * depth + (1 - gate) * depth.detach()``, ``(B, 1, H, W)``.
+
+    Example:
+        >>> depth = torch.full((1, 1, 1, 2), 4.0, requires_grad=True)
+        >>> gate_depth(depth, torch.tensor([[[[1.0, 0.0]]]])).sum().backward()
+        >>> depth.grad
+        tensor([[[[1., 0.]]]])
+    """
+    _check_gate(gate, depth, "depth")
+    gate = gate.detach().to(depth.dtype)
+    detached = depth.detach()
+    return detached + gate * (depth - detached)
+
+
+def outlier_gate(error: torch.Tensor, counted: torch.Tensor, k: float = 3.0) -> torch.Tensor:
+    """0 where a counted pixel's best reprojection error is a statistical outlier of its image.
+
+    Per image, over the pixels that count: ``threshold = median + k * MAD_TO_STD * MAD`` (the
+    median absolute deviation from the median); a counted pixel above it gets 0, every other
+    pixel 1. An image with no counted pixel is not gated.
+
+    Args:
+        error: ``(B, 1, H, W)`` per-pixel minimum reprojection error.
+        counted: ``(B, 1, H, W)`` bool, the pixels in the photometric term.
+        k: the threshold in robust standard deviations (> 0).
+
+    Returns:
+        ``(B, 1, H, W)`` gate of 0s and 1s in ``error``'s dtype.
+
+    Example:
+        >>> error = torch.full((1, 1, 4, 4), 0.1)
+        >>> error[0, 0, 0, 0] = 0.9
+        >>> outlier_gate(error, torch.ones_like(error, dtype=torch.bool))[0, 0, 0]
+        tensor([0., 1., 1., 1.])
+    """
+    check_bchw(error, "error", channels=1)
+    if counted.dtype != torch.bool or counted.shape != error.shape:
+        raise ValueError(
+            f"counted must be a bool tensor of error's shape {tuple(error.shape)}, got "
+            f"{counted.dtype} {tuple(counted.shape)}"
+        )
+    if not k > 0:
+        raise ValueError(f"k must be > 0, got {k}")
+    error = error.detach()
+    flat = torch.where(counted, error, torch.full_like(error, float("nan"))).flatten(1)
+    median = flat.nanmedian(dim=1, keepdim=True).values
+    mad = (flat - median).abs().nanmedian(dim=1, keepdim=True).values
+    threshold = (median + k * MAD_TO_STD * mad).view(-1, 1, 1, 1)
+    outlier = counted & (error > threshold)  # NaN thresholds (nothing counted) compare False
+    return (~outlier).to(error.dtype)
+
+
+def field_gate(
+    depth: torch.Tensor,
+    src_T_tgt: Sequence[torch.Tensor],
+    K: torch.Tensor,
+    motions: Sequence[torch.Tensor | None],
+    threshold_px: float = 1.0,
+) -> torch.Tensor:
+    """0 where the residual motion field moves a pixel by more than ``threshold_px`` pixels.
+
+    For each source, the distance between the target pixel's reprojection with the field
+    (:func:`~dyna_geom.warping.reproject` with ``motion``) and without it; a pixel that any
+    source's field moves further than the threshold gets 0, every other pixel 1.
+
+    Args:
+        depth: ``(B, 1, H, W)`` target depth.
+        src_T_tgt: per source, ``(B, 4, 4)``.
+        K: ``(B, 3, 3)`` pixel intrinsics at ``H x W``.
+        motions: per source, the ``(B, 3, H, W)`` residual motion field or ``None`` (rigid).
+        threshold_px: the image displacement, in pixels, from which the field takes a pixel.
+
+    Returns:
+        ``(B, 1, H, W)`` gate of 0s and 1s in ``depth``'s dtype (all 1 without any field).
+
+    Example:
+        >>> K = torch.tensor([[[100.0, 0, 16], [0, 100.0, 8], [0, 0, 1]]])
+        >>> motion = torch.zeros(1, 3, 16, 32)
+        >>> motion[..., :4] = torch.tensor([0.5, 0.0, 0.0]).view(1, 3, 1, 1)  # 0.5 m at 10 m: 5 px
+        >>> gate = field_gate(torch.full((1, 1, 16, 32), 10.0), [torch.eye(4)[None]], K, [motion])
+        >>> gate[0, 0, 0, :6]
+        tensor([0., 0., 0., 0., 1., 1.])
+    """
+    if len(src_T_tgt) != len(motions):
+        raise ValueError(
+            f"motions must have one entry per pose: {len(motions)} for {len(src_T_tgt)} poses"
+        )
+    if not threshold_px > 0:
+        raise ValueError(f"threshold_px must be > 0, got {threshold_px}")
+    depth = depth.detach()
+    taken = torch.zeros_like(depth, dtype=torch.bool)
+    with torch.no_grad():
+        for T, motion in zip(src_T_tgt, motions):
+            if motion is None:
+                continue
+            uv_rigid, _ = reproject(depth, T.detach(), K)
+            uv_field, _ = reproject(depth, T.detach(), K, motion=motion.detach())
+            shift = (uv_field - uv_rigid).norm(dim=1, keepdim=True)
+            taken |= shift > threshold_px
+    return (~taken).to(depth.dtype)
+
+
+def ground_contact_loss(
+    disp: torch.Tensor, gate: torch.Tensor, threshold: float = 0.5
+) -> torch.Tensor:
+    """Gated pixels are no farther than their foot: ``mean relu(1 - disp / disp_foot)``.
+
+    A pixel is gated where ``gate < threshold``. Its foot is the nearest ungated pixel at or
+    below it in its column (image rows grow downwards); the term is the mean, over the gated
+    pixels that have a foot, of ``relu(disp_foot - disp) / disp_foot`` with the foot's
+    disparity detached, so only the gated pixels move (towards the foot's disparity, never
+    beyond). 0 where no gated pixel has a foot.
+
+    Args:
+        disp: ``(B, 1, H, W)`` disparity (``1 / depth``), positive.
+        gate: ``(B, 1, H, W)`` gate in [0, 1].
+        threshold: gate values below it are gated.
+
+    Returns:
+        A 0-d tensor, differentiable in ``disp``.
+
+    Example:
+        >>> disp = torch.tensor([[[[0.1], [0.1], [0.4]]]])  # a column: two far pixels over a near one
+        >>> gate = torch.tensor([[[[1.0], [0.0], [1.0]]]])  # the middle pixel is gated
+        >>> ground_contact_loss(disp, gate)  # relu(0.4 - 0.1) / 0.4
+        tensor(0.7500)
+    """
+    check_bchw(disp, "disp", channels=1)
+    _check_gate(gate, disp, "disp")
+    H = disp.shape[-2]
+    gated = gate.detach() < threshold
+    rows = torch.arange(H, device=disp.device).view(1, 1, H, 1).expand_as(disp)
+    own_or_none = torch.where(gated, torch.full_like(rows, H), rows)
+    # the smallest row index >= each row that is ungated: a running minimum from the bottom
+    foot_row = own_or_none.flip(-2).cummin(dim=-2).values.flip(-2)
+    has_foot = gated & (foot_row < H)
+    disp_foot = disp.detach().gather(-2, foot_row.clamp(max=H - 1))
+    shortfall = torch.relu(disp_foot - disp) / disp_foot.clamp(min=torch.finfo(disp.dtype).tiny)
+    count = has_foot.sum()
+    total = torch.where(has_foot, shortfall, torch.zeros_like(shortfall)).sum()
+    return total / count.clamp(min=1).to(disp.dtype)

@@ -1,0 +1,89 @@
+"""The depth gate of a training step: which pixels may teach the depth (``cfg.task.gate``).
+
+:func:`depth_gate` turns the task's :class:`~dyna_geom.selfsup.task_config.GateConfig` into the
+``depth_gate`` argument of :func:`~dyna_geom.objective.self_supervised_objective`, from the
+layers of :mod:`dyna_geom.losses.gates` (or, for the ``"oracle"`` diagnostic, from the batch's
+true ``"dynamic_mask"``).
+"""
+
+from __future__ import annotations
+
+from collections.abc import Mapping, Sequence
+from typing import Any
+
+import torch
+
+from dyna_geom.losses import field_gate, outlier_gate
+from dyna_geom.objective import SelfSupervisedObjective
+from dyna_geom.selfsup.task_config import GateConfig
+
+__all__ = ["depth_gate", "gate_agreement"]
+
+
+def depth_gate(
+    cfg: GateConfig,
+    objective: SelfSupervisedObjective,
+    batch: Mapping[str, Any],
+    image_tgt: torch.Tensor,
+    images_src: Sequence[torch.Tensor],
+    depth: torch.Tensor,
+    src_T_tgt: Sequence[torch.Tensor],
+    K: torch.Tensor,
+    motions: Sequence[torch.Tensor | None],
+) -> torch.Tensor | None:
+    """The ``(B, 1, H, W)`` gate of ``cfg.kind`` (1: the pixel teaches the depth), detached.
+
+    Args:
+        cfg: the gate's settings.
+        objective: the step's objective (its auto-mask, validity and ``alpha`` define the
+            reprojection errors the outlier gate reads).
+        batch: the training batch (the oracle reads ``"dynamic_mask"``).
+        image_tgt, images_src, depth, src_T_tgt, K, motions: the finest scale's inputs of the
+            objective (``depth`` at full resolution).
+
+    Returns:
+        The gate, or ``None`` for ``kind="none"``.
+    """
+    if cfg.kind == "none":
+        return None
+    if cfg.kind == "oracle":
+        if "dynamic_mask" not in batch:
+            raise ValueError("task.gate.kind='oracle' needs batch['dynamic_mask']")
+        return (batch["dynamic_mask"] <= 0.5).to(depth.dtype)
+    if cfg.kind == "field":
+        return field_gate(depth, src_T_tgt, K, motions, cfg.field_px)
+    with torch.no_grad():
+        error, counted = objective.reprojection_map(
+            image_tgt,
+            images_src,
+            depth.detach(),
+            [T.detach() for T in src_T_tgt],
+            K,
+            [None if m is None else m.detach() for m in motions],
+        )
+    return outlier_gate(error, counted, cfg.outlier_k)
+
+
+def gate_agreement(gate: torch.Tensor, dynamic_mask: torch.Tensor) -> dict[str, torch.Tensor]:
+    """How a gate matches the true moving objects (a diagnostic; training never reads it).
+
+    Args:
+        gate: ``(B, 1, H, W)`` gate (gated: ``< 0.5``).
+        dynamic_mask: ``(B, 1, H, W)`` true moving-object mask (moving: ``> 0.5``).
+
+    Returns:
+        ``gate_recall`` (the share of moving pixels gated) and ``gate_precision`` (the share
+        of gated pixels that move), 0-d tensors (0 where there is nothing to share).
+
+    Example:
+        >>> gate = torch.tensor([[[[0.0, 0.0, 1.0, 1.0]]]])
+        >>> moving = torch.tensor([[[[1.0, 0.0, 1.0, 0.0]]]])
+        >>> {k: float(v) for k, v in gate_agreement(gate, moving).items()}
+        {'gate_recall': 0.5, 'gate_precision': 0.5}
+    """
+    gated, moving = gate.detach() < 0.5, dynamic_mask > 0.5
+    both = (gated & moving).sum().float()
+    return {
+        "gate_recall": both / moving.sum().clamp(min=1),
+        "gate_precision": both / gated.sum().clamp(min=1),
+    }

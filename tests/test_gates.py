@@ -1,0 +1,252 @@
+"""The depth gates of dyna_geom.losses.gates: hand examples, masks, batches, gradients, errors;
+and the gate as the objective's ``depth_gate``: the same loss, the depth's gradient scaled."""
+
+from __future__ import annotations
+
+import pytest
+import torch
+from hypothesis import given, settings
+from hypothesis import strategies as st
+
+from dyna_geom.data import SyntheticScenes
+from dyna_geom.losses import (
+    MAD_TO_STD,
+    field_gate,
+    gate_depth,
+    ground_contact_loss,
+    outlier_gate,
+)
+from dyna_geom.objective import LossWeights, self_supervised_objective
+from dyna_geom.warping import reproject
+from tests.helpers import make_depth, make_K, make_pose
+
+
+# ---------------------------------------------------------------- gate_depth
+def test_gate_depth_keeps_the_values_and_scales_the_gradient() -> None:
+    depth = make_depth(2, 8, 12).requires_grad_(True)
+    gate = torch.rand(2, 1, 8, 12, dtype=torch.float64, generator=torch.Generator().manual_seed(1))
+    weights = torch.randn(2, 1, 8, 12, dtype=torch.float64)
+    out = gate_depth(depth, gate)
+    torch.testing.assert_close(out, depth, rtol=0, atol=0)
+    (out * weights).sum().backward()
+    torch.testing.assert_close(depth.grad, gate * weights)
+
+
+def test_gate_depth_errors_and_full_gate_is_the_identity() -> None:
+    # no gradcheck: the gate changes the gradient on purpose, not the values
+    depth = make_depth(1, 4, 5).requires_grad_(True)
+    (gate_depth(depth, torch.ones(1, 1, 4, 5, dtype=torch.float64)) ** 2).sum().backward()
+    torch.testing.assert_close(depth.grad, 2 * depth.detach(), rtol=0, atol=0)
+    with pytest.raises(ValueError, match="gate"):
+        gate_depth(depth, torch.ones(1, 2, 4, 5))
+    with pytest.raises(ValueError, match="gate"):
+        gate_depth(depth, torch.ones(1, 1, 4, 6))
+
+
+# ---------------------------------------------------------------- outlier_gate
+def _errors(seed: int = 0, B: int = 3) -> torch.Tensor:
+    g = torch.Generator().manual_seed(seed)
+    return 0.1 + 0.01 * torch.randn(B, 1, 16, 20, generator=g)
+
+
+def test_outlier_gate_holds_back_exactly_the_pixels_above_the_robust_threshold() -> None:
+    error = _errors()
+    error[0, 0, 2:5, 3:7] = 0.5  # a bright blob in image 0
+    counted = torch.ones_like(error, dtype=torch.bool)
+    gate = outlier_gate(error, counted, k=3.0)
+    for b in range(3):  # the threshold by hand, per image
+        e = error[b].flatten()
+        med = e.median()
+        thr = med + 3.0 * MAD_TO_STD * (e - med).abs().median()
+        assert torch.equal(gate[b, 0] == 0, error[b, 0] > thr)
+    assert (gate[0, 0, 2:5, 3:7] == 0).all()
+    assert gate.dtype == error.dtype and set(gate.unique().tolist()) <= {0.0, 1.0}
+
+
+def test_outlier_gate_reads_only_the_counted_pixels() -> None:
+    error = _errors(B=2)
+    error[:, :, :, :10] = 5.0  # half the image very bad but not counted
+    counted = torch.ones_like(error, dtype=torch.bool)
+    counted[:, :, :, :10] = False
+    gate = outlier_gate(error, counted)
+    assert (gate[:, :, :, :10] == 1).all()  # uncounted pixels are never gated
+    ref = outlier_gate(error[:, :, :, 10:], counted[:, :, :, 10:])
+    torch.testing.assert_close(gate[:, :, :, 10:], ref)  # nor do they move the threshold
+    nothing = outlier_gate(error, torch.zeros_like(counted))
+    assert (nothing == 1).all()
+
+
+def test_outlier_gate_batched_equals_per_image_and_is_scale_free() -> None:
+    error = _errors(seed=3, B=5)
+    error[2, 0, :4, :4] = 0.9
+    counted = torch.rand(5, 1, 16, 20, generator=torch.Generator().manual_seed(4)) > 0.2
+    gate = outlier_gate(error, counted)
+    for b in range(5):
+        torch.testing.assert_close(
+            gate[b : b + 1], outlier_gate(error[b : b + 1], counted[b : b + 1])
+        )
+    torch.testing.assert_close(outlier_gate(7.0 * error, counted), gate)
+
+
+def test_outlier_gate_errors() -> None:
+    error = _errors(B=1)
+    with pytest.raises(ValueError, match="counted must be a bool"):
+        outlier_gate(error, torch.ones_like(error))
+    with pytest.raises(ValueError, match="counted must be a bool"):
+        outlier_gate(error, torch.ones(1, 1, 16, 21, dtype=torch.bool))
+    with pytest.raises(ValueError, match="k must be > 0"):
+        outlier_gate(error, error > 0, k=0.0)
+    with pytest.raises(ValueError, match="error"):
+        outlier_gate(error[:, 0], error[:, 0] > 0)
+
+
+# ---------------------------------------------------------------- field_gate
+def test_field_gate_thresholds_the_image_shift_of_the_field() -> None:
+    B, H, W = 2, 12, 16
+    depth, K, T = make_depth(B, H, W), make_K(B, H, W), make_pose(B)
+    g = torch.Generator().manual_seed(5)
+    motion = 0.3 * torch.randn(B, 3, H, W, generator=g, dtype=torch.float64)
+    shift = (reproject(depth, T, K, motion)[0] - reproject(depth, T, K)[0]).norm(
+        dim=1, keepdim=True
+    )
+    gate = field_gate(depth, [T], K, [motion], threshold_px=1.5)
+    assert torch.equal(gate == 0, shift > 1.5)
+    assert 0 < (gate == 0).sum() < gate.numel()  # the example gates some pixels, not all
+
+
+def test_field_gate_takes_any_source_and_none_is_rigid() -> None:
+    B, H, W = 1, 10, 14
+    depth, K = make_depth(B, H, W), make_K(B, H, W)
+    T1, T2 = make_pose(B, seed=1), make_pose(B, seed=2)
+    motion = torch.zeros(B, 3, H, W, dtype=torch.float64)
+    motion[..., :3, :] = 2.0
+    assert (field_gate(depth, [T1, T2], K, [None, None]) == 1).all()
+    assert (field_gate(depth, [T1], K, [torch.zeros_like(motion)]) == 1).all()
+    one = field_gate(depth, [T1, T2], K, [None, motion])
+    torch.testing.assert_close(one, field_gate(depth, [T2], K, [motion]))
+    assert (one[..., :3, :] == 0).all() and (one[..., 3:, :] == 1).all()
+    with pytest.raises(ValueError, match="one entry per pose"):
+        field_gate(depth, [T1, T2], K, [motion])
+    with pytest.raises(ValueError, match="threshold_px"):
+        field_gate(depth, [T1], K, [motion], threshold_px=0.0)
+
+
+# ---------------------------------------------------------------- ground_contact_loss
+def test_ground_contact_by_hand() -> None:
+    # one column, rows top to bottom: sky (ungated), car (gated, too far), car (gated, nearer
+    # than the road), road (ungated, the foot), and a gated pixel at the bottom with no foot
+    disp = torch.tensor([0.05, 0.1, 0.5, 0.4, 0.01], dtype=torch.float64).view(1, 1, 5, 1)
+    gate = torch.tensor([1.0, 0.0, 0.0, 1.0, 0.0], dtype=torch.float64).view(1, 1, 5, 1)
+    disp.requires_grad_(True)
+    loss = ground_contact_loss(disp, gate)
+    # gated with a foot: rows 1 and 2 (foot row 3, 0.4): (0.3 / 0.4 + 0) / 2
+    torch.testing.assert_close(loss, torch.tensor(0.375, dtype=torch.float64))
+    loss.backward()
+    expected = torch.tensor([0.0, -1 / 0.4 / 2, 0.0, 0.0, 0.0], dtype=torch.float64)
+    torch.testing.assert_close(disp.grad.view(-1), expected)  # the foot's disparity is held
+
+
+def test_ground_contact_zero_cases_scale_free_and_gradcheck() -> None:
+    disp = 1.0 / make_depth(2, 9, 7)
+    assert ground_contact_loss(disp, torch.ones_like(disp)) == 0  # nothing gated
+    assert ground_contact_loss(disp, torch.zeros_like(disp)) == 0  # no foot anywhere
+    gate = (torch.rand(2, 1, 9, 7, generator=torch.Generator().manual_seed(0)) > 0.4).double()
+    torch.testing.assert_close(
+        ground_contact_loss(3.0 * disp, gate), ground_contact_loss(disp, gate)
+    )
+    # the feet are held (detached), so check the gradient in the gated pixels' disparities
+    gated = gate < 0.5
+    d = disp.clone().requires_grad_(True)
+    assert torch.autograd.gradcheck(
+        lambda x: ground_contact_loss(torch.where(gated, x, disp), gate), (d,)
+    )
+    with pytest.raises(ValueError, match="disp"):
+        ground_contact_loss(disp[:, 0], gate)
+
+
+@settings(max_examples=40, deadline=None)
+@given(st.integers(0, 10_000))
+def test_ground_contact_foot_is_the_nearest_ungated_pixel_below(seed: int) -> None:
+    g = torch.Generator().manual_seed(seed)
+    H, W = 6, 3
+    disp = torch.rand(1, 1, H, W, generator=g, dtype=torch.float64) + 0.1
+    gate = (torch.rand(1, 1, H, W, generator=g) > 0.5).double()
+    total, count = 0.0, 0
+    for u in range(W):  # the term by a plain loop over columns
+        for v in range(H):
+            if gate[0, 0, v, u] >= 0.5:
+                continue
+            below = [r for r in range(v, H) if gate[0, 0, r, u] >= 0.5]
+            if below:
+                foot = disp[0, 0, below[0], u]
+                total += float(torch.relu(foot - disp[0, 0, v, u]) / foot)
+                count += 1
+    expected = total / max(count, 1)
+    assert float(ground_contact_loss(disp, gate)) == pytest.approx(expected, rel=1e-12, abs=1e-15)
+
+
+# ---------------------------------------------------------------- the objective's depth_gate
+@pytest.fixture(scope="module")
+def item() -> dict[str, torch.Tensor]:
+    ds = SyntheticScenes("val", height=64, width=96, frame_ids=(0, -1, 1), length=2)
+    its = [ds[i] for i in range(2)]
+    keys = ("image", "K", "depth", "pose", "dynamic_mask")
+    return {k: torch.stack([it[k] for it in its]) for k in keys}
+
+
+NO_SMOOTH = LossWeights(depth_smoothness=0.0)
+
+
+def _objective(item, depth, pose, gate=None, weights=NO_SMOOTH):
+    return self_supervised_objective(
+        item["image"][:, 0],
+        [item["image"][:, 1], item["image"][:, 2]],
+        [depth],
+        [1.0 / depth],
+        [pose[:, 0], pose[:, 1]],
+        item["K"],
+        weights=weights,
+        depth_gate=gate,
+    )
+
+
+def _grads(item, gate, weights=NO_SMOOTH):
+    depth = (0.8 * torch.where(item["depth"] > 0, item["depth"], 80.0)).requires_grad_(True)
+    pose = item["pose"].clone().requires_grad_(True)
+    out = _objective(item, depth, pose, gate, weights)
+    out.loss.backward()
+    return out, depth.grad, pose.grad
+
+
+def test_the_gate_keeps_the_loss_and_the_pose_gradient_and_scales_the_depth_gradient(item) -> None:
+    free, d_free, p_free = _grads(item, None)
+    gate = (item["dynamic_mask"] <= 0.5).float()
+    gated, d_gated, p_gated = _grads(item, gate)
+    torch.testing.assert_close(gated.loss, free.loss)
+    torch.testing.assert_close(p_gated, p_free)  # the pose still learns from every pixel
+    moving = item["dynamic_mask"] > 0.5
+    assert moving.any() and d_free[moving].abs().sum() > 0
+    assert (d_gated[moving] == 0).all()
+    # the static pixels' own gradient is unchanged up to the SSIM window reaching over the edge
+    far = ~torch.nn.functional.max_pool2d(moving.float(), 5, 1, 2).bool()
+    torch.testing.assert_close(d_gated[far], d_free[far])
+    assert gated.terms["gated"] == pytest.approx(float(moving.float().mean()))
+    ones, d_ones, _ = _grads(item, torch.ones_like(gate))
+    torch.testing.assert_close(d_ones, d_free, rtol=0, atol=0)
+
+
+def test_the_ground_term_joins_the_loss_only_with_a_gate_and_a_weight(item) -> None:
+    gate = (item["dynamic_mask"] <= 0.5).float()
+    w = LossWeights(depth_smoothness=0.0, ground_contact=0.5)
+    depth = torch.where(item["depth"] > 0, item["depth"], 80.0)
+    with_term = _objective(item, depth, item["pose"], gate, w)
+    without = _objective(item, depth, item["pose"], gate)
+    assert with_term.terms["ground_contact"] >= 0
+    expected = ground_contact_loss(1.0 / depth, gate)
+    torch.testing.assert_close(with_term.terms["ground_contact"], expected)
+    torch.testing.assert_close(with_term.loss - without.loss, 0.5 * expected)
+    holes = depth.clone()  # the moving objects pushed ten times too far: the term sees them
+    holes[item["dynamic_mask"] > 0.5] *= 10.0
+    assert _objective(item, holes, item["pose"], gate, w).terms["ground_contact"] > expected
+    no_gate = _objective(item, depth, item["pose"], None, w)
+    assert "ground_contact" not in no_gate.terms
