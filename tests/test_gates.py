@@ -14,6 +14,7 @@ from dyna_geom.losses import (
     field_gate,
     gate_depth,
     ground_contact_loss,
+    order_gate,
     outlier_gate,
 )
 from dyna_geom.objective import LossWeights, self_supervised_objective
@@ -250,3 +251,36 @@ def test_the_ground_term_joins_the_loss_only_with_a_gate_and_a_weight(item) -> N
     assert _objective(item, holes, item["pose"], gate, w).terms["ground_contact"] > expected
     no_gate = _objective(item, depth, item["pose"], None, w)
     assert "ground_contact" not in no_gate.terms
+
+
+# ---------------------------------------------------------------- order_gate
+def test_order_gate_by_a_column_loop() -> None:
+    g = torch.Generator().manual_seed(7)
+    disp = torch.rand(2, 1, 12, 5, generator=g, dtype=torch.float64) + 0.05
+    gate = order_gate(disp, margin=0.2, rows=3)
+    for b in range(2):
+        for u in range(5):
+            for v in range(12):
+                above = disp[b, 0, max(v - 3, 0) : v, u]
+                hole = len(above) > 0 and disp[b, 0, v, u] < 0.8 * above.max()
+                assert gate[b, 0, v, u] == (0.0 if hole else 1.0)
+
+
+def test_order_gate_passes_a_street_and_finds_a_hole_in_it() -> None:
+    """A road whose disparity grows downwards, a car standing on it (the disparity of its foot)
+    and a far wall above: nothing is gated; the car pushed far behind the wall is."""
+    H, W = 16, 6
+    rows = torch.arange(H, dtype=torch.float64).view(1, 1, H, 1).expand(1, 1, H, W)
+    disp = torch.where(rows >= 8, 0.02 * (rows - 6), torch.full_like(rows, 0.02)).clone()
+    disp[..., 5:10, 2:4] = disp[..., 10, 2:4].unsqueeze(-2)  # the car: its foot's disparity
+    assert (order_gate(disp) == 1).all()
+    hole = disp.clone()
+    hole[..., 5:10, 2:4] = 0.005  # the car explained as static far away
+    gate = order_gate(hole)
+    assert (gate[..., 5:10, 2:4] == 0).all()
+    gate[..., 5:10, 2:4] = 1
+    assert (gate == 1).all()  # nothing else
+    with pytest.raises(ValueError, match="margin"):
+        order_gate(disp, margin=1.0)
+    with pytest.raises(ValueError, match="rows"):
+        order_gate(disp, rows=0)

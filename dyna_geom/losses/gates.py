@@ -12,7 +12,10 @@ The gates here need no ground truth:
 - :func:`outlier_gate`: pixels whose best reprojection error stays far above the image's typical
   error (median + ``k`` robust standard deviations over the pixels that count);
 - :func:`field_gate`: pixels the residual motion field moves by more than a threshold in the
-  image, relative to the rigid warp (the field has taken them).
+  image, relative to the rigid warp (the field has taken them);
+- :func:`order_gate`: holes, pixels farther than the pixels just above them in their column (in
+  a scene of upright objects on the ground, what is higher in a column is as far or farther; a
+  moving object that the depth explains as static far behind the street breaks it).
 
 :func:`ground_contact_loss` gives the gated pixels a depth of their own: an object stands on the
 ground, so its disparity is no smaller than that of the first ungated pixel below it in its
@@ -32,11 +35,19 @@ from __future__ import annotations
 from collections.abc import Sequence
 
 import torch
+import torch.nn.functional as F
 
 from dyna_geom._checks import check_bchw, check_same_batch, check_same_hw
 from dyna_geom.warping import reproject
 
-__all__ = ["gate_depth", "outlier_gate", "field_gate", "ground_contact_loss", "MAD_TO_STD"]
+__all__ = [
+    "gate_depth",
+    "outlier_gate",
+    "field_gate",
+    "order_gate",
+    "ground_contact_loss",
+    "MAD_TO_STD",
+]
 
 #: The median absolute deviation of a normal distribution times this is its standard deviation.
 MAD_TO_STD = 1.4826
@@ -156,6 +167,44 @@ def field_gate(
             shift = (uv_field - uv_rigid).norm(dim=1, keepdim=True)
             taken |= shift > threshold_px
     return (~taken).to(depth.dtype)
+
+
+def order_gate(disp: torch.Tensor, margin: float = 0.25, rows: int = 8) -> torch.Tensor:
+    """0 where a pixel is a hole: farther than a pixel just above it in its column.
+
+    Going down an image column, the disparity of a scene of upright objects on a ground plane
+    never decreases (above is as far or farther). A moving object that the depth explains as a
+    static one far behind the street breaks this order at its top edge: it is farther than the
+    background above it. A pixel is gated where ``disp < (1 - margin) * max(disp of the
+    `rows` pixels above it)``.
+
+    Args:
+        disp: ``(B, 1, H, W)`` disparity (``1 / depth``), positive.
+        margin: the relative tolerance (>= 0, < 1).
+        rows: how far up the column to look (>= 1).
+
+    Returns:
+        ``(B, 1, H, W)`` gate of 0s and 1s in ``disp``'s dtype.
+
+    .. note::
+        Overhangs (trees, bridges, a truck's loading platform) break the order in real
+        streets, and a pixel nearer than the one below it (an object floating in front of its
+        foot) is not what this gate looks for: it would also flag the ground under it. The
+        synthetic scenes have no overhangs.
+
+    Example:
+        >>> disp = torch.tensor([0.1, 0.2, 0.05, 0.04, 0.3]).view(1, 1, 5, 1)  # top to bottom
+        >>> order_gate(disp).view(-1)  # rows 2 and 3 are a hole behind row 1
+        tensor([1., 1., 0., 0., 1.])
+    """
+    check_bchw(disp, "disp", channels=1)
+    if not 0 <= margin < 1 or rows < 1:
+        raise ValueError(f"margin must be in [0, 1) and rows >= 1, got {margin} and {rows}")
+    disp = disp.detach()
+    # the maximum of rows r - `rows` .. r - 1: pad `rows` zero rows on top, a (rows, 1) max pool
+    padded = F.pad(disp, (0, 0, rows, 0))[..., :-1, :]
+    above = F.max_pool2d(padded, (rows, 1), stride=1)
+    return (disp >= (1 - margin) * above).to(disp.dtype)
 
 
 def ground_contact_loss(

@@ -13,7 +13,7 @@ from typing import Any
 
 import torch
 
-from dyna_geom.losses import field_gate, outlier_gate
+from dyna_geom.losses import field_gate, order_gate, outlier_gate
 from dyna_geom.objective import SelfSupervisedObjective
 from dyna_geom.selfsup.task_config import GateConfig
 
@@ -52,6 +52,25 @@ def depth_gate(
         return (batch["dynamic_mask"] <= 0.5).to(depth.dtype)
     if cfg.kind == "field":
         return field_gate(depth, src_T_tgt, K, motions, cfg.field_px)
+    gate = torch.ones_like(depth.detach())
+    if "order" in cfg.kind:
+        gate = gate * order_gate(1.0 / depth.detach(), cfg.order_margin, cfg.order_rows)
+    if "outliers" in cfg.kind:
+        gate = gate * _outliers(cfg, objective, image_tgt, images_src, depth, src_T_tgt, K, motions)
+    return gate
+
+
+def _outliers(
+    cfg: GateConfig,
+    objective: SelfSupervisedObjective,
+    image_tgt: torch.Tensor,
+    images_src: Sequence[torch.Tensor],
+    depth: torch.Tensor,
+    src_T_tgt: Sequence[torch.Tensor],
+    K: torch.Tensor,
+    motions: Sequence[torch.Tensor | None],
+) -> torch.Tensor:
+    """The outlier gate of the finest depth's reprojection errors, as ``objective`` has them."""
     with torch.no_grad():
         error, counted = objective.reprojection_map(
             image_tgt,

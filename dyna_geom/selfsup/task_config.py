@@ -141,16 +141,22 @@ class GateConfig:
     Attributes:
         kind: ``"none"`` (the paper: every pixel teaches the depth); ``"outliers"``
             (:func:`~dyna_geom.losses.outlier_gate` of the finest depth's reprojection
-            errors); ``"field"`` (:func:`~dyna_geom.losses.field_gate`: the pixels the motion
+            errors); ``"order"`` (:func:`~dyna_geom.losses.order_gate`: holes behind the
+            pixels above them); ``"outliers+order"`` (both: a pixel either holds back is held
+            back); ``"field"`` (:func:`~dyna_geom.losses.field_gate`: the pixels the motion
             field moves, for a recipe with the field); or ``"oracle"``, a diagnostic switch
             like ``pose_source``: the batch's true ``"dynamic_mask"`` is held back.
         outlier_k: the outlier gate's threshold in robust standard deviations.
+        order_margin, order_rows: the order gate's relative tolerance and how many rows up
+            it looks.
         field_px: the field gate's threshold in pixels.
         start_step: the gate acts from this training step on (before it: no gate).
     """
 
-    kind: Literal["none", "outliers", "field", "oracle"] = "none"
+    kind: Literal["none", "outliers", "order", "outliers+order", "field", "oracle"] = "none"
     outlier_k: float = 3.0
+    order_margin: float = 0.25
+    order_rows: int = 8
     field_px: float = 1.0
     start_step: int = 0
 
@@ -160,6 +166,11 @@ class GateConfig:
                 "task.gate.outlier_k and task.gate.field_px must be > 0 and "
                 f"task.gate.start_step >= 0, got {self.outlier_k}, {self.field_px} and "
                 f"{self.start_step}"
+            )
+        if not (0 <= self.order_margin < 1 and self.order_rows >= 1):
+            raise ValueError(
+                "task.gate.order_margin must be in [0, 1) and task.gate.order_rows >= 1, got "
+                f"{self.order_margin} and {self.order_rows}"
             )
 
 

@@ -122,3 +122,17 @@ def test_a_start_at_the_true_poses_scale_counts_most_pixels_from_step_0() -> Non
         out, _ = MONO.build_task(cfg).compute(_batch(cfg, 4))
         counted[bool(start)] = float(out.terms["counted"])
     assert counted[False] < 0.25 and counted[True] > 0.5, counted
+
+
+def test_the_combined_gate_is_the_product_of_its_routes() -> None:
+    gates = {}
+    for kind in ("outliers", "order", "outliers+order"):
+        torch.manual_seed(0)
+        cfg = apply_overrides(
+            MONO.smoke(), [*TRUEPOSE, "model.init_depth=8", f"task.gate.kind={kind}"]
+        )
+        _, extra = MONO.build_task(cfg).compute(_batch(cfg))
+        gates[kind] = extra["gate"]
+    torch.testing.assert_close(gates["outliers+order"], gates["outliers"] * gates["order"])
+    with pytest.raises(ValueError, match="task.gate.order_margin"):
+        apply_overrides(MONO.smoke(), ["task.gate.order_margin=1.5"])
