@@ -32,7 +32,8 @@ LONG = ["train.max_steps=4500", "task.optim.lr_drop_epoch=15"]
 TRUEPOSE = ["task.pose_source=ground_truth", "model.init_depth=8"]
 #: the outlier gate and the ground-contact term of the gated pixels
 OUTLIERS = ["task.gate.kind=outliers"]
-GROUND = ["loss.ground_contact=0.05"]
+ORDER = ["task.gate.kind=order"]
+GROUND = ["loss.ground_contact=0.1"]
 
 #: name -> (recipe, overrides, description)
 RUNS: dict[str, tuple[str, list[str], str]] = {
@@ -88,6 +89,7 @@ RUNS: dict[str, tuple[str, list[str], str]] = {
            ("_oracle", ["task.gate.kind=oracle"], ", moving pixels held back (true-mask oracle)"),
            ("_oracle_ground", ["task.gate.kind=oracle", *GROUND],
             ", true-mask oracle + ground contact"),
+           ("_order_ground", [*ORDER, *GROUND], ", the order gate + ground contact"),
            ("_gate", OUTLIERS, ", the outlier gate"),
            ("_gate_ground", [*OUTLIERS, *GROUND], ", the outlier gate + ground contact"),
        )},

@@ -140,10 +140,10 @@ def test_ground_contact_by_hand() -> None:
     gate = torch.tensor([1.0, 0.0, 0.0, 1.0, 0.0], dtype=torch.float64).view(1, 1, 5, 1)
     disp.requires_grad_(True)
     loss = ground_contact_loss(disp, gate)
-    # gated with a foot: rows 1 and 2 (foot row 3, 0.4): (0.3 / 0.4 + 0) / 2
-    torch.testing.assert_close(loss, torch.tensor(0.375, dtype=torch.float64))
+    # gated with a foot: rows 1 and 2 (foot row 3, 0.4): (0.3 / 0.4 + 0) over the 5 pixels
+    torch.testing.assert_close(loss, torch.tensor(0.15, dtype=torch.float64))
     loss.backward()
-    expected = torch.tensor([0.0, -1 / 0.4 / 2, 0.0, 0.0, 0.0], dtype=torch.float64)
+    expected = torch.tensor([0.0, -1 / 0.4 / 5, 0.0, 0.0, 0.0], dtype=torch.float64)
     torch.testing.assert_close(disp.grad.view(-1), expected)  # the foot's disparity is held
 
 
@@ -172,7 +172,7 @@ def test_ground_contact_foot_is_the_nearest_ungated_pixel_below(seed: int) -> No
     H, W = 6, 3
     disp = torch.rand(1, 1, H, W, generator=g, dtype=torch.float64) + 0.1
     gate = (torch.rand(1, 1, H, W, generator=g) > 0.5).double()
-    total, count = 0.0, 0
+    total = 0.0
     for u in range(W):  # the term by a plain loop over columns
         for v in range(H):
             if gate[0, 0, v, u] >= 0.5:
@@ -181,8 +181,7 @@ def test_ground_contact_foot_is_the_nearest_ungated_pixel_below(seed: int) -> No
             if below:
                 foot = disp[0, 0, below[0], u]
                 total += float(torch.relu(foot - disp[0, 0, v, u]) / foot)
-                count += 1
-    expected = total / max(count, 1)
+    expected = total / (H * W)
     assert float(ground_contact_loss(disp, gate)) == pytest.approx(expected, rel=1e-12, abs=1e-15)
 
 
@@ -260,10 +259,13 @@ def test_order_gate_by_a_column_loop() -> None:
     gate = order_gate(disp, margin=0.2, rows=3)
     for b in range(2):
         for u in range(5):
+            in_hole = False
             for v in range(12):
+                d = disp[b, 0, v, u]
                 above = disp[b, 0, max(v - 3, 0) : v, u]
-                hole = len(above) > 0 and disp[b, 0, v, u] < 0.8 * above.max()
-                assert gate[b, 0, v, u] == (0.0 if hole else 1.0)
+                starts = len(above) > 0 and d < 0.8 * above.max()
+                in_hole = bool(starts or (in_hole and d <= 1.2 * disp[b, 0, v - 1, u]))
+                assert gate[b, 0, v, u] == (0.0 if in_hole else 1.0)
 
 
 def test_order_gate_passes_a_street_and_finds_a_hole_in_it() -> None:
@@ -276,7 +278,7 @@ def test_order_gate_passes_a_street_and_finds_a_hole_in_it() -> None:
     assert (order_gate(disp) == 1).all()
     hole = disp.clone()
     hole[..., 5:10, 2:4] = 0.005  # the car explained as static far away
-    gate = order_gate(hole)
+    gate = order_gate(hole, rows=2)  # its top rows start the hole, which grows to its foot
     assert (gate[..., 5:10, 2:4] == 0).all()
     gate[..., 5:10, 2:4] = 1
     assert (gate == 1).all()  # nothing else

@@ -170,18 +170,20 @@ def field_gate(
 
 
 def order_gate(disp: torch.Tensor, margin: float = 0.25, rows: int = 8) -> torch.Tensor:
-    """0 where a pixel is a hole: farther than a pixel just above it in its column.
+    """0 on holes: pixels farther than a pixel just above them in their column.
 
     Going down an image column, the disparity of a scene of upright objects on a ground plane
     never decreases (above is as far or farther). A moving object that the depth explains as a
     static one far behind the street breaks this order at its top edge: it is farther than the
-    background above it. A pixel is gated where ``disp < (1 - margin) * max(disp of the
-    `rows` pixels above it)``.
+    background above it. A pixel starts a hole where ``disp < (1 - margin) * max(disp of the
+    `rows` pixels above it)``; the hole grows down its column through every pixel that is no
+    nearer than the one above it by more than the margin (``disp <= (1 + margin) * disp
+    above``), to the object's foot, where the nearer ground stops it.
 
     Args:
         disp: ``(B, 1, H, W)`` disparity (``1 / depth``), positive.
         margin: the relative tolerance (>= 0, < 1).
-        rows: how far up the column to look (>= 1).
+        rows: how far up the column a hole's start looks (>= 1).
 
     Returns:
         ``(B, 1, H, W)`` gate of 0s and 1s in ``disp``'s dtype.
@@ -193,9 +195,9 @@ def order_gate(disp: torch.Tensor, margin: float = 0.25, rows: int = 8) -> torch
         synthetic scenes have no overhangs.
 
     Example:
-        >>> disp = torch.tensor([0.1, 0.2, 0.05, 0.04, 0.3]).view(1, 1, 5, 1)  # top to bottom
-        >>> order_gate(disp).view(-1)  # rows 2 and 3 are a hole behind row 1
-        tensor([1., 1., 0., 0., 1.])
+        >>> disp = torch.tensor([0.1, 0.2, 0.05, 0.04, 0.045, 0.3]).view(1, 1, 6, 1)  # top to bottom
+        >>> order_gate(disp, rows=1).view(-1)  # rows 2 to 4: a hole behind row 1, down to its foot
+        tensor([1., 1., 0., 0., 0., 1.])
     """
     check_bchw(disp, "disp", channels=1)
     if not 0 <= margin < 1 or rows < 1:
@@ -204,19 +206,26 @@ def order_gate(disp: torch.Tensor, margin: float = 0.25, rows: int = 8) -> torch
     # the maximum of rows r - `rows` .. r - 1: pad `rows` zero rows on top, a (rows, 1) max pool
     padded = F.pad(disp, (0, 0, rows, 0))[..., :-1, :]
     above = F.max_pool2d(padded, (rows, 1), stride=1)
-    return (disp >= (1 - margin) * above).to(disp.dtype)
+    hole = disp < (1 - margin) * above
+    continues = torch.zeros_like(hole)
+    continues[..., 1:, :] = disp[..., 1:, :] <= (1 + margin) * disp[..., :-1, :]
+    rows_out = [hole[..., 0, :]]
+    for r in range(1, disp.shape[-2]):  # down the columns, all columns at once
+        rows_out.append(hole[..., r, :] | (rows_out[-1] & continues[..., r, :]))
+    return (~torch.stack(rows_out, -2)).to(disp.dtype)
 
 
 def ground_contact_loss(
     disp: torch.Tensor, gate: torch.Tensor, threshold: float = 0.5
 ) -> torch.Tensor:
-    """Gated pixels are no farther than their foot: ``mean relu(1 - disp / disp_foot)``.
+    """Gated pixels are no farther than their foot: ``relu(1 - disp / disp_foot)``, averaged.
 
     A pixel is gated where ``gate < threshold``. Its foot is the nearest ungated pixel at or
-    below it in its column (image rows grow downwards); the term is the mean, over the gated
-    pixels that have a foot, of ``relu(disp_foot - disp) / disp_foot`` with the foot's
-    disparity detached, so only the gated pixels move (towards the foot's disparity, never
-    beyond). 0 where no gated pixel has a foot.
+    below it in its column (image rows grow downwards); the term is ``relu(disp_foot - disp) /
+    disp_foot`` on the gated pixels that have a foot and 0 elsewhere, averaged over **all**
+    pixels (so that its pull on one pixel does not grow as fewer pixels are gated), with the
+    foot's disparity detached: only the gated pixels move (towards the foot's disparity, never
+    beyond).
 
     Args:
         disp: ``(B, 1, H, W)`` disparity (``1 / depth``), positive.
@@ -229,8 +238,8 @@ def ground_contact_loss(
     Example:
         >>> disp = torch.tensor([[[[0.1], [0.1], [0.4]]]])  # a column: two far pixels over a near one
         >>> gate = torch.tensor([[[[1.0], [0.0], [1.0]]]])  # the middle pixel is gated
-        >>> ground_contact_loss(disp, gate)  # relu(0.4 - 0.1) / 0.4
-        tensor(0.7500)
+        >>> ground_contact_loss(disp, gate)  # relu(0.4 - 0.1) / 0.4 over 3 pixels
+        tensor(0.2500)
     """
     check_bchw(disp, "disp", channels=1)
     _check_gate(gate, disp, "disp")
@@ -243,6 +252,4 @@ def ground_contact_loss(
     has_foot = gated & (foot_row < H)
     disp_foot = disp.detach().gather(-2, foot_row.clamp(max=H - 1))
     shortfall = torch.relu(disp_foot - disp) / disp_foot.clamp(min=torch.finfo(disp.dtype).tiny)
-    count = has_foot.sum()
-    total = torch.where(has_foot, shortfall, torch.zeros_like(shortfall)).sum()
-    return total / count.clamp(min=1).to(disp.dtype)
+    return torch.where(has_foot, shortfall, torch.zeros_like(shortfall)).mean()

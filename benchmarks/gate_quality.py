@@ -1,0 +1,111 @@
+"""How well each depth gate finds the moving objects, on a trained model's validation frames.
+
+For a checkpoint of either recipe, every gate route (``task.gate.kind``) is computed on the
+model's own depth for the validation split and compared with the true ``dynamic_mask``: the
+share of pixels gated, recall (moving pixels gated) and precision (gated pixels that move), and
+the recall on the moving pixels that have already become holes (predicted, after per-image
+median scaling, more than twice as far as they are).
+
+    python benchmarks/gate_quality.py --checkpoint runs/study/mono_truepose_long_s0 \\
+        [--recipe monodepth2] [--kinds outliers,order,outliers+order] [--items 32]
+"""
+
+from __future__ import annotations
+
+import argparse
+import json
+import sys
+from pathlib import Path
+from typing import Any
+
+import torch
+
+ROOT = Path(__file__).resolve().parents[1]
+sys.path.insert(0, str(ROOT / "tests"))  # helpers.load_recipe: the recipes are scripts
+
+from helpers import load_recipe  # noqa: E402
+
+from dyna_geom.selfsup.builders import build_dataset  # noqa: E402
+from dyna_geom.selfsup.loader import load_task  # noqa: E402
+
+KEYS = ("image", "K", "depth", "pose", "dynamic_mask")
+
+
+def _batches(cfg: Any, items: int, batch_size: int = 8) -> list[dict[str, torch.Tensor]]:
+    ds = build_dataset(cfg.data, "val")
+    n = min(items, len(ds))
+    out = []
+    for start in range(0, n, batch_size):
+        its = [ds[i] for i in range(start, min(start + batch_size, n))]
+        out.append({k: torch.stack([it[k] for it in its]) for k in KEYS})
+    return out
+
+
+def _holes(depth: torch.Tensor, gt: torch.Tensor, moving: torch.Tensor) -> torch.Tensor:
+    """Moving pixels predicted (median-scaled per image) more than twice as far as they are."""
+    valid = gt > 0
+    scaled = torch.empty_like(depth)
+    for b in range(depth.shape[0]):
+        ratio = gt[b][valid[b]].median() / depth[b][valid[b]].median()
+        scaled[b] = depth[b] * ratio
+    return moving & valid & (scaled > 2 * gt)
+
+
+def gate_quality(recipe: str, checkpoint: str, kinds: list[str], items: int) -> dict[str, Any]:
+    """The figures of every route in ``kinds`` on ``items`` validation frames."""
+    spec = load_recipe(recipe).SPEC
+    rows: dict[str, Any] = {}
+    for kind in kinds:
+        task, cfg = load_task(
+            spec, checkpoint, [f"task.gate.kind={kind}", "task.gate.start_step=0"]
+        )
+        sums = dict.fromkeys(("pixels", "moving", "gated", "both", "holes", "holes_gated"), 0.0)
+        with torch.no_grad():
+            for batch in _batches(cfg, items):
+                _, extra = task.compute(batch)
+                gated = extra["gate"] < 0.5
+                moving = batch["dynamic_mask"] > 0.5
+                holes = _holes(extra["depth"], batch["depth"], moving)
+                for key, value in (
+                    ("pixels", gated.numel()),
+                    ("moving", moving.sum()),
+                    ("gated", gated.sum()),
+                    ("both", (gated & moving).sum()),
+                    ("holes", holes.sum()),
+                    ("holes_gated", (holes & gated).sum()),
+                ):
+                    sums[key] += float(value)
+        rows[kind] = {
+            "step": task.step,
+            "gated": sums["gated"] / sums["pixels"],
+            "moving": sums["moving"] / sums["pixels"],
+            "recall": sums["both"] / max(sums["moving"], 1.0),
+            "precision": sums["both"] / max(sums["gated"], 1.0),
+            "hole_share_of_moving": sums["holes"] / max(sums["moving"], 1.0),
+            "hole_recall": sums["holes_gated"] / max(sums["holes"], 1.0),
+        }
+    return rows
+
+
+def main() -> None:
+    p = argparse.ArgumentParser(
+        description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
+    )
+    p.add_argument("--checkpoint", required=True, help="a run folder or a checkpoint file")
+    p.add_argument("--recipe", default="monodepth2", choices=["monodepth2", "dyna_depthformer"])
+    p.add_argument("--kinds", default="outliers,order,outliers+order")
+    p.add_argument("--items", type=int, default=32, help="validation frames")
+    a = p.parse_args()
+    rows = gate_quality(a.recipe, a.checkpoint, a.kinds.split(","), a.items)
+    print("| route | step | gated | moving | recall | precision | holes / moving | hole recall |")
+    print("|---|---|---|---|---|---|---|---|")
+    for kind, r in rows.items():
+        print(
+            f"| {kind} | {r['step']} | {r['gated']:.3f} | {r['moving']:.3f} | {r['recall']:.3f} "
+            f"| {r['precision']:.3f} | {r['hole_share_of_moving']:.3f} | {r['hole_recall']:.3f} |"
+        )
+    print(json.dumps(rows))
+
+
+if __name__ == "__main__":
+    main()
