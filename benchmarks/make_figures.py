@@ -15,6 +15,8 @@ writes
   to the true depth of its image and clamped as the evaluator does (``eval.min_depth``,
   ``eval.max_depth``); every depth panel shares one colour map (viridis on inverse depth, near =
   bright) and one range, keyed by the scale bar in metres below.
+- with ``--compare LABEL=RUN,...`` instead: ``comparison.png``, the same rows with one column
+  per run (e.g. the depth-gate runs of docs/results.md beside their control);
 - ``learning_curves.png``: the Dyna-DepthFormer run's loss terms (``train.csv``, log scale)
   and its validation AbsRel (``val.csv``'s ``val_abs_rel``) against the step.
 
@@ -155,23 +157,44 @@ def depth_comparison(
     dyna: str | Path, baseline: str | Path, frames: Sequence[int], device: str | None = None
 ) -> DepthFigure:
     """The depth comparison figure of two run folders (module docstring)."""
-    pred_dyna, gt, protocol, images = _run_predictions(dyna, frames, device)
-    pred_base, gt_base, protocol_base, _ = _run_predictions(baseline, frames, device)
-    pred_untrained, *_ = _run_predictions(dyna, frames, device, untrained=True)
-    if gt_base.shape != gt.shape or not torch.allclose(gt_base, gt):
-        raise ValueError(
-            f"{dyna} and {baseline} show different test scenes (data.seed, size or length "
-            "differ): the true depths of the frames do not match"
+    return runs_comparison(
+        [(COLUMNS[2], dyna), (COLUMNS[3], baseline)], frames, device, untrained=dyna
+    )
+
+
+def runs_comparison(
+    runs: Sequence[tuple[str, str | Path]],
+    frames: Sequence[int],
+    device: str | None = None,
+    untrained: str | Path | None = None,
+) -> DepthFigure:
+    """One row per test frame: the input, the true depth, each run's median-scaled depth (its
+    column titled with its label) and, with ``untrained``, that run's untrained network. The
+    runs must show the same test scenes; the first run's evaluation range scales them all."""
+    first = runs[0][1]
+    preds, gt, protocol, images = [], None, None, None
+    for _, run in runs:
+        pred, run_gt, run_protocol, run_images = _run_predictions(run, frames, device)
+        if gt is None:
+            gt, protocol, images = run_gt, run_protocol, run_images
+        elif run_gt.shape != gt.shape or not torch.allclose(run_gt, gt):
+            raise ValueError(
+                f"{first} and {run} show different test scenes (data.seed, size or length "
+                "differ): the true depths of the frames do not match"
+            )
+        preds.append((pred, run_protocol))
+    if untrained is not None:
+        pred_untrained, _, untrained_protocol, _ = _run_predictions(
+            untrained, frames, device, untrained=True
         )
+        preds.append((pred_untrained, untrained_protocol))
+    assert gt is not None and protocol is not None and images is not None
     depths = [
-        [
-            gt[i].double().numpy(),
-            median_scaled(pred_dyna[i], gt[i], protocol),
-            median_scaled(pred_base[i], gt[i], protocol_base),
-            median_scaled(pred_untrained[i], gt[i], protocol),
-        ]
+        [gt[i].double().numpy()] + [median_scaled(p[i], gt[i], pr) for p, pr in preds]
         for i in range(len(frames))
     ]
+    columns = ["input", "true depth", *[label for label, _ in runs]]
+    columns += [COLUMNS[4]] if untrained is not None else []
     depth_range = shared_range([row[0] for row in depths])
     rows = [
         [image_to_rgb(images[i])]
@@ -179,10 +202,10 @@ def depth_comparison(
         for i in range(len(frames))
     ]
     zoom = max(1, math.ceil(320 / gt.shape[-1]))
-    width = len(COLUMNS) * (gt.shape[-1] * zoom + 6)
+    width = len(columns) * (gt.shape[-1] * zoom + 6)
     bar = depth_scale_bar(min(width - 40, 640), depth_range, colormap=COLORMAP)
     grid = panel_grid(
-        rows, COLUMNS, row_titles=[f"test {i}" for i in frames], zoom=zoom, footer=bar
+        rows, columns, row_titles=[f"test {i}" for i in frames], zoom=zoom, footer=bar
     )
     return DepthFigure(grid.image, grid.boxes, depths, depth_range, zoom)
 
@@ -234,8 +257,14 @@ def learning_curves(run_dir: str | Path) -> np.ndarray:
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     """The command line (module docstring)."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
-    parser.add_argument("--dyna", required=True, help="the Dyna-DepthFormer run folder")
-    parser.add_argument("--baseline", required=True, help="the baseline (Monodepth2) run folder")
+    parser.add_argument("--dyna", help="the Dyna-DepthFormer run folder")
+    parser.add_argument("--baseline", help="the baseline (Monodepth2) run folder")
+    parser.add_argument(
+        "--compare",
+        default=None,
+        help="instead of --dyna/--baseline: LABEL=RUN,LABEL=RUN,... -> comparison.png "
+        "(a column per run, e.g. with a depth gate and without)",
+    )
     parser.add_argument("--frames", default="0,1,2,3", help="test-split items, comma-separated")
     parser.add_argument("--output", required=True, help="the folder the PNGs are written to")
     parser.add_argument("--device", default=None, help="cpu, cuda, ... (default: CUDA if any)")
@@ -246,13 +275,25 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         parser.error(f"--frames must be comma-separated integers, got {args.frames!r}")
     if not args.frames:
         parser.error("--frames names no frame")
+    if args.compare is not None:
+        pairs = [item.partition("=") for item in args.compare.split(",") if item.strip()]
+        if not pairs or any(not sep or not label or not run for label, sep, run in pairs):
+            parser.error(f"--compare must be LABEL=RUN,LABEL=RUN,..., got {args.compare!r}")
+        args.compare = [(label, run) for label, _, run in pairs]
+    elif not (args.dyna and args.baseline):
+        parser.error("--dyna and --baseline are required (or --compare)")
     return args
 
 
 def main(argv: Sequence[str] | None = None) -> int:
-    """Write ``depth_comparison.png`` and ``learning_curves.png`` into ``--output``."""
+    """Write ``depth_comparison.png`` and ``learning_curves.png`` into ``--output`` (with
+    ``--compare``: ``comparison.png``)."""
     args = parse_args(argv)
     out = Path(args.output)
+    if args.compare is not None:
+        figure = runs_comparison(args.compare, args.frames, args.device)
+        print(save_png(out / "comparison.png", figure.image))
+        return 0
     figure = depth_comparison(args.dyna, args.baseline, args.frames, args.device)
     print(save_png(out / "depth_comparison.png", figure.image))
     print(save_png(out / "learning_curves.png", learning_curves(args.dyna)))

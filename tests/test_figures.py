@@ -151,3 +151,25 @@ def test_bad_frames_are_one_line_errors(runs: tuple[Path, Path]) -> None:
         FIG.depth_comparison(runs[0], runs[1], [0, 9], device="cpu")
     with pytest.raises(SystemExit):
         FIG.parse_args(["--dyna", "a", "--baseline", "b", "--output", "c", "--frames", "x"])
+
+
+def test_compare_writes_one_column_per_run(
+    runs: tuple[Path, Path], figure: object, tmp_path: Path
+) -> None:
+    """``--compare``: the same rows as the depth comparison, a column per labelled run; the
+    depth panels are those of the two-run figure (the same predictions, to float32 round-off
+    between batch sizes)."""
+    compare = f"with gate={runs[0]},without={runs[1]}"
+    argv = ["--compare", compare, "--frames", "0,1", "--output", str(tmp_path), "--device", "cpu"]
+    assert FIG.main(argv) == 0
+    assert cv2.imread(str(tmp_path / "comparison.png")) is not None
+    two = FIG.runs_comparison([("a", runs[0]), ("b", runs[1])], [0, 1], "cpu")
+    assert all(len(r) == 4 for r in two.boxes)  # input, truth, a, b (no untrained column)
+    for i in range(2):
+        for col in range(3):
+            np.testing.assert_allclose(two.depths[i][col], figure.depths[i][col], rtol=1e-4)  # type: ignore[attr-defined]
+    for bad in ("a", "=x", "a=", ""):
+        with pytest.raises(SystemExit):
+            FIG.parse_args(["--compare", bad, "--output", "c"])
+    with pytest.raises(SystemExit):
+        FIG.parse_args(["--dyna", "a", "--output", "c"])  # --baseline missing
