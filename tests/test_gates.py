@@ -14,6 +14,7 @@ from dyna_geom.losses import (
     field_gate,
     gate_depth,
     ground_contact_loss,
+    infinity_gate,
     order_gate,
     outlier_gate,
 )
@@ -286,3 +287,44 @@ def test_order_gate_passes_a_street_and_finds_a_hole_in_it() -> None:
         order_gate(disp, margin=1.0)
     with pytest.raises(ValueError, match="rows"):
         order_gate(disp, rows=0)
+
+
+# ---------------------------------------------------------------- infinity_gate
+def test_infinity_gate_by_hand_and_errors() -> None:
+    error = torch.tensor([0.2, 0.1, 0.3, 0.05]).view(1, 1, 1, 4)
+    at_inf = torch.tensor([0.1, 0.2, 0.3, 0.0]).view(1, 1, 1, 4)
+    counted = torch.tensor([True, True, True, False]).view(1, 1, 1, 4)
+    assert infinity_gate(error, at_inf, counted).view(-1).tolist() == [0.0, 1.0, 0.0, 1.0]
+    with pytest.raises(ValueError, match="error_at_infinity"):
+        infinity_gate(error, at_inf[..., :3], counted)
+    with pytest.raises(ValueError, match="counted must be a bool"):
+        infinity_gate(error, at_inf, counted.float())
+
+
+def test_infinity_gate_holds_back_what_moves_with_the_camera() -> None:
+    """The source frame is the target itself (everything drives with the camera): a warp at
+    infinite depth without rotation is the identity and explains every pixel; the depth's
+    warp (1 m sideways at 10 m) does not. A truly static scene (the source rendered from the
+    target by that warp) is not held back where it counts."""
+    from dyna_geom.objective import reprojection_map
+    from dyna_geom.warping import warp
+
+    H, W = 24, 40
+    g = torch.Generator().manual_seed(0)
+    image = torch.nn.functional.interpolate(
+        torch.rand(1, 3, 6, 10, generator=g), (H, W), mode="bilinear"
+    )
+    K = torch.tensor([[[30.0, 0, (W - 1) / 2], [0, 30.0, (H - 1) / 2], [0, 0, 1]]])
+    src_T_tgt = torch.eye(4)[None].clone()
+    src_T_tgt[0, 0, 3] = 1.0
+    depth = torch.full((1, 1, H, W), 10.0)
+    far = torch.full_like(depth, 1e6)
+
+    def gate_for(source: torch.Tensor) -> torch.Tensor:
+        err, counted, _ = reprojection_map(image, [source], depth, [src_T_tgt], K, [None])
+        err_inf, _, _ = reprojection_map(image, [source], far, [src_T_tgt], K, [None])
+        return infinity_gate(err, err_inf, torch.ones_like(counted))
+
+    assert (gate_for(image)[..., 4:-4, 6:-6] == 0).all()
+    static = warp(image, torch.full_like(depth, 10.0), torch.linalg.inv(src_T_tgt), K)[0]
+    assert gate_for(static)[..., 4:-4, 6:-6].mean() > 0.9

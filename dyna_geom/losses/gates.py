@@ -13,6 +13,9 @@ The gates here need no ground truth:
   error (median + ``k`` robust standard deviations over the pixels that count);
 - :func:`field_gate`: pixels the residual motion field moves by more than a threshold in the
   image, relative to the rigid warp (the field has taken them);
+- :func:`infinity_gate`: pixels that a warp at infinite depth (the rotation alone) explains at
+  least as well as the current depth, as a car that drives with the camera is explained (the
+  auto-mask's identity test with the camera's rotation taken out);
 - :func:`order_gate`: holes, pixels farther than the pixels just above them in their column (in
   a scene of upright objects on the ground, what is higher in a column is as far or farther; a
   moving object that the depth explains as static far behind the street breaks it).
@@ -45,6 +48,7 @@ __all__ = [
     "outlier_gate",
     "field_gate",
     "order_gate",
+    "infinity_gate",
     "ground_contact_loss",
     "MAD_TO_STD",
 ]
@@ -117,6 +121,46 @@ def outlier_gate(error: torch.Tensor, counted: torch.Tensor, k: float = 3.0) -> 
     threshold = (median + k * MAD_TO_STD * mad).view(-1, 1, 1, 1)
     outlier = counted & (error > threshold)  # NaN thresholds (nothing counted) compare False
     return (~outlier).to(error.dtype)
+
+
+def infinity_gate(
+    error: torch.Tensor, error_at_infinity: torch.Tensor, counted: torch.Tensor
+) -> torch.Tensor:
+    """0 where a counted pixel is explained at least as well at infinite depth.
+
+    ``error_at_infinity`` is the per-pixel minimum reprojection error of the same frames warped
+    with a depth at infinity (any depth far beyond the scene: only the rotation moves the
+    pixels). Where it is no larger than the current depth's error, the pixel moves with the
+    camera, and its photometric term would pull the depth towards infinity; it gets 0, every
+    other pixel 1.
+
+    Args:
+        error: ``(B, 1, H, W)`` per-pixel minimum reprojection error of the current depth.
+        error_at_infinity: ``(B, 1, H, W)`` the same at infinite depth.
+        counted: ``(B, 1, H, W)`` bool, the pixels in the photometric term.
+
+    Returns:
+        ``(B, 1, H, W)`` gate of 0s and 1s in ``error``'s dtype.
+
+    Example:
+        >>> error = torch.tensor([[[[0.2, 0.1, 0.3]]]])
+        >>> at_infinity = torch.tensor([[[[0.1, 0.2, 0.3]]]])
+        >>> infinity_gate(error, at_infinity, torch.ones_like(error, dtype=torch.bool))
+        tensor([[[[0., 1., 0.]]]])
+    """
+    check_bchw(error, "error", channels=1)
+    if error_at_infinity.shape != error.shape:
+        raise ValueError(
+            f"error_at_infinity must have error's shape {tuple(error.shape)}, got "
+            f"{tuple(error_at_infinity.shape)}"
+        )
+    if counted.dtype != torch.bool or counted.shape != error.shape:
+        raise ValueError(
+            f"counted must be a bool tensor of error's shape {tuple(error.shape)}, got "
+            f"{counted.dtype} {tuple(counted.shape)}"
+        )
+    moves_with_camera = counted & (error_at_infinity.detach() <= error.detach())
+    return (~moves_with_camera).to(error.dtype)
 
 
 def field_gate(

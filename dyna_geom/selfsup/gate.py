@@ -13,11 +13,15 @@ from typing import Any
 
 import torch
 
-from dyna_geom.losses import field_gate, order_gate, outlier_gate
+from dyna_geom.losses import field_gate, infinity_gate, order_gate, outlier_gate
 from dyna_geom.objective import SelfSupervisedObjective
 from dyna_geom.selfsup.task_config import GateConfig
 
-__all__ = ["depth_gate", "gate_agreement"]
+__all__ = ["depth_gate", "gate_agreement", "INFINITE_DEPTH"]
+
+#: The depth (m) of the infinity gate's warp: far beyond any scene, so only the rotation moves
+#: the pixels (1 m of translation shifts a pixel by f / 1e6 pixels).
+INFINITE_DEPTH = 1e6
 
 
 def depth_gate(
@@ -55,32 +59,25 @@ def depth_gate(
     gate = torch.ones_like(depth.detach())
     if "order" in cfg.kind:
         gate = gate * order_gate(1.0 / depth.detach(), cfg.order_margin, cfg.order_rows)
-    if "outliers" in cfg.kind:
-        gate = gate * _outliers(cfg, objective, image_tgt, images_src, depth, src_T_tgt, K, motions)
+    if cfg.kind in ("outliers", "outliers+order", "infinity"):
+        poses = [T.detach() for T in src_T_tgt]
+        with torch.no_grad():
+            error, counted = objective.reprojection_map(
+                image_tgt,
+                images_src,
+                depth.detach(),
+                poses,
+                K,
+                [None if m is None else m.detach() for m in motions],
+            )
+            if cfg.kind == "infinity":
+                far = torch.full_like(depth.detach(), INFINITE_DEPTH)
+                at_infinity, _ = objective.reprojection_map(
+                    image_tgt, images_src, far, poses, K, [None] * len(poses)
+                )
+                return infinity_gate(error, at_infinity, counted)
+        gate = gate * outlier_gate(error, counted, cfg.outlier_k)
     return gate
-
-
-def _outliers(
-    cfg: GateConfig,
-    objective: SelfSupervisedObjective,
-    image_tgt: torch.Tensor,
-    images_src: Sequence[torch.Tensor],
-    depth: torch.Tensor,
-    src_T_tgt: Sequence[torch.Tensor],
-    K: torch.Tensor,
-    motions: Sequence[torch.Tensor | None],
-) -> torch.Tensor:
-    """The outlier gate of the finest depth's reprojection errors, as ``objective`` has them."""
-    with torch.no_grad():
-        error, counted = objective.reprojection_map(
-            image_tgt,
-            images_src,
-            depth.detach(),
-            [T.detach() for T in src_T_tgt],
-            K,
-            [None if m is None else m.detach() for m in motions],
-        )
-    return outlier_gate(error, counted, cfg.outlier_k)
 
 
 def gate_agreement(gate: torch.Tensor, dynamic_mask: torch.Tensor) -> dict[str, torch.Tensor]:

@@ -143,7 +143,9 @@ class GateConfig:
             (:func:`~dyna_geom.losses.outlier_gate` of the finest depth's reprojection
             errors); ``"order"`` (:func:`~dyna_geom.losses.order_gate`: holes behind the
             pixels above them); ``"outliers+order"`` (both: a pixel either holds back is held
-            back); ``"field"`` (:func:`~dyna_geom.losses.field_gate`: the pixels the motion
+            back); ``"infinity"`` (:func:`~dyna_geom.losses.infinity_gate`: the pixels a warp at
+            infinite depth explains at least as well, as it does a car that drives with the
+            camera); ``"field"`` (:func:`~dyna_geom.losses.field_gate`: the pixels the motion
             field moves, for a recipe with the field); or ``"oracle"``, a diagnostic switch
             like ``pose_source``: the batch's true ``"dynamic_mask"`` is held back.
         outlier_k: the outlier gate's threshold in robust standard deviations.
@@ -153,7 +155,9 @@ class GateConfig:
         start_step: the gate acts from this training step on (before it: no gate).
     """
 
-    kind: Literal["none", "outliers", "order", "outliers+order", "field", "oracle"] = "none"
+    kind: Literal[
+        "none", "outliers", "order", "outliers+order", "infinity", "field", "oracle"
+    ] = "none"
     outlier_k: float = 3.0
     order_margin: float = 0.25
     order_rows: int = 8
