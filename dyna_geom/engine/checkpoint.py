@@ -37,6 +37,7 @@ Example:
 from __future__ import annotations
 
 import contextlib
+import errno
 import os
 import pathlib
 import random
@@ -48,8 +49,11 @@ from typing import Any
 import numpy as np
 import torch
 
+from .safeio import WriteError, disk_full, write_error
+
 __all__ = [
     "CheckpointError",
+    "WriteError",
     "CHECKPOINT_DIR",
     "LATEST",
     "PREVIOUS",
@@ -70,14 +74,24 @@ class CheckpointError(RuntimeError):
 
 
 class _FileWriter:
-    """File-like sink for ``torch.save`` that writes through :func:`_write_bytes`."""
+    """File-like sink for ``torch.save`` that writes through :func:`_write_bytes`.
+
+    ``torch.save`` turns an exception of ``write`` into a ``RuntimeError`` that names neither
+    the file nor the cause (``[enforce fail at inline_container.cc] . unexpected pos ...``);
+    the original ``OSError`` is kept in :attr:`error` so that the caller can report it.
+    """
 
     def __init__(self, fh: Any) -> None:
         self.fh = fh
+        self.error: OSError | None = None
 
     def write(self, data: bytes) -> int:
         view = memoryview(data)
-        _write_bytes(self.fh, view)
+        try:
+            _write_bytes(self.fh, view)
+        except OSError as err:
+            self.error = err
+            raise
         return view.nbytes
 
     def flush(self) -> None:
@@ -133,24 +147,59 @@ def save_checkpoint(
 
     Returns:
         The path written.
+
+    Raises:
+        WriteError: the file could not be written (a full disk, a read-only folder, ...): one
+            line naming ``path`` and the reason; ``path`` (and ``previous.pt``) are untouched.
+            A full disk is recognised also where ``torch.save`` hides the ``OSError`` in a
+            ``RuntimeError``.
     """
     path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    _remove_stale_temps(path)
     tmp = path.with_name(f".{path.name}.tmp.{os.getpid()}")
     try:
+        path.parent.mkdir(parents=True, exist_ok=True)
+        _remove_stale_temps(path)
         with open(tmp, "wb") as fh, _crc32_on():
-            torch.save(dict(state), _FileWriter(fh))  # type: ignore[arg-type]
+            _torch_save(state, fh, path)
             fh.flush()
             os.fsync(fh.fileno())
         if keep_previous and path.exists():
             _keep_copy(path, path.with_name(PREVIOUS))
         os.replace(tmp, path)
         _fsync_dir(path.parent)
+    except OSError as err:
+        _unlink_quietly(tmp)
+        raise write_error(path, err) from None
     except BaseException:
-        tmp.unlink(missing_ok=True)
+        _unlink_quietly(tmp)
         raise
     return path
+
+
+def _unlink_quietly(tmp: pathlib.Path) -> None:
+    with contextlib.suppress(OSError):
+        tmp.unlink(missing_ok=True)
+
+
+def _torch_save(state: Mapping[str, Any], fh: Any, path: pathlib.Path) -> None:
+    """``torch.save(state)`` into ``fh``; a write failure is raised as an ``OSError``.
+
+    Raises:
+        OSError: the writer's own error, or ``ENOSPC`` when torch reports a short write
+            (``unexpected pos``) and the disk of ``path`` is full.
+    """
+    writer = _FileWriter(fh)
+    try:
+        torch.save(dict(state), writer)  # type: ignore[arg-type]
+    except RuntimeError as err:
+        if writer.error is not None:
+            raise writer.error from None
+        if disk_full(path.parent):
+            raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC)) from None
+        if "unexpected pos" in str(err):
+            first = str(err).splitlines()[0]
+            raise OSError(errno.EIO, f"torch.save could not write the file ({first})") from None
+        raise
 
 
 def _remove_stale_temps(path: pathlib.Path) -> None:
@@ -173,12 +222,16 @@ def _remove_stale_temps(path: pathlib.Path) -> None:
 def _keep_copy(src: pathlib.Path, dst: pathlib.Path) -> None:
     """Atomically make ``dst`` a complete copy of ``src`` (hard link, else copy), src untouched."""
     tmp = dst.with_name(f".{dst.name}.tmp.{os.getpid()}")
-    tmp.unlink(missing_ok=True)
     try:
-        os.link(src, tmp)
-    except OSError:
-        shutil.copy2(src, tmp)
-    os.replace(tmp, dst)
+        tmp.unlink(missing_ok=True)
+        try:
+            os.link(src, tmp)
+        except OSError:
+            shutil.copy2(src, tmp)
+        os.replace(tmp, dst)
+    except OSError as err:
+        _unlink_quietly(tmp)
+        raise write_error(dst, err) from None
 
 
 def load_checkpoint(

@@ -57,6 +57,8 @@ from typing import Any, Literal, TypeVar, Union, get_args, get_origin
 
 import yaml
 
+from .safeio import atomic_write_text
+
 __all__ = [
     "ConfigError",
     "to_dict",
@@ -511,13 +513,12 @@ def dump_yaml(cfg: Any) -> str:
 
 
 def to_yaml(cfg: Any, path: str | pathlib.Path) -> pathlib.Path:
-    """Write ``cfg`` as YAML to ``path`` (parents created). Returns the path."""
-    path = pathlib.Path(path)
-    path.parent.mkdir(parents=True, exist_ok=True)
-    tmp = path.with_name(f".{path.name}.tmp")
-    tmp.write_text(dump_yaml(cfg))
-    tmp.replace(path)
-    return path
+    """Write ``cfg`` as YAML to ``path`` atomically (parents created). Returns the path.
+
+    Raises:
+        WriteError: the file could not be written (one line naming it and the reason).
+    """
+    return atomic_write_text(path, dump_yaml(cfg))
 
 
 def from_yaml(cls: type[T], path: str | pathlib.Path) -> T:

@@ -25,13 +25,17 @@ Example:
 
 from __future__ import annotations
 
+import contextlib
 import csv
+import io
 import os
 import pathlib
 from collections.abc import Mapping
 from typing import Any
 
 import numpy as np
+
+from .safeio import atomic_file, write_error
 
 __all__ = ["CSVLogger", "RunLogger", "tensorboard_available"]
 
@@ -66,12 +70,10 @@ class CSVLogger:
             return list(csv.DictReader(fh))
 
     def _rewrite(self, rows: list[dict[str, Any]]) -> None:
-        tmp = self.path.with_name(f".{self.path.name}.tmp")
-        with open(tmp, "w", newline="") as fh:
+        with atomic_file(self.path, "w", newline="") as fh:
             writer = csv.DictWriter(fh, fieldnames=self.fields, restval="")
             writer.writeheader()
             writer.writerows(rows)
-        os.replace(tmp, self.path)
 
     def log(self, step: int, epoch: int, scalars: Mapping[str, float]) -> None:
         """Append one row."""
@@ -80,15 +82,35 @@ class CSVLogger:
             rows = self.read()
             self.fields = self.fields + new
             self._rewrite(rows)
-        exists = self.path.is_file() and self.path.stat().st_size > 0
         row: dict[str, Any] = {"step": int(step), "epoch": int(epoch)}
         row.update({k: _fmt(v) for k, v in scalars.items()})
-        with open(self.path, "a", newline="") as fh:
-            writer = csv.DictWriter(fh, fieldnames=self.fields, restval="")
-            if not exists:
-                writer.writeheader()
-            writer.writerow(row)
-            fh.flush()
+        self._append(row)
+
+    def _append(self, row: Mapping[str, Any]) -> None:
+        """Append ``row`` (and the header to an empty file) in one unbuffered write; a failed
+        write is cut off again, so the file never ends in a partial row, and raised as a
+        one-line :class:`~dyna_geom.engine.safeio.WriteError`."""
+        text = io.StringIO(newline="")
+        writer = csv.DictWriter(text, fieldnames=self.fields, restval="")
+        size = self.path.stat().st_size if self.path.is_file() else 0
+        if size == 0:
+            writer.writeheader()
+        writer.writerow(row)
+        data = text.getvalue().encode("utf-8")
+        try:
+            fd = os.open(self.path, os.O_WRONLY | os.O_APPEND | os.O_CREAT, 0o644)
+        except OSError as err:
+            raise write_error(self.path, err) from None
+        try:
+            view = memoryview(data)
+            while view:
+                view = view[_write_fd(fd, view) :]
+        except OSError as err:
+            with contextlib.suppress(OSError):
+                os.ftruncate(fd, size)
+            raise write_error(self.path, err) from None
+        finally:
+            os.close(fd)
 
     def truncate_after(self, step: int) -> None:
         """Drop rows whose step is greater than ``step``."""
@@ -96,6 +118,11 @@ class CSVLogger:
             return
         rows = [r for r in self.read() if r.get("step") and int(r["step"]) <= step]
         self._rewrite(rows)
+
+
+def _write_fd(fd: int, data: memoryview) -> int:
+    """``os.write`` (a seam for the failing-write tests). Returns the bytes written."""
+    return os.write(fd, data)
 
 
 def _fmt(v: Any) -> Any:

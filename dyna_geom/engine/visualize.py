@@ -37,6 +37,8 @@ from typing import Any
 import cv2
 import numpy as np
 
+from .safeio import WriteError, atomic_write_bytes
+
 __all__ = [
     "to_numpy",
     "normalize",
@@ -394,15 +396,26 @@ def depth_scale_bar(
 
 
 def save_png(path: str | os.PathLike[str], image_rgb: np.ndarray) -> pathlib.Path:
-    """Write an RGB (or gray) uint8 image as PNG (converted to BGR for OpenCV); parents created."""
+    """Write an RGB (or gray) uint8 image as PNG (converted to BGR for OpenCV); parents created.
+
+    The file is written atomically (:func:`~dyna_geom.engine.safeio.atomic_file`); a failed
+    write raises a one-line :class:`~dyna_geom.engine.safeio.WriteError` and leaves no file.
+
+    Args:
+        path: the ``.png`` file.
+        image_rgb: ``(H, W, 3)`` or ``(H, W)`` ``uint8``.
+
+    Returns:
+        The path written.
+    """
     path = pathlib.Path(path)
     arr = np.asarray(image_rgb)
     if arr.dtype != np.uint8 or arr.ndim not in (2, 3) or (arr.ndim == 3 and arr.shape[2] != 3):
         raise ValueError(
             f"image_rgb must be (H, W, 3) or (H, W) uint8, got {arr.shape} {arr.dtype}"
         )
-    path.parent.mkdir(parents=True, exist_ok=True)
     out = cv2.cvtColor(arr, cv2.COLOR_RGB2BGR) if arr.ndim == 3 else arr
-    if not cv2.imwrite(str(path), out):
-        raise OSError(f"cannot write PNG {path}")
-    return path
+    ok, encoded = cv2.imencode(".png", out)
+    if not ok:  # pragma: no cover - OpenCV encodes any uint8 image
+        raise WriteError(path, "OpenCV could not encode the PNG")
+    return atomic_write_bytes(path, encoded.tobytes())
