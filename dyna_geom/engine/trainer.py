@@ -90,6 +90,7 @@ import math
 import os
 import pathlib
 import random
+import signal
 import time
 import warnings
 from collections.abc import Iterator, Mapping
@@ -130,7 +131,12 @@ from .precision import (
     make_grad_scaler,
     resolve_precision,
 )
+from .runlock import RunLockedError, check_run_lock
+from .runlock import acquire as acquire_run_lock
+from .runlock import release as release_run_lock
+from .safeio import WriteError, ensure_writable_dir
 from .sampler import ResumableSampler
+from .signals import StopRequested, clear_pending, pending_stop, signal_name, stop_signals
 from .visualize import save_png
 
 __all__ = [
@@ -535,6 +541,9 @@ class Trainer:
         preset: name of the preset the config came from; a checkpoint written for another
             preset is refused on resume.
         collate_fn: DataLoader collate function (default: torch's default collate).
+        resume_command: the shell command that resumes this run, quoted in the one-line
+            messages of a failed write or a stop signal (default: a ``fit(resume="latest")``
+            hint).
     """
 
     resume_ignored_keys: frozenset[str] = frozenset(
@@ -552,6 +561,7 @@ class Trainer:
         config: Any = None,
         preset: str | None = None,
         collate_fn: Any = None,
+        resume_command: str | None = None,
     ) -> None:
         if not isinstance(task, nn.Module):
             raise TypeError(f"task must be an nn.Module, got {type(task).__name__}")
@@ -568,6 +578,9 @@ class Trainer:
         self.config = config if config is not None else self.cfg
         self.preset = preset
         self.collate_fn = collate_fn
+        self.resume_command = resume_command or (
+            f"Trainer(..., run_dir={str(self.run_dir)!r}).fit(resume='latest')"
+        )
         self.dist: DistInfo = init_distributed(self.cfg.device)
         #: the precision that runs (``train.precision`` with ``"auto"`` resolved)
         self.precision = resolve_precision(self.cfg.precision, self.dist.device.type)
@@ -953,21 +966,24 @@ class Trainer:
         Raises:
             CheckpointError: nothing to resume, a corrupt checkpoint, or another preset/config.
             NonFiniteLossError: ``max_consecutive_nonfinite`` non-finite steps in a row.
+            RunLockedError: another live training holds ``run_dir`` (one line naming it).
+            WriteError: a file could not be written (the run folder before the first step, a
+                checkpoint, a log row, a picture, ``final.pt``): one line naming the file, the
+                reason, the last good checkpoint and :attr:`resume_command`.
+            StopRequested: SIGTERM or SIGINT: a checkpoint was written at the step boundary
+                (a second signal stops at once, keeping the last checkpoint); one line saying
+                where it stopped and how to resume.
         """
         if self.cfg.keep_host_memory:
             keep_freed_host_memory()
         if self.cfg.deterministic:
             os.environ.setdefault("CUBLAS_WORKSPACE_CONFIG", ":4096:8")
             torch.use_deterministic_algorithms(True)
+        if self.is_main:
+            check_run_lock(self.run_dir)
         resume_path = self._resume_path(resume, overwrite)
-        self._setup(resume_path, allow_config_change)
-        try:
-            self._train_loop()
-            final_path = self._finish()
-        finally:
-            if self._logger is not None:
-                self._logger.close()
-                self._logger = None
+        with self._run_folder(), stop_signals(defer=True):
+            final_path = self._fit_guarded(resume_path, allow_config_change)
         state = self._state
         return FitResult(
             step=state.step,
@@ -978,6 +994,88 @@ class Trainer:
             final_path=final_path if self.is_main else None,
             checkpoint_path=self.checkpoint_path if self.is_main else None,
             resumed_from=resume_path,
+        )
+
+    def _fit_guarded(
+        self, resume_path: pathlib.Path | None, allow_config_change: bool
+    ) -> pathlib.Path:
+        """Setup, the loop and the end, with a failed write or a stop signal turned into its
+        one-line message (:meth:`_resume_advice`). Returns the path of ``final.pt``."""
+        try:
+            self._setup(resume_path, allow_config_change)
+            self._train_loop()
+            return self._finish()
+        except WriteError as err:
+            raise err.with_advice(self._resume_advice()) from None
+        except StopRequested as stop:
+            if stop.message:
+                raise
+            state = self._state
+            raise StopRequested(
+                stop.signum,
+                f"stopped by {stop.name} at step {state.step} (a second signal: no new "
+                f"checkpoint); {self._resume_advice()}",
+            ) from None
+        finally:
+            if self._logger is not None:
+                self._logger.close()
+                self._logger = None
+
+    def _resume_advice(self) -> str:
+        """Where the run can continue from: the last good checkpoint and the command, or that
+        there is none yet."""
+        step = self._state.last_ckpt_step
+        if step >= 0 and self.checkpoint_path.is_file():
+            return (
+                f"the last good checkpoint is {self.checkpoint_path} (step {step}); "
+                f"resume with: {self.resume_command}"
+            )
+        return "no checkpoint was written yet: nothing to resume, start the run again"
+
+    @contextlib.contextmanager
+    def _run_folder(self) -> Iterator[None]:
+        """For the block, rank 0 holds the run folder's lock (:mod:`.runlock`), after checking
+        that files can be written there; a refusal is raised on every rank."""
+        refusal: Exception | None = None
+        lock = None
+        if self.is_main:
+            try:
+                ensure_writable_dir(self.run_dir, "run folder")
+                lock = acquire_run_lock(self.run_dir)
+            except (WriteError, RunLockedError) as err:
+                refusal = err
+        refusals = all_gather_object(refusal) if self.dist.world_size > 1 else [refusal]
+        first = next((r for r in refusals if r is not None), None)
+        if first is not None:
+            raise first
+        try:
+            yield
+        finally:
+            if lock is not None:
+                release_run_lock(lock)
+
+    def _stop_signal(self) -> int | None:
+        """The stop signal every rank acts on now (a rank that saw none takes SIGTERM), or
+        ``None``; one tiny all-reduce on several ranks."""
+        signum = pending_stop()
+        if self.dist.world_size == 1 or all_ranks_true(signum is None):
+            return signum
+        return signum or int(signal.SIGTERM)
+
+    def _stop_if_requested(self) -> None:
+        """At a safe point: if SIGTERM or SIGINT arrived, write a checkpoint of this step
+        (unless one was just written) and raise :class:`StopRequested` with its line."""
+        signum = self._stop_signal()
+        if signum is None:
+            return
+        clear_pending()
+        state = self._state
+        if state.last_ckpt_step != state.step:
+            self._save(self.checkpoint_path)
+        raise StopRequested(
+            signum,
+            f"stopped by {signal_name(signum)} at step {state.step}: checkpoint "
+            f"{self.checkpoint_path}; resume with: {self.resume_command}",
         )
 
     def _resume_path(
@@ -1046,6 +1144,7 @@ class Trainer:
         self.task.train()
         self._params = list(self.task.parameters())
         while state.epoch < self.cfg.epochs and not self._max_steps_reached():
+            self._stop_if_requested()
             if hasattr(self.task, "on_epoch_start"):
                 self.task.on_epoch_start(state.epoch)
                 new_signature = self._grad_signature()
@@ -1065,26 +1164,29 @@ class Trainer:
         self._sampler.set_epoch(state.epoch, start=state.batch_in_epoch * self.per_rank_batch)
         loader = self._train_loader(state.epoch)
         bar = self._progress(state.epoch, self._steps_per_epoch, state.batch_in_epoch)
-        for batch in loader:
-            info = StepInfo(
-                state.epoch,
-                state.step,
-                state.batch_in_epoch,
-                self._steps_per_epoch,
-                self.dist.rank,
-                self.dist.world_size,
-            )
-            scalars = self._train_step(model, batch, info)
-            state.step += 1
-            state.batch_in_epoch += 1
-            state.window.steps += 1
+        try:
+            for batch in loader:
+                info = StepInfo(
+                    state.epoch,
+                    state.step,
+                    state.batch_in_epoch,
+                    self._steps_per_epoch,
+                    self.dist.rank,
+                    self.dist.world_size,
+                )
+                scalars = self._train_step(model, batch, info)
+                state.step += 1
+                state.batch_in_epoch += 1
+                state.window.steps += 1
+                if bar is not None:
+                    bar.update(1)
+                self._after_step(scalars, bar)
+                self._stop_if_requested()
+                if self._max_steps_reached():
+                    break
+        finally:
             if bar is not None:
-                bar.update(1)
-            self._after_step(scalars, bar)
-            if self._max_steps_reached():
-                break
-        if bar is not None:
-            bar.close()
+                bar.close()
 
     # ------------------------------------------------------------------ periodic hooks
     def _after_step(self, scalars: Mapping[str, Any], bar: Any) -> None:
@@ -1126,6 +1228,7 @@ class Trainer:
             state.train_metrics = self._log_train(last_epoch, None)
         if self.val_set is not None and state.last_val_step != state.step:
             state.val_metrics = self.validate(state.step, last_epoch) or state.val_metrics
+        self._stop_if_requested()
         if state.last_ckpt_step != state.step:
             self._save(self.checkpoint_path)
         final_path = self.run_dir / "final.pt"
