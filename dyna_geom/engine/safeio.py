@@ -185,15 +185,20 @@ def atomic_write_text(path: str | os.PathLike[str], text: str) -> pathlib.Path:
     return atomic_write_bytes(path, text.encode("utf-8"))
 
 
-def ensure_writable_dir(path: str | os.PathLike[str], what: str = "") -> pathlib.Path:
-    """Create ``path`` if needed and prove that files can be written in it.
+def ensure_writable_dir(
+    path: str | os.PathLike[str], what: str = "", *, create: bool = True
+) -> pathlib.Path:
+    """Prove that files can be written in the folder ``path`` (created if ``create``).
 
-    A probe file is created and removed. Running as root, a read-only *mode* does not stop
-    writes; a read-only mount does, and is caught.
+    In an existing folder a probe file is created and removed (running as root, a read-only
+    *mode* does not stop writes; a read-only mount does, and is caught). With
+    ``create=False`` a missing folder is not created: its nearest existing parent must be a
+    folder this process may write in (``os.access``).
 
     Args:
         path: the folder (a run folder, an output folder).
         what: how the user named it (``"--output"``, ``"run folder"``), shown in the message.
+        create: create the folder (and its parents) when missing.
 
     Returns:
         The folder.
@@ -206,6 +211,9 @@ def ensure_writable_dir(path: str | os.PathLike[str], what: str = "") -> pathlib
     shown = pathlib.Path(f"{path} ({what})") if what else path
     if path.exists() and not path.is_dir():
         raise WriteError(shown, os.strerror(errno.ENOTDIR), errno.ENOTDIR)
+    if not create and not path.exists():
+        _check_creatable(path, shown)
+        return path
     probe = path / f".write_probe.{os.getpid()}"
     try:
         path.mkdir(parents=True, exist_ok=True)
@@ -216,3 +224,22 @@ def ensure_writable_dir(path: str | os.PathLike[str], what: str = "") -> pathlib
         _remove(probe)
         raise write_error(shown, err) from None
     return path
+
+
+def _check_creatable(path: pathlib.Path, shown: pathlib.Path) -> None:
+    """Raise unless the nearest existing parent of ``path`` is a folder we may write in."""
+    parent = path.parent
+    while not parent.exists() and parent != parent.parent:
+        parent = parent.parent
+    if not parent.is_dir():
+        raise WriteError(shown, os.strerror(errno.ENOTDIR), errno.ENOTDIR)
+    if not os.access(parent, os.W_OK | os.X_OK):
+        code = errno.EROFS if _read_only_mount(parent) else errno.EACCES
+        raise WriteError(shown, os.strerror(code), code)
+
+
+def _read_only_mount(folder: pathlib.Path) -> bool:
+    try:
+        return bool(os.statvfs(folder).f_flag & os.ST_RDONLY)
+    except (OSError, AttributeError):  # pragma: no cover - no statvfs (Windows)
+        return False

@@ -30,7 +30,14 @@ import threading
 from types import FrameType
 from typing import Any
 
-__all__ = ["STOP_SIGNALS", "StopRequested", "clear_pending", "pending_stop", "stop_signals"]
+__all__ = [
+    "STOP_SIGNALS",
+    "StopRequested",
+    "clear_pending",
+    "pending_stop",
+    "signal_name",
+    "stop_signals",
+]
 
 STOP_SIGNALS: tuple[signal.Signals, ...] = (signal.SIGINT, signal.SIGTERM)
 

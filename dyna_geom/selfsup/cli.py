@@ -23,6 +23,7 @@ import argparse
 import json
 import os
 import platform
+import shlex
 import sys
 import time
 from collections.abc import Sequence
@@ -35,6 +36,15 @@ import torch
 from dyna_geom.engine.checkpoint import CheckpointError
 from dyna_geom.engine.config import ConfigError, apply_overrides, from_yaml, to_dict
 from dyna_geom.engine.distributed import barrier
+from dyna_geom.engine.runlock import RunLockedError, check_run_lock, run_lock
+from dyna_geom.engine.safeio import WriteError, atomic_write_text, ensure_writable_dir
+from dyna_geom.engine.signals import (
+    StopRequested,
+    clear_pending,
+    pending_stop,
+    signal_name,
+    stop_signals,
+)
 from dyna_geom.engine.trainer import Trainer, seed_everything
 from dyna_geom.selfsup.builders import build_dataset
 from dyna_geom.selfsup.evaluation import (
@@ -126,16 +136,27 @@ def _print_pose(label: str, pose: dict[str, Any] | None, network: dict[str, Any]
         print(pose_line(f"pose network alone{label.removeprefix('ego-motion')}", network))
 
 
-def cmd_train(spec: RecipeSpec, args: argparse.Namespace) -> int:
-    """Train; then, on rank 0 only, evaluate on the training device, print, write the results.
+def _command(spec: RecipeSpec, args: argparse.Namespace, *words: str) -> str:
+    """The shell command of this recipe's ``words`` (``train ...``, ``evaluate ...``)."""
+    script = sys.argv[0] if sys.argv and sys.argv[0].endswith(".py") else f"recipes/{spec.name}.py"
+    return shlex.join(["python", script, *words])
 
-    Under torchrun every rank trains; the other ranks skip the evaluations and return after
-    :meth:`Trainer.fit` (the untrained evaluation before it holds them at a barrier).
-    """
-    cfg = _make_config(spec, args.preset, args.config, args.overrides)
-    if args.run_dir is not None:
-        cfg = replace(cfg, run_dir=args.run_dir)
-    run_dir = Path(cfg.run_dir)
+
+def _train_command(spec: RecipeSpec, args: argparse.Namespace, run_dir: Path) -> str:
+    """The command that resumes this training: its preset or config, run folder and overrides,
+    with ``--resume latest``."""
+    source = ["--config", args.config] if args.config else ["--preset", args.preset]
+    flags = ["--no-eval"] * args.no_eval + ["--allow-config-change"] * args.allow_config_change
+    words = ["train", *source, "--run-dir", str(run_dir), "--resume", "latest", *flags]
+    return _command(spec, args, *words, *args.overrides)
+
+
+def _check_run_dir_free(run_dir: Path, args: argparse.Namespace) -> None:
+    """Before any work: refuse a run folder that another live training holds (rank 0; the
+    other ranks wait for its lock), or that holds a run and neither ``--resume`` nor
+    ``--overwrite`` is given."""
+    if int(os.environ.get("RANK", "0")) == 0:
+        check_run_lock(run_dir)
     if (
         args.resume is None
         and not args.overwrite
@@ -145,28 +166,55 @@ def cmd_train(spec: RecipeSpec, args: argparse.Namespace) -> int:
             f"{run_dir} already holds a run: add --resume latest to continue it, --overwrite to "
             "start again, or --run-dir for a new folder"
         )
+
+
+def cmd_train(spec: RecipeSpec, args: argparse.Namespace) -> int:
+    """Train; then, on rank 0 only, evaluate on the training device, print, write the results.
+
+    Under torchrun every rank trains; the other ranks skip the evaluations and return after
+    :meth:`Trainer.fit` (the untrained evaluation before it holds them at a barrier).
+
+    Before the first evaluation rank 0 checks that the run folder is writable and takes its
+    lock (:mod:`dyna_geom.engine.runlock`). SIGTERM and SIGINT are deferred until the trainer's
+    next safe point (a checkpoint is written) up to the end of training, and stop at once
+    during the final evaluation, where ``final.pt`` is complete.
+    """
+    cfg = _make_config(spec, args.preset, args.config, args.overrides)
+    if args.run_dir is not None:
+        cfg = replace(cfg, run_dir=args.run_dir)
+    run_dir = Path(cfg.run_dir)
+    _check_run_dir_free(run_dir, args)
     train_set = build_dataset(cfg.data, "train")
     val_set = build_dataset(cfg.data, "val")
     test_set = None if args.no_eval else build_dataset(cfg.data, "test")
     pose_set = None if test_set is None else pose_test_dataset(cfg.data, test_set)
     seed_everything(cfg.train.seed)
     task = spec.build_task(cfg)
-    trainer = Trainer(task, train_set, val_set, cfg.train, run_dir, config=cfg, preset=cfg.preset)
+    trainer = Trainer(
+        task,
+        train_set,
+        val_set,
+        cfg.train,
+        run_dir,
+        config=cfg,
+        preset=cfg.preset,
+        resume_command=_train_command(spec, args, run_dir),
+    )
     results: dict[str, Any] = {"recipe": spec.name, "preset": cfg.preset, "versions": _versions()}
     table: dict[str, dict[str, dict[str, float]]] = {}
-    if test_set is not None and args.resume is None:
-        task.to(trainer.dist.device)  # fit moves it there too; evaluate where it will train
-        if trainer.is_main:
-            before, results["untrained_pose"], _ = _evaluate_task(
-                task, test_set, pose_set, cfg, network=False
-            )
-            table.update(_table_rows("untrained (same network)", before))
-            results["untrained"] = before
-        barrier()
-    t0 = time.perf_counter()
-    fit = trainer.fit(
-        resume=args.resume, overwrite=args.overwrite, allow_config_change=args.allow_config_change
-    )
+    if trainer.is_main:
+        ensure_writable_dir(run_dir, "run folder")
+    with run_lock(run_dir, enabled=trainer.is_main), stop_signals(defer=True):
+        if test_set is not None and args.resume is None:
+            table.update(_untrained_evaluation(task, trainer, test_set, pose_set, cfg, results))
+        t0 = time.perf_counter()
+        fit = trainer.fit(
+            resume=args.resume,
+            overwrite=args.overwrite,
+            allow_config_change=args.allow_config_change,
+        )
+        late_signal = pending_stop()
+        clear_pending()
     results["train"] = {
         "seconds": time.perf_counter() - t0,
         "steps": fit.step,
@@ -175,8 +223,59 @@ def cmd_train(spec: RecipeSpec, args: argparse.Namespace) -> int:
         "final": str(fit.final_path),
         "precision": trainer.precision,
     }
+    evaluate = _command(spec, args, "evaluate", "--checkpoint", str(run_dir))
+    if late_signal is not None:  # arrived after the trainer's last safe point
+        raise StopRequested(
+            late_signal,
+            f"stopped by {signal_name(late_signal)} after training: training is complete "
+            f"({fit.final_path}); evaluate with: {evaluate}",
+        )
     if test_set is None or not trainer.is_main:
         return 0
+    try:
+        _final_evaluation(spec, task, cfg, results, table, (train_set, test_set, pose_set))
+    except StopRequested as stop:
+        raise StopRequested(
+            stop.signum,
+            f"stopped by {stop.name} during the final evaluation: training is complete "
+            f"({fit.final_path}); evaluate with: {evaluate}",
+        ) from None
+    return 0
+
+
+def _untrained_evaluation(
+    task: SelfSupervisedDepthTask,
+    trainer: Trainer,
+    test_set: Any,
+    pose_set: Any,
+    cfg: Any,
+    results: dict[str, Any],
+) -> dict[str, dict[str, dict[str, float]]]:
+    """The same network before training, evaluated on rank 0 on the training device (the
+    other ranks wait at a barrier); fills ``results`` and returns its table rows."""
+    task.to(trainer.dist.device)  # fit moves it there too; evaluate where it will train
+    rows: dict[str, dict[str, dict[str, float]]] = {}
+    if trainer.is_main:
+        before, results["untrained_pose"], _ = _evaluate_task(
+            task, test_set, pose_set, cfg, network=False
+        )
+        rows = _table_rows("untrained (same network)", before)
+        results["untrained"] = before
+    barrier()
+    return rows
+
+
+def _final_evaluation(
+    spec: RecipeSpec,
+    task: SelfSupervisedDepthTask,
+    cfg: Any,
+    results: dict[str, Any],
+    table: dict[str, dict[str, dict[str, float]]],
+    sets: tuple[Any, Any, Any],
+) -> None:
+    """The trained network and the row prior on the test split; prints the table and writes
+    ``results.json`` (:func:`_report_train`)."""
+    train_set, test_set, pose_set = sets
     trained, results["pose"], results["pose_network"] = _evaluate_task(
         task, test_set, pose_set, cfg
     )
@@ -190,8 +289,7 @@ def cmd_train(spec: RecipeSpec, args: argparse.Namespace) -> int:
     }
     results["protocol"] = to_dict(cfg.eval)
     results["config"] = to_dict(cfg)
-    _report_train(spec, cfg, results, format_results_table(table), len(test_set))  # type: ignore[arg-type]
-    return 0
+    _report_train(spec, cfg, results, format_results_table(table), len(test_set))
 
 
 def _report_train(
@@ -215,9 +313,8 @@ def _report_train(
         )
     _print_pose("ego-motion (trained)", results["pose"], results["pose_network"])
     run_dir = Path(cfg.run_dir)
-    run_dir.mkdir(parents=True, exist_ok=True)
-    (run_dir / "results.json").write_text(json.dumps(results, indent=2, default=float))
-    (run_dir / "results.txt").write_text(text + "\n")
+    atomic_write_text(run_dir / "results.json", json.dumps(results, indent=2, default=float))
+    atomic_write_text(run_dir / "results.txt", text + "\n")
     print(f"results: {run_dir / 'results.json'}")
 
 
@@ -244,7 +341,8 @@ def cmd_evaluate(spec: RecipeSpec, args: argparse.Namespace) -> int:
         if args.output
         else resolve_model_file(args.checkpoint).parent / f"eval_{args.split}.json"
     )
-    out.write_text(
+    atomic_write_text(
+        out,
         json.dumps(
             {
                 "recipe": spec.name,
@@ -258,7 +356,7 @@ def cmd_evaluate(spec: RecipeSpec, args: argparse.Namespace) -> int:
             },
             indent=2,
             default=float,
-        )
+        ),
     )
     print(f"results: {out}")
     return 0
@@ -347,6 +445,13 @@ def _add_use_commands(subparsers: Any) -> None:
         default="repeat",
         help="frame 0 of a sequence: its own previous frame (default), or no output",
     )
+    p.add_argument(
+        "--on-bad-frame",
+        choices=("stop", "skip"),
+        default="stop",
+        help="an unreadable image of a folder: stop with an error (default), or skip it "
+        "(listed in predict.json; the next frame takes the last good one as its source)",
+    )
     p.add_argument("--device", default="auto", help="auto (CUDA if available), cpu or cuda")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
     p.add_argument("overrides", nargs="*", help="config overrides key=value")
@@ -392,6 +497,7 @@ def cmd_predict(spec: RecipeSpec, args: argparse.Namespace) -> int:
     camera = _camera(args)  # validate the cheap arguments before loading the model
     if not Path(args.input).exists():
         raise FileNotFoundError(f"--input not found: {args.input}")
+    ensure_writable_dir(args.output, "--output", create=False)  # before the model loads
     task, cfg = load_task(spec, args.checkpoint, args.overrides)
     network_hw = (int(cfg.data.height), int(cfg.data.width))
     summary = predict_depth(
@@ -404,9 +510,14 @@ def cmd_predict(spec: RecipeSpec, args: argparse.Namespace) -> int:
         args.first_frame,
         args.device,
         progress=not args.no_progress,
+        on_bad_frame=args.on_bad_frame,
     )
     extra = f", video {summary.video}" if summary.video else ""
     skipped = f" ({len(summary.skipped)} skipped: first frame)" if summary.skipped else ""
+    if summary.bad_frames:
+        shown = ", ".join(b["frame"] for b in summary.bad_frames[:3])
+        more = ", ..." if len(summary.bad_frames) > 3 else ""
+        skipped += f" ({len(summary.bad_frames)} unreadable skipped: {shown}{more})"
     print(
         f"predict: {len(summary.names)} depth maps{skipped} in {summary.output}{extra} "
         f"({summary.seconds:.1f} s)"
@@ -433,22 +544,30 @@ def cmd_export(spec: RecipeSpec, args: argparse.Namespace) -> int:
 
 
 def main(spec: RecipeSpec, argv: Sequence[str] | None = None) -> int:
-    """Run the recipe's command line; returns the exit code (errors: one line, exit 2)."""
+    """Run the recipe's command line; returns the exit code.
+
+    Every failure is one line on stderr: a refused argument, config or checkpoint
+    (``error: ...``, exit code 2); a file that cannot be written or a run folder in use by
+    another training (``error: ...``, exit code 1); a stop by SIGINT or SIGTERM
+    (``stopped by ...``, exit code 130 or 143).
+    """
     argv = list(sys.argv[1:] if argv is None else argv)
     if not argv or argv[0] not in {"train", "evaluate", "predict", "export", "-h", "--help"}:
         argv = ["train", *argv]
     args = _parser(spec).parse_args(argv)
+    commands = {"train": cmd_train, "evaluate": cmd_evaluate, "predict": cmd_predict}
     try:
-        if args.command == "train":
-            return cmd_train(spec, args)
-        if args.command == "evaluate":
-            return cmd_evaluate(spec, args)
-        if args.command == "predict":
-            return cmd_predict(spec, args)
-        return cmd_export(spec, args)
+        with stop_signals(defer=False):
+            return commands.get(args.command, cmd_export)(spec, args)
     except (ConfigError, CheckpointError, ValueError, FileNotFoundError) as err:
         _print_error_line(f"error: {err}")
         return 2
+    except (WriteError, RunLockedError) as err:
+        _print_error_line(f"error: {err}")
+        return 1
+    except StopRequested as stop:
+        _print_error_line(str(stop))
+        return stop.exit_code
 
 
 def _print_error_line(line: str) -> None:

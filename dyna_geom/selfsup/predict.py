@@ -4,7 +4,8 @@ A sub-command of the recipes' shared command line (:mod:`dyna_geom.selfsup.cli`)
 
     python recipes/<recipe>.py predict --checkpoint RUN_DIR|final.pt --input IMG|DIR|VIDEO --output DIR
         [--intrinsics "fx,fy,cx,cy" | --intrinsics K.txt|K.npy | --normalized-intrinsics "fx,fy,cx,cy"]
-        [--batch-size N] [--first-frame repeat|skip] [--device auto|cpu|cuda] [--no-progress]
+        [--batch-size N] [--first-frame repeat|skip] [--on-bad-frame stop|skip]
+        [--device auto|cpu|cuda] [--no-progress]
         [key=value ...]
 
 Convention:
@@ -40,6 +41,14 @@ Convention:
       :class:`~dyna_geom.models.DepthNet`) gets no source and every frame is predicted (the policy is moot).
     - **Batches.** ``--batch-size`` (target, source) pairs run together; a video is batched
       while streaming.
+    - **Unreadable frames.** An image of a folder that OpenCV cannot decode (a truncated PNG)
+      stops the run with a one-line error (``--on-bad-frame stop``, the default) or is passed
+      over (``skip``): it is listed in ``predict.json``'s ``bad_frames`` with its reason, gets
+      no output, and the next frame takes the last good frame as its source. (A video's
+      decoder conceals damage itself; every decoded frame is predicted.)
+    - **Writes.** Every file appears whole or not at all (written to a temporary file, then
+      renamed; the video when the last frame is in); ``--output`` is checked writable before
+      the model runs, and a failed write is a one-line error naming the file and the reason.
 
 The camera helpers (default intrinsics, ``--intrinsics`` parsers, :class:`CameraModel`) live
 in :mod:`dyna_geom.selfsup.camera`, with their examples.
@@ -47,8 +56,10 @@ in :mod:`dyna_geom.selfsup.camera`, with their examples.
 
 from __future__ import annotations
 
+import errno
 import json
 import math
+import os
 import time
 from collections.abc import Iterator
 from dataclasses import dataclass, field
@@ -60,6 +71,15 @@ import numpy as np
 import torch
 from tqdm.auto import tqdm
 
+from dyna_geom.engine.safeio import (
+    WriteError,
+    atomic_file,
+    atomic_write_text,
+    disk_full,
+    ensure_writable_dir,
+    temp_path,
+    write_error,
+)
 from dyna_geom.engine.visualize import colorize_depth, save_png
 from dyna_geom.selfsup.camera import (
     DEFAULT_NORMALIZED_K,
@@ -87,10 +107,15 @@ VIDEO_SUFFIXES = (".mp4", ".avi", ".mov", ".mkv")
 
 
 # ---------------------------------------------------------------------------- frames
+OnBadFrame = Literal["stop", "skip"]
+
+
 @dataclass
 class _Frame:
     name: str
-    rgb: np.ndarray  # (h, w, 3) uint8 RGB
+    rgb: np.ndarray | None  # (h, w, 3) uint8 RGB; None: unreadable (``reason`` says why)
+    file: str = ""
+    reason: str = ""
 
 
 def _read_image(path: Path) -> np.ndarray:
@@ -98,6 +123,29 @@ def _read_image(path: Path) -> np.ndarray:
     if bgr is None:
         raise ValueError(f"--input: cannot read image {path}")
     return cv2.cvtColor(bgr, cv2.COLOR_BGR2RGB)
+
+
+def _unreadable_reason(path: Path) -> str:
+    """Why OpenCV returned nothing for ``path``, as far as can be told."""
+    try:
+        size = path.stat().st_size
+    except OSError as err:
+        return err.strerror or type(err).__name__
+    if size == 0:
+        return "empty file"
+    return "cannot decode the image (truncated, corrupt or not an image)"
+
+
+def _folder_frames(files: list[Path], on_bad_frame: OnBadFrame) -> Iterator[_Frame]:
+    """The images of a folder in order; an unreadable one raises (``"stop"``) or is yielded
+    without pixels, with its reason (``"skip"``)."""
+    for path in files:
+        try:
+            yield _Frame(path.stem, _read_image(path), str(path))
+        except ValueError:
+            if on_bad_frame == "stop":
+                raise
+            yield _Frame(path.stem, None, str(path), _unreadable_reason(path))
 
 
 @dataclass
@@ -110,7 +158,7 @@ class _Source:
     close: Any = None
 
 
-def _open_input(value: str) -> _Source:
+def _open_input(value: str, on_bad_frame: OnBadFrame = "stop") -> _Source:
     path = Path(value)
     if not path.exists():
         raise FileNotFoundError(f"--input not found: {path}")
@@ -127,9 +175,7 @@ def _open_input(value: str) -> _Source:
         dup = sorted({s for s in stems if stems.count(s) > 1})
         if dup:
             raise ValueError(f"--input folder {path} has images with the same name stem: {dup[:3]}")
-        return _Source(
-            "folder", (_Frame(p.stem, _read_image(p)) for p in files), len(files), path.name
-        )
+        return _Source("folder", _folder_frames(files, on_bad_frame), len(files), path.name)
     suffix = path.suffix.lower()
     if suffix in VIDEO_SUFFIXES:
         cap = cv2.VideoCapture(str(path))
@@ -189,6 +235,7 @@ class PredictSummary:
     video: Path | None
     multi_frame: bool
     seconds: float
+    bad_frames: list[dict[str, str]] = field(default_factory=list)
 
 
 @dataclass
@@ -203,9 +250,11 @@ class _Pair:
 
 @dataclass
 class _PairLog:
-    """What :func:`_pairs` saw besides the pairs: the skipped frames and the first frame's K."""
+    """What :func:`_pairs` saw besides the pairs: the skipped first frame, the unreadable
+    frames (``{"frame", "file", "reason"}``) and the first frame's K."""
 
     skipped: list[str] = field(default_factory=list)
+    bad_frames: list[dict[str, str]] = field(default_factory=list)
     first_K: list[list[float]] = field(default_factory=list)
 
 
@@ -216,10 +265,14 @@ def _pairs(
     log: _PairLog,
 ) -> Iterator[_Pair]:
     """Frame source -> network inputs: every frame with its previous frame as the source (the
-    first frame: itself, or skipped under ``first_frame="skip"`` for a multi-frame model)."""
+    first frame: itself, or skipped under ``first_frame="skip"`` for a multi-frame model). An
+    unreadable frame is logged and passed over: the next frame's source is the last good one."""
     prev: torch.Tensor | None = None
     multi = predictor.multi_frame
     for frame in frames:
+        if frame.rgb is None:
+            log.bad_frames.append({"frame": frame.name, "file": frame.file, "reason": frame.reason})
+            continue
         h, w = frame.rgb.shape[:2]
         x = predictor.network_input(frame.rgb)
         K = predictor.network_K((h, w))
@@ -244,13 +297,19 @@ def _batches(pairs: Iterator[_Pair], batch_size: int) -> Iterator[list[_Pair]]:
         yield batch
 
 
+def _size(frame: _Frame) -> tuple[int, int]:
+    """``(h, w)`` of a readable frame."""
+    assert frame.rgb is not None
+    return int(frame.rgb.shape[0]), int(frame.rgb.shape[1])
+
+
 def _depth_of(predictor: DepthPredictor, batch: list[_Pair]) -> list[np.ndarray]:
     """The model on one batch (:meth:`DepthPredictor.depth_batch`): float32 depth of each
     frame at its original resolution (bilinear from the network size, ``align_corners=False``)."""
     tgt = torch.stack([p.image_tgt for p in batch])
     src = torch.stack([p.image_src for p in batch])
     K = torch.cat([p.K for p in batch])
-    sizes = [(int(p.frame.rgb.shape[0]), int(p.frame.rgb.shape[1])) for p in batch]
+    sizes = [_size(p.frame) for p in batch]
     return [d.numpy().astype(np.float32) for d in predictor.depth_batch(tgt, src, K, sizes)]
 
 
@@ -261,41 +320,70 @@ class _DepthFiles:
         self.out_dir = out_dir
 
     def write(self, frame: _Frame, depth: np.ndarray, colour: np.ndarray) -> None:
-        np.save(self.out_dir / f"{frame.name}.npy", depth)
+        with atomic_file(self.out_dir / f"{frame.name}.npy") as fh:
+            np.save(fh, depth)
         save_png(self.out_dir / f"{frame.name}.png", colour)
 
     def close(self) -> None:
         pass
 
+    def abort(self) -> None:
+        pass
+
 
 class _SideBySideVideo:
     """Sink: ``input | depth`` frames of an ``mp4v`` video at the input's size and rate, opened
-    at the first frame."""
+    at the first frame. It is written to a temporary file renamed into place by
+    :meth:`close`; :meth:`abort` (a failed run) removes it."""
 
     def __init__(self, path: Path, fps: float) -> None:
         self.path, self.fps = path, fps
+        self.tmp = temp_path(path)
         self.writer: cv2.VideoWriter | None = None
 
     def write(self, frame: _Frame, depth: np.ndarray, colour: np.ndarray) -> None:
+        assert frame.rgb is not None
         h, w = depth.shape
         if self.writer is None:
             fourcc = cv2.VideoWriter_fourcc(*"mp4v")  # type: ignore[attr-defined]
-            self.writer = cv2.VideoWriter(str(self.path), fourcc, self.fps, (2 * w, h))
+            self.writer = cv2.VideoWriter(str(self.tmp), fourcc, self.fps, (2 * w, h))
             if not self.writer.isOpened():
-                raise ValueError(f"--output: cannot write the video {self.path} (mp4v)")
+                self.abort()
+                raise WriteError(self.path, "OpenCV cannot open an mp4v video writer here")
         side = np.concatenate([frame.rgb, colour], 1)
         self.writer.write(cv2.cvtColor(side, cv2.COLOR_RGB2BGR))
 
     def close(self) -> None:
+        """Finish the video and move it into place (OpenCV reports no write errors: a full
+        disk is recognised by the free space left)."""
+        if self.writer is None:
+            return
+        self.writer.release()
+        self.writer = None
+        try:
+            if disk_full(self.tmp.parent):
+                raise OSError(errno.ENOSPC, os.strerror(errno.ENOSPC))
+            if not self.tmp.is_file() or self.tmp.stat().st_size == 0:
+                raise OSError(errno.EIO, "OpenCV wrote no video data")
+            os.replace(self.tmp, self.path)
+        except OSError as err:
+            self.abort()
+            raise write_error(self.path, err) from None
+
+    def abort(self) -> None:
         if self.writer is not None:
             self.writer.release()
+            self.writer = None
+        self.tmp.unlink(missing_ok=True)
 
 
-def _check_predict_args(batch_size: int, first_frame: str) -> None:
+def _check_predict_args(batch_size: int, first_frame: str, on_bad_frame: str) -> None:
     if batch_size < 1:
         raise ValueError(f"--batch-size must be >= 1, got {batch_size}")
     if first_frame not in ("repeat", "skip"):
         raise ValueError(f"--first-frame must be 'repeat' or 'skip', got {first_frame!r}")
+    if on_bad_frame not in ("stop", "skip"):
+        raise ValueError(f"--on-bad-frame must be 'stop' or 'skip', got {on_bad_frame!r}")
 
 
 def predict(
@@ -308,67 +396,96 @@ def predict(
     first_frame: Literal["repeat", "skip"] = "repeat",
     device: str = "auto",
     progress: bool = True,
+    on_bad_frame: OnBadFrame = "stop",
 ) -> PredictSummary:
     """Depth of an image, a folder of images (a sequence, sorted by name) or a video.
 
     The frames stream through frame source -> (target, previous frame) pairs -> batches -> the
     model (:class:`~dyna_geom.selfsup.predictor.DepthPredictor`: the resize, ``K`` and depth of
     the Python API) -> the output sinks (depth files; for a video, the side-by-side video), then
-    ``predict.json`` records the run.
+    ``predict.json`` records the run. Every file is written atomically; a failed write raises a
+    one-line :class:`~dyna_geom.engine.safeio.WriteError` (a half-written video is removed).
 
     Args:
         task: a trained task in eval mode (``task(image_tgt, images_src, K, offsets)``).
         network_hw: the model's input size ``(H, W)``.
         input_path: an image, a folder of images or a video file.
-        output: the output folder (created).
+        output: the output folder (created; checked writable before the first frame).
         camera: the input's intrinsics (default: :class:`CameraModel` ``()``).
         batch_size: frames per forward pass.
         first_frame: ``"repeat"`` or ``"skip"`` (module docstring).
         device: ``"auto"``, ``"cpu"`` or ``"cuda"``.
         progress: show a tqdm bar.
+        on_bad_frame: an unreadable image of a folder stops the run (``"stop"``, a one-line
+            ``ValueError``) or is listed in ``predict.json`` and passed over (``"skip"``).
 
     Returns:
         A :class:`PredictSummary`.
     """
-    _check_predict_args(batch_size, first_frame)
+    _check_predict_args(batch_size, first_frame, on_bad_frame)
+    ensure_writable_dir(output, "--output", create=False)
     camera = camera or CameraModel()
     predictor = DepthPredictor(task, network_hw, _device(device))
     predictor.camera = camera
-    source = _open_input(input_path)
+    source = _open_input(input_path, on_bad_frame)
     multi = predictor.multi_frame
     if source.kind == "image" and first_frame == "skip" and multi:
         if source.close is not None:
             source.close()
         raise ValueError("--first-frame skip leaves nothing to predict for a single --input image")
-    out_dir = Path(output)
-    out_dir.mkdir(parents=True, exist_ok=True)
+    out_dir = ensure_writable_dir(output, "--output")  # before the first frame
     t0 = time.perf_counter()
     video_path = out_dir / f"{source.stem}_depth.mp4" if source.kind == "video" else None
     sinks: list[Any] = [_DepthFiles(out_dir)]
     if video_path is not None:
         sinks.append(_SideBySideVideo(video_path, source.fps))
-    log, names = _PairLog(), []
-    desc = f"predict ({source.kind})"
-    bar = tqdm(total=source.total, desc=desc, unit="frame", disable=not progress)
+    log = _PairLog()
+    bar = tqdm(
+        total=source.total, desc=f"predict ({source.kind})", unit="frame", disable=not progress
+    )
     try:
-        frames = _counted(source.frames, bar)
-        for batch in _batches(_pairs(frames, predictor, first_frame, log), batch_size):
+        names = _run_sinks(
+            predictor,
+            _pairs(_counted(source.frames, bar), predictor, first_frame, log),
+            batch_size,
+            sinks,
+        )
+    finally:
+        bar.close()
+        if source.close is not None:
+            source.close()
+    summary = PredictSummary(
+        names, log.skipped, out_dir, video_path, multi, time.perf_counter() - t0, log.bad_frames
+    )
+    policies: dict[str, str] = {"first_frame": first_frame, "on_bad_frame": on_bad_frame}
+    _write_record(summary, input_path, source, network_hw, policies, camera, log)
+    return summary
+
+
+def _run_sinks(
+    predictor: DepthPredictor, pairs: Iterator[_Pair], batch_size: int, sinks: list[Any]
+) -> list[str]:
+    """The model on ``pairs`` in batches, every result to every sink; the sinks are closed
+    (completed) after the last frame, or aborted on any failure.
+
+    Returns:
+        The names of the frames written, in order.
+    """
+    names: list[str] = []
+    try:
+        for batch in _batches(pairs, batch_size):
             for pair, depth in zip(batch, _depth_of(predictor, batch)):
                 colour = colorize_depth(depth)
                 for sink in sinks:
                     sink.write(pair.frame, depth, colour)
                 names.append(pair.frame.name)
-    finally:
-        bar.close()
-        if source.close is not None:
-            source.close()
         for sink in sinks:
             sink.close()
-    summary = PredictSummary(
-        names, log.skipped, out_dir, video_path, multi, time.perf_counter() - t0
-    )
-    _write_record(summary, input_path, source, network_hw, first_frame, camera, log)
-    return summary
+    except BaseException:
+        for sink in sinks:
+            sink.abort()
+        raise
+    return names
 
 
 def _counted(frames: Iterator[_Frame], bar: Any) -> Iterator[_Frame]:
@@ -383,23 +500,28 @@ def _write_record(
     input_path: str,
     source: _Source,
     network_hw: tuple[int, int],
-    first_frame: str,
+    policies: dict[str, str],
     camera: CameraModel,
     log: _PairLog,
 ) -> None:
-    """Sink of the run: ``predict.json`` (settings, frames, timing)."""
+    """Sink of the run: ``predict.json`` (settings, frames, the skipped and unreadable frames,
+    timing)."""
     record = {
         "input": str(input_path),
         "kind": source.kind,
         "network_size": list(network_hw),
         "multi_frame": summary.multi_frame,
-        "first_frame": first_frame if summary.multi_frame else "n/a (single-frame model)",
+        "first_frame": policies["first_frame"]
+        if summary.multi_frame
+        else "n/a (single-frame model)",
+        "on_bad_frame": policies["on_bad_frame"],
         "intrinsics": camera.source,
         "K_network_first_frame": log.first_K,
         "frames": summary.names,
         "skipped": summary.skipped,
+        "bad_frames": summary.bad_frames,
         "video": None if summary.video is None else summary.video.name,
         "depth": "float32 .npy at the input's original resolution (bilinear from the network size)",
         "seconds": summary.seconds,
     }
-    (summary.output / "predict.json").write_text(json.dumps(record, indent=2))
+    atomic_write_text(summary.output / "predict.json", json.dumps(record, indent=2))

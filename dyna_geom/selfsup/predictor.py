@@ -273,9 +273,10 @@ class DepthPredictor:
                 pose = self.task.test_pose(tgt.to(dev), src.to(dev), K_net.to(dev), -1)[0].cpu()
         return _as_input_kind(frames[-1], depth, pose, K_net[0])
 
-    def stream(self, K: Frame | None = None) -> DepthStream:
-        """A :class:`DepthStream` for a video: each pushed frame with the previous one."""
-        return DepthStream(self, K)
+    def stream(self, K: Frame | None = None, on_bad_frame: str = "stop") -> DepthStream:
+        """A :class:`DepthStream` for a video: each pushed frame with the previous one
+        (``on_bad_frame``: ``"stop"`` or ``"skip"``, see :class:`DepthStream`)."""
+        return DepthStream(self, K, on_bad_frame)
 
 
 def _as_input_kind(
@@ -298,20 +299,50 @@ class DepthStream:
     Args:
         predictor: the :class:`DepthPredictor`.
         K: pixel intrinsics at the frames' size (default: the default camera).
+        on_bad_frame: a frame that is ``None`` (a failed decode) or of the wrong kind, dtype
+            or shape raises (``"stop"``, the default) or is passed over (``"skip"``):
+            :meth:`push` returns ``None``, the frame is listed in :attr:`bad_frames`, and the
+            next frame takes the last good frame as its previous frame.
+
+    Example:
+        >>> stream = predictor.stream(on_bad_frame="skip")  # doctest: +SKIP
+        >>> [stream.push(f) is None for f in (rgb0, None, rgb2)]  # doctest: +SKIP
+        [False, True, False]
+        >>> stream.bad_frames  # doctest: +SKIP
+        [(1, 'frame is None (not decoded)')]
     """
 
-    def __init__(self, predictor: DepthPredictor, K: Frame | None = None) -> None:
-        self.predictor, self.K = predictor, K
+    def __init__(
+        self, predictor: DepthPredictor, K: Frame | None = None, on_bad_frame: str = "stop"
+    ) -> None:
+        if on_bad_frame not in ("stop", "skip"):
+            raise ValueError(f"on_bad_frame must be 'stop' or 'skip', got {on_bad_frame!r}")
+        self.predictor, self.K, self.on_bad_frame = predictor, K, on_bad_frame
         self.previous: Frame | None = None
+        #: ``(index, reason)`` of each frame passed over (0-based push count)
+        self.bad_frames: list[tuple[int, str]] = []
+        self.pushed = 0
 
-    def push(self, frame: Frame) -> Prediction:
-        """The :class:`Prediction` of ``frame`` after the previous one (pose ``None`` for the
-        first frame); raises as :meth:`DepthPredictor.predict` for a bad frame."""
+    def push(self, frame: Frame | None) -> Prediction | None:
+        """The :class:`Prediction` of ``frame`` after the previous good one (pose ``None`` for
+        the first frame); a bad frame raises as :meth:`DepthPredictor.predict` (``"stop"``) or
+        gives ``None`` (``"skip"``)."""
+        index, self.pushed = self.pushed, self.pushed + 1
+        try:
+            if frame is None:
+                raise ValueError("frame is None (not decoded)")
+            _check_frames([frame])
+        except (TypeError, ValueError) as err:
+            if self.on_bad_frame == "stop":
+                raise
+            self.bad_frames.append((index, str(err).removeprefix("frames[0]: ")))
+            return None
         frames = [frame] if self.previous is None else [self.previous, frame]
         out = self.predictor.predict(frames, self.K)
         self.previous = frame
         return out
 
     def reset(self) -> None:
-        """Forget the previous frame (a new video)."""
+        """Forget the previous frame (a new video) and the bad frames seen."""
         self.previous = None
+        self.bad_frames, self.pushed = [], 0
