@@ -14,9 +14,11 @@ Each rank writes ``DUMP/rank{r}.pt`` with its final parameters and the sample in
 from __future__ import annotations
 
 import argparse
+import os
 import pathlib
 import random
-import sys  # noqa: F401
+import signal
+import sys
 import time
 from dataclasses import dataclass, field
 from typing import Any
@@ -39,6 +41,7 @@ from dyna_geom.engine import (
     teardown_distributed,
     tile,
 )
+from dyna_geom.engine.signals import StopRequested
 
 
 class ToyDataset(Dataset[dict[str, torch.Tensor]]):
@@ -68,6 +71,9 @@ class ToyTask(nn.Module):
         sleep: float = 0.0,
         freeze_epoch: int | None = None,
         die_at: int | None = None,
+        signal_at: str | None = None,
+        signal_name: str = "SIGTERM",
+        signal_count: int = 1,
     ) -> None:
         super().__init__()
         self.net = nn.Sequential(
@@ -79,6 +85,9 @@ class ToyTask(nn.Module):
         self.sleep = sleep
         self.freeze_epoch = freeze_epoch
         self.die_at = die_at
+        self.signal_at = signal_at  # "step<N>", "validation" or "picture": signal ourselves
+        self.signal_name = signal_name
+        self.signal_count = signal_count
         self.seen: list[list[int]] = []
         self.epochs_started: list[int] = []
 
@@ -87,6 +96,8 @@ class ToyTask(nn.Module):
     ) -> tuple[torch.Tensor, dict[str, float]]:
         if step_info.step == self.die_at:
             raise RuntimeError(f"toy run dies at step {self.die_at} (simulated failure)")
+        if self.signal_at == f"step{step_info.step}":
+            self._signal()
         self.seen.append(batch["index"].tolist())
         image = batch["image"]
         if self.noise:
@@ -110,10 +121,21 @@ class ToyTask(nn.Module):
         if self.freeze_epoch is not None:  # like the pose network frozen after epoch 15
             self.net[0].requires_grad_(epoch < self.freeze_epoch)
 
+    def _signal(self) -> None:
+        """Send ourselves ``signal_count`` real signals (once per run)."""
+        self.signal_at = None
+        for _ in range(self.signal_count):
+            os.kill(os.getpid(), getattr(signal, self.signal_name))
+            time.sleep(0.05)
+
     def validation_step(self, batch: dict[str, torch.Tensor]) -> dict[str, float]:
+        if self.signal_at == "validation":
+            self._signal()
         return {"val_mse": float(F.mse_loss(self.net(batch["image"]), batch["target"]))}
 
     def make_picture(self, batch: dict[str, torch.Tensor]) -> np.ndarray:
+        if self.signal_at == "picture":
+            self._signal()
         pred = self.net(batch["image"])
         return tile(
             [
@@ -160,6 +182,9 @@ def build(args: argparse.Namespace) -> tuple[ToyTask, ToyDataset, ToyDataset, To
         sleep=args.sleep,
         freeze_epoch=args.freeze_epoch,
         die_at=args.die_at,
+        signal_at=args.signal_at,
+        signal_name=args.signal,
+        signal_count=args.signal_count,
     )
     return task, ToyDataset(args.n_items), ToyDataset(8, seed=1), cfg
 
@@ -181,6 +206,9 @@ def parser() -> argparse.ArgumentParser:
     p.add_argument("--sleep", type=float, default=0.0)
     p.add_argument("--freeze-epoch", type=int, default=None)
     p.add_argument("--die-at", type=int, default=None)
+    p.add_argument("--signal-at", default=None, help="step<N>, validation or picture")
+    p.add_argument("--signal", default="SIGTERM", help="SIGTERM or SIGINT")
+    p.add_argument("--signal-count", type=int, default=1)
     return p
 
 
@@ -193,7 +221,11 @@ def main(argv: list[str] | None = None) -> None:
         trainer = Trainer(task, train_set, val_set, cfg.train, run_dir, config=cfg, preset="toy")
         if args.per_rank_run_dir:
             trainer.run_dir = run_dir / f"rank{trainer.dist.rank}"
-        result = trainer.fit(resume=args.resume)
+        try:
+            result = trainer.fit(resume=args.resume)
+        except StopRequested as stop:  # as a recipe's command line reports it
+            print(stop, file=sys.stderr)
+            sys.exit(stop.exit_code)
         if args.dump_dir:
             dump = pathlib.Path(args.dump_dir)
             dump.mkdir(parents=True, exist_ok=True)
