@@ -24,6 +24,9 @@ preset=name).fit(resume=...)``. Modules:
 - :mod:`.logging`     CSV (+ TensorBoard when installed)
 - :mod:`.visualize`   colour maps, labelled tiles and panel grids, a depth scale bar, PNG
 - :mod:`.plots`       line charts drawn with OpenCV (axes, ticks, legend)
+- :mod:`.safeio`      atomic writes whose failures are one line (:class:`WriteError`)
+- :mod:`.runlock`     one run folder, one training (``train.lock``)
+- :mod:`.signals`     SIGTERM and Ctrl-C as a clean stop (:class:`StopRequested`)
 """
 
 from .checkpoint import (
@@ -64,7 +67,10 @@ from .distributed import (
 )
 from .logging import CSVLogger, RunLogger
 from .plots import line_chart
+from .runlock import RunLockedError, run_lock
+from .safeio import WriteError, atomic_file, ensure_writable_dir
 from .sampler import ResumableSampler
+from .signals import StopRequested, stop_signals
 from .trainer import (
     FitResult,
     NonFiniteLossError,
@@ -143,4 +149,11 @@ __all__ = [
     "panel_grid",
     "depth_scale_bar",
     "line_chart",
+    "RunLockedError",
+    "run_lock",
+    "WriteError",
+    "atomic_file",
+    "ensure_writable_dir",
+    "StopRequested",
+    "stop_signals",
 ]

@@ -30,7 +30,7 @@ import csv
 import io
 import os
 import pathlib
-from collections.abc import Mapping
+from collections.abc import Iterator, Mapping
 from typing import Any
 
 import numpy as np
@@ -183,17 +183,33 @@ class RunLogger:
         """Write scalars for ``split`` at ``step``."""
         self.csv(split).log(step, epoch, scalars)
         if self._tb is not None:
-            for k, v in scalars.items():
-                self._tb.add_scalar(f"{split}/{k}", float(v), step)
+            with self._tb_writes():
+                for k, v in scalars.items():
+                    self._tb.add_scalar(f"{split}/{k}", float(v), step)
 
     def log_image(self, tag: str, step: int, image_rgb: np.ndarray) -> None:
         """Send an ``(H, W, 3)`` uint8 RGB picture to TensorBoard (CSV-only runs ignore it)."""
         if self._tb is not None:
-            self._tb.add_image(tag, image_rgb, step, dataformats="HWC")
+            with self._tb_writes():
+                self._tb.add_image(tag, image_rgb, step, dataformats="HWC")
+
+    @contextlib.contextmanager
+    def _tb_writes(self) -> Iterator[None]:
+        """TensorBoard's writer thread re-raises its ``OSError`` (a full disk) in the next
+        call: as a one-line :class:`~dyna_geom.engine.safeio.WriteError` naming ``tb/``."""
+        try:
+            yield
+        except OSError as err:
+            raise write_error(self.run_dir / "tb", err) from None
 
     def close(self) -> None:
-        """Flush and close TensorBoard."""
+        """Flush and close TensorBoard.
+
+        Raises:
+            WriteError: the last events could not be written.
+        """
         if self._tb is not None:
-            self._tb.flush()
-            self._tb.close()
-            self._tb = None
+            tb, self._tb = self._tb, None
+            with self._tb_writes():
+                tb.flush()
+                tb.close()

@@ -91,6 +91,7 @@ import os
 import pathlib
 import random
 import signal
+import sys
 import time
 import warnings
 from collections.abc import Iterator, Mapping
@@ -1017,9 +1018,19 @@ class Trainer:
                 f"checkpoint); {self._resume_advice()}",
             ) from None
         finally:
-            if self._logger is not None:
-                self._logger.close()
-                self._logger = None
+            self._close_logger(failing=sys.exc_info()[0] is not None)
+
+    def _close_logger(self, failing: bool) -> None:
+        """Close the run logger; a failure to flush it is reported (a one-line
+        :class:`WriteError` with the resume advice) unless the run is failing already."""
+        logger, self._logger = self._logger, None
+        if logger is None:
+            return
+        try:
+            logger.close()
+        except WriteError as err:
+            if not failing:
+                raise err.with_advice(self._resume_advice()) from None
 
     def _resume_advice(self) -> str:
         """Where the run can continue from: the last good checkpoint and the command, or that

@@ -239,7 +239,9 @@ def tmpfs(tmp_path: pathlib.Path) -> Iterator[pathlib.Path]:
     mnt = tmp_path / "tmpfs"
     mnt.mkdir()
     if not hasattr(os, "geteuid") or os.geteuid() != 0:
-        pytest.skip("mounting a tmpfs needs root; the full-disk case runs with monkeypatched writes")
+        pytest.skip(
+            "mounting a tmpfs needs root; the full-disk case runs with monkeypatched writes"
+        )
     proc = subprocess.run(["mount", "-t", "tmpfs", "-o", "size=2m", "tmpfs", str(mnt)],
                           capture_output=True, text=True)  # fmt: skip
     if proc.returncode:
