@@ -72,11 +72,20 @@ Convention:
       rows and checkpoints. One read per step remains: whether the step's loss (and, with
       clipping outside ``"16-mixed"``, gradient norm) is finite, which decides whether the
       optimiser steps (``GradScaler.step`` adds its own under ``"16-mixed"``; DDP's reduction of
-      the flag adds one more). A task whose terms are Python floats syncs once per term itself.
+      the flag adds one more, and the ranks' agreement on a stop signal one tiny all-reduce). A
+      task whose terms are Python floats syncs once per term itself.
     - Only rank 0 writes files: ``config.yaml``, ``train.csv``, ``val.csv``, ``tb/`` (when
       TensorBoard is installed), ``pictures/step_XXXXXXX.png``, ``checkpoints/``, ``final.pt``
-      (``{"meta", "config", "model", "epoch", "step"}``). Resuming on several nodes needs the
-      run folder on a shared file system (every rank reads the checkpoint).
+      (``{"meta", "config", "model", "epoch", "step"}``) and, while it trains, ``train.lock``
+      (:mod:`.runlock`: a second training into the folder is refused). Resuming on several
+      nodes needs the run folder on a shared file system (every rank reads the checkpoint).
+    - **Faults**: every file is written atomically (:mod:`.safeio`); a failed write raises a
+      one-line :class:`~dyna_geom.engine.safeio.WriteError` naming the file, the reason, the
+      last good checkpoint and ``resume_command``, and the run folder is checked writable
+      before the first step. SIGTERM and SIGINT (:mod:`.signals`) are acted on after the
+      current step, validation or picture: a checkpoint of that step is written and
+      :class:`~dyna_geom.engine.signals.StopRequested` raised (exit code 143 / 130 in the
+      command line); a second signal stops at once.
     - If ``on_epoch_start`` changes which parameters require gradients, the DDP wrapper is
       rebuilt so frozen parameters are excluded from gradient synchronisation.
 """
@@ -983,8 +992,16 @@ class Trainer:
         if self.is_main:
             check_run_lock(self.run_dir)
         resume_path = self._resume_path(resume, overwrite)
-        with self._run_folder(), stop_signals(defer=True):
-            final_path = self._fit_guarded(resume_path, allow_config_change)
+        try:
+            with self._run_folder(), stop_signals(defer=True):
+                final_path = self._fit_guarded(resume_path, allow_config_change)
+        except StopRequested as stop:  # bare: it arrived after the last safe point
+            if stop.message:
+                raise
+            done = self.run_dir / "final.pt"
+            raise StopRequested(
+                stop.signum, f"stopped by {stop.name} after training: {done} is complete"
+            ) from None
         state = self._state
         return FitResult(
             step=state.step,

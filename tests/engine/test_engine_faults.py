@@ -35,6 +35,7 @@ from dyna_geom.engine import checkpoint as checkpoint_module
 from dyna_geom.engine import logging as logging_module
 from dyna_geom.engine.runlock import LOCK_FILE, RunLockedError, read_lock
 from dyna_geom.engine.safeio import WriteError, atomic_write_text, ensure_writable_dir
+from dyna_geom.engine.signals import StopRequested, pending_stop, stop_signals
 
 from .engine_toy import ToyTask, build, parser
 
@@ -467,3 +468,20 @@ def test_ensure_writable_dir_without_creating(tmp_path: pathlib.Path) -> None:
     target = tmp_path / "new" / "out"
     assert ensure_writable_dir(target, "--output", create=False) == target
     assert not (tmp_path / "new").exists()
+
+
+def test_stop_signals_defer_nest_and_never_lose_a_signal() -> None:
+    before = {sig: signal.getsignal(sig) for sig in (signal.SIGINT, signal.SIGTERM)}
+    with pytest.raises(StopRequested) as immediate:
+        with stop_signals(defer=False):
+            os.kill(os.getpid(), signal.SIGINT)
+            time.sleep(1)  # not reached: the handler raises
+    assert immediate.value.exit_code == 130 and str(immediate.value) == "stopped by SIGINT"
+    with pytest.raises(StopRequested) as late:
+        with stop_signals(defer=False):
+            with stop_signals(defer=True):
+                os.kill(os.getpid(), signal.SIGTERM)
+                assert pending_stop() == signal.SIGTERM  # recorded, not raised
+            raise AssertionError("leaving the deferring block raises the pending signal")
+    assert late.value.exit_code == 143 and pending_stop() is None
+    assert {sig: signal.getsignal(sig) for sig in before} == before  # handlers restored
