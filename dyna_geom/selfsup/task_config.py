@@ -155,9 +155,9 @@ class GateConfig:
         start_step: the gate acts from this training step on (before it: no gate).
     """
 
-    kind: Literal[
-        "none", "outliers", "order", "outliers+order", "infinity", "field", "oracle"
-    ] = "none"
+    kind: Literal["none", "outliers", "order", "outliers+order", "infinity", "field", "oracle"] = (
+        "none"
+    )
     outlier_k: float = 3.0
     order_margin: float = 0.25
     order_rows: int = 8
