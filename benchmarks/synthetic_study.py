@@ -33,6 +33,7 @@ TRUEPOSE = ["task.pose_source=ground_truth", "model.init_depth=8"]
 #: the outlier gate and the ground-contact term of the gated pixels
 OUTLIERS = ["task.gate.kind=outliers"]
 ORDER = ["task.gate.kind=order"]
+INFINITY = ["task.gate.kind=infinity", "task.gate.start_step=500"]
 GROUND = ["loss.ground_contact=0.1"]
 
 #: name -> (recipe, overrides, description)
@@ -87,8 +88,9 @@ RUNS: dict[str, tuple[str, list[str], str]] = {
        for tag, extra, what in (
            ("", [], ""),
            ("_oracle", ["task.gate.kind=oracle"], ", moving pixels held back (true-mask oracle)"),
-           ("_oracle_ground", ["task.gate.kind=oracle", *GROUND],
-            ", true-mask oracle + ground contact"),
+           ("_oracle_ground", ["task.gate.kind=oracle", "task.gate.start_step=500", *GROUND],
+            ", true-mask oracle from step 500 + ground contact"),
+           ("_infinity", INFINITY, ", the infinity gate from step 500"),
            ("_order_ground", [*ORDER, *GROUND], ", the order gate + ground contact"),
            ("_gate", OUTLIERS, ", the outlier gate"),
            ("_gate_ground", [*OUTLIERS, *GROUND], ", the outlier gate + ground contact"),
