@@ -165,24 +165,6 @@ def reprojection_map(
     return per_pixel, mask, warped_all
 
 
-def _photometric_at_scale(
-    image_tgt: torch.Tensor,
-    images_src: Sequence[torch.Tensor],
-    depth: torch.Tensor,
-    src_T_tgt: Sequence[torch.Tensor],
-    K: torch.Tensor,
-    motions: Sequence[torch.Tensor | None],
-    identity: torch.Tensor | None,
-    use_validity: bool,
-    alpha: float,
-) -> tuple[torch.Tensor, torch.Tensor, list[torch.Tensor]]:
-    """The min-reprojection term of one scale's depth: ``(term, mask (B,1,H,W), warped)``."""
-    per_pixel, mask, warped = reprojection_map(
-        image_tgt, images_src, depth, src_T_tgt, K, motions, identity, use_validity, alpha
-    )
-    return masked_mean(per_pixel, mask), mask, warped
-
-
 def _resized(image: torch.Tensor, size: tuple[int, ...] | torch.Size) -> torch.Tensor:
     """``image`` bilinearly resized to ``size`` (``align_corners=False``); itself at that size."""
     if image.shape[-2:] == size:
@@ -219,11 +201,11 @@ def _pyramid_terms(
             identity = torch.cat([photometric_error(s, tgt, alpha) for s in srcs], 1)
         K_k = scale_intrinsics(K, size[1] / W, size[0] / H)
         coarse_motions = [None if m is None else _area(m, size) for m in motions]
-        term, _, _ = _photometric_at_scale(
+        per_pixel, mask, _ = reprojection_map(
             tgt, srcs, _area(depth, size), src_T_tgt, K_k, coarse_motions, identity,
             use_validity, alpha,
         )  # fmt: skip
-        terms.append(term)
+        terms.append(masked_mean(per_pixel, mask))
     return terms
 
 
@@ -292,10 +274,10 @@ def self_supervised_objective(
     mask0 = torch.ones_like(image_tgt[:, :1], dtype=torch.bool)
     warped0: list[torch.Tensor] = []
     for s, (depth, disp) in enumerate(zip(depths, disps)):
-        term, mask, warped = _photometric_at_scale(
+        per_pixel, mask, warped = reprojection_map(
             image_tgt, images_src, depth, src_T_tgt, K, motions, identity, use_validity, alpha
         )
-        photo_terms.append(term)
+        photo_terms.append(masked_mean(per_pixel, mask))
         if s == 0:
             mask0, warped0 = mask, warped
         smooth = edge_aware_smoothness(
