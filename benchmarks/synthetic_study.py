@@ -35,6 +35,7 @@ OUTLIERS = ["task.gate.kind=outliers"]
 ORDER = ["task.gate.kind=order"]
 INFINITY = ["task.gate.kind=infinity", "task.gate.start_step=500"]
 GROUND = ["loss.ground_contact=0.1"]
+GROUND_PLANE = ["task.gate.kind=ground", "task.gate.start_step=500"]
 
 #: name -> (recipe, overrides, description)
 RUNS: dict[str, tuple[str, list[str], str]] = {
@@ -91,6 +92,8 @@ RUNS: dict[str, tuple[str, list[str], str]] = {
            ("_oracle_ground", ["task.gate.kind=oracle", "task.gate.start_step=500", *GROUND],
             ", true-mask oracle from step 500 + ground contact"),
            ("_infinity", INFINITY, ", the infinity gate from step 500"),
+           ("_ground_gate", [*GROUND_PLANE, *GROUND],
+            ", the ground-plane gate from step 500 + ground contact"),
            ("_order_ground", [*ORDER, *GROUND], ", the order gate + ground contact"),
            ("_gate", OUTLIERS, ", the outlier gate"),
            ("_gate_ground", [*OUTLIERS, *GROUND], ", the outlier gate + ground contact"),

@@ -10,7 +10,8 @@ The paper's total loss is ``1 * L_p + 0.01 * L_st + 0.001 * L_sd + 0.01 * L_sp``
 - ``L_sp``: :func:`group_sparsity` of the residual motion field.
 
 Beyond the paper, the depth gates (:mod:`dyna_geom.losses.gates`) decide which pixels may teach
-the depth (:func:`gate_depth`, :func:`outlier_gate`, :func:`field_gate`, :func:`order_gate`, :func:`infinity_gate`) and give the gated ones
+the depth (:func:`gate_depth`, :func:`outlier_gate`, :func:`field_gate`, :func:`order_gate`, :func:`infinity_gate`,
+:func:`ground_plane_gate`) and give the gated ones
 a depth (:func:`ground_contact_loss`).
 """
 
@@ -19,6 +20,7 @@ from dyna_geom.losses.gates import (
     field_gate,
     gate_depth,
     ground_contact_loss,
+    ground_plane_gate,
     infinity_gate,
     order_gate,
     outlier_gate,
@@ -57,6 +59,7 @@ __all__ = [
     "field_gate",
     "order_gate",
     "infinity_gate",
+    "ground_plane_gate",
     "ground_contact_loss",
     "MAD_TO_STD",
     "SILogLoss",

@@ -16,6 +16,9 @@ The gates here need no ground truth:
 - :func:`infinity_gate`: pixels that a warp at infinite depth (the rotation alone) explains at
   least as well as the current depth, as a car that drives with the camera is explained (the
   auto-mask's identity test with the camera's rotation taken out);
+- :func:`ground_plane_gate`: pixels farther than the ground plane at their image row (nothing
+  that stands on the ground reaches below its foot in the image, so no pixel is farther than
+  the ground seen at its row; a car absorbed into the background behind it is);
 - :func:`order_gate`: holes, pixels farther than the pixels just above them in their column (in
   a scene of upright objects on the ground, what is higher in a column is as far or farther; a
   moving object that the depth explains as static far behind the street breaks it).
@@ -49,6 +52,7 @@ __all__ = [
     "field_gate",
     "order_gate",
     "infinity_gate",
+    "ground_plane_gate",
     "ground_contact_loss",
     "MAD_TO_STD",
 ]
@@ -257,6 +261,63 @@ def order_gate(disp: torch.Tensor, margin: float = 0.25, rows: int = 8) -> torch
     for r in range(1, disp.shape[-2]):  # down the columns, all columns at once
         rows_out.append(hole[..., r, :] | (rows_out[-1] & continues[..., r, :]))
     return (~torch.stack(rows_out, -2)).to(disp.dtype)
+
+
+def ground_plane_gate(
+    depth: torch.Tensor,
+    K: torch.Tensor,
+    margin: float = 0.3,
+    min_rows: int = 6,
+    height_rows: int = 6,
+) -> torch.Tensor:
+    """0 where a pixel is farther than the ground plane at its image row, by more than the margin.
+
+    For a camera above flat ground looking along it (small pitch and roll), the ground seen at
+    row ``v`` below the principal point is at depth ``fy * h / (v - cy)``, ``h`` the camera's
+    height; an object standing on the ground is at the depth of its foot, its lowest row, so no
+    pixel is farther than the ground at its own row. ``h`` is each image's own: the median of
+    ``depth * (v - cy) / fy`` over its bottom ``height_rows`` rows (the road in front of the
+    car). Pixels fewer than ``min_rows`` rows below the principal point (the horizon, where a
+    small pitch moves the bound most) and above it are never gated.
+
+    Args:
+        depth: ``(B, 1, H, W)`` depth in the poses' scale.
+        K: ``(B, 3, 3)`` pixel intrinsics.
+        margin: the relative tolerance (>= 0): gated where ``depth > (1 + margin) * bound``.
+        min_rows: rows below the principal point from which the bound applies (>= 1).
+        height_rows: the bottom rows that estimate the camera height (>= 1).
+
+    Returns:
+        ``(B, 1, H, W)`` gate of 0s and 1s in ``depth``'s dtype.
+
+    .. note::
+        The bottom rows must show the ground (a street seen from a car); a vehicle right in
+        front of the camera makes the height, and so the bound, too small there.
+
+    Example:
+        >>> K = torch.tensor([[[10.0, 0, 1.5], [0, 10.0, -0.5], [0, 0, 1]]])  # cy above row 0
+        >>> depth = 10.0 * 1.5 / (torch.arange(4.0) + 0.5).view(1, 1, 4, 1).repeat(1, 1, 1, 4)
+        >>> depth[0, 0, 1, 2] = 40.0  # a pixel behind the ground at its row
+        >>> ground_plane_gate(depth, K, min_rows=1, height_rows=2)[0, 0]
+        tensor([[1., 1., 1., 1.],
+                [1., 1., 0., 1.],
+                [1., 1., 1., 1.],
+                [1., 1., 1., 1.]])
+    """
+    check_bchw(depth, "depth", channels=1)
+    if not (margin >= 0 and min_rows >= 1 and 1 <= height_rows <= depth.shape[-2]):
+        raise ValueError(
+            f"margin must be >= 0, min_rows >= 1 and height_rows in 1..{depth.shape[-2]}, got "
+            f"{margin}, {min_rows} and {height_rows}"
+        )
+    depth = depth.detach()
+    B, _, H, _ = depth.shape
+    fy, cy = K[:, 1, 1].view(B, 1, 1, 1), K[:, 1, 2].view(B, 1, 1, 1)
+    below = torch.arange(H, dtype=depth.dtype, device=depth.device).view(1, 1, H, 1) - cy
+    height = (depth * below / fy)[..., -height_rows:, :].flatten(1).median(1).values
+    bound = fy * height.view(B, 1, 1, 1) / below.clamp(min=1.0)
+    behind = (below >= min_rows) & (depth > (1 + margin) * bound)
+    return (~behind).to(depth.dtype)
 
 
 def ground_contact_loss(

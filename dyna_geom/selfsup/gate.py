@@ -13,7 +13,13 @@ from typing import Any
 
 import torch
 
-from dyna_geom.losses import field_gate, infinity_gate, order_gate, outlier_gate
+from dyna_geom.losses import (
+    field_gate,
+    ground_plane_gate,
+    infinity_gate,
+    order_gate,
+    outlier_gate,
+)
 from dyna_geom.objective import SelfSupervisedObjective
 from dyna_geom.selfsup.task_config import GateConfig
 
@@ -56,6 +62,8 @@ def depth_gate(
         return (batch["dynamic_mask"] <= 0.5).to(depth.dtype)
     if cfg.kind == "field":
         return field_gate(depth, src_T_tgt, K, motions, cfg.field_px)
+    if cfg.kind == "ground":
+        return ground_plane_gate(depth, K, cfg.ground_margin)
     gate = torch.ones_like(depth.detach())
     if "order" in cfg.kind:
         gate = gate * order_gate(1.0 / depth.detach(), cfg.order_margin, cfg.order_rows)

@@ -145,22 +145,25 @@ class GateConfig:
             pixels above them); ``"outliers+order"`` (both: a pixel either holds back is held
             back); ``"infinity"`` (:func:`~dyna_geom.losses.infinity_gate`: the pixels a warp at
             infinite depth explains at least as well, as it does a car that drives with the
-            camera); ``"field"`` (:func:`~dyna_geom.losses.field_gate`: the pixels the motion
+            camera); ``"ground"`` (:func:`~dyna_geom.losses.ground_plane_gate`: the pixels
+            farther than the ground plane at their image row); ``"field"`` (:func:`~dyna_geom.losses.field_gate`: the pixels the motion
             field moves, for a recipe with the field); or ``"oracle"``, a diagnostic switch
             like ``pose_source``: the batch's true ``"dynamic_mask"`` is held back.
         outlier_k: the outlier gate's threshold in robust standard deviations.
         order_margin, order_rows: the order gate's relative tolerance and how many rows up
             it looks.
+        ground_margin: the ground-plane gate's relative tolerance.
         field_px: the field gate's threshold in pixels.
         start_step: the gate acts from this training step on (before it: no gate).
     """
 
-    kind: Literal["none", "outliers", "order", "outliers+order", "infinity", "field", "oracle"] = (
-        "none"
-    )
+    kind: Literal[
+        "none", "outliers", "order", "outliers+order", "infinity", "ground", "field", "oracle"
+    ] = "none"
     outlier_k: float = 3.0
     order_margin: float = 0.25
     order_rows: int = 8
+    ground_margin: float = 0.3
     field_px: float = 1.0
     start_step: int = 0
 
@@ -171,6 +174,8 @@ class GateConfig:
                 f"task.gate.start_step >= 0, got {self.outlier_k}, {self.field_px} and "
                 f"{self.start_step}"
             )
+        if self.ground_margin < 0:
+            raise ValueError(f"task.gate.ground_margin must be >= 0, got {self.ground_margin}")
         if not (0 <= self.order_margin < 1 and self.order_rows >= 1):
             raise ValueError(
                 "task.gate.order_margin must be in [0, 1) and task.gate.order_rows >= 1, got "
