@@ -14,6 +14,7 @@ from dyna_geom.losses import (
     field_gate,
     gate_depth,
     ground_contact_loss,
+    ground_plane_gate,
     infinity_gate,
     order_gate,
     outlier_gate,
@@ -328,3 +329,37 @@ def test_infinity_gate_holds_back_what_moves_with_the_camera() -> None:
     assert (gate_for(image)[..., 4:-4, 6:-6] == 0).all()
     static = warp(image, torch.full_like(depth, 10.0), torch.linalg.inv(src_T_tgt), K)[0]
     assert gate_for(static)[..., 4:-4, 6:-6].mean() > 0.9
+
+
+# ---------------------------------------------------------------- ground_plane_gate
+@pytest.fixture(scope="module")
+def street() -> dict[str, torch.Tensor]:
+    ds = SyntheticScenes("val", height=64, width=224, frame_ids=(0, -1), length=8)
+    its = [ds[i] for i in range(8)]
+    out = {k: torch.stack([it[k] for it in its]) for k in ("K", "depth", "dynamic_mask")}
+    out["depth"] = torch.where(out["depth"] > 0, out["depth"], torch.full_like(out["depth"], 80.0))
+    return out
+
+
+def test_ground_plane_gate_passes_true_streets_and_finds_cars_behind_the_ground(street) -> None:
+    depth, K, moving = street["depth"], street["K"], street["dynamic_mask"] > 0.5
+    assert (ground_plane_gate(depth, K) == 0).float().mean() < 0.005  # the truth obeys it
+    holes = torch.where(moving, 4.0 * depth, depth)  # the moving objects absorbed far behind
+    gate = ground_plane_gate(holes, K)
+    below = torch.arange(64).view(1, 1, 64, 1) - K[:, 1, 2].view(-1, 1, 1, 1) >= 6
+    assert (gate[moving & below] == 0).float().mean() > 0.6
+    assert (gate[~moving] == 0).float().mean() < 0.005
+    # scale-free: the bound follows the depth's own camera height
+    torch.testing.assert_close(ground_plane_gate(3.0 * holes, K), gate)
+
+
+def test_ground_plane_gate_rows_and_errors(street) -> None:
+    depth, K = street["depth"][:1], street["K"][:1]
+    far = depth.clone()
+    far[..., :30, :] = 1e4  # at and above the horizon nothing is gated
+    cy = float(K[0, 1, 2])
+    gate = ground_plane_gate(far, K, min_rows=6)
+    assert (gate[..., : int(cy + 6), :] == 1).all()
+    for bad in ({"margin": -0.1}, {"min_rows": 0}, {"height_rows": 0}, {"height_rows": 65}):
+        with pytest.raises(ValueError, match="margin must be"):
+            ground_plane_gate(depth, K, **bad)

@@ -11,8 +11,9 @@ import torch
 from helpers import load_recipe
 
 from dyna_geom.engine.config import ConfigError, apply_overrides
-from dyna_geom.losses import outlier_gate
+from dyna_geom.losses import ground_plane_gate, infinity_gate, outlier_gate
 from dyna_geom.selfsup.builders import build_dataset
+from dyna_geom.selfsup.gate import INFINITE_DEPTH
 from dyna_geom.selfsup.schedule import schedule_at
 from dyna_geom.selfsup.task_config import GateConfig, TaskConfig
 
@@ -136,3 +137,27 @@ def test_the_combined_gate_is_the_product_of_its_routes() -> None:
     torch.testing.assert_close(gates["outliers+order"], gates["outliers"] * gates["order"])
     with pytest.raises(ValueError, match="task.gate.order_margin"):
         apply_overrides(MONO.smoke(), ["task.gate.order_margin=1.5"])
+
+
+@pytest.mark.parametrize("kind", ["ground", "infinity"])
+def test_the_depth_only_and_infinity_routes_reach_the_objective(kind: str) -> None:
+    torch.manual_seed(0)
+    cfg = apply_overrides(MONO.smoke(), [*TRUEPOSE, "model.init_depth=8", f"task.gate.kind={kind}"])
+    task = MONO.build_task(cfg)
+    batch = _batch(cfg)
+    out, extra = task.compute(batch)
+    depth = extra["depth"].detach()
+    if kind == "ground":
+        expected = ground_plane_gate(depth, batch["K"], cfg.task.gate.ground_margin)
+    else:
+        images_src = [batch["image"][:, 1], batch["image"][:, 2]]
+        poses = [batch["pose"][:, 0], batch["pose"][:, 1]]
+        args = (batch["image"][:, 0], images_src)
+        error, counted = task.objective.reprojection_map(
+            *args, depth, poses, batch["K"], [None] * 2
+        )
+        far = torch.full_like(depth, INFINITE_DEPTH)
+        at_inf, _ = task.objective.reprojection_map(*args, far, poses, batch["K"], [None] * 2)
+        expected = infinity_gate(error, at_inf, counted)
+    torch.testing.assert_close(extra["gate"], expected)
+    assert "gate_recall" in out.terms
