@@ -64,28 +64,38 @@ def depth_gate(
         return field_gate(depth, src_T_tgt, K, motions, cfg.field_px)
     if cfg.kind == "ground":
         return ground_plane_gate(depth, K, cfg.ground_margin)
-    gate = torch.ones_like(depth.detach())
-    if "order" in cfg.kind:
-        gate = gate * order_gate(1.0 / depth.detach(), cfg.order_margin, cfg.order_rows)
-    if cfg.kind in ("outliers", "outliers+order", "infinity"):
-        poses = [T.detach() for T in src_T_tgt]
-        with torch.no_grad():
-            error, counted = objective.reprojection_map(
-                image_tgt,
-                images_src,
-                depth.detach(),
-                poses,
-                K,
-                [None if m is None else m.detach() for m in motions],
-            )
-            if cfg.kind == "infinity":
-                far = torch.full_like(depth.detach(), INFINITE_DEPTH)
-                at_infinity, _ = objective.reprojection_map(
-                    image_tgt, images_src, far, poses, K, [None] * len(poses)
-                )
-                return infinity_gate(error, at_infinity, counted)
-        gate = gate * outlier_gate(error, counted, cfg.outlier_k)
-    return gate
+    holes = order_gate(1.0 / depth.detach(), cfg.order_margin, cfg.order_rows)
+    if cfg.kind == "order":
+        return holes
+    error, counted = _errors(objective, image_tgt, images_src, depth, src_T_tgt, K, motions)
+    if cfg.kind == "infinity":
+        far = torch.full_like(depth.detach(), INFINITE_DEPTH)
+        rigid: list[torch.Tensor | None] = [None] * len(src_T_tgt)
+        at_infinity, _ = _errors(objective, image_tgt, images_src, far, src_T_tgt, K, rigid)
+        return infinity_gate(error, at_infinity, counted)
+    gate = outlier_gate(error, counted, cfg.outlier_k)
+    return gate * holes if cfg.kind == "outliers+order" else gate
+
+
+def _errors(
+    objective: SelfSupervisedObjective,
+    image_tgt: torch.Tensor,
+    images_src: Sequence[torch.Tensor],
+    depth: torch.Tensor,
+    src_T_tgt: Sequence[torch.Tensor],
+    K: torch.Tensor,
+    motions: Sequence[torch.Tensor | None],
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``objective.reprojection_map`` of detached inputs, without a graph."""
+    with torch.no_grad():
+        return objective.reprojection_map(
+            image_tgt,
+            images_src,
+            depth.detach(),
+            [T.detach() for T in src_T_tgt],
+            K,
+            [None if m is None else m.detach() for m in motions],
+        )
 
 
 def gate_agreement(gate: torch.Tensor, dynamic_mask: torch.Tensor) -> dict[str, torch.Tensor]:
