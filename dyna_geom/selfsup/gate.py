@@ -64,9 +64,8 @@ def depth_gate(
         return field_gate(depth, src_T_tgt, K, motions, cfg.field_px)
     if cfg.kind == "ground":
         return ground_plane_gate(depth, K, cfg.ground_margin)
-    holes = order_gate(1.0 / depth.detach(), cfg.order_margin, cfg.order_rows)
     if cfg.kind == "order":
-        return holes
+        return order_gate(1.0 / depth.detach(), cfg.order_margin, cfg.order_rows)
     error, counted = _errors(objective, image_tgt, images_src, depth, src_T_tgt, K, motions)
     if cfg.kind == "infinity":
         far = torch.full_like(depth.detach(), INFINITE_DEPTH)
@@ -74,7 +73,9 @@ def depth_gate(
         at_infinity, _ = _errors(objective, image_tgt, images_src, far, src_T_tgt, K, rigid)
         return infinity_gate(error, at_infinity, counted)
     gate = outlier_gate(error, counted, cfg.outlier_k)
-    return gate * holes if cfg.kind == "outliers+order" else gate
+    if cfg.kind == "outliers+order":
+        gate = gate * order_gate(1.0 / depth.detach(), cfg.order_margin, cfg.order_rows)
+    return gate
 
 
 def _errors(
