@@ -165,6 +165,13 @@ def reprojection_map(
     return per_pixel, mask, warped_all
 
 
+def _identity_errors(
+    image_tgt: torch.Tensor, images_src: Sequence[torch.Tensor], alpha: float
+) -> torch.Tensor:
+    """The auto-mask's ``identity``: the un-warped sources' errors, ``(B, S, H, W)``."""
+    return torch.cat([photometric_error(src, image_tgt, alpha) for src in images_src], 1)
+
+
 def _resized(image: torch.Tensor, size: tuple[int, ...] | torch.Size) -> torch.Tensor:
     """``image`` bilinearly resized to ``size`` (``align_corners=False``); itself at that size."""
     if image.shape[-2:] == size:
@@ -198,7 +205,7 @@ def _pyramid_terms(
         srcs = [_area(s, size) for s in images_src]
         identity = None
         if use_automask:
-            identity = torch.cat([photometric_error(s, tgt, alpha) for s in srcs], 1)
+            identity = _identity_errors(tgt, srcs, alpha)
         K_k = scale_intrinsics(K, size[1] / W, size[0] / H)
         coarse_motions = [None if m is None else _area(m, size) for m in motions]
         per_pixel, mask, _ = reprojection_map(
@@ -268,7 +275,7 @@ def self_supervised_objective(
         depths = [gate_depth(d, depth_gate) for d in depths]
     identity = None
     if use_automask:
-        identity = torch.cat([photometric_error(src, image_tgt, alpha) for src in images_src], 1)
+        identity = _identity_errors(image_tgt, images_src, alpha)
 
     photo_terms, smooth_terms = [], []
     mask0 = torch.ones_like(image_tgt[:, :1], dtype=torch.bool)
@@ -385,9 +392,7 @@ class SelfSupervisedObjective(nn.Module):
         ``(per_pixel (B,1,H,W), counted (B,1,H,W) bool)`` of the finest scale."""
         identity = None
         if self.use_automask:
-            identity = torch.cat(
-                [photometric_error(src, image_tgt, self.alpha) for src in images_src], 1
-            )
+            identity = _identity_errors(image_tgt, images_src, self.alpha)
         per_pixel, counted, _ = reprojection_map(
             image_tgt, images_src, depth, src_T_tgt, K, motions, identity,
             self.use_validity, self.alpha,
