@@ -24,7 +24,7 @@ from dyna_geom.engine.checkpoint import CheckpointError, load_checkpoint
 from dyna_geom.engine.config import PresetRegistry, apply_overrides, from_dict
 from dyna_geom.models import DepthNet
 from dyna_geom.selfsup.builders import build_evaluator, build_motion_net, build_objective
-from dyna_geom.selfsup.task import SelfSupervisedDepthTask
+from dyna_geom.selfsup.task import SelfSupervisedDepthTask, check_lr_schedule
 
 __all__ = [
     "RecipeSpec",
@@ -75,6 +75,8 @@ def build_task(cfg: Any, depth_net: DepthNetFactory) -> SelfSupervisedDepthTask:
     Returns:
         The untrained :class:`~dyna_geom.selfsup.SelfSupervisedDepthTask`.
     """
+    if hasattr(cfg, "train"):
+        check_lr_schedule(cfg.task.optim, cfg.train)
     return SelfSupervisedDepthTask(
         depth_net(cfg.model, cfg.task.min_depth, cfg.task.max_depth),
         build_motion_net(cfg.model),

@@ -42,7 +42,7 @@ import torch.nn.functional as F
 from torch import nn
 
 from dyna_geom._checks import deferred_checks
-from dyna_geom.engine.optim import adam
+from dyna_geom.engine.optim import adam, warmup_cosine
 from dyna_geom.engine.trainer import StepInfo, TrainerConfig
 from dyna_geom.engine.visualize import (
     colorize_depth,
@@ -62,7 +62,7 @@ from dyna_geom.selfsup.builders import build_evaluator
 from dyna_geom.selfsup.configs import EvalConfig
 from dyna_geom.selfsup.gate import depth_gate, gate_agreement
 from dyna_geom.selfsup.schedule import Schedule, schedule_at
-from dyna_geom.selfsup.task_config import TaskConfig
+from dyna_geom.selfsup.task_config import OptimConfig, TaskConfig
 
 __all__ = ["TaskConfig", "SelfSupervisedDepthTask", "split_frames"]
 
@@ -74,6 +74,24 @@ def split_frames(images: torch.Tensor) -> tuple[torch.Tensor, list[torch.Tensor]
             f"batch['image'] must have shape (B, S, 3, H, W), got {tuple(images.shape)}"
         )
     return images[:, 0], [images[:, i] for i in range(1, images.shape[1])]
+
+
+def check_lr_schedule(optim: OptimConfig, train: TrainerConfig) -> None:
+    """Raise (one line) unless ``train`` can run ``optim``'s schedule: ``"cosine"`` needs
+    ``train.max_steps`` (its length) and ``train.scheduler_interval="step"``, and more steps
+    than its warm-up."""
+    if optim.schedule != "cosine":
+        return
+    if train.max_steps is None or train.scheduler_interval != "step":
+        raise ValueError(
+            "task.optim.schedule=cosine needs train.max_steps and train.scheduler_interval=step, "
+            f"got {train.max_steps} and {train.scheduler_interval!r}"
+        )
+    if train.max_steps <= optim.warmup_steps:
+        raise ValueError(
+            f"task.optim.warmup_steps ({optim.warmup_steps}) must be below train.max_steps "
+            f"({train.max_steps})"
+        )
 
 
 class SelfSupervisedDepthTask(nn.Module):
@@ -317,10 +335,14 @@ class SelfSupervisedDepthTask(nn.Module):
             betas=self.cfg.optim.betas,
             weight_decay=self.cfg.optim.weight_decay,
         )
-        sched = torch.optim.lr_scheduler.MultiStepLR(
-            opt, milestones=[self.cfg.optim.lr_drop_epoch], gamma=self.cfg.optim.lr_drop_factor
-        )
-        return opt, sched
+        optim = self.cfg.optim
+        if optim.schedule == "drop":
+            return opt, torch.optim.lr_scheduler.MultiStepLR(
+                opt, milestones=[optim.lr_drop_epoch], gamma=optim.lr_drop_factor
+            )
+        check_lr_schedule(optim, cfg)
+        assert cfg.max_steps is not None  # checked: the cosine schedule needs it
+        return opt, warmup_cosine(opt, cfg.max_steps, optim.warmup_steps, optim.lr_drop_factor)
 
     def on_train_start(self, step: int) -> None:
         """The trainer's hook before its first step: :attr:`step` is the steps already done

@@ -26,25 +26,41 @@ __all__ = ["OptimConfig", "ScheduleConfig", "AlignmentConfig", "GateConfig", "Ta
 
 @dataclass
 class OptimConfig:
-    """The optimiser (``cfg.task.optim``): Adam and its one learning-rate drop.
+    """The optimiser (``cfg.task.optim``): Adam and its learning-rate schedule, by default the
+    paper's one drop.
 
     Attributes:
-        lr: Adam learning rate (2e-4).
+        lr: Adam learning rate (2e-4), the peak of a ``"cosine"`` schedule.
         betas: Adam betas (0.9, 0.999).
         weight_decay: Adam weight decay (0).
-        lr_drop_epoch: the epoch at which the learning rate drops (15).
-        lr_drop_factor: the factor of that drop (0.1: 2e-4 -> 2e-5).
+        schedule: ``"drop"`` (the paper: ``lr`` until ``lr_drop_epoch``, then
+            ``lr * lr_drop_factor``) or ``"cosine"`` (beyond the paper,
+            :func:`~dyna_geom.engine.optim.warmup_cosine`: a linear warm-up over
+            ``warmup_steps``, then a half cosine to ``lr * lr_drop_factor`` at
+            ``train.max_steps``; needs ``train.max_steps`` and
+            ``train.scheduler_interval=step``).
+        warmup_steps: the ``"cosine"`` schedule's warm-up steps (0).
+        lr_drop_epoch: the epoch at which the ``"drop"`` schedule drops (15).
+        lr_drop_factor: the factor of that drop, and the ``"cosine"`` schedule's last
+            learning rate over its peak (0.1: 2e-4 -> 2e-5).
     """
 
     lr: float = 2e-4
     betas: tuple[float, float] = (0.9, 0.999)
     weight_decay: float = 0.0
+    schedule: Literal["drop", "cosine"] = "drop"
+    warmup_steps: int = 0
     lr_drop_epoch: int = 15
     lr_drop_factor: float = 0.1
 
     def __post_init__(self) -> None:
         if self.lr <= 0:
             raise ValueError(f"task.optim.lr must be > 0, got {self.lr}")
+        if self.warmup_steps < 0 or (self.warmup_steps and self.schedule != "cosine"):
+            raise ValueError(
+                f"task.optim.warmup_steps must be >= 0 and needs task.optim.schedule=cosine, "
+                f"got {self.warmup_steps} with schedule={self.schedule!r}"
+            )
 
 
 @dataclass

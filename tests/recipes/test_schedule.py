@@ -11,6 +11,7 @@ import torch
 from helpers import load_recipe
 
 from dyna_geom.engine.config import apply_overrides
+from dyna_geom.engine.optim import warmup_cosine
 from dyna_geom.engine.trainer import Trainer
 from dyna_geom.selfsup import (
     AlignmentConfig,
@@ -22,6 +23,7 @@ from dyna_geom.selfsup import (
 )
 
 DYNA = load_recipe("dyna_depthformer")
+MONO = load_recipe("monodepth2")
 # motion from step 2 and the rotation-only alignment for 3 steps: after the smoke preset's
 # 3 steps the schedule differs from the one the constructor's step 0 gives
 STAGED = [
@@ -88,3 +90,53 @@ def test_a_model_loaded_at_step_n_predicts_as_the_training_task_did_at_step_n(
     again = Trainer(resumed, train_set, val_set, cfg.train, tmp_path, config=cfg, preset="smoke")
     assert again.fit(resume="latest").step == n
     assert resumed.step == n and resumed.schedule == task.schedule
+
+
+def test_the_cosine_schedule_warms_up_and_decays_over_the_steps(tmp_path: Path) -> None:
+    """``task.optim.schedule=cosine``: the learning rate the trainer logs after each step
+    (the next step's) follows :func:`~dyna_geom.engine.optim.warmup_cosine` over
+    ``train.max_steps``."""
+    cfg = apply_overrides(
+        MONO.smoke(),
+        [
+            "task.optim.schedule=cosine", "task.optim.warmup_steps=2", "task.optim.lr=1e-3",
+            "train.scheduler_interval=step", "train.max_steps=6", "train.epochs=10",
+            "train.log_every=1", f"run_dir={tmp_path}",
+        ],
+    )  # fmt: skip
+    task = MONO.build_task(cfg)
+    train_set, val_set = build_dataset(cfg.data, "train"), build_dataset(cfg.data, "val")
+    Trainer(task, train_set, val_set, cfg.train, tmp_path, config=cfg, preset="smoke").fit()
+    rows = (tmp_path / "train.csv").read_text().splitlines()
+    col = rows[0].split(",").index("lr")
+    got = [float(r.split(",")[col]) for r in rows[1:]]
+    opt = torch.optim.SGD(torch.nn.Linear(1, 1).parameters(), lr=1e-3)
+    ref = warmup_cosine(opt, 6, 2, 0.1)
+    want = []
+    for _ in range(6):
+        opt.step()
+        ref.step()
+        want.append(opt.param_groups[0]["lr"])
+    assert got == pytest.approx(want, rel=1e-9)
+
+
+@pytest.mark.parametrize(
+    ("overrides", "match"),
+    [
+        (["task.optim.schedule=cosine"], "needs train.max_steps and train.scheduler_interval=step"),
+        (
+            [
+                "task.optim.schedule=cosine",
+                "train.scheduler_interval=step",
+                "task.optim.warmup_steps=3",
+            ],
+            r"warmup_steps \(3\) must be below train.max_steps \(3\)",
+        ),
+        (["task.optim.warmup_steps=3"], "needs task.optim.schedule=cosine"),
+    ],
+)
+def test_a_cosine_schedule_the_run_cannot_follow_is_refused(
+    overrides: list[str], match: str
+) -> None:
+    with pytest.raises(ValueError, match=match):
+        MONO.build_task(apply_overrides(MONO.smoke(), overrides))

@@ -129,6 +129,7 @@ def test_every_preset_reads_back_from_its_flat_form() -> None:
             old_task = {k: v for k, v in task.items() if not isinstance(v, dict)}
             for group in ("optim", "schedule", "alignment"):
                 for key, value in task[group].items():
-                    old_task[inverse[f"{group}.{key}"]] = value
+                    if f"{group}.{key}" in inverse:  # keys added since have no flat form
+                        old_task[inverse[f"{group}.{key}"]] = value
             flat["task"] = old_task
             assert from_dict(type(cfg), flat, upgrade=True) == cfg, (recipe.SPEC.name, name)
