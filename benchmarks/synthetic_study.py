@@ -89,14 +89,16 @@ RUNS: dict[str, tuple[str, list[str], str]] = {
                          "baseline network, self-supervised with the true poses"),
     "mono_supervised_s0": ("monodepth2", ["train.seed=0", "task.supervision=depth"],
                            "baseline network, supervised with the true depth (ceiling)"),
-    **{f"mono_{tag}_s{seed}": ("monodepth2", [f"train.seed={seed}", *extra], f"baseline network, {what}, seed {seed}")
+    **{f"mono_truepose_{tag}_s{seed}": ("monodepth2", [f"train.seed={seed}", *TRUEPOSE, *extra],
+                                        f"baseline network, true poses, {what}, seed {seed}")
        for seed in (0, 1, 2)
        for tag, extra, what in (
-           ("init8", ["model.init_depth=8"], "the depth decoder started at 8 m"),
-           ("pyr3", ["loss.pyramid_levels=3"], "photometric pyramid of 3 levels"),
-           ("smooth1e2", ["loss.depth_smoothness=0.01"], "depth smoothness 0.01"),
-           ("widedec", ["model.decoder_channels=[16,32,64,128,256]"], "full-width depth decoder"),
-           ("cosine", COSINE, "Adam 1e-3 with a 150-step warm-up and a cosine decay"),
+           ("init8", [], "the depth decoder started at 8 m"),
+           ("init8_pyr3", ["loss.pyramid_levels=3"], "started at 8 m, photometric pyramid of 3 levels"),
+           ("init8_smooth1e2", ["loss.depth_smoothness=0.01"], "started at 8 m, depth smoothness 0.01"),
+           ("init8_widedec", ["model.decoder_channels=[16,32,64,128,256]"],
+            "started at 8 m, full-width depth decoder"),
+           ("init8_cosine", COSINE, "started at 8 m, Adam 1e-3 with a 150-step warm-up and a cosine decay"),
        )},
     **{f"mono_truepose_long{tag}_s{seed}": ("monodepth2", [f"train.seed={seed}", *TRUEPOSE, *LONG, *extra],
                                             f"baseline network, true poses, 4500 steps{what}, seed {seed}")
