@@ -99,6 +99,9 @@ RUNS: dict[str, tuple[str, list[str], str]] = {
            ("init8_widedec", ["model.decoder_channels=[16,32,64,128,256]"],
             "started at 8 m, full-width depth decoder"),
            ("init8_cosine", COSINE, "started at 8 m, Adam 1e-3 with a 150-step warm-up and a cosine decay"),
+           ("init8_smooth2", ["loss.smoothness=second_order"], "started at 8 m, second-order smoothness"),
+           ("init8_smooth2_1e2", ["loss.smoothness=second_order", "loss.depth_smoothness=0.01"],
+            "started at 8 m, second-order smoothness 0.01"),
        )},
     **{f"mono_truepose_long{tag}_s{seed}": ("monodepth2", [f"train.seed={seed}", *TRUEPOSE, *LONG, *extra],
                                             f"baseline network, true poses, 4500 steps{what}, seed {seed}")

@@ -42,6 +42,7 @@ from dyna_geom.losses import (
     min_reprojection,
     motion_smoothness,
     photometric_error,
+    second_order_smoothness,
 )
 from dyna_geom.warping import warp
 
@@ -52,6 +53,9 @@ __all__ = [
     "self_supervised_objective",
     "SelfSupervisedObjective",
 ]
+
+#: The depth-smoothness forms of the objective's ``smoothness`` setting.
+SMOOTHNESS_FORMS = ("monodepth2", "squared", "second_order")
 
 
 @dataclass(frozen=True)
@@ -172,6 +176,21 @@ def _identity_errors(
     return torch.cat([photometric_error(src, image_tgt, alpha) for src in images_src], 1)
 
 
+def _depth_smoothness(disp: torch.Tensor, image: torch.Tensor, form: str) -> torch.Tensor:
+    """The depth-smoothness term of one scale in the ``smoothness`` form (``SMOOTHNESS_FORMS``)."""
+    _check_smoothness(form)
+    if form == "second_order":
+        return second_order_smoothness(disp, image)
+    return edge_aware_smoothness(disp, image, squared=form == "squared")
+
+
+def _check_smoothness(form: str) -> None:
+    if form not in SMOOTHNESS_FORMS:
+        raise ValueError(
+            f"smoothness must be one of {', '.join(map(repr, SMOOTHNESS_FORMS))}, got {form!r}"
+        )
+
+
 def _resized(image: torch.Tensor, size: tuple[int, ...] | torch.Size) -> torch.Tensor:
     """``image`` bilinearly resized to ``size`` (``align_corners=False``); itself at that size."""
     if image.shape[-2:] == size:
@@ -248,8 +267,9 @@ def self_supervised_objective(
             a pixel valid in no source falls back to the unmasked minimum (so a degenerate
             pose or depth that makes everything invalid cannot zero the loss).
         alpha: SSIM weight of the photometric error.
-        smoothness: ``"monodepth2"`` (first-order, mean-normalised disparity) or ``"squared"``
-            (the paper's ``(grad D e^{-grad I})^2``).
+        smoothness: ``"monodepth2"`` (first-order, mean-normalised disparity), ``"squared"``
+            (the paper's ``(grad D e^{-grad I})^2``) or, beyond the paper, ``"second_order"``
+            (:func:`~dyna_geom.losses.second_order_smoothness`: zero on planes).
         pyramid_levels: also evaluate the photometric term of the finest depth on this many
             coarser image levels (``2**k`` smaller, area-averaged images, depth and motion
             fields, ``K`` scaled), averaged with the other scales' terms: a displacement of
@@ -287,9 +307,7 @@ def self_supervised_objective(
         photo_terms.append(masked_mean(per_pixel, mask))
         if s == 0:
             mask0, warped0 = mask, warped
-        smooth = edge_aware_smoothness(
-            disp, _resized(image_tgt, disp.shape[-2:]), squared=smoothness == "squared"
-        )
+        smooth = _depth_smoothness(disp, _resized(image_tgt, disp.shape[-2:]), smoothness)
         smooth_terms.append(smooth / (2**s))
 
     if pyramid_levels:
@@ -340,8 +358,7 @@ class SelfSupervisedObjective(nn.Module):
         pyramid_levels: int = 0,
     ) -> None:
         super().__init__()
-        if smoothness not in ("monodepth2", "squared"):
-            raise ValueError(f"smoothness must be 'monodepth2' or 'squared', got {smoothness!r}")
+        _check_smoothness(smoothness)
         if pyramid_levels < 0:
             raise ValueError(f"pyramid_levels must be >= 0, got {pyramid_levels}")
         self.pyramid_levels = int(pyramid_levels)

@@ -37,6 +37,7 @@ from dyna_geom.losses import (
     motion_smoothness,
     normalize_motion,
     photometric_error,
+    second_order_smoothness,
 )
 
 
@@ -503,6 +504,87 @@ def test_smoothness_gradcheck() -> None:
         lambda a, b: motion_smoothness(a, b, detach_depth=False), (m, d)
     )
     assert torch.autograd.gradcheck(lambda a: motion_smoothness(a, d, squared=False), (m,))
+
+
+def _second_order_loop(d: torch.Tensor, img: torch.Tensor) -> float:
+    """The second-order term written out pixel by pixel (the reference of the vectorised one)."""
+    dn = d / (d.mean(dim=(2, 3), keepdim=True) + 1e-7)
+    B, C, H, W = d.shape
+    w = lambda a, b: float(torch.exp(-(a - b).abs().mean()))  # noqa: E731
+    sx, nx, sy, ny = 0.0, 0, 0.0, 0
+    for b in range(B):
+        for c in range(C):
+            for i in range(H):
+                for j in range(1, W - 1):
+                    wl = w(img[b, :, i, j - 1], img[b, :, i, j])
+                    wr = w(img[b, :, i, j], img[b, :, i, j + 1])
+                    dxx = dn[b, c, i, j - 1] - 2 * dn[b, c, i, j] + dn[b, c, i, j + 1]
+                    sx, nx = sx + float(dxx.abs()) * min(wl, wr), nx + 1
+            for i in range(1, H - 1):
+                for j in range(W):
+                    wu = w(img[b, :, i - 1, j], img[b, :, i, j])
+                    wd = w(img[b, :, i, j], img[b, :, i + 1, j])
+                    dyy = dn[b, c, i - 1, j] - 2 * dn[b, c, i, j] + dn[b, c, i + 1, j]
+                    sy, ny = sy + float(dyy.abs()) * min(wu, wd), ny + 1
+    return sx / nx + sy / ny
+
+
+def test_second_order_smoothness_matches_its_formula_pixel_by_pixel() -> None:
+    g = torch.Generator().manual_seed(7)
+    d = torch.rand(2, 2, 5, 6, generator=g, dtype=torch.float64) + 0.1
+    img = torch.rand(2, 3, 5, 6, generator=g, dtype=torch.float64)
+    assert float(second_order_smoothness(d, img)) == pytest.approx(
+        _second_order_loop(d, img), rel=1e-12
+    )
+
+
+@given(
+    st.floats(-1.0, 1.0), st.floats(-1.0, 1.0), st.floats(0.5, 5.0), st.floats(0.1, 100.0),
+    st.integers(0, 1000),
+)  # fmt: skip
+def test_second_order_smoothness_is_zero_on_planes_and_scale_invariant(
+    a: float, b: float, c: float, scale: float, seed: int
+) -> None:
+    """The disparity of any plane (affine in the pixel coordinates) costs nothing, whatever the
+    image; first-order smoothness charges its slope. Scaling the field changes nothing."""
+    g = torch.Generator().manual_seed(seed)
+    y, x = torch.meshgrid(
+        torch.arange(6.0, dtype=torch.float64),
+        torch.arange(7.0, dtype=torch.float64),
+        indexing="ij",
+    )
+    img = torch.rand(1, 3, 6, 7, generator=g, dtype=torch.float64)
+    affine = (c + 2.0 + a * x / 7 + b * y / 6).to(torch.float64).view(1, 1, 6, 7)
+    assert float(second_order_smoothness(affine, img)) < 1e-12
+    if abs(a) + abs(b) > 0.1:
+        assert float(edge_aware_smoothness(affine, img)) > 0
+    d = torch.rand(2, 1, 6, 7, generator=g, dtype=torch.float64) + 0.1
+    torch.testing.assert_close(
+        second_order_smoothness(scale * d, img.expand(2, -1, -1, -1)),
+        second_order_smoothness(d, img.expand(2, -1, -1, -1)),
+        rtol=1e-5, atol=1e-12,
+    )  # fmt: skip
+
+
+def test_second_order_smoothness_is_relaxed_by_an_edge_and_checks_its_size() -> None:
+    d = torch.ones(1, 1, 3, 5, dtype=torch.float64)
+    d[..., 2] = 2.0  # a kink at column 2
+    flat = torch.zeros(1, 3, 3, 5, dtype=torch.float64)
+    edged = flat.clone()
+    edged[..., 2:] = 1.0  # an image edge between columns 1 and 2
+    assert float(second_order_smoothness(d, edged)) < float(second_order_smoothness(d, flat))
+    with pytest.raises(ValueError, match="field must be at least 3x3"):
+        second_order_smoothness(torch.ones(1, 1, 2, 5), torch.ones(1, 3, 2, 5))
+
+
+def test_second_order_smoothness_gradcheck() -> None:
+    g = torch.Generator().manual_seed(8)
+    d = (torch.rand(1, 1, 4, 5, generator=g, dtype=torch.float64) + 0.5).requires_grad_(True)
+    img = torch.rand(1, 3, 4, 5, generator=g, dtype=torch.float64).requires_grad_(True)
+    assert torch.autograd.gradcheck(lambda a: second_order_smoothness(a, img), (d,))
+    assert torch.autograd.gradcheck(
+        lambda a, b: second_order_smoothness(a, b, detach_guide=False), (d, img)
+    )
 
 
 def test_motion_smoothness_literal_and_properties() -> None:

@@ -18,6 +18,7 @@ from dyna_geom.losses import (
     min_reprojection,
     motion_smoothness,
     photometric_error,
+    second_order_smoothness,
 )
 from dyna_geom.objective import LossWeights, SelfSupervisedObjective, self_supervised_objective
 from dyna_geom.warping import warp
@@ -197,6 +198,31 @@ def test_multiscale_terms_are_the_mean_of_the_per_scale_losses(item) -> None:
     # the module gives the same
     module = SelfSupervisedObjective(weights=weights)(**args)
     torch.testing.assert_close(module.loss, out.loss, **exact)
+
+
+def test_the_second_order_form_smooths_each_scale_with_second_differences(item) -> None:
+    """``smoothness="second_order"``: the depth-smoothness term is the mean over the scales of
+    :func:`second_order_smoothness` of that scale's disparity / ``2**s``; the photometric term
+    is unchanged."""
+    args = _multiscale_args(item)
+    tgt = args["image_tgt"]
+    want = []
+    for s, disp in enumerate(args["disps"]):
+        guide = F.interpolate(tgt, size=disp.shape[-2:], mode="bilinear", align_corners=False)
+        want.append(second_order_smoothness(disp, tgt if s == 0 else guide) / 2**s)
+    out = self_supervised_objective(**args, smoothness="second_order")
+    exact = dict(rtol=1e-12, atol=1e-15)
+    torch.testing.assert_close(out.terms["depth_smoothness"], torch.stack(want).mean(), **exact)
+    first = self_supervised_objective(**args)
+    torch.testing.assert_close(out.terms["photometric"], first.terms["photometric"], **exact)
+    assert not torch.allclose(out.terms["depth_smoothness"], first.terms["depth_smoothness"])
+    module = SelfSupervisedObjective(smoothness="second_order")(**args)
+    torch.testing.assert_close(module.loss, out.loss, **exact)
+    with pytest.raises(
+        ValueError,
+        match="smoothness must be one of 'monodepth2', 'squared', 'second_order', got 'cubic'",
+    ):
+        self_supervised_objective(**args, smoothness="cubic")
 
 
 @pytest.mark.parametrize("name", _TERMS)

@@ -6,7 +6,8 @@ The paper's total loss is ``1 * L_p + 0.01 * L_st + 0.001 * L_sd + 0.01 * L_sp``
 - ``L_p``: :func:`photometric_error` per source, then :func:`min_reprojection` (auto-mask and
   validity), reduced with :func:`masked_mean`;
 - ``L_st``: :func:`motion_smoothness` of the residual motion field;
-- ``L_sd``: :func:`edge_aware_smoothness` of the disparity;
+- ``L_sd``: :func:`edge_aware_smoothness` of the disparity (or, beyond the paper,
+  :func:`second_order_smoothness`);
 - ``L_sp``: :func:`group_sparsity` of the residual motion field.
 
 Beyond the paper, the depth gates (:mod:`dyna_geom.losses.gates`) decide which pixels may teach
@@ -39,6 +40,7 @@ from dyna_geom.losses.smoothness import (
     MotionSmoothness,
     edge_aware_smoothness,
     motion_smoothness,
+    second_order_smoothness,
 )
 from dyna_geom.losses.sparsity import GroupSparsity, group_sparsity, normalize_motion
 from dyna_geom.losses.supervised import SILogLoss, silog_loss
@@ -50,6 +52,7 @@ __all__ = [
     "automask",
     "masked_mean",
     "edge_aware_smoothness",
+    "second_order_smoothness",
     "motion_smoothness",
     "group_sparsity",
     "normalize_motion",

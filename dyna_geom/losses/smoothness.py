@@ -16,7 +16,13 @@ from torch import nn
 
 from dyna_geom._checks import check_bchw, check_same_batch, check_same_hw
 
-__all__ = ["edge_aware_smoothness", "motion_smoothness", "EdgeAwareSmoothness", "MotionSmoothness"]
+__all__ = [
+    "edge_aware_smoothness",
+    "second_order_smoothness",
+    "motion_smoothness",
+    "EdgeAwareSmoothness",
+    "MotionSmoothness",
+]
 
 _NORM_EPS = 1e-7  # monodepth2's mean-normalisation epsilon
 
@@ -111,6 +117,64 @@ def edge_aware_smoothness(
     wx, wy = _edge_weights(guide.detach() if detach_guide else guide)
     f = _mean_normalise(field) if normalize else field
     return _weighted(f, wx, wy, squared)
+
+
+def second_order_smoothness(
+    field: torch.Tensor, guide: torch.Tensor, normalize: bool = True, detach_guide: bool = True
+) -> torch.Tensor:
+    r"""Edge-aware second-order smoothness: zero for any field affine in ``x`` and ``y``.
+
+    With :math:`d^*` the mean-normalised field and the second differences
+    :math:`\partial_{xx} d^*_i = d^*_{i-1} - 2 d^*_i + d^*_{i+1}` (likewise along y):
+
+    .. math::
+
+        L = \operatorname{mean}\big(|\partial_{xx} d^*|\, w_{xx}\big)
+          + \operatorname{mean}\big(|\partial_{yy} d^*|\, w_{yy}\big),
+        \qquad w_{xx,i} = \min\big(e^{-\overline{|\partial_x I|}_{i-1,i}},
+                                     e^{-\overline{|\partial_x I|}_{i,i+1}}\big)
+
+    (the weight of the weaker of the two image steps the difference spans, so an edge on either
+    side relaxes it). The disparity of a plane seen by a pinhole camera is affine in the pixel
+    coordinates, so this term, unlike the first-order :func:`edge_aware_smoothness`, does not
+    pull the road or a facade towards a fronto-parallel plane. Written by hand: neither Kornia
+    nor PyTorch has an edge-aware second-order term.
+
+    Convention:
+        As :func:`edge_aware_smoothness` (``normalize``, ``detach_guide``, channel-averaged
+        image weights); ``H, W >= 3``.
+
+    Args:
+        field: field to smooth, usually disparity.
+        guide: image whose edges relax the penalty.
+        normalize: mean-normalise ``field`` first (scale invariant for a positive field).
+        detach_guide: stop gradients through the weights.
+
+    Returns:
+        a scalar, >= 0; 0 for an affine field.
+
+    Shape:
+        - field: :math:`(B, C, H, W)`; guide: :math:`(B, C_g, H, W)`
+        - output: :math:`()`
+
+    Example:
+        >>> y, x = torch.meshgrid(torch.arange(5.0), torch.arange(7.0), indexing="ij")
+        >>> plane = (0.5 + 0.1 * x + 0.2 * y).view(1, 1, 5, 7)
+        >>> float(second_order_smoothness(plane, torch.rand(1, 3, 5, 7))) < 1e-6  # float32 rounding
+        True
+    """
+    _check(field, guide, "field", "guide", None, None)
+    if field.shape[-2] < 3 or field.shape[-1] < 3:
+        raise ValueError(
+            f"field must be at least 3x3 to have second differences, got {tuple(field.shape)}"
+        )
+    wx, wy = _edge_weights(guide.detach() if detach_guide else guide)
+    f = _mean_normalise(field) if normalize else field
+    fxx = f[..., :, :-2] - 2 * f[..., :, 1:-1] + f[..., :, 2:]
+    fyy = f[..., :-2, :] - 2 * f[..., 1:-1, :] + f[..., 2:, :]
+    wxx = torch.minimum(wx[..., :, :-1], wx[..., :, 1:])
+    wyy = torch.minimum(wy[..., :-1, :], wy[..., 1:, :])
+    return (fxx.abs() * wxx).mean() + (fyy.abs() * wyy).mean()
 
 
 def motion_smoothness(

@@ -123,7 +123,8 @@ class LossConfig(LossWeights):
         validity: mask samples outside the source image / behind the camera
             (``use_validity``).
         alpha: SSIM weight of the photometric error (0.85).
-        smoothness: ``"monodepth2"`` or the paper's ``"squared"`` form.
+        smoothness: ``"monodepth2"``, the paper's ``"squared"`` form or, beyond the paper,
+            ``"second_order"`` (:func:`~dyna_geom.losses.second_order_smoothness`).
         pyramid_levels: coarser image levels the photometric term is also evaluated on
             (``pyramid_levels`` of :func:`~dyna_geom.objective.self_supervised_objective`).
 
@@ -135,7 +136,7 @@ class LossConfig(LossWeights):
     automask: bool = _objective_default("use_automask")
     validity: bool = _objective_default("use_validity")
     alpha: float = _objective_default("alpha")
-    smoothness: Literal["monodepth2", "squared"] = _objective_default("smoothness")
+    smoothness: Literal["monodepth2", "squared", "second_order"] = _objective_default("smoothness")
     pyramid_levels: int = _objective_default("pyramid_levels")
 
     def weights(self) -> LossWeights:
