@@ -114,6 +114,8 @@ RUNS: dict[str, tuple[str, list[str], str]] = {
            ("_infinity", INFINITY, ", the infinity gate from step 500"),
            ("_ground_gate", [*GROUND_PLANE, *GROUND],
             ", the ground-plane gate from step 500 + ground contact"),
+           ("_ground_gate_m01", [*GROUND_PLANE, *GROUND, "task.gate.ground_margin=0.1"],
+            ", the ground-plane gate (margin 0.1) from step 500 + ground contact"),
            ("_order_ground", [*ORDER, *GROUND], ", the order gate + ground contact"),
            ("_gate", OUTLIERS, ", the outlier gate"),
            ("_gate_ground", [*OUTLIERS, *GROUND], ", the outlier gate + ground contact"),
