@@ -4,10 +4,13 @@ For a checkpoint of either recipe, every gate route (``task.gate.kind``) is comp
 model's own depth for the validation split and compared with the true ``dynamic_mask``: the
 share of pixels gated, recall (moving pixels gated) and precision (gated pixels that move), and
 the recall on the moving pixels that have already become holes (predicted, after per-image
-median scaling, more than twice as far as they are).
+median scaling, more than twice as far as they are). ``--hole-rows`` also prints where the
+holes lie against the ground plane (:func:`~dyna_geom.losses.ground_plane_bound`): per band
+of rows below the principal point, their count and the quartiles of depth / bound (1: on the
+road; the ground-plane gate holds back those above ``1 + ground_margin``).
 
     python benchmarks/gate_quality.py --checkpoint runs/study/mono_truepose_long_s0 \\
-        [--recipe monodepth2] [--kinds outliers,order,outliers+order] [--items 32]
+        [--recipe monodepth2] [--kinds outliers,order,outliers+order] [--items 32] [--hole-rows]
 """
 
 from __future__ import annotations
@@ -25,6 +28,7 @@ sys.path.insert(0, str(ROOT / "tests"))  # helpers.load_recipe: the recipes are 
 
 from helpers import load_recipe  # noqa: E402
 
+from dyna_geom.losses import ground_plane_bound  # noqa: E402
 from dyna_geom.selfsup.builders import build_dataset  # noqa: E402
 from dyna_geom.selfsup.loader import load_task  # noqa: E402
 
@@ -87,6 +91,32 @@ def gate_quality(recipe: str, checkpoint: str, kinds: list[str], items: int) -> 
     return rows
 
 
+#: the bands of rows below the principal point that ``--hole-rows`` reports
+BANDS = ((-(10**6), 0), (0, 6), (6, 12), (12, 20), (20, 10**6))
+
+
+def holes_against_the_ground(recipe: str, checkpoint: str, items: int) -> list[dict[str, Any]]:
+    """Per band of :data:`BANDS`: the holes there and the quartiles of their depth over the
+    ground plane's (:func:`~dyna_geom.losses.ground_plane_bound` of the model's depth)."""
+    task, cfg = load_task(load_recipe(recipe).SPEC, checkpoint)
+    ratios, rows = [], []
+    with torch.no_grad():
+        for batch in _batches(cfg, items):
+            _, extra = task.compute(batch)
+            depth = extra["depth"]
+            bound, below = ground_plane_bound(depth, batch["K"])
+            holes = _holes(depth, batch["depth"], batch["dynamic_mask"] > 0.5)
+            ratios.append((depth / bound)[holes])
+            rows.append(below.expand_as(depth)[holes])
+    ratio, row = torch.cat(ratios), torch.cat(rows)
+    out = []
+    for lo, hi in BANDS:
+        sel = ratio[(row >= lo) & (row < hi)]
+        q = sel.quantile(torch.tensor([0.25, 0.5, 0.75])).tolist() if sel.numel() else []
+        out.append({"rows": (lo, hi), "holes": int(sel.numel()), "quartiles": q})
+    return out
+
+
 def main() -> None:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -95,7 +125,18 @@ def main() -> None:
     p.add_argument("--recipe", default="monodepth2", choices=["monodepth2", "dyna_depthformer"])
     p.add_argument("--kinds", default="outliers,order,outliers+order")
     p.add_argument("--items", type=int, default=32, help="validation frames")
+    p.add_argument(
+        "--hole-rows", action="store_true", help="where the holes lie against the ground"
+    )
     a = p.parse_args()
+    if a.hole_rows:
+        print("| rows below cy | holes | depth / ground bound: 25 % / 50 % / 75 % |")
+        print("|---|---|---|")
+        for band in holes_against_the_ground(a.recipe, a.checkpoint, a.items):
+            q = " / ".join(f"{v:.2f}" for v in band["quartiles"])
+            lo, hi = band["rows"]
+            where = "above" if lo < -1000 else f">= {lo}" if hi > 1000 else f"{lo} .. {hi - 1}"
+            print(f"| {where} | {band['holes']} | {q} |")
     rows = gate_quality(a.recipe, a.checkpoint, a.kinds.split(","), a.items)
     print("| route | step | gated | moving | recall | precision | holes / moving | hole recall |")
     print("|---|---|---|---|---|---|---|---|")

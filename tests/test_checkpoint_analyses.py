@@ -72,3 +72,17 @@ def test_gate_quality_gives_consistent_shares(run: Path) -> None:
     assert oracle["gated"] == pytest.approx(oracle["moving"])
     if oracle["moving"] > 0:
         assert oracle["recall"] == pytest.approx(1.0) and oracle["precision"] == pytest.approx(1.0)
+
+
+@pytest.mark.timeout(180)
+def test_the_holes_by_rows_count_every_hole_once(run: Path) -> None:
+    """The bands of ``--hole-rows`` partition the holes ``gate_quality`` counts."""
+    bands = GATES.holes_against_the_ground("monodepth2", str(run), items=2)
+    assert [b["rows"] for b in bands] == list(GATES.BANDS)
+    row = GATES.gate_quality("monodepth2", str(run), ["ground"], items=2)["ground"]
+    pixels = 2 * 64 * 96  # the smoke preset's 2 validation clips at 64x96
+    total = sum(b["holes"] for b in bands)
+    assert total == round(row["hole_share_of_moving"] * row["moving"] * pixels)
+    for b in bands:
+        q = b["quartiles"]
+        assert (q == []) == (b["holes"] == 0) and q == sorted(q)

@@ -14,6 +14,7 @@ from dyna_geom.losses import (
     field_gate,
     gate_depth,
     ground_contact_loss,
+    ground_plane_bound,
     ground_plane_gate,
     infinity_gate,
     order_gate,
@@ -363,3 +364,19 @@ def test_ground_plane_gate_rows_and_errors(street) -> None:
     for bad in ({"margin": -0.1}, {"min_rows": 0}, {"height_rows": 0}, {"height_rows": 65}):
         with pytest.raises(ValueError, match="margin must be"):
             ground_plane_gate(depth, K, **bad)
+
+
+def test_ground_plane_bound_is_the_road_of_a_true_street(street) -> None:
+    """On the true depth, the bound is the road: in the bottom rows the median of depth / bound
+    is 1, little below the horizon lies behind it (what does sits in the frames where a car
+    in the bottom rows lowers the camera height), and it scales with the depth."""
+    depth, K = street["depth"], street["K"]
+    bound, below = ground_plane_bound(depth, K)
+    assert bound.shape == (8, 1, 64, 1) and below.shape == (8, 1, 64, 1)
+    ratio = depth / bound
+    torch.testing.assert_close(ratio[..., -6:, :].median(), torch.tensor(1.0), atol=0.02, rtol=0)
+    rows = (below >= 6).expand_as(depth)
+    assert (ratio[rows] > 1.3).float().mean() < 0.03
+    torch.testing.assert_close(ground_plane_bound(2.5 * depth, K)[0], 2.5 * bound)
+    with pytest.raises(ValueError, match="height_rows must be in 1..64, got 0"):
+        ground_plane_bound(depth, K, height_rows=0)

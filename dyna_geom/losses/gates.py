@@ -53,6 +53,7 @@ __all__ = [
     "order_gate",
     "infinity_gate",
     "ground_plane_gate",
+    "ground_plane_bound",
     "ground_contact_loss",
     "MAD_TO_STD",
 ]
@@ -310,14 +311,47 @@ def ground_plane_gate(
             f"margin must be >= 0, min_rows >= 1 and height_rows in 1..{depth.shape[-2]}, got "
             f"{margin}, {min_rows} and {height_rows}"
         )
+    bound, below = ground_plane_bound(depth, K, height_rows)
+    behind = (below >= min_rows) & (depth.detach() > (1 + margin) * bound)
+    return (~behind).to(depth.dtype)
+
+
+def ground_plane_bound(
+    depth: torch.Tensor, K: torch.Tensor, height_rows: int = 6
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The depth of the ground plane at each image row, the bound of :func:`ground_plane_gate`.
+
+    The camera height ``h`` is each image's median of ``depth * (v - cy) / fy`` over its bottom
+    ``height_rows`` rows; the ground at row ``v`` is at ``fy * h / max(v - cy, 1)``.
+
+    Args:
+        depth: ``(B, 1, H, W)`` depth in the poses' scale (read detached).
+        K: ``(B, 3, 3)`` pixel intrinsics.
+        height_rows: the bottom rows that estimate the camera height (``1 .. H``).
+
+    Returns:
+        ``(bound, below)``: ``bound`` ``(B, 1, H, 1)``, the ground's depth per row (rows less
+        than a pixel below the principal point get the bound of ``v - cy = 1``); ``below``
+        ``(B, 1, H, 1)``, each row's ``v - cy`` in pixels.
+
+    Example:
+        >>> K = torch.tensor([[[10.0, 0, 1.5], [0, 10.0, -0.5], [0, 0, 1]]])
+        >>> depth = 10.0 * 1.5 / (torch.arange(4.0) + 0.5).view(1, 1, 4, 1).repeat(1, 1, 1, 4)
+        >>> bound, below = ground_plane_bound(depth, K, height_rows=2)
+        >>> below.flatten().tolist()  # row 0 is half a pixel below cy: clamped to 1
+        [0.5, 1.5, 2.5, 3.5]
+        >>> torch.allclose(bound[..., 1:, :], depth[..., 1:, :1])  # the road itself
+        True
+    """
+    check_bchw(depth, "depth", channels=1)
+    if not 1 <= height_rows <= depth.shape[-2]:
+        raise ValueError(f"height_rows must be in 1..{depth.shape[-2]}, got {height_rows}")
     depth = depth.detach()
     B, _, H, _ = depth.shape
     fy, cy = K[:, 1, 1].view(B, 1, 1, 1), K[:, 1, 2].view(B, 1, 1, 1)
     below = torch.arange(H, dtype=depth.dtype, device=depth.device).view(1, 1, H, 1) - cy
     height = (depth * below / fy)[..., -height_rows:, :].flatten(1).median(1).values
-    bound = fy * height.view(B, 1, 1, 1) / below.clamp(min=1.0)
-    behind = (below >= min_rows) & (depth > (1 + margin) * bound)
-    return (~behind).to(depth.dtype)
+    return fy * height.view(B, 1, 1, 1) / below.clamp(min=1.0), below
 
 
 def ground_contact_loss(
