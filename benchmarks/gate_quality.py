@@ -35,7 +35,9 @@ from dyna_geom.selfsup.loader import load_task  # noqa: E402
 KEYS = ("image", "K", "depth", "pose", "dynamic_mask")
 
 
-def _batches(cfg: Any, items: int, batch_size: int = 8) -> list[dict[str, torch.Tensor]]:
+def validation_batches(cfg: Any, items: int, batch_size: int = 8) -> list[dict[str, torch.Tensor]]:
+    """The first ``items`` validation clips of ``cfg.data``, with their truth (:data:`KEYS`),
+    in batches of ``batch_size``."""
     ds = build_dataset(cfg.data, "val")
     n = min(items, len(ds))
     out = []
@@ -65,7 +67,7 @@ def gate_quality(recipe: str, checkpoint: str, kinds: list[str], items: int) -> 
         )
         sums = dict.fromkeys(("pixels", "moving", "gated", "both", "holes", "holes_gated"), 0.0)
         with torch.no_grad():
-            for batch in _batches(cfg, items):
+            for batch in validation_batches(cfg, items):
                 _, extra = task.compute(batch)
                 gated = extra["gate"] < 0.5
                 moving = batch["dynamic_mask"] > 0.5
@@ -101,7 +103,7 @@ def holes_against_the_ground(recipe: str, checkpoint: str, items: int) -> list[d
     task, cfg = load_task(load_recipe(recipe).SPEC, checkpoint)
     ratios, rows = [], []
     with torch.no_grad():
-        for batch in _batches(cfg, items):
+        for batch in validation_batches(cfg, items):
             _, extra = task.compute(batch)
             depth = extra["depth"]
             bound, below = ground_plane_bound(depth, batch["K"])

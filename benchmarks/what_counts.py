@@ -34,27 +34,17 @@ import torch
 
 ROOT = Path(__file__).resolve().parents[1]
 sys.path.insert(0, str(ROOT / "tests"))  # helpers.load_recipe: the recipes are scripts
+sys.path.insert(0, str(ROOT / "benchmarks"))  # gate_quality's validation batches
 
+from gate_quality import validation_batches  # noqa: E402
 from helpers import load_recipe  # noqa: E402
 
 from dyna_geom.losses import photometric_error  # noqa: E402
 from dyna_geom.objective import reprojection_map  # noqa: E402
-from dyna_geom.selfsup.builders import build_dataset  # noqa: E402
 from dyna_geom.selfsup.loader import load_task  # noqa: E402
 from dyna_geom.selfsup.task import split_frames  # noqa: E402
 
-KEYS = ("image", "K", "depth", "pose", "dynamic_mask")
 CLASSES = ("counted", "dropped by the auto-mask", "invalid")
-
-
-def _batches(cfg: Any, items: int, batch_size: int = 8) -> list[dict[str, torch.Tensor]]:
-    ds = build_dataset(cfg.data, "val")
-    n = min(items, len(ds))
-    out = []
-    for start in range(0, n, batch_size):
-        its = [ds[i] for i in range(start, min(start + batch_size, n))]
-        out.append({k: torch.stack([it[k] for it in its]) for k in KEYS})
-    return out
 
 
 def _truth(depth: torch.Tensor, gt: torch.Tensor, rescale: bool) -> torch.Tensor:
@@ -103,7 +93,7 @@ def what_counts(recipe: str, checkpoint: str, items: int, flat: float) -> dict[s
     sums: dict[str, dict[str, float]] = {}
     total = 0.0
     with torch.no_grad():
-        for batch in _batches(cfg, items):
+        for batch in validation_batches(cfg, items):
             e = _errors(task, batch)
             total += e["counted"].numel()
             classes = {

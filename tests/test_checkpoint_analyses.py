@@ -52,7 +52,7 @@ def test_what_counts_partitions_the_pixels_by_the_auto_masks_rule(run: Path) -> 
 def test_what_counts_agrees_with_the_objective_and_the_truth(run: Path) -> None:
     task, cfg = WHAT.load_task(MONO.SPEC, str(run))
     task.eval()
-    batch = WHAT._batches(cfg, 2)[0]
+    batch = GATES.validation_batches(cfg, 2)[0]
     with torch.no_grad():
         e = WHAT._errors(task, batch)
         out, _ = task.compute(batch)
