@@ -177,8 +177,8 @@ def _identity_errors(
 
 
 def _depth_smoothness(disp: torch.Tensor, image: torch.Tensor, form: str) -> torch.Tensor:
-    """The depth-smoothness term of one scale in the ``smoothness`` form (``SMOOTHNESS_FORMS``)."""
-    _check_smoothness(form)
+    """The depth-smoothness term of one scale in the ``smoothness`` form (one of
+    ``SMOOTHNESS_FORMS``, checked by the caller)."""
     if form == "second_order":
         return second_order_smoothness(disp, image)
     return edge_aware_smoothness(disp, image, squared=form == "squared")
@@ -286,6 +286,7 @@ def self_supervised_objective(
         ``1 - depth_gate``) and ``ground_contact``.
     """
     motions = _check_inputs(image_tgt, images_src, depths, disps, src_T_tgt, motions)
+    _check_smoothness(smoothness)
     extra_terms: dict[str, torch.Tensor] = {}
     L_gc = image_tgt.new_zeros(())
     if depth_gate is not None:
