@@ -17,6 +17,7 @@ from __future__ import annotations
 
 import argparse
 import json
+import math
 import sys
 from pathlib import Path
 from typing import Any
@@ -94,7 +95,7 @@ def gate_quality(recipe: str, checkpoint: str, kinds: list[str], items: int) -> 
 
 
 #: the bands of rows below the principal point that ``--hole-rows`` reports
-BANDS = ((-(10**6), 0), (0, 6), (6, 12), (12, 20), (20, 10**6))
+BANDS = ((-math.inf, 0), (0, 6), (6, 12), (12, 20), (20, math.inf))
 
 
 def holes_against_the_ground(recipe: str, checkpoint: str, items: int) -> list[dict[str, Any]]:
@@ -137,7 +138,13 @@ def main() -> None:
         for band in holes_against_the_ground(a.recipe, a.checkpoint, a.items):
             q = " / ".join(f"{v:.2f}" for v in band["quartiles"])
             lo, hi = band["rows"]
-            where = "above" if lo < -1000 else f">= {lo}" if hi > 1000 else f"{lo} .. {hi - 1}"
+            where = (
+                "above"
+                if lo == -math.inf
+                else f">= {lo}"
+                if hi == math.inf
+                else f"{lo} .. {hi - 1}"
+            )
             print(f"| {where} | {band['holes']} | {q} |")
     rows = gate_quality(a.recipe, a.checkpoint, a.kinds.split(","), a.items)
     print("| route | step | gated | moving | recall | precision | holes / moving | hole recall |")

@@ -62,11 +62,11 @@ def _truth(depth: torch.Tensor, gt: torch.Tensor, rescale: bool) -> torch.Tensor
 def _errors(task: Any, batch: dict[str, torch.Tensor]) -> dict[str, torch.Tensor]:
     """Per pixel ``(B, 1, H, W)``: the three errors, the two masks, texture and motion."""
     obj = task.objective
-    _, extra = task.compute(batch)
+    out, extra = task.compute(batch)
+    counted = out.mask  # the finest scale's auto-mask & validity, as the loss counted them
     tgt, srcs = split_frames(batch["image"])
     depth, poses, K = extra["depth"], extra["src_T_tgt"], batch["K"]
     motions = extra["motions"] or [None] * len(srcs)
-    _, counted = obj.reprojection_map(tgt, srcs, depth, poses, K, motions)
     model, valid, _ = reprojection_map(
         tgt, srcs, depth, poses, K, motions, None, obj.use_validity, obj.alpha
     )
