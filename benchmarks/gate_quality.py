@@ -19,6 +19,7 @@ import argparse
 import json
 import math
 import sys
+from collections.abc import Sequence
 from pathlib import Path
 from typing import Any
 
@@ -58,13 +59,16 @@ def _holes(depth: torch.Tensor, gt: torch.Tensor, moving: torch.Tensor) -> torch
     return moving & valid & (scaled > 2 * gt)
 
 
-def gate_quality(recipe: str, checkpoint: str, kinds: list[str], items: int) -> dict[str, Any]:
-    """The figures of every route in ``kinds`` on ``items`` validation frames."""
+def gate_quality(
+    recipe: str, checkpoint: str, kinds: list[str], items: int, overrides: Sequence[str] = ()
+) -> dict[str, Any]:
+    """The figures of every route in ``kinds`` on ``items`` validation frames, the gate's
+    settings changed by ``overrides`` (``task.gate.road_margin=0.02``, ...)."""
     spec = load_recipe(recipe).SPEC
     rows: dict[str, Any] = {}
     for kind in kinds:
         task, cfg = load_task(
-            spec, checkpoint, [f"task.gate.kind={kind}", "task.gate.start_step=0"]
+            spec, checkpoint, [f"task.gate.kind={kind}", "task.gate.start_step=0", *overrides]
         )
         sums = dict.fromkeys(("pixels", "moving", "gated", "both", "holes", "holes_gated"), 0.0)
         with torch.no_grad():
@@ -128,6 +132,7 @@ def main() -> None:
     p.add_argument("--recipe", default="monodepth2", choices=["monodepth2", "dyna_depthformer"])
     p.add_argument("--kinds", default="outliers,order,outliers+order")
     p.add_argument("--items", type=int, default=32, help="validation frames")
+    p.add_argument("--set", nargs="*", default=[], help="gate settings: task.gate.KEY=VALUE")
     p.add_argument(
         "--hole-rows", action="store_true", help="where the holes lie against the ground"
     )
@@ -146,7 +151,7 @@ def main() -> None:
                 else f"{lo} .. {hi - 1}"
             )
             print(f"| {where} | {band['holes']} | {q} |")
-    rows = gate_quality(a.recipe, a.checkpoint, a.kinds.split(","), a.items)
+    rows = gate_quality(a.recipe, a.checkpoint, a.kinds.split(","), a.items, a.set)
     print("| route | step | gated | moving | recall | precision | holes / moving | hole recall |")
     print("|---|---|---|---|---|---|---|---|")
     for kind, r in rows.items():

@@ -116,6 +116,11 @@ RUNS: dict[str, tuple[str, list[str], str]] = {
             ", the ground-plane gate from step 500 + ground contact"),
            ("_ground_gate_m01", [*GROUND_PLANE, *GROUND, "task.gate.ground_margin=0.1"],
             ", the ground-plane gate (margin 0.1) from step 500 + ground contact"),
+           ("_ground_gate_m005", [*GROUND_PLANE, *GROUND, "task.gate.ground_margin=0.05"],
+            ", the ground-plane gate (margin 0.05) from step 500 + ground contact"),
+           ("_ground_gate_spread", [*GROUND_PLANE, *GROUND, "task.gate.spread_steps=16"],
+            ", the ground-plane gate (margin 0.3) grown 16 px through uniform colour from step 500"
+            " + ground contact"),
            ("_order_ground", [*ORDER, *GROUND], ", the order gate + ground contact"),
            ("_gate", OUTLIERS, ", the outlier gate"),
            ("_gate_ground", [*OUTLIERS, *GROUND], ", the outlier gate + ground contact"),

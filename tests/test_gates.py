@@ -19,6 +19,8 @@ from dyna_geom.losses import (
     infinity_gate,
     order_gate,
     outlier_gate,
+    road_gate,
+    spread_gate,
 )
 from dyna_geom.objective import LossWeights, self_supervised_objective
 from dyna_geom.warping import reproject
@@ -361,8 +363,11 @@ def test_ground_plane_gate_rows_and_errors(street) -> None:
     cy = float(K[0, 1, 2])
     gate = ground_plane_gate(far, K, min_rows=6)
     assert (gate[..., : int(cy + 6), :] == 1).all()
-    for bad in ({"margin": -0.1}, {"min_rows": 0}, {"height_rows": 0}, {"height_rows": 65}):
-        with pytest.raises(ValueError, match="margin must be"):
+    for bad in ({"margin": -0.1}, {"min_rows": 0}):
+        with pytest.raises(ValueError, match="margin must be >= 0 and min_rows >= 1"):
+            ground_plane_gate(depth, K, **bad)
+    for bad in ({"height_rows": 0}, {"height_rows": 65}):
+        with pytest.raises(ValueError, match="height_rows must be in 1..64, got"):
             ground_plane_gate(depth, K, **bad)
 
 
@@ -380,3 +385,125 @@ def test_ground_plane_bound_is_the_road_of_a_true_street(street) -> None:
     torch.testing.assert_close(ground_plane_bound(2.5 * depth, K)[0], 2.5 * bound)
     with pytest.raises(ValueError, match="height_rows must be in 1..64, got 0"):
         ground_plane_bound(depth, K, height_rows=0)
+
+
+# ---------------------------------------------------------------- road_gate
+def test_road_gate_by_hand_and_errors() -> None:
+    road = torch.tensor([0.30, 0.30, 0.02, 0.30]).view(1, 1, 4, 1)
+    at_inf = torch.tensor([0.01, 0.01, 0.20, 0.27]).view(1, 1, 4, 1)
+    below = torch.tensor([5.0, 6.0, 7.0, 8.0]).view(1, 1, 4, 1)
+    # row 0 is too near the horizon; row 2 fits the road; row 3 is within the margin
+    assert road_gate(road, at_inf, below, margin=0.05).view(-1).tolist() == [1.0, 0.0, 1.0, 1.0]
+    assert road_gate(road, at_inf, below, margin=0.0).view(-1).tolist() == [1.0, 0.0, 1.0, 0.0]
+    assert road_gate(road, at_inf, below, 0.05, min_rows=5).view(-1).tolist() == [
+        0.0,
+        0.0,
+        1.0,
+        1.0,
+    ]
+    with pytest.raises(ValueError, match="error_at_infinity must have error_road's shape"):
+        road_gate(road, at_inf[..., :3, :], below)
+    with pytest.raises(ValueError, match=r"below must be \(B or 1, 1, 4, 1\)"):
+        road_gate(road, at_inf, below[..., :3, :])
+    with pytest.raises(ValueError, match="margin must be >= 0 and min_rows >= 1"):
+        road_gate(road, at_inf, below, margin=-0.01)
+
+
+def test_road_gate_holds_back_what_drives_with_the_camera_not_the_road() -> None:
+    """A textured plane 1.5 m below a camera that moves 0.3 m forward: rendered static (the
+    source is the target warped by the true depth), the road's own warp explains it and
+    nothing is gated; rendered as driving with the camera (the source is the target
+    itself), infinity explains it and the rows below the horizon are gated."""
+    from dyna_geom.objective import reprojection_map
+    from dyna_geom.warping import warp
+
+    H, W = 32, 48
+    g = torch.Generator().manual_seed(0)
+    image = torch.nn.functional.interpolate(
+        torch.rand(1, 3, 8, 12, generator=g), (H, W), mode="bilinear"
+    )
+    K = torch.tensor([[[40.0, 0, (W - 1) / 2], [0, 40.0, 3.5], [0, 0, 1]]])  # cy near the top
+    bound, below = ground_plane_bound(torch.ones(1, 1, H, W), K)
+    road = bound.expand(1, 1, H, W) * 1.5 / float((bound * below / 40.0)[0, 0, -1, 0])
+    src_T_tgt = torch.eye(4)[None].clone()
+    src_T_tgt[0, 2, 3] = -0.3  # the source frame is 0.3 m behind: the road flows outwards
+    far = torch.full_like(road, 1e6)
+
+    def gate_for(source: torch.Tensor) -> torch.Tensor:
+        err_road, _, _ = reprojection_map(image, [source], road, [src_T_tgt], K, [None])
+        err_inf, _, _ = reprojection_map(image, [source], far, [src_T_tgt], K, [None])
+        return road_gate(err_road, err_inf, below, margin=0.01)
+
+    rows = (below >= 6).expand(1, 1, H, W).clone()
+    rows[..., :, :6] = rows[..., :, -6:] = False  # away from the borders the warp leaves
+    static = warp(image, road, torch.linalg.inv(src_T_tgt), K)[0]
+    assert gate_for(static)[rows].mean() > 0.95
+    assert gate_for(image)[rows].mean() < 0.2
+
+
+# ---------------------------------------------------------------- spread_gate
+def _spread_by_a_loop(held: list[list[bool]], image: torch.Tensor, steps: int, thr: float):
+    """Breadth-first growth, one ring per step, through 4-neighbours of a small colour step."""
+    H, W = len(held), len(held[0])
+    out = [row[:] for row in held]
+    for _ in range(steps):
+        nxt = [row[:] for row in out]
+        for v in range(H):
+            for u in range(W):
+                if not out[v][u]:
+                    continue
+                for dv, du in ((1, 0), (-1, 0), (0, 1), (0, -1)):
+                    a, b = v + dv, u + du
+                    step = (
+                        float((image[:, v, u] - image[:, a, b]).abs().max())
+                        if (0 <= a < H and 0 <= b < W)
+                        else None
+                    )
+                    if step is not None and step < thr:
+                        nxt[a][b] = True
+        out = nxt
+    return out
+
+
+@settings(max_examples=25, deadline=None)
+@given(seed=st.integers(0, 10_000), steps=st.integers(0, 4))
+def test_spread_gate_matches_a_breadth_first_loop(seed: int, steps: int) -> None:
+    g = torch.Generator().manual_seed(seed)
+    image = (torch.rand(1, 2, 6, 7, generator=g) * 4).round() / 8  # few colours: real regions
+    gate = (torch.rand(1, 1, 6, 7, generator=g) > 0.15).float()
+    held = (gate[0, 0] < 0.5).tolist()
+    expected = _spread_by_a_loop(held, image[0], steps, 0.05)
+    out = spread_gate(gate, image, steps=steps, threshold=0.05)
+    assert (out[0, 0] < 0.5).tolist() == expected
+
+
+def test_spread_gate_identity_errors_and_no_gradient() -> None:
+    image = torch.rand(2, 3, 5, 6)
+    gate = (torch.rand(2, 1, 5, 6) > 0.3).float()
+    torch.testing.assert_close(spread_gate(gate, image, steps=0), gate)
+    assert (spread_gate(torch.ones_like(gate), image, steps=5) == 1).all()  # nothing to grow
+    with pytest.raises(ValueError, match="steps must be >= 0 and threshold > 0"):
+        spread_gate(gate, image, steps=-1)
+    with pytest.raises(ValueError, match="threshold > 0, got 8 and 0.0"):
+        spread_gate(gate, image, steps=8, threshold=0.0)
+    with pytest.raises(ValueError, match="gate"):
+        spread_gate(gate[..., :4, :], image)
+
+
+def test_spread_gate_fills_a_car_from_one_pixel_and_stops_at_its_outline() -> None:
+    """On the synthetic streets, one held-back pixel inside a moving object grows over most of
+    the object (its colour is uniform) and hardly past its outline."""
+    ds = SyntheticScenes("val", height=64, width=224, frame_ids=(0,), length=4)
+    filled = leaked = 0.0
+    for i in range(4):
+        it = ds[i]
+        inst, moving = it["instance"], it["dynamic_mask"] > 0.5
+        ids = inst[moving].unique()
+        obj = inst == ids[0]
+        v, u = [int(c) for c in obj[0].nonzero()[len(obj[0].nonzero()) // 2]]
+        gate = torch.ones(1, 1, 64, 224)
+        gate[0, 0, v, u] = 0.0
+        held = spread_gate(gate, it["image"][0][None], steps=64)[0] < 0.5
+        filled += float((held & obj).sum() / obj.sum())
+        leaked += float((held & ~obj).sum() / obj.sum())
+    assert filled / 4 > 0.7 and leaked / 4 < 0.2

@@ -26,6 +26,8 @@ from dyna_geom.losses.gates import (
     infinity_gate,
     order_gate,
     outlier_gate,
+    road_gate,
+    spread_gate,
 )
 from dyna_geom.losses.photometric import (
     DSSIM,
@@ -65,6 +67,8 @@ __all__ = [
     "infinity_gate",
     "ground_plane_gate",
     "ground_plane_bound",
+    "road_gate",
+    "spread_gate",
     "ground_contact_loss",
     "MAD_TO_STD",
     "SILogLoss",

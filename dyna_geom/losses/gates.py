@@ -19,9 +19,16 @@ The gates here need no ground truth:
 - :func:`ground_plane_gate`: pixels farther than the ground plane at their image row (nothing
   that stands on the ground reaches below its foot in the image, so no pixel is farther than
   the ground seen at its row; a car absorbed into the background behind it is);
+- :func:`road_gate`: pixels below the horizon that the road at their row explains worse than a
+  warp at infinite depth does, by a margin (what drives with the camera, whatever depth it has
+  taken; the road itself and what stands still on it fit the road's warp better);
 - :func:`order_gate`: holes, pixels farther than the pixels just above them in their column (in
   a scene of upright objects on the ground, what is higher in a column is as far or farther; a
   moving object that the depth explains as static far behind the street breaks it).
+
+:func:`spread_gate` grows any gate through its image region: from each held-back pixel to its
+neighbours of nearly the same colour, so that a car caught in part is held back whole (and its
+foot for the ground-contact term is the road below it, not its own lower half).
 
 :func:`ground_contact_loss` gives the gated pixels a depth of their own: an object stands on the
 ground, so its disparity is no smaller than that of the first ungated pixel below it in its
@@ -54,6 +61,8 @@ __all__ = [
     "infinity_gate",
     "ground_plane_gate",
     "ground_plane_bound",
+    "road_gate",
+    "spread_gate",
     "ground_contact_loss",
     "MAD_TO_STD",
 ]
@@ -306,11 +315,8 @@ def ground_plane_gate(
                 [1., 1., 1., 1.]])
     """
     check_bchw(depth, "depth", channels=1)
-    if not (margin >= 0 and min_rows >= 1 and 1 <= height_rows <= depth.shape[-2]):
-        raise ValueError(
-            f"margin must be >= 0, min_rows >= 1 and height_rows in 1..{depth.shape[-2]}, got "
-            f"{margin}, {min_rows} and {height_rows}"
-        )
+    if not (margin >= 0 and min_rows >= 1):
+        raise ValueError(f"margin must be >= 0 and min_rows >= 1, got {margin} and {min_rows}")
     bound, below = ground_plane_bound(depth, K, height_rows)
     behind = (below >= min_rows) & (depth.detach() > (1 + margin) * bound)
     return (~behind).to(depth.dtype)
@@ -352,6 +358,106 @@ def ground_plane_bound(
     below = torch.arange(H, dtype=depth.dtype, device=depth.device).view(1, 1, H, 1) - cy
     height = (depth * below / fy)[..., -height_rows:, :].flatten(1).median(1).values
     return fy * height.view(B, 1, 1, 1) / below.clamp(min=1.0), below
+
+
+def road_gate(
+    error_road: torch.Tensor,
+    error_at_infinity: torch.Tensor,
+    below: torch.Tensor,
+    margin: float = 0.01,
+    min_rows: int = 6,
+) -> torch.Tensor:
+    """0 where the road at a pixel's row explains it worse than infinity does, by ``margin``.
+
+    ``error_road`` is the per-pixel minimum reprojection error of the frames warped with the
+    ground's depth at every row (:func:`ground_plane_bound`), ``error_at_infinity`` the same at
+    infinite depth (only the rotation moves the pixels). The road and whatever stands still on
+    it (nearer than the road behind it) move in the image by at least the road's flow, so the
+    road's warp fits them better than no translation at all; a pixel that drives with the
+    camera fits infinity better. Unlike :func:`infinity_gate` the test does not read the
+    current depth, so it holds a car back whatever depth it has taken (on the road, or behind
+    it), and the margin keeps flat colour, which every warp fits, from being gated. Pixels
+    fewer than ``min_rows`` rows below the principal point are never gated.
+
+    Args:
+        error_road: ``(B, 1, H, W)`` per-pixel minimum reprojection error at the ground's depth.
+        error_at_infinity: ``(B, 1, H, W)`` the same at infinite depth.
+        below: ``(B or 1, 1, H, 1)`` each row's ``v - cy`` in pixels
+            (:func:`ground_plane_bound`'s second output).
+        margin: how much worse (>= 0, in the photometric error's units) the road must fit.
+        min_rows: rows below the principal point from which the test applies (>= 1).
+
+    Returns:
+        ``(B, 1, H, W)`` gate of 0s and 1s in ``error_road``'s dtype.
+
+    Example:
+        >>> road = torch.tensor([[[[0.02, 0.30], [0.30, 0.30]]]])
+        >>> at_infinity = torch.tensor([[[[0.20, 0.01], [0.30, 0.01]]]])
+        >>> below = torch.tensor([[[[5.0], [6.0]]]])  # row 0 is too near the horizon
+        >>> road_gate(road, at_infinity, below)
+        tensor([[[[1., 1.],
+                  [1., 0.]]]])
+    """
+    check_bchw(error_road, "error_road", channels=1)
+    if error_at_infinity.shape != error_road.shape:
+        raise ValueError(
+            f"error_at_infinity must have error_road's shape {tuple(error_road.shape)}, got "
+            f"{tuple(error_at_infinity.shape)}"
+        )
+    B, _, H, _ = error_road.shape
+    if below.dim() != 4 or below.shape[1:] != (1, H, 1) or below.shape[0] not in (1, B):
+        raise ValueError(
+            f"below must be (B or 1, 1, {H}, 1) for error_road {tuple(error_road.shape)}, got "
+            f"{tuple(below.shape)}"
+        )
+    if not (margin >= 0 and min_rows >= 1):
+        raise ValueError(f"margin must be >= 0 and min_rows >= 1, got {margin} and {min_rows}")
+    worse = error_road.detach() > error_at_infinity.detach() + margin
+    return (~((below >= min_rows) & worse)).to(error_road.dtype)
+
+
+def spread_gate(
+    gate: torch.Tensor, image: torch.Tensor, steps: int = 8, threshold: float = 0.05
+) -> torch.Tensor:
+    """The gated pixels grown, ``steps`` times, into their 4-neighbours of nearly their colour.
+
+    A neighbour joins where the largest per-channel difference between the two pixels is below
+    ``threshold``, so the held-back set fills the region of uniform colour it started in (a
+    car's body, bounded by its outline) by up to ``steps`` pixels, and stops at edges. Written
+    by hand: a masked morphological dilation (Kornia's ``dilation`` has no per-edge mask).
+
+    Args:
+        gate: ``(B, 1, H, W)`` gate in [0, 1] (gated: ``< 0.5``).
+        image: ``(B, C, H, W)`` the target frame (colours in [0, 1]).
+        steps: how many pixels the held-back set may grow (>= 0; 0 returns the gate).
+        threshold: the largest colour step (> 0) the growth crosses.
+
+    Returns:
+        ``(B, 1, H, W)`` gate of 0s and 1s in ``gate``'s dtype: 0 where ``gate`` held the pixel
+        back or the growth reached it.
+
+    Example:
+        >>> image = torch.tensor([[[[0.2, 0.2, 0.2, 0.9, 0.9]]]])  # a region, then an edge
+        >>> gate = torch.tensor([[[[0.0, 1.0, 1.0, 1.0, 1.0]]]])
+        >>> spread_gate(gate, image, steps=4)
+        tensor([[[[0., 0., 0., 1., 1.]]]])
+    """
+    check_bchw(image, "image")
+    _check_gate(gate, image, "image")
+    if not (steps >= 0 and threshold > 0):
+        raise ValueError(f"steps must be >= 0 and threshold > 0, got {steps} and {threshold}")
+    image = image.detach()
+    joins_below = (image[..., 1:, :] - image[..., :-1, :]).abs().amax(1, keepdim=True) < threshold
+    joins_right = (image[..., :, 1:] - image[..., :, :-1]).abs().amax(1, keepdim=True) < threshold
+    held = gate.detach() < 0.5
+    for _ in range(steps):
+        grown = held.clone()
+        grown[..., 1:, :] |= held[..., :-1, :] & joins_below
+        grown[..., :-1, :] |= held[..., 1:, :] & joins_below
+        grown[..., :, 1:] |= held[..., :, :-1] & joins_right
+        grown[..., :, :-1] |= held[..., :, 1:] & joins_right
+        held = grown
+    return (~held).to(gate.dtype)
 
 
 def ground_contact_loss(

@@ -15,10 +15,13 @@ import torch
 
 from dyna_geom.losses import (
     field_gate,
+    ground_plane_bound,
     ground_plane_gate,
     infinity_gate,
     order_gate,
     outlier_gate,
+    road_gate,
+    spread_gate,
 )
 from dyna_geom.objective import SelfSupervisedObjective
 from dyna_geom.selfsup.task_config import GateConfig
@@ -52,10 +55,29 @@ def depth_gate(
             objective (``depth`` at full resolution).
 
     Returns:
-        The gate, or ``None`` for ``kind="none"``.
+        The gate (grown by :func:`~dyna_geom.losses.spread_gate` where ``cfg.spread_steps``),
+        or ``None`` for ``kind="none"``.
     """
     if cfg.kind == "none":
         return None
+    gate = _route(cfg, objective, batch, image_tgt, images_src, depth, src_T_tgt, K, motions)
+    if cfg.spread_steps:
+        gate = spread_gate(gate, image_tgt, cfg.spread_steps, cfg.spread_threshold)
+    return gate
+
+
+def _route(
+    cfg: GateConfig,
+    objective: SelfSupervisedObjective,
+    batch: Mapping[str, Any],
+    image_tgt: torch.Tensor,
+    images_src: Sequence[torch.Tensor],
+    depth: torch.Tensor,
+    src_T_tgt: Sequence[torch.Tensor],
+    K: torch.Tensor,
+    motions: Sequence[torch.Tensor | None],
+) -> torch.Tensor:
+    """The gate of ``cfg.kind`` (not ``"none"``) before any spreading."""
     if cfg.kind == "oracle":
         if "dynamic_mask" not in batch:
             raise ValueError("task.gate.kind='oracle' needs batch['dynamic_mask']")
@@ -64,18 +86,52 @@ def depth_gate(
         return field_gate(depth, src_T_tgt, K, motions, cfg.field_px)
     if cfg.kind == "ground":
         return ground_plane_gate(depth, K, cfg.ground_margin)
+    if cfg.kind in ("road", "ground+road"):
+        gate = _road(cfg, objective, image_tgt, images_src, depth, src_T_tgt, K)
+        if cfg.kind == "ground+road":
+            gate = gate * ground_plane_gate(depth, K, cfg.ground_margin)
+        return gate
     if cfg.kind == "order":
         return order_gate(1.0 / depth.detach(), cfg.order_margin, cfg.order_rows)
     error, counted = _errors(objective, image_tgt, images_src, depth, src_T_tgt, K, motions)
     if cfg.kind == "infinity":
         far = torch.full_like(depth.detach(), INFINITE_DEPTH)
-        rigid: list[torch.Tensor | None] = [None] * len(src_T_tgt)
-        at_infinity, _ = _errors(objective, image_tgt, images_src, far, src_T_tgt, K, rigid)
+        at_infinity = _rigid_errors(objective, image_tgt, images_src, far, src_T_tgt, K)
         return infinity_gate(error, at_infinity, counted)
     gate = outlier_gate(error, counted, cfg.outlier_k)
     if cfg.kind == "outliers+order":
         gate = gate * order_gate(1.0 / depth.detach(), cfg.order_margin, cfg.order_rows)
     return gate
+
+
+def _road(
+    cfg: GateConfig,
+    objective: SelfSupervisedObjective,
+    image_tgt: torch.Tensor,
+    images_src: Sequence[torch.Tensor],
+    depth: torch.Tensor,
+    src_T_tgt: Sequence[torch.Tensor],
+    K: torch.Tensor,
+) -> torch.Tensor:
+    """:func:`~dyna_geom.losses.road_gate` of the road at the depth's own camera height."""
+    bound, below = ground_plane_bound(depth, K)
+    road, far = bound.expand_as(depth), torch.full_like(depth.detach(), INFINITE_DEPTH)
+    error_road = _rigid_errors(objective, image_tgt, images_src, road, src_T_tgt, K)
+    at_infinity = _rigid_errors(objective, image_tgt, images_src, far, src_T_tgt, K)
+    return road_gate(error_road, at_infinity, below, cfg.road_margin)
+
+
+def _rigid_errors(
+    objective: SelfSupervisedObjective,
+    image_tgt: torch.Tensor,
+    images_src: Sequence[torch.Tensor],
+    depth: torch.Tensor,
+    src_T_tgt: Sequence[torch.Tensor],
+    K: torch.Tensor,
+) -> torch.Tensor:
+    """The per-pixel minimum reprojection error of a rigid warp (no motion field) at ``depth``."""
+    rigid: list[torch.Tensor | None] = [None] * len(src_T_tgt)
+    return _errors(objective, image_tgt, images_src, depth, src_T_tgt, K, rigid)[0]
 
 
 def _errors(

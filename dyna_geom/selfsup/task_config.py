@@ -162,25 +162,45 @@ class GateConfig:
             back); ``"infinity"`` (:func:`~dyna_geom.losses.infinity_gate`: the pixels a warp at
             infinite depth explains at least as well, as it does a car that drives with the
             camera); ``"ground"`` (:func:`~dyna_geom.losses.ground_plane_gate`: the pixels
-            farther than the ground plane at their image row); ``"field"`` (:func:`~dyna_geom.losses.field_gate`: the pixels the motion
+            farther than the ground plane at their image row); ``"road"``
+            (:func:`~dyna_geom.losses.road_gate`: the pixels below the horizon that the road
+            at their row explains worse than infinite depth, as it does a car that drives with
+            the camera); ``"ground+road"`` (both); ``"field"`` (:func:`~dyna_geom.losses.field_gate`: the pixels the motion
             field moves, for a recipe with the field); or ``"oracle"``, a diagnostic switch
             like ``pose_source``: the batch's true ``"dynamic_mask"`` is held back.
         outlier_k: the outlier gate's threshold in robust standard deviations.
         order_margin, order_rows: the order gate's relative tolerance and how many rows up
             it looks.
         ground_margin: the ground-plane gate's relative tolerance.
+        road_margin: how much worse than infinity the road must fit for the road gate (in
+            the photometric error's units).
         field_px: the field gate's threshold in pixels.
+        spread_steps: how far (pixels) any gate grows into the uniform colour around what it
+            holds back (:func:`~dyna_geom.losses.spread_gate`; 0: not at all).
+        spread_threshold: the largest colour step the growth crosses.
         start_step: the gate acts from this training step on (before it: no gate).
     """
 
     kind: Literal[
-        "none", "outliers", "order", "outliers+order", "infinity", "ground", "field", "oracle"
+        "none",
+        "outliers",
+        "order",
+        "outliers+order",
+        "infinity",
+        "ground",
+        "road",
+        "ground+road",
+        "field",
+        "oracle",
     ] = "none"
     outlier_k: float = 3.0
     order_margin: float = 0.25
     order_rows: int = 8
     ground_margin: float = 0.3
+    road_margin: float = 0.01
     field_px: float = 1.0
+    spread_steps: int = 0
+    spread_threshold: float = 0.05
     start_step: int = 0
 
     def __post_init__(self) -> None:
@@ -190,8 +210,16 @@ class GateConfig:
                 f"task.gate.start_step >= 0, got {self.outlier_k}, {self.field_px} and "
                 f"{self.start_step}"
             )
-        if self.ground_margin < 0:
-            raise ValueError(f"task.gate.ground_margin must be >= 0, got {self.ground_margin}")
+        if self.ground_margin < 0 or self.road_margin < 0:
+            raise ValueError(
+                "task.gate.ground_margin and task.gate.road_margin must be >= 0, got "
+                f"{self.ground_margin} and {self.road_margin}"
+            )
+        if not (self.spread_steps >= 0 and self.spread_threshold > 0):
+            raise ValueError(
+                "task.gate.spread_steps must be >= 0 and task.gate.spread_threshold > 0, got "
+                f"{self.spread_steps} and {self.spread_threshold}"
+            )
         if not (0 <= self.order_margin < 1 and self.order_rows >= 1):
             raise ValueError(
                 "task.gate.order_margin must be in [0, 1) and task.gate.order_rows >= 1, got "

@@ -11,7 +11,14 @@ import torch
 from helpers import load_recipe
 
 from dyna_geom.engine.config import ConfigError, apply_overrides
-from dyna_geom.losses import ground_plane_gate, infinity_gate, outlier_gate
+from dyna_geom.losses import (
+    ground_plane_bound,
+    ground_plane_gate,
+    infinity_gate,
+    outlier_gate,
+    road_gate,
+    spread_gate,
+)
 from dyna_geom.selfsup.builders import build_dataset
 from dyna_geom.selfsup.gate import INFINITE_DEPTH
 from dyna_geom.selfsup.schedule import schedule_at
@@ -161,3 +168,53 @@ def test_the_depth_only_and_infinity_routes_reach_the_objective(kind: str) -> No
         expected = infinity_gate(error, at_inf, counted)
     torch.testing.assert_close(extra["gate"], expected)
     assert "gate_recall" in out.terms
+
+
+def test_the_spread_grows_the_routes_gate_through_uniform_colour() -> None:
+    """``task.gate.spread_steps`` grows whichever route's gate by
+    :func:`~dyna_geom.losses.spread_gate` of the target frame; 0 leaves it as it is."""
+    gates = {}
+    for spread in (0, 6):
+        torch.manual_seed(0)
+        cfg = apply_overrides(
+            MONO.smoke(),
+            [*TRUEPOSE, "model.init_depth=8", "task.gate.kind=ground",
+             "task.gate.ground_margin=0.0", f"task.gate.spread_steps={spread}"],
+        )  # fmt: skip
+        batch = _batch(cfg)
+        _, extra = MONO.build_task(cfg).compute(batch)
+        gates[spread] = extra["gate"]
+    expected = spread_gate(gates[0], batch["image"][:, 0], 6, cfg.task.gate.spread_threshold)
+    torch.testing.assert_close(gates[6], expected)
+    assert (gates[6] < 0.5).sum() > (gates[0] < 0.5).sum() > 0
+    with pytest.raises(ValueError, match="task.gate.spread_steps must be >= 0"):
+        apply_overrides(MONO.smoke(), ["task.gate.spread_steps=-1"])
+
+
+def test_the_road_route_reaches_the_objective() -> None:
+    """``kind=road`` is :func:`~dyna_geom.losses.road_gate` of the rigid warps at the ground's
+    depth and at infinity; ``ground+road`` multiplies it by the ground-plane gate."""
+    gates = {}
+    for kind in ("road", "ground+road", "ground"):
+        torch.manual_seed(0)
+        cfg = apply_overrides(
+            MONO.smoke(), [*TRUEPOSE, "model.init_depth=8", f"task.gate.kind={kind}",
+                           "task.gate.road_margin=0.0"]
+        )  # fmt: skip
+        task = MONO.build_task(cfg)
+        batch = _batch(cfg)
+        _, extra = task.compute(batch)
+        gates[kind] = extra["gate"]
+    depth = extra["depth"].detach()
+    images_src = [batch["image"][:, 1], batch["image"][:, 2]]
+    poses = [batch["pose"][:, 0], batch["pose"][:, 1]]
+    args = (batch["image"][:, 0], images_src)
+    bound, below = ground_plane_bound(depth, batch["K"])
+    rigid = [None] * 2
+    e_road, _ = task.objective.reprojection_map(
+        *args, bound.expand_as(depth), poses, batch["K"], rigid
+    )
+    far = torch.full_like(depth, INFINITE_DEPTH)
+    e_inf, _ = task.objective.reprojection_map(*args, far, poses, batch["K"], rigid)
+    torch.testing.assert_close(gates["road"], road_gate(e_road, e_inf, below, 0.0))
+    torch.testing.assert_close(gates["ground+road"], gates["road"] * gates["ground"])
