@@ -42,6 +42,8 @@ COSINE = [
     "train.scheduler_interval=step",
 ]
 GROUND_PLANE = ["task.gate.kind=ground", "task.gate.start_step=500"]
+#: the structure levers' larger renders: 2.25x the pixels of the 64x224 test frames
+LARGER_RENDERS = ["data.train_height=96", "data.train_width=336"]
 
 #: name -> (recipe, overrides, description)
 RUNS: dict[str, tuple[str, list[str], str]] = {
@@ -102,6 +104,9 @@ RUNS: dict[str, tuple[str, list[str], str]] = {
            ("init8_smooth2", ["loss.smoothness=second_order"], "started at 8 m, second-order smoothness"),
            ("init8_smooth2_1e2", ["loss.smoothness=second_order", "loss.depth_smoothness=0.01"],
             "started at 8 m, second-order smoothness 0.01"),
+           ("init8_smooth1e4", ["loss.depth_smoothness=0.0001"], "started at 8 m, depth smoothness 1e-4"),
+           ("init8_hr96", [*LARGER_RENDERS, "train.max_steps=667", "task.optim.lr_drop_epoch=2"],
+            "started at 8 m, trained on 96x336 renders for 667 steps (the pixels of 1500 steps)"),
        )},
     **{f"mono_truepose_long{tag}_s{seed}": ("monodepth2", [f"train.seed={seed}", *TRUEPOSE, *LONG, *extra],
                                             f"baseline network, true poses, 4500 steps{what}, seed {seed}")

@@ -43,14 +43,15 @@ def build_dataset(data: DataConfig, split: Literal["train", "val", "test"]) -> D
     data.check_paths()
     frame_ids = data.test_frame_ids if split == "test" else data.frame_ids
     augment = data.augment and split == "train"
+    height, width = data.size(split)
     if data.dataset == "synthetic":
         length = {"train": data.train_length, "val": data.val_length, "test": data.test_length}[
             split
         ]
         return SyntheticScenes(
             split,
-            height=data.height,
-            width=data.width,
+            height=height,
+            width=width,
             frame_ids=frame_ids,
             seed=data.seed,
             length=length,
@@ -65,8 +66,8 @@ def build_dataset(data: DataConfig, split: Literal["train", "val", "test"]) -> D
         return KITTIRaw(
             root,
             split_spec,
-            height=data.height,
-            width=data.width,
+            height=height,
+            width=width,
             frame_ids=frame_ids,
             gt=data.gt if split == "test" else None,
             augment=augment,
@@ -78,8 +79,8 @@ def build_dataset(data: DataConfig, split: Literal["train", "val", "test"]) -> D
     return CityscapesSequences(
         root,
         split_spec,
-        height=data.height,
-        width=data.width,
+        height=height,
+        width=width,
         frame_ids=frame_ids,
         augment=augment,
     )

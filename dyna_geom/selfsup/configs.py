@@ -39,7 +39,10 @@ class DataConfig:
     Attributes:
         dataset: ``"synthetic"`` (built in, the default), ``"kitti"`` or ``"cityscapes"``.
         root: dataset folder (KITTI raw / Cityscapes); unused for the synthetic scenes.
-        height, width: network input size, multiples of 32.
+        height, width: network input size, multiples of 32 (validation, test, prediction).
+        train_height, train_width: the training clips' size, multiples of 32 (``None``: the
+            network input size). Larger renders of the same scenes give more pixels per step;
+            the fully convolutional networks then still run at ``height x width``.
         frame_ids: training frames, target first (paper: ``(0, -1, 1)``).
         test_frame_ids: frames at test time (paper: ``(0, -1)``; ``(0, -1, 1)`` optional).
         train_split, val_split, test_split: split files (KITTI: ``folder frame side`` lines;
@@ -65,6 +68,8 @@ class DataConfig:
     root: str | None = None
     height: int = 192
     width: int = 640
+    train_height: int | None = None
+    train_width: int | None = None
     frame_ids: tuple[int, ...] = (0, -1, 1)
     test_frame_ids: tuple[int, ...] = (0, -1)
     train_split: str | None = None
@@ -84,6 +89,10 @@ class DataConfig:
                 f"data.height and data.width must be positive multiples of 32, got "
                 f"{self.height}x{self.width}"
             )
+        for name in ("train_height", "train_width"):
+            value = getattr(self, name)
+            if value is not None and (value <= 0 or value % 32):
+                raise ValueError(f"data.{name} must be a positive multiple of 32, got {value}")
         for name in ("frame_ids", "test_frame_ids"):
             ids = tuple(getattr(self, name))
             if not ids or ids[0] != 0 or len(set(ids)) != len(ids):
@@ -92,6 +101,12 @@ class DataConfig:
             raise ValueError(
                 f"data.frame_ids needs at least one source frame, got {self.frame_ids}"
             )
+
+    def size(self, split: str) -> tuple[int, int]:
+        """``(height, width)`` of ``split``'s items: the training size for ``"train"``."""
+        if split == "train":
+            return (self.train_height or self.height, self.train_width or self.width)
+        return (self.height, self.width)
 
     def check_paths(self) -> None:
         """Raise (one line) unless the dataset's files can be found: run before any work."""
