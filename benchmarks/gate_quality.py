@@ -10,7 +10,7 @@ of rows below the principal point, their count and the quartiles of depth / boun
 road; the ground-plane gate holds back those above ``1 + ground_margin``).
 
     python benchmarks/gate_quality.py --checkpoint runs/study/mono_truepose_long_s0 \\
-        [--recipe monodepth2] [--kinds outliers,order,outliers+order] [--items 32] [--hole-rows]
+        [--recipe monodepth2] [--kinds outliers,order,outliers+order] [--items 16] [--hole-rows]
 """
 
 from __future__ import annotations
@@ -39,9 +39,12 @@ KEYS = ("image", "K", "depth", "pose", "dynamic_mask")
 
 def validation_batches(cfg: Any, items: int, batch_size: int = 8) -> list[dict[str, torch.Tensor]]:
     """The first ``items`` validation clips of ``cfg.data``, with their truth (:data:`KEYS`),
-    in batches of ``batch_size``."""
+    in batches of ``batch_size``; more clips than the split holds is an error."""
     ds = build_dataset(cfg.data, "val")
-    n = min(items, len(ds))
+    n = len(ds)  # type: ignore[arg-type]
+    if not 1 <= items <= n:
+        raise ValueError(f"--items must be in 1..{n} (the validation clips), got {items}")
+    n = items
     out = []
     for start in range(0, n, batch_size):
         its = [ds[i] for i in range(start, min(start + batch_size, n))]
@@ -131,7 +134,7 @@ def main() -> None:
     p.add_argument("--checkpoint", required=True, help="a run folder or a checkpoint file")
     p.add_argument("--recipe", default="monodepth2", choices=["monodepth2", "dyna_depthformer"])
     p.add_argument("--kinds", default="outliers,order,outliers+order")
-    p.add_argument("--items", type=int, default=32, help="validation frames")
+    p.add_argument("--items", type=int, default=16, help="validation clips (the cpu preset's 16)")
     p.add_argument("--set", nargs="*", default=[], help="gate settings: task.gate.KEY=VALUE")
     p.add_argument(
         "--hole-rows", action="store_true", help="where the holes lie against the ground"

@@ -18,7 +18,7 @@ error: there, a better depth is seen by the loss. Where all three are level (fla
 photometric error carries no signal about the depth, counted or not.
 
     python benchmarks/what_counts.py --checkpoint runs/study/mono_truepose_init8_s0 \\
-        [--recipe monodepth2] [--items 32] [--flat 0.02]
+        [--recipe monodepth2] [--items 16] [--flat 0.02]
 """
 
 from __future__ import annotations
@@ -129,7 +129,7 @@ def main() -> None:
     )
     p.add_argument("--checkpoint", required=True, help="a run folder or a checkpoint file")
     p.add_argument("--recipe", default="monodepth2", choices=["monodepth2", "dyna_depthformer"])
-    p.add_argument("--items", type=int, default=32, help="validation frames")
+    p.add_argument("--items", type=int, default=16, help="validation clips (the cpu preset's 16)")
     p.add_argument(
         "--flat", type=float, default=0.02, help="Sobel magnitude below which a pixel is flat"
     )
