@@ -4,7 +4,9 @@ For a checkpoint of either recipe, every gate route (``task.gate.kind``) is comp
 model's own depth for the validation split and compared with the true ``dynamic_mask``: the
 share of pixels gated, recall (moving pixels gated) and precision (gated pixels that move), and
 the recall on the moving pixels that have already become holes (predicted, after per-image
-median scaling, more than twice as far as they are). ``--hole-rows`` also prints where the
+median scaling, more than twice as far as they are). ``--by-kind`` also prints, per kind of
+moving object of the synthetic scenes (oncoming, crossing, co-moving), its pixels and the share
+of them that are holes. ``--hole-rows`` also prints where the
 holes lie against the ground plane (:func:`~dyna_geom.losses.ground_plane_bound`): per band
 of rows below the principal point, their count and the quartiles of depth / bound (1: on the
 road; the ground-plane gate holds back those above ``1 + ground_margin``).
@@ -30,11 +32,12 @@ sys.path.insert(0, str(ROOT / "tests"))  # helpers.load_recipe: the recipes are 
 
 from helpers import load_recipe  # noqa: E402
 
+from dyna_geom.data.synthetic import KIND_NAMES, SyntheticScenes  # noqa: E402
 from dyna_geom.losses import ground_plane_bound  # noqa: E402
 from dyna_geom.selfsup.builders import build_dataset  # noqa: E402
 from dyna_geom.selfsup.loader import load_task  # noqa: E402
 
-KEYS = ("image", "K", "depth", "pose", "dynamic_mask")
+KEYS = ("image", "K", "depth", "pose", "dynamic_mask", "instance")
 
 
 def validation_batches(cfg: Any, items: int, batch_size: int = 8) -> list[dict[str, torch.Tensor]]:
@@ -127,6 +130,32 @@ def holes_against_the_ground(recipe: str, checkpoint: str, items: int) -> list[d
     return out
 
 
+def holes_by_kind(recipe: str, checkpoint: str, items: int) -> dict[str, dict[str, float]]:
+    """Per kind of moving object (:data:`~dyna_geom.data.synthetic.KIND_NAMES`): its pixels on
+    the first ``items`` validation clips and the share of them that are holes."""
+    task, cfg = load_task(load_recipe(recipe).SPEC, checkpoint)
+    ds = build_dataset(cfg.data, "val")
+    if not isinstance(ds, SyntheticScenes):
+        raise ValueError(
+            f"--by-kind needs the synthetic scenes, got data.dataset={cfg.data.dataset!r}"
+        )
+    counts: dict[str, list[int]] = {}
+    first = 0
+    with torch.no_grad():
+        for batch in validation_batches(cfg, items):
+            _, extra = task.compute(batch)
+            moving = batch["dynamic_mask"] > 0.5
+            holes = _holes(extra["depth"], batch["depth"], moving)
+            for b in range(moving.shape[0]):
+                for box, kind in enumerate(ds.scene(first + b).kind):
+                    pixels = (batch["instance"][b] == box + 1) & moving[b]
+                    c = counts.setdefault(KIND_NAMES[int(kind)], [0, 0])
+                    c[0] += int(pixels.sum())
+                    c[1] += int((pixels & holes[b]).sum())
+            first += moving.shape[0]
+    return {k: {"pixels": n, "hole_share": h / n} for k, (n, h) in sorted(counts.items()) if n > 0}
+
+
 def main() -> None:
     p = argparse.ArgumentParser(
         description=__doc__, formatter_class=argparse.RawDescriptionHelpFormatter
@@ -136,6 +165,7 @@ def main() -> None:
     p.add_argument("--kinds", default="outliers,order,outliers+order")
     p.add_argument("--items", type=int, default=16, help="validation clips (the cpu preset's 16)")
     p.add_argument("--set", nargs="*", default=[], help="gate settings: task.gate.KEY=VALUE")
+    p.add_argument("--by-kind", action="store_true", help="the holes per kind of moving object")
     p.add_argument(
         "--hole-rows", action="store_true", help="where the holes lie against the ground"
     )
@@ -154,6 +184,11 @@ def main() -> None:
                 else f"{lo} .. {hi - 1}"
             )
             print(f"| {where} | {band['holes']} | {q} |")
+    if a.by_kind:
+        print("| moving objects | pixels | holes / pixels |")
+        print("|---|---|---|")
+        for kind, r in holes_by_kind(a.recipe, a.checkpoint, a.items).items():
+            print(f"| {kind} | {r['pixels']} | {r['hole_share']:.3f} |")
     rows = gate_quality(a.recipe, a.checkpoint, a.kinds.split(","), a.items, a.set)
     print("| route | step | gated | moving | recall | precision | holes / moving | hole recall |")
     print("|---|---|---|---|---|---|---|---|")

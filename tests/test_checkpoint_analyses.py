@@ -97,3 +97,16 @@ def test_more_clips_than_the_validation_split_holds_is_an_error(run: Path) -> No
     )
     loose = GATES.gate_quality("monodepth2", str(run), ["ground"], items=2)
     assert rows["ground"]["gated"] >= loose["ground"]["gated"]  # a tighter bound gates more
+
+
+@pytest.mark.timeout(180)
+def test_the_holes_by_kind_partition_the_moving_pixels(run: Path) -> None:
+    """Every moving pixel belongs to one kind of moving object, and the kinds' holes add up to
+    the holes ``gate_quality`` counts."""
+    kinds = GATES.holes_by_kind("monodepth2", str(run), items=2)
+    row = GATES.gate_quality("monodepth2", str(run), ["ground"], items=2)["ground"]
+    pixels = 2 * 64 * 96
+    assert kinds and set(kinds) <= {"oncoming", "crossing", "comoving"}
+    assert sum(k["pixels"] for k in kinds.values()) == round(row["moving"] * pixels)
+    holes = sum(k["hole_share"] * k["pixels"] for k in kinds.values())
+    assert holes == pytest.approx(row["hole_share_of_moving"] * row["moving"] * pixels, abs=1e-6)
