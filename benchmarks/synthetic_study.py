@@ -105,6 +105,7 @@ RUNS: dict[str, tuple[str, list[str], str]] = {
            ("init8_smooth2_1e2", ["loss.smoothness=second_order", "loss.depth_smoothness=0.01"],
             "started at 8 m, second-order smoothness 0.01"),
            ("init8_smooth1e4", ["loss.depth_smoothness=0.0001"], "started at 8 m, depth smoothness 1e-4"),
+           ("init8_decnorm", ["model.decoder_norm=true"], "started at 8 m, GroupNorm in the depth decoder"),
            ("init8_hr96", [*LARGER_RENDERS, "train.max_steps=667", "task.optim.lr_drop_epoch=2"],
             "started at 8 m, trained on 96x336 renders for 667 steps (the pixels of 1500 steps)"),
        )},

@@ -90,7 +90,9 @@ def test_the_holes_by_rows_count_every_hole_once(run: Path) -> None:
 
 @pytest.mark.timeout(180)
 def test_more_clips_than_the_validation_split_holds_is_an_error(run: Path) -> None:
-    with pytest.raises(ValueError, match=r"--items must be in 1..2 \(the validation clips\), got 3"):
+    with pytest.raises(
+        ValueError, match=r"--items must be in 1..2 \(the validation clips\), got 3"
+    ):
         GATES.gate_quality("monodepth2", str(run), ["ground"], items=3)
     rows = GATES.gate_quality(
         "monodepth2", str(run), ["ground"], items=2, overrides=["task.gate.ground_margin=0.0"]

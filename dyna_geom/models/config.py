@@ -30,6 +30,8 @@ class DepthModelConfig:
         pose_init_translation: initial pose-head translation, a forward-motion prior for
             training from scratch (Monodepth2: zero).
         decoder_channels: HR-Depth decoder channels per level (HR-Depth: 16 .. 256).
+        decoder_norm: GroupNorm in the depth decoder's 3x3 blocks (beyond HR-Depth, which has
+            none; :class:`~dyna_geom.nn.HRDepthDecoder` ``norm``).
         checkpoint_encoder: gradient-checkpoint the depth encoder's residual blocks
             (:class:`~dyna_geom.nn.ResNetEncoder` ``checkpoint_blocks``), and
         checkpoint_refinement: MotionNet's refinement passes (``MotionNet``'s
@@ -67,6 +69,7 @@ class DepthModelConfig:
     pose_scale: float = 0.01
     pose_init_translation: tuple[float, float, float] = (0.0, 0.0, 0.0)
     decoder_channels: tuple[int, int, int, int, int] = (16, 32, 64, 128, 256)
+    decoder_norm: bool = False
     checkpoint_encoder: bool = False
     checkpoint_refinement: bool = False
     motion_scale: float = 0.01

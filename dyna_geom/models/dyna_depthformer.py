@@ -140,7 +140,10 @@ class DynaDepthNet(nn.Module):
                 m.attention_dim, m.num_heads, m.num_points, ffn_dim=ffn
             )
         self.decoder = HRDepthDecoder(
-            channels, num_ch_dec=m.decoder_channels, init_disp=m.init_disp(min_depth, max_depth)
+            channels,
+            num_ch_dec=m.decoder_channels,
+            init_disp=m.init_disp(min_depth, max_depth),
+            norm=m.decoder_norm,
         )
 
     def forward(

@@ -51,6 +51,7 @@ class SingleFrameDepthNet(nn.Module):
             self.encoder.num_channels,
             num_ch_dec=m.decoder_channels,
             init_disp=m.init_disp(min_depth, max_depth),
+            norm=m.decoder_norm,
         )
 
     def forward(

@@ -8,6 +8,7 @@ points of the temporal cross-attention (paper, section III-B).
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -91,11 +92,26 @@ def _init_sigmoid_bias(head: nn.Module, target: float | None, name: str) -> None
     nn.init.constant_(conv.bias, float(torch.logit(torch.tensor(target, dtype=torch.float64))))
 
 
-class ConvBlock(nn.Sequential):
-    """Reflection-padded 3x3 convolution followed by ELU (monodepth2's ``ConvBlock``)."""
+def group_norm(channels: int) -> nn.GroupNorm:
+    """GroupNorm over ``channels`` in groups of up to 8 channels' worth: ``gcd(8, channels)``
+    groups (8 for the decoder's widths of 16 and more)."""
+    return nn.GroupNorm(math.gcd(8, channels), channels)
 
-    def __init__(self, cin: int, cout: int) -> None:
-        super().__init__(ReflectionPad1(), nn.Conv2d(cin, cout, 3), nn.ELU(inplace=True))
+
+class ConvBlock(nn.Sequential):
+    """Reflection-padded 3x3 convolution followed by ELU (monodepth2's ``ConvBlock``); with
+    ``norm``, a :func:`group_norm` between them (and the convolution without a bias)."""
+
+    def __init__(self, cin: int, cout: int, norm: bool = False) -> None:
+        if norm:
+            super().__init__(
+                ReflectionPad1(),
+                nn.Conv2d(cin, cout, 3, bias=False),
+                group_norm(cout),
+                nn.ELU(inplace=True),
+            )
+        else:
+            super().__init__(ReflectionPad1(), nn.Conv2d(cin, cout, 3), nn.ELU(inplace=True))
 
 
 class _Conv3x3(nn.Sequential):
@@ -133,12 +149,12 @@ class FSEBlock(nn.Module):
 class _NestNode(nn.Module):
     """A plain nested node: upsampled high + skips -> (1x1 reduce) -> ConvBlock."""
 
-    def __init__(self, in_channels: int, out_channels: int, reduce: bool) -> None:
+    def __init__(self, in_channels: int, out_channels: int, reduce: bool, norm: bool) -> None:
         super().__init__()
         self.downsample = (
             nn.Conv2d(in_channels, 2 * out_channels, 1, bias=False) if reduce else None
         )
-        self.conv = ConvBlock(2 * out_channels if reduce else in_channels, out_channels)
+        self.conv = ConvBlock(2 * out_channels if reduce else in_channels, out_channels, norm)
 
     def forward(self, high: torch.Tensor, low: list[torch.Tensor]) -> torch.Tensor:
         x = torch.cat([_upsample_to(high, low[0]), *low], 1)
@@ -165,6 +181,8 @@ class HRDepthDecoder(nn.Module):
         init_disp: the sigmoid output the untrained decoder starts around (the bias of the
             disparity convolutions is ``logit(init_disp)``; ``None``: PyTorch's default bias,
             i.e. about 0.5). :func:`depth_to_sigmoid` turns a starting depth into it.
+        norm: a :func:`group_norm` in every 3x3 block (beyond HR-Depth, which has none; the
+            fSE blocks and the disparity heads stay as they are).
 
     Shape:
         - features: list of 5 maps ``(B, num_ch_enc[k], H / 2^(k+1), W / 2^(k+1))``
@@ -196,6 +214,7 @@ class HRDepthDecoder(nn.Module):
         num_output_channels: int = 1,
         num_ch_dec: Sequence[int] = (16, 32, 64, 128, 256),
         init_disp: float | None = None,
+        norm: bool = False,
     ) -> None:
         super().__init__()
         if len(num_ch_enc) != 5 or len(num_ch_dec) != 5:
@@ -208,6 +227,7 @@ class HRDepthDecoder(nn.Module):
         self.num_ch_enc = [int(c) for c in num_ch_enc]
         self.num_ch_dec = [int(c) for c in num_ch_dec]
         self.scales = tuple(sorted(scales))
+        self.norm = norm
         enc, dec = self.num_ch_enc, self.num_ch_dec
 
         def channels(i: int, j: int) -> int:
@@ -218,14 +238,14 @@ class HRDepthDecoder(nn.Module):
         for node in self.ORDER:
             i, j = int(node[0]), int(node[1])
             hi, hj = i + 1, j - 1
-            self.up_convs[f"{hi}{hj}"] = ConvBlock(channels(hi, hj), dec[hi])
+            self.up_convs[f"{hi}{hj}"] = ConvBlock(channels(hi, hj), dec[hi], norm)
             low = enc[i] + dec[i + 1] * (j - 1)
             if node in self.ATTENTION_NODES:
                 self.nodes[node] = FSEBlock(dec[hi], low, dec[i + 1])
             else:
-                self.nodes[node] = _NestNode(dec[hi] + low, dec[i + 1], reduce=j > 1)
-        self.final_up = ConvBlock(dec[1], dec[0])
-        self.final = ConvBlock(dec[0], dec[0])
+                self.nodes[node] = _NestNode(dec[hi] + low, dec[i + 1], j > 1, norm)
+        self.final_up = ConvBlock(dec[1], dec[0], norm)
+        self.final = ConvBlock(dec[0], dec[0], norm)
         self.disp_convs = nn.ModuleDict(
             {str(s): _Conv3x3(dec[s], num_output_channels) for s in self.scales}
         )
@@ -233,7 +253,7 @@ class HRDepthDecoder(nn.Module):
             _init_sigmoid_bias(head, init_disp, "init_disp")
 
     def extra_repr(self) -> str:
-        return f"num_ch_enc={self.num_ch_enc}, scales={self.scales}"
+        return f"num_ch_enc={self.num_ch_enc}, scales={self.scales}, norm={self.norm}"
 
     def forward(self, features: Sequence[torch.Tensor]) -> dict[int, torch.Tensor]:
         if len(features) != 5:

@@ -132,3 +132,47 @@ def test_init_disp_and_init_depth_set_the_starting_depth():
         HRDepthDecoder(R18, init_disp=1.5)
     with pytest.raises(ValueError, match="depth must lie"):
         CoarseDepthHead(32, min_depth=0.1, max_depth=100.0, init_depth=200.0)
+
+
+def test_norm_puts_a_group_norm_in_every_3x3_block_and_keeps_the_plain_layout() -> None:
+    """``norm=True``: each 3x3 ConvBlock is conv (no bias) -> GroupNorm -> ELU, with the same
+    outputs' shapes and range; ``norm=False`` keeps the plain layout (and so its checkpoints),
+    a normalised block is invariant to its input's scale, and the parameter count grows by
+    the norms' affine parameters only (less the removed biases)."""
+    from dyna_geom.nn.decoders import ConvBlock, group_norm
+
+    plain, normed = HRDepthDecoder(R18), HRDepthDecoder(R18, norm=True)
+    blocks = [m for m in normed.modules() if isinstance(m, ConvBlock)]
+    assert blocks and all(
+        isinstance(b[2], torch.nn.GroupNorm) and b[1].bias is None for b in blocks
+    )
+    assert not any(isinstance(m, torch.nn.GroupNorm) for m in plain.modules())
+    assert [k for k in plain.state_dict() if k.startswith("final.")] == [
+        "final.1.weight",
+        "final.1.bias",
+    ]
+    extra = sum(2 * b[1].out_channels - b[1].out_channels for b in blocks)  # +affine, -bias
+    assert (
+        sum(p.numel() for p in normed.parameters())
+        == sum(p.numel() for p in plain.parameters()) + extra
+    )
+    out = normed(_features(R18))
+    for s, d in out.items():
+        assert d.shape == (2, 1, 64 // 2**s, 96 // 2**s) and (d > 0).all() and (d < 1).all()
+    block, x = ConvBlock(8, 16, norm=True).eval(), torch.rand(2, 8, 6, 7)
+    torch.testing.assert_close(block(3.0 * x), block(x), atol=2e-3, rtol=0)  # up to its eps
+    assert group_norm(16).num_groups == 8 and group_norm(12).num_groups == 4
+    assert "norm=True" in repr(normed)
+
+
+def test_decoder_norm_reaches_both_depth_networks() -> None:
+    from dyna_geom.models import (
+        DepthModelConfig,
+        DynaDepthNet,
+        DynaDepthNetConfig,
+        SingleFrameDepthNet,
+    )
+
+    small = {"encoder_width": 8, "decoder_channels": (4, 4, 8, 8, 16), "decoder_norm": True}
+    assert SingleFrameDepthNet(DepthModelConfig(**small)).decoder.norm
+    assert DynaDepthNet(DynaDepthNetConfig(**small), 0.1, 100.0).decoder.norm
