@@ -42,8 +42,9 @@ COSINE = [
     "train.scheduler_interval=step",
 ]
 GROUND_PLANE = ["task.gate.kind=ground", "task.gate.start_step=500"]
-#: the structure levers' larger renders: 2.25x the pixels of the 64x224 test frames
-LARGER_RENDERS = ["data.train_height=96", "data.train_width=336"]
+#: the structure levers' larger renders: 4x the pixels of the 64x224 test frames, the same
+#: aspect ratio (96x336 has it too, but 336 is no multiple of the encoder's stride of 32)
+LARGER_RENDERS = ["data.train_height=128", "data.train_width=448"]
 
 #: name -> (recipe, overrides, description)
 RUNS: dict[str, tuple[str, list[str], str]] = {
@@ -106,8 +107,8 @@ RUNS: dict[str, tuple[str, list[str], str]] = {
             "started at 8 m, second-order smoothness 0.01"),
            ("init8_smooth1e4", ["loss.depth_smoothness=0.0001"], "started at 8 m, depth smoothness 1e-4"),
            ("init8_decnorm", ["model.decoder_norm=true"], "started at 8 m, GroupNorm in the depth decoder"),
-           ("init8_hr96", [*LARGER_RENDERS, "train.max_steps=667", "task.optim.lr_drop_epoch=2"],
-            "started at 8 m, trained on 96x336 renders for 667 steps (the pixels of 1500 steps)"),
+           ("init8_hr128", [*LARGER_RENDERS, "train.max_steps=375", "task.optim.lr_drop_epoch=1"],
+            "started at 8 m, trained on 128x448 renders for 375 steps (the pixels of 1500 steps)"),
        )},
     **{f"mono_truepose_long{tag}_s{seed}": ("monodepth2", [f"train.seed={seed}", *TRUEPOSE, *LONG, *extra],
                                             f"baseline network, true poses, 4500 steps{what}, seed {seed}")
