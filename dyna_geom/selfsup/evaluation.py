@@ -13,6 +13,7 @@ from dataclasses import replace
 from typing import TYPE_CHECKING, Any, Literal
 
 import torch
+import torch.nn.functional as F
 from torch.utils.data import DataLoader, Dataset, default_collate
 
 from dyna_geom.metrics import DepthEvaluator, PoseEvaluator
@@ -191,7 +192,9 @@ class RowPrior:
 
     The reference point "knows the layout of a street, not the image": a trained model must do
     clearly better. Fitted on ground truth of the training split (valid pixels only); rows
-    without any valid pixel get the overall median.
+    without any valid pixel get the overall median. A batch of another height (training on
+    larger renders of the same camera, ``data.train_height``) gets the row profile resampled
+    to its rows (linear, at the rows' centres).
     """
 
     def __init__(self) -> None:
@@ -216,11 +219,10 @@ class RowPrior:
         if self.row_depth is None:
             raise RuntimeError("RowPrior must be fitted before use")
         B, _, H, W = batch["depth"].shape
-        if H != self.row_depth.numel():
-            raise ValueError(
-                f"RowPrior was fitted on {self.row_depth.numel()} rows, got height {H}"
-            )
-        return self.row_depth.to(batch["depth"].device).view(1, 1, H, 1).expand(B, 1, H, W).clone()
+        rows = self.row_depth.to(batch["depth"].device).view(1, 1, -1)
+        if rows.shape[-1] != H:
+            rows = F.interpolate(rows, size=H, mode="linear", align_corners=False)
+        return rows.view(1, 1, H, 1).expand(B, 1, H, W).clone()
 
 
 _COLUMNS = (("abs_rel", "AbsRel"), ("sq_rel", "SqRel"), ("rmse", "RMSE"), ("rmse_log", "RMSE_log"),

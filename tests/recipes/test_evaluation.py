@@ -131,3 +131,17 @@ def test_pose_evaluation_none_without_the_pose_network() -> None:
     assert evaluate_pose(task, _items(), EvalConfig()) is None  # type: ignore[arg-type]
     assert evaluate_pose(_Refining(), None, EvalConfig()) is None  # type: ignore[arg-type]
     assert not task.seen
+
+
+def test_the_row_prior_is_each_rows_median_and_resamples_to_another_height() -> None:
+    """Fitted at 128 rows on a depth that is linear in the row, it predicts each row's depth;
+    asked at 64 rows (a model trained on larger renders, tested at the network size), the
+    profile is resampled at the rows' centres, exactly for a linear one."""
+    rows = torch.arange(128, dtype=torch.float32)
+    items = [{"depth": (5.0 + 0.25 * rows).view(1, 128, 1).expand(1, 128, 6).clone()}] * 3
+    prior = RowPrior().fit(items)  # type: ignore[arg-type]
+    full = prior({"depth": torch.zeros(2, 1, 128, 6)})
+    torch.testing.assert_close(full[0, 0, :, 0], 5.0 + 0.25 * rows)
+    half = prior({"depth": torch.zeros(1, 1, 64, 4)})[0, 0, :, 0]
+    centres = 2.0 * torch.arange(64, dtype=torch.float32) + 0.5  # row i of 64 covers 2i, 2i+1
+    torch.testing.assert_close(half, 5.0 + 0.25 * centres)

@@ -5,6 +5,8 @@ from __future__ import annotations
 
 from pathlib import Path
 
+import json
+
 import pytest
 import torch
 from helpers import load_recipe
@@ -46,3 +48,14 @@ def test_both_recipes_train_larger_and_validate_at_the_network_size(
     depth = task(val_set[0]["image"][None, 0], [val_set[0]["image"][None, 1]],
                  val_set[0]["K"][None])  # fmt: skip
     assert depth.shape == (1, 1, 64, 96) and torch.isfinite(depth).all()
+
+
+def test_the_train_command_on_larger_renders_evaluates_at_the_network_size(tmp_path: Path) -> None:
+    """The CLI's whole path: train on 96x160, then the test split and the row prior (fitted on
+    the larger training renders) at 64x96."""
+    mod = load_recipe("monodepth2")
+    run = tmp_path / "run"
+    argv = ["train", "--preset", "smoke", "--run-dir", str(run), *LARGER, "train.max_steps=1"]
+    assert mod.main(mod.SPEC, argv) == 0
+    res = json.loads((run / "results.json").read_text())
+    assert res["trained"]["num_images"] == res["row_prior"]["num_images"] > 0
