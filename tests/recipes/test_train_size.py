@@ -3,9 +3,8 @@ while validation, test and prediction run at the network size ``data.height x da
 
 from __future__ import annotations
 
-from pathlib import Path
-
 import json
+from pathlib import Path
 
 import pytest
 import torch
