@@ -429,7 +429,8 @@ def spread_gate(
     Args:
         gate: ``(B, 1, H, W)`` gate in [0, 1] (gated: ``< 0.5``).
         image: ``(B, C, H, W)`` the target frame (colours in [0, 1]).
-        steps: how many pixels the held-back set may grow (>= 0; 0 returns the gate).
+        steps: how many pixels the held-back set may grow (>= 0; 0: the gate itself, as 0s
+            and 1s).
         threshold: the largest colour step (> 0) the growth crosses.
 
     Returns:
