@@ -103,15 +103,10 @@ class ConvBlock(nn.Sequential):
     ``norm``, a :func:`group_norm` between them (and the convolution without a bias)."""
 
     def __init__(self, cin: int, cout: int, norm: bool = False) -> None:
-        if norm:
-            super().__init__(
-                ReflectionPad1(),
-                nn.Conv2d(cin, cout, 3, bias=False),
-                group_norm(cout),
-                nn.ELU(inplace=True),
-            )
-        else:
-            super().__init__(ReflectionPad1(), nn.Conv2d(cin, cout, 3), nn.ELU(inplace=True))
+        conv = nn.Conv2d(cin, cout, 3, bias=not norm)
+        super().__init__(
+            ReflectionPad1(), conv, *([group_norm(cout)] if norm else []), nn.ELU(inplace=True)
+        )
 
 
 class _Conv3x3(nn.Sequential):
