@@ -44,13 +44,12 @@ def validation_batches(cfg: Any, items: int, batch_size: int = 8) -> list[dict[s
     """The first ``items`` validation clips of ``cfg.data``, with their truth (:data:`KEYS`),
     in batches of ``batch_size``; more clips than the split holds is an error."""
     ds = build_dataset(cfg.data, "val")
-    n = len(ds)  # type: ignore[arg-type]
-    if not 1 <= items <= n:
-        raise ValueError(f"--items must be in 1..{n} (the validation clips), got {items}")
-    n = items
+    available = len(ds)  # type: ignore[arg-type]
+    if not 1 <= items <= available:
+        raise ValueError(f"--items must be in 1..{available} (the validation clips), got {items}")
     out = []
-    for start in range(0, n, batch_size):
-        its = [ds[i] for i in range(start, min(start + batch_size, n))]
+    for start in range(0, items, batch_size):
+        its = [ds[i] for i in range(start, min(start + batch_size, items))]
         out.append({k: torch.stack([it[k] for it in its]) for k in KEYS})
     return out
 
@@ -104,6 +103,20 @@ def gate_quality(
     return rows
 
 
+def predicted_holes(
+    recipe: str, checkpoint: str, items: int
+) -> tuple[Any, list[tuple[dict[str, torch.Tensor], torch.Tensor, torch.Tensor]]]:
+    """The checkpoint's config and, per batch of the first ``items`` validation clips,
+    ``(batch, the model's depth, its holes)`` (:func:`_holes`)."""
+    task, cfg = load_task(load_recipe(recipe).SPEC, checkpoint)
+    out = []
+    with torch.no_grad():
+        for batch in validation_batches(cfg, items):
+            depth = task.compute(batch)[1]["depth"]
+            out.append((batch, depth, _holes(depth, batch["depth"], batch["dynamic_mask"] > 0.5)))
+    return cfg, out
+
+
 #: the bands of rows below the principal point that ``--hole-rows`` reports
 BANDS = ((-math.inf, 0), (0, 6), (6, 12), (12, 20), (20, math.inf))
 
@@ -111,16 +124,11 @@ BANDS = ((-math.inf, 0), (0, 6), (6, 12), (12, 20), (20, math.inf))
 def holes_against_the_ground(recipe: str, checkpoint: str, items: int) -> list[dict[str, Any]]:
     """Per band of :data:`BANDS`: the holes there and the quartiles of their depth over the
     ground plane's (:func:`~dyna_geom.losses.ground_plane_bound` of the model's depth)."""
-    task, cfg = load_task(load_recipe(recipe).SPEC, checkpoint)
     ratios, rows = [], []
-    with torch.no_grad():
-        for batch in validation_batches(cfg, items):
-            _, extra = task.compute(batch)
-            depth = extra["depth"]
-            bound, below = ground_plane_bound(depth, batch["K"])
-            holes = _holes(depth, batch["depth"], batch["dynamic_mask"] > 0.5)
-            ratios.append((depth / bound)[holes])
-            rows.append(below.expand_as(depth)[holes])
+    for batch, depth, holes in predicted_holes(recipe, checkpoint, items)[1]:
+        bound, below = ground_plane_bound(depth, batch["K"])
+        ratios.append((depth / bound)[holes])
+        rows.append(below.expand_as(depth)[holes])
     ratio, row = torch.cat(ratios), torch.cat(rows)
     out = []
     for lo, hi in BANDS:
@@ -133,26 +141,23 @@ def holes_against_the_ground(recipe: str, checkpoint: str, items: int) -> list[d
 def holes_by_kind(recipe: str, checkpoint: str, items: int) -> dict[str, dict[str, float]]:
     """Per kind of moving object (:data:`~dyna_geom.data.synthetic.KIND_NAMES`): its pixels on
     the first ``items`` validation clips and the share of them that are holes."""
-    task, cfg = load_task(load_recipe(recipe).SPEC, checkpoint)
-    ds = build_dataset(cfg.data, "val")
+    cfg, predicted = predicted_holes(recipe, checkpoint, items)
+    ds = build_dataset(cfg.data, "val")  # the scenes' object kinds (nothing is rendered)
     if not isinstance(ds, SyntheticScenes):
         raise ValueError(
             f"--by-kind needs the synthetic scenes, got data.dataset={cfg.data.dataset!r}"
         )
     counts: dict[str, list[int]] = {}
     first = 0
-    with torch.no_grad():
-        for batch in validation_batches(cfg, items):
-            _, extra = task.compute(batch)
-            moving = batch["dynamic_mask"] > 0.5
-            holes = _holes(extra["depth"], batch["depth"], moving)
-            for b in range(moving.shape[0]):
-                for box, kind in enumerate(ds.scene(first + b).kind):
-                    pixels = (batch["instance"][b] == box + 1) & moving[b]
-                    c = counts.setdefault(KIND_NAMES[int(kind)], [0, 0])
-                    c[0] += int(pixels.sum())
-                    c[1] += int((pixels & holes[b]).sum())
-            first += moving.shape[0]
+    for batch, _, holes in predicted:
+        moving = batch["dynamic_mask"] > 0.5
+        for b in range(moving.shape[0]):
+            for box, kind in enumerate(ds.scene(first + b).kind):
+                pixels = (batch["instance"][b] == box + 1) & moving[b]
+                c = counts.setdefault(KIND_NAMES[int(kind)], [0, 0])
+                c[0] += int(pixels.sum())
+                c[1] += int((pixels & holes[b]).sum())
+        first += moving.shape[0]
     return {k: {"pixels": n, "hole_share": h / n} for k, (n, h) in sorted(counts.items()) if n > 0}
 
 
