@@ -110,6 +110,8 @@ RUNS: dict[str, tuple[str, list[str], str]] = {
             "started at 8 m, second-order smoothness 0.01"),
            ("init8_smooth1e4", ["loss.depth_smoothness=0.0001"], "started at 8 m, depth smoothness 1e-4"),
            ("init8_decnorm", ["model.decoder_norm=true"], "started at 8 m, GroupNorm in the depth decoder"),
+           ("init8_featmetric", ["loss.feature_metric=1"], "started at 8 m, feature-metric loss (weight 1)"),
+           ("init8_featmetric5", ["loss.feature_metric=5"], "started at 8 m, feature-metric loss (weight 5)"),
            ("init8_hr128", [*LARGER_RENDERS, "train.max_steps=375", "task.optim.lr_drop_epoch=1"],
             "started at 8 m, trained on 128x448 renders for 375 steps (the pixels of 1500 steps)"),
        )},

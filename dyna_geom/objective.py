@@ -35,6 +35,7 @@ from dyna_geom._checks import check_bchw
 from dyna_geom.geometry import scale_intrinsics
 from dyna_geom.losses import (
     edge_aware_smoothness,
+    feature_error,
     gate_depth,
     ground_contact_loss,
     group_sparsity,
@@ -50,6 +51,7 @@ __all__ = [
     "LossWeights",
     "ObjectiveOutput",
     "reprojection_map",
+    "feature_metric_term",
     "self_supervised_objective",
     "SelfSupervisedObjective",
 ]
@@ -60,15 +62,17 @@ SMOOTHNESS_FORMS = ("monodepth2", "squared", "second_order")
 
 @dataclass(frozen=True)
 class LossWeights:
-    """The weights of the four terms, defaults the paper's (section IV-B), and of the
-    ground-contact term of gated pixels (:func:`~dyna_geom.losses.ground_contact_loss`; beyond
-    the paper, 0 by default)."""
+    """The weights of the four terms, defaults the paper's (section IV-B); beyond the paper, 0
+    by default: the ground-contact term of gated pixels
+    (:func:`~dyna_geom.losses.ground_contact_loss`) and the feature-metric term (Shu et al.,
+    :func:`~dyna_geom.losses.feature_error`)."""
 
     photometric: float = 1.0
     motion_smoothness: float = 0.01
     depth_smoothness: float = 0.001
     sparsity: float = 0.01
     ground_contact: float = 0.0
+    feature_metric: float = 0.0
 
 
 @dataclass
@@ -156,17 +160,83 @@ def reprojection_map(
         errors.append(photometric_error(warped, image_tgt, alpha))
         valids.append(valid)
         warped_all.append(warped)
-    error = torch.cat(errors, 1)
-    eligible = None
-    if use_validity:
-        # a pixel that no source sees validly falls back to the unmasked (border-padded)
-        # minimum over all sources, so that a pose or depth that makes (almost) everything
-        # invalid cannot zero the loss and its gradient: one minimum over the sources that are
-        # valid there, or over all of them where none is
-        valid = torch.cat(valids, 1)
-        eligible = valid | ~valid.any(1, keepdim=True)
-    per_pixel, mask = min_reprojection(error, identity, eligible)
+    per_pixel, mask = min_reprojection(
+        torch.cat(errors, 1), identity, _eligible(valids, use_validity)
+    )
     return per_pixel, mask, warped_all
+
+
+def _eligible(valids: Sequence[torch.Tensor], use_validity: bool) -> torch.Tensor | None:
+    """The sources each pixel may take its minimum over, ``(B, S, H, W)`` bool (``None``: all)."""
+    if not use_validity:
+        return None
+    # a pixel that no source sees validly falls back to the unmasked (border-padded) minimum
+    # over all sources, so that a pose or depth that makes (almost) everything invalid cannot
+    # zero the loss and its gradient: one minimum over the sources that are valid there, or
+    # over all of them where none is
+    valid = torch.cat(list(valids), 1)
+    return valid | ~valid.any(1, keepdim=True)
+
+
+def feature_metric_term(
+    features_tgt: torch.Tensor,
+    features_src: Sequence[torch.Tensor],
+    depth: torch.Tensor,
+    src_T_tgt: Sequence[torch.Tensor],
+    K: torch.Tensor,
+    motions: Sequence[torch.Tensor | None],
+    use_automask: bool = True,
+    use_validity: bool = True,
+) -> torch.Tensor:
+    """The feature-metric term (Shu et al., ECCV 2020): the minimum reprojection of feature maps.
+
+    The depth (and each motion field) is area-averaged to the features' resolution and ``K``
+    scaled exactly; each source's features are warped into the target
+    (:func:`~dyna_geom.warping.warp`) and compared with :func:`~dyna_geom.losses.feature_error`;
+    the per-pixel minimum over sources, with the auto-mask of the un-warped features and the
+    warps' validity as in :func:`reprojection_map`, is averaged over the pixels that count.
+
+    Args:
+        features_tgt: ``(B, C, h, w)`` the target's features.
+        features_src: per source, ``(B, C, h, w)``.
+        depth: ``(B, 1, H, W)`` target depth (``H, W`` multiples of ``h, w``, typically 2x).
+        src_T_tgt: per source, ``(B, 4, 4)``.
+        K: ``(B, 3, 3)`` pixel intrinsics at ``H x W``.
+        motions: per source, the residual motion field ``(B, 3, H, W)`` or ``None``.
+        use_automask, use_validity: as in :func:`self_supervised_objective`.
+
+    Returns:
+        A scalar, 0 where no pixel counts.
+    """
+    check_bchw(features_tgt, "features_tgt")
+    if len(features_src) != len(src_T_tgt) or len(motions) != len(src_T_tgt):
+        raise ValueError(
+            f"features_src and motions must have one entry per pose: {len(features_src)} and "
+            f"{len(motions)} for {len(src_T_tgt)} poses"
+        )
+    for f in features_src:
+        if f.shape != features_tgt.shape:
+            raise ValueError(
+                f"features_src must match features_tgt's shape {tuple(features_tgt.shape)}, "
+                f"got {tuple(f.shape)}"
+            )
+    H, W = depth.shape[-2:]
+    size = (int(features_tgt.shape[-2]), int(features_tgt.shape[-1]))
+    depth_k = _area(depth, size)
+    K_k = scale_intrinsics(K, size[1] / W, size[0] / H)
+    errors, valids = [], []
+    for f_src, T, motion in zip(features_src, src_T_tgt, motions):
+        coarse = None if motion is None else _area(motion, size)
+        warped, valid = warp(f_src, depth_k, T, K_k, motion=coarse)
+        errors.append(feature_error(warped, features_tgt))
+        valids.append(valid)
+    identity = None
+    if use_automask:
+        identity = torch.cat([feature_error(f, features_tgt) for f in features_src], 1)
+    per_pixel, mask = min_reprojection(
+        torch.cat(errors, 1), identity, _eligible(valids, use_validity)
+    )
+    return masked_mean(per_pixel, mask)
 
 
 def _identity_errors(
@@ -250,6 +320,7 @@ def self_supervised_objective(
     smoothness: str = "monodepth2",
     pyramid_levels: int = 0,
     depth_gate: torch.Tensor | None = None,
+    features: tuple[torch.Tensor, Sequence[torch.Tensor]] | None = None,
 ) -> ObjectiveOutput:
     """Multi-scale self-supervised loss of one training step.
 
@@ -280,10 +351,14 @@ def self_supervised_objective(
             the pose's and the field's gradients are unchanged); with
             ``weights.ground_contact > 0`` the gated pixels also get the ground-contact term
             on the finest depth. ``None`` (default): every pixel teaches the depth (the paper).
+        features: ``(features_tgt, features_src)``, feature maps of the target and of each
+            source (e.g. :class:`~dyna_geom.nn.FeatureAutoencoder`'s, detached) for the
+            feature-metric term of the finest (gated) depth, :func:`feature_metric_term`,
+            weighted by ``weights.feature_metric``. ``None`` (default): no such term (the paper).
 
     Returns:
         :class:`ObjectiveOutput`; with a gate, ``terms`` also holds ``gated`` (the mean of
-        ``1 - depth_gate``) and ``ground_contact``.
+        ``1 - depth_gate``) and ``ground_contact``; with features, ``feature_metric``.
     """
     motions = _check_inputs(image_tgt, images_src, depths, disps, src_T_tgt, motions)
     _check_smoothness(smoothness)
@@ -316,6 +391,12 @@ def self_supervised_objective(
             image_tgt, images_src, depths[0], src_T_tgt, K, motions, pyramid_levels,
             use_automask, use_validity, alpha,
         )  # fmt: skip
+    L_fm = image_tgt.new_zeros(())
+    if features is not None:
+        L_fm = feature_metric_term(
+            features[0], features[1], depths[0], src_T_tgt, K, motions, use_automask, use_validity
+        )
+        extra_terms["feature_metric"] = L_fm.detach()
     L_p = torch.stack(photo_terms).mean()
     L_sd = torch.stack(smooth_terms).mean()
     active = [m for m in motions if m is not None]
@@ -328,6 +409,7 @@ def self_supervised_objective(
         + weights.motion_smoothness * L_st
         + weights.sparsity * L_sp
         + weights.ground_contact * L_gc
+        + weights.feature_metric * L_fm
     )
     terms = {
         "photometric": L_p.detach(),
@@ -346,7 +428,7 @@ class SelfSupervisedObjective(nn.Module):
     Example:
         >>> obj = SelfSupervisedObjective()
         >>> obj
-        SelfSupervisedObjective(weights=LossWeights(photometric=1.0, motion_smoothness=0.01, depth_smoothness=0.001, sparsity=0.01, ground_contact=0.0), use_automask=True, use_validity=True, alpha=0.85, smoothness='monodepth2', pyramid_levels=0)
+        SelfSupervisedObjective(weights=LossWeights(photometric=1.0, motion_smoothness=0.01, depth_smoothness=0.001, sparsity=0.01, ground_contact=0.0, feature_metric=0.0), use_automask=True, use_validity=True, alpha=0.85, smoothness='monodepth2', pyramid_levels=0)
     """
 
     def __init__(
@@ -379,6 +461,7 @@ class SelfSupervisedObjective(nn.Module):
         K: torch.Tensor,
         motions: Sequence[torch.Tensor | None] | None = None,
         depth_gate: torch.Tensor | None = None,
+        features: tuple[torch.Tensor, Sequence[torch.Tensor]] | None = None,
     ) -> ObjectiveOutput:
         return self_supervised_objective(
             image_tgt,
@@ -395,6 +478,7 @@ class SelfSupervisedObjective(nn.Module):
             smoothness=self.smoothness,
             pyramid_levels=self.pyramid_levels,
             depth_gate=depth_gate,
+            features=features,
         )
 
     def reprojection_map(

@@ -13,9 +13,17 @@ The paper's total loss is ``1 * L_p + 0.01 * L_st + 0.001 * L_sd + 0.01 * L_sp``
 Beyond the paper, the depth gates (:mod:`dyna_geom.losses.gates`) decide which pixels may teach
 the depth (:func:`gate_depth`, :func:`outlier_gate`, :func:`field_gate`, :func:`order_gate`, :func:`infinity_gate`,
 :func:`ground_plane_gate`) and give the gated ones
-a depth (:func:`ground_contact_loss`).
+a depth (:func:`ground_contact_loss`); the feature-metric terms (:mod:`dyna_geom.losses.feature_metric`,
+Shu et al.) measure the reprojection between learnt feature maps (:func:`feature_error`) and
+train them (:func:`feature_autoencoder_loss`, :func:`discriminative_loss`, :func:`convergent_loss`).
 """
 
+from dyna_geom.losses.feature_metric import (
+    convergent_loss,
+    discriminative_loss,
+    feature_autoencoder_loss,
+    feature_error,
+)
 from dyna_geom.losses.gates import (
     MAD_TO_STD,
     field_gate,
@@ -70,6 +78,10 @@ __all__ = [
     "road_gate",
     "spread_gate",
     "ground_contact_loss",
+    "feature_error",
+    "feature_autoencoder_loss",
+    "discriminative_loss",
+    "convergent_loss",
     "MAD_TO_STD",
     "SILogLoss",
     "DSSIM",

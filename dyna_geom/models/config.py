@@ -46,6 +46,9 @@ class DepthModelConfig:
             ``None``: PyTorch's default bias, a sigmoid of about 0.5 (0.2 m with Monodepth2's
             range). Fixed poses (``task.pose_source=ground_truth``) need a start that fits
             their scale, see docs/results.md.
+        feature_channels: feature and first-stage channels of the feature autoencoder of the
+            feature-metric loss (:class:`~dyna_geom.nn.FeatureAutoencoder`; built only with
+            ``loss.feature_metric > 0``).
         motion_field_scaling: ``"metric"`` (the paper: the head gives metres) or ``"depth"``
             (the head gives a translation relative to the target depth; see
             :class:`~dyna_geom.nn.MotionNet` ``field_scaling``).
@@ -75,6 +78,7 @@ class DepthModelConfig:
     motion_scale: float = 0.01
     motion_field_scaling: Literal["metric", "depth"] = "metric"
     init_depth: float | None = None
+    feature_channels: int = 8
 
     def init_disp(self, min_depth: float, max_depth: float) -> float | None:
         """The sigmoid output of :attr:`init_depth` in the depth range ``min_depth ..

@@ -5,6 +5,7 @@ See ``docs/layers.md`` for the output shapes and parameter counts at the paper's
 
 from dyna_geom.nn.attention import DeformableAttention, deformable_attention
 from dyna_geom.nn.decoders import CoarseDepthHead, HRDepthDecoder, depth_to_sigmoid, disp_to_depth
+from dyna_geom.nn.feature_net import FeatureAutoencoder
 from dyna_geom.nn.motion import MotionFieldHead, MotionNet, PoseHead
 from dyna_geom.nn.resnet import ResNetEncoder, load_torchvision_weights
 from dyna_geom.nn.temporal import (
@@ -28,4 +29,5 @@ __all__ = [
     "MotionNet",
     "PoseHead",
     "MotionFieldHead",
+    "FeatureAutoencoder",
 ]

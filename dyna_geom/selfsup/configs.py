@@ -134,6 +134,10 @@ class LossConfig(LossWeights):
     Attributes:
         photometric, motion_smoothness, depth_smoothness, sparsity: the weights
             ``{1, 0.01, 0.001, 0.01}`` (:class:`~dyna_geom.objective.LossWeights`).
+        ground_contact, feature_metric: beyond the paper, 0 by default: the ground-contact
+            term of gated pixels and the feature-metric term (Shu et al.; with a weight above
+            0 the task trains a :class:`~dyna_geom.nn.FeatureAutoencoder` of
+            ``model.feature_channels`` for it).
         automask: Monodepth2's auto-mask (the "Mask" ablation of Table IV; ``use_automask``).
         validity: mask samples outside the source image / behind the camera
             (``use_validity``).
@@ -145,7 +149,7 @@ class LossConfig(LossWeights):
 
     Example:
         >>> LossConfig(photometric=2.0).weights()
-        LossWeights(photometric=2.0, motion_smoothness=0.01, depth_smoothness=0.001, sparsity=0.01, ground_contact=0.0)
+        LossWeights(photometric=2.0, motion_smoothness=0.01, depth_smoothness=0.001, sparsity=0.01, ground_contact=0.0, feature_metric=0.0)
     """
 
     automask: bool = _objective_default("use_automask")

@@ -23,6 +23,7 @@ from typing import Any
 from dyna_geom.engine.checkpoint import CheckpointError, load_checkpoint
 from dyna_geom.engine.config import PresetRegistry, apply_overrides, from_dict
 from dyna_geom.models import DepthNet
+from dyna_geom.nn import FeatureAutoencoder
 from dyna_geom.selfsup.builders import build_evaluator, build_motion_net, build_objective
 from dyna_geom.selfsup.task import SelfSupervisedDepthTask, check_lr_schedule
 
@@ -85,7 +86,18 @@ def build_task(cfg: Any, depth_net: DepthNetFactory) -> SelfSupervisedDepthTask:
         cfg.data.frame_ids,
         cfg.data.test_frame_ids,
         evaluator=functools.partial(build_evaluator, cfg.eval),
+        feature_net=FeatureAutoencoder(cfg.model.feature_channels)
+        if cfg.loss.feature_metric
+        else None,
     )
+
+
+def _feature_net(cfg: Any) -> FeatureAutoencoder | None:
+    """The feature autoencoder of ``loss.feature_metric > 0``: ``model.feature_channels``
+    features and first-stage channels."""
+    if not cfg.loss.feature_metric:
+        return None
+    return FeatureAutoencoder(cfg.model.feature_channels, cfg.model.feature_channels)
 
 
 def resolve_model_file(checkpoint: str) -> Path:

@@ -52,10 +52,10 @@ from dyna_geom.engine.visualize import (
     image_to_rgb,
     tile,
 )
-from dyna_geom.losses import silog_loss
+from dyna_geom.losses import feature_autoencoder_loss, silog_loss
 from dyna_geom.metrics import DepthEvaluator
 from dyna_geom.models import DepthNet
-from dyna_geom.nn import MotionNet, disp_to_depth
+from dyna_geom.nn import FeatureAutoencoder, MotionNet, disp_to_depth
 from dyna_geom.objective import ObjectiveOutput, SelfSupervisedObjective
 from dyna_geom.selfsup import pose
 from dyna_geom.selfsup.builders import build_evaluator
@@ -109,6 +109,9 @@ class SelfSupervisedDepthTask(nn.Module):
         evaluator: makes the :class:`~dyna_geom.metrics.DepthEvaluator` of the validation
             metrics (the recipes pass their ``EvalConfig``'s, see
             :func:`~dyna_geom.selfsup.builders.build_evaluator`).
+        feature_net: the feature autoencoder of the objective's feature-metric term (trained by
+            :func:`~dyna_geom.losses.feature_autoencoder_loss`, added to the loss; the
+            objective gets its features detached), or ``None`` (default: no such term).
     """
 
     def __init__(
@@ -120,6 +123,7 @@ class SelfSupervisedDepthTask(nn.Module):
         frame_ids: Sequence[int] = (0, -1, 1),
         test_frame_ids: Sequence[int] = (0, -1),
         evaluator: Callable[[], DepthEvaluator] | None = None,
+        feature_net: FeatureAutoencoder | None = None,
     ) -> None:
         super().__init__()
         if not isinstance(depth_net, nn.Module) or not isinstance(depth_net, DepthNet):
@@ -134,6 +138,7 @@ class SelfSupervisedDepthTask(nn.Module):
         self.frame_ids = tuple(frame_ids)
         self.test_frame_ids = tuple(test_frame_ids)
         self.evaluator = evaluator or functools.partial(build_evaluator, EvalConfig())
+        self.feature_net = feature_net
         self.pose_frozen = False
         self.step = 0
 
@@ -304,7 +309,13 @@ class SelfSupervisedDepthTask(nn.Module):
                 self.cfg.gate, self.objective, batch, image_tgt, images_src, depths[0],
                 src_T_tgt, K, motions,
             )  # fmt: skip
-        out = self.objective(image_tgt, images_src, depths, disps, src_T_tgt, K, motions, gate)
+        features, autoencoder = self.features(image_tgt, images_src)
+        out = self.objective(
+            image_tgt, images_src, depths, disps, src_T_tgt, K, motions, gate, features
+        )
+        if autoencoder is not None:
+            out.loss = out.loss + autoencoder
+            out.terms["feature_autoencoder"] = autoencoder.detach()
         if gate is not None and "dynamic_mask" in batch:
             out.terms.update(gate_agreement(gate, batch["dynamic_mask"]))
         if distill is not None:
@@ -312,6 +323,20 @@ class SelfSupervisedDepthTask(nn.Module):
             out.terms["pose_distillation"] = distill.detach()
         extra = {"depth": depths[0], "motions": motions, "src_T_tgt": src_T_tgt, "gate": gate}
         return out, {**extra, "network_src_T_tgt": network_poses}
+
+    def features(
+        self, image_tgt: torch.Tensor, images_src: Sequence[torch.Tensor]
+    ) -> tuple[tuple[torch.Tensor, list[torch.Tensor]] | None, torch.Tensor | None]:
+        """The feature net's detached features of the target and of each source, in float32,
+        and its loss (:func:`~dyna_geom.losses.feature_autoencoder_loss` of the target frame:
+        every frame is some batch's target); ``(None, None)`` without a feature net."""
+        if self.feature_net is None:
+            return None, None
+        features, reconstruction = self.feature_net(image_tgt)
+        loss = feature_autoencoder_loss(reconstruction.float(), image_tgt, features.float())
+        with torch.no_grad():
+            sources = self.feature_net.encode(torch.cat(list(images_src), 0)).float()
+        return (features.detach().float(), list(sources.chunk(len(images_src), 0))), loss
 
     def training_step(
         self, batch: Mapping[str, Any], step_info: StepInfo
