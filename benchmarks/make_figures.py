@@ -18,7 +18,10 @@ writes
 - with ``--compare LABEL=RUN,...`` instead: ``comparison.png``, the same rows with one column
   per run (e.g. the depth-gate runs of docs/results.md beside their control);
 - ``learning_curves.png``: the Dyna-DepthFormer run's loss terms (``train.csv``, log scale)
-  and its validation AbsRel (``val.csv``'s ``val_abs_rel``) against the step.
+  and its validation AbsRel (``val.csv``'s ``val_abs_rel``) against the step;
+- with ``--curves LABEL=RUN,...`` instead (repeatable): ``validation_curves.png``, the
+  validation AbsRel of several runs against the step, one chart per ``--curves``, side by side
+  (e.g. the structure levers beside their control).
 
 Each network predicts on its own run's test split (the baseline's test frames may be fewer);
 the two runs must show the same scenes (the true depths are compared).
@@ -254,6 +257,31 @@ def learning_curves(run_dir: str | Path) -> np.ndarray:
     return np.concatenate([left, gap, right], axis=1)
 
 
+def validation_curves(charts: Sequence[Sequence[tuple[str, str]]]) -> np.ndarray:
+    """The validation AbsRel (``val.csv``) against the step of labelled run folders: one chart
+    per group of ``(label, run)``, side by side; ``(H, W, 3)`` uint8 RGB. A run without a
+    ``val.csv`` is listed as having no data."""
+    images = []
+    for group in charts:
+        series = {}
+        for label, run in group:
+            val = read_csv(Path(run) / "val.csv")
+            series[label] = (val.get("step", np.array([])), val.get("val_abs_rel", np.array([])))
+        images.append(
+            line_chart(series, title="validation AbsRel", y_label="AbsRel", size=CHART_SIZE)
+        )
+    gap = np.full((images[0].shape[0], 12, 3), 255, np.uint8)
+    return np.concatenate([x for image in images for x in (image, gap)][:-1], axis=1)
+
+
+def _pairs(parser: argparse.ArgumentParser, flag: str, text: str) -> list[tuple[str, str]]:
+    """``LABEL=RUN,LABEL=RUN,...`` as pairs, or a parser error naming ``flag``."""
+    pairs = [item.partition("=") for item in text.split(",") if item.strip()]
+    if not pairs or any(not sep or not label or not run for label, sep, run in pairs):
+        parser.error(f"{flag} must be LABEL=RUN,LABEL=RUN,..., got {text!r}")
+    return [(label, run) for label, _, run in pairs]
+
+
 def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
     """The command line (module docstring)."""
     parser = argparse.ArgumentParser(description=__doc__.splitlines()[0])
@@ -265,6 +293,13 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         help="instead of --dyna/--baseline: LABEL=RUN,LABEL=RUN,... -> comparison.png "
         "(a column per run, e.g. with a depth gate and without)",
     )
+    parser.add_argument(
+        "--curves",
+        action="append",
+        default=None,
+        help="instead: LABEL=RUN,LABEL=RUN,... -> validation_curves.png (repeat for a chart "
+        "beside it)",
+    )
     parser.add_argument("--frames", default="0,1,2,3", help="test-split items, comma-separated")
     parser.add_argument("--output", required=True, help="the folder the PNGs are written to")
     parser.add_argument("--device", default=None, help="cpu, cuda, ... (default: CUDA if any)")
@@ -275,21 +310,23 @@ def parse_args(argv: Sequence[str] | None = None) -> argparse.Namespace:
         parser.error(f"--frames must be comma-separated integers, got {args.frames!r}")
     if not args.frames:
         parser.error("--frames names no frame")
-    if args.compare is not None:
-        pairs = [item.partition("=") for item in args.compare.split(",") if item.strip()]
-        if not pairs or any(not sep or not label or not run for label, sep, run in pairs):
-            parser.error(f"--compare must be LABEL=RUN,LABEL=RUN,..., got {args.compare!r}")
-        args.compare = [(label, run) for label, _, run in pairs]
+    if args.curves is not None:
+        args.curves = [_pairs(parser, "--curves", text) for text in args.curves]
+    elif args.compare is not None:
+        args.compare = _pairs(parser, "--compare", args.compare)
     elif not (args.dyna and args.baseline):
-        parser.error("--dyna and --baseline are required (or --compare)")
+        parser.error("--dyna and --baseline are required (or --compare, or --curves)")
     return args
 
 
 def main(argv: Sequence[str] | None = None) -> int:
     """Write ``depth_comparison.png`` and ``learning_curves.png`` into ``--output`` (with
-    ``--compare``: ``comparison.png``)."""
+    ``--compare``: ``comparison.png``; with ``--curves``: ``validation_curves.png``)."""
     args = parse_args(argv)
     out = Path(args.output)
+    if args.curves is not None:
+        print(save_png(out / "validation_curves.png", validation_curves(args.curves)))
+        return 0
     if args.compare is not None:
         figure = runs_comparison(args.compare, args.frames, args.device)
         print(save_png(out / "comparison.png", figure.image))

@@ -173,3 +173,26 @@ def test_compare_writes_one_column_per_run(
             FIG.parse_args(["--compare", bad, "--output", "c"])
     with pytest.raises(SystemExit):
         FIG.parse_args(["--dyna", "a", "--output", "c"])  # --baseline missing
+
+
+def test_curves_draw_one_chart_per_group_and_a_line_per_run(
+    runs: tuple[Path, Path], tmp_path: Path
+) -> None:
+    """``--curves`` (repeatable): the validation AbsRel of labelled runs, a chart per flag; a
+    run without validation is listed, not drawn."""
+    argv = ["--curves", f"dyna={runs[0]},mono={runs[1]}", "--curves", f"dyna={runs[0]}"]
+    argv += ["--curves", f"none={tmp_path}", "--output", str(tmp_path)]
+    assert FIG.main(argv) == 0
+    image = cv2.imread(str(tmp_path / "validation_curves.png"))[..., ::-1]
+    w = FIG.CHART_SIZE[1]
+    assert image.shape[:2] == (FIG.CHART_SIZE[0], 3 * w + 2 * 12)
+    first, second = image[:, :w], image[:, w + 12 : 2 * w + 12]
+
+    def has(img: np.ndarray, colour: tuple[int, int, int]) -> bool:
+        return bool((img == np.array(colour, np.uint8)).all(axis=-1).any())
+
+    assert has(first, PALETTE[0]) and has(first, PALETTE[1])
+    assert has(second, PALETTE[0]) and not has(second, PALETTE[1])
+    for bad in ("a", "=x", "a="):
+        with pytest.raises(SystemExit):
+            FIG.parse_args(["--curves", bad, "--output", "c"])
