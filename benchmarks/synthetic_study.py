@@ -87,6 +87,14 @@ RUNS: dict[str, tuple[str, list[str], str]] = {
                          "Dyna-DepthFormer, true poses, the paper's field (true-pose rung)"),
     "dyna_truepose_field_s0": ("dyna_depthformer", ["train.seed=0", "task.pose_source=ground_truth", *FIELD],
                                "Dyna-DepthFormer, true poses, the rung-1 field (true-pose rung)"),
+    **{f"dyna_{tag}_s{seed}": ("dyna_depthformer", [f"train.seed={seed}", *extra],
+                               f"Dyna-DepthFormer (the main job), {what}, seed {seed}")
+       for seed in (0, 1, 2)
+       for tag, extra, what in (
+           ("init8", ["model.init_depth=8"], "the depth decoder started at 8 m"),
+           ("init8_cosine", ["model.init_depth=8", *COSINE],
+            "started at 8 m, Adam 1e-3 with a 150-step warm-up and a cosine decay"),
+       )},
     "mono_s0": ("monodepth2", ["train.seed=0"], "Monodepth2 baseline (fully self-supervised)"),
     "mono_noalign_s0": ("monodepth2", ["train.seed=0", "task.alignment.train=false",
                                        "task.alignment.test=false"],
