@@ -46,8 +46,8 @@ class DepthModelConfig:
             ``None``: PyTorch's default bias, a sigmoid of about 0.5 (0.2 m with Monodepth2's
             range). Fixed poses (``task.pose_source=ground_truth``) need a start that fits
             their scale, see docs/results.md.
-        feature_channels: feature and first-stage channels of the feature autoencoder of the
-            feature-metric loss (:class:`~dyna_geom.nn.FeatureAutoencoder`; built only with
+        feature_channels: feature channels of the autoencoder of the feature-metric loss
+            (:class:`~dyna_geom.nn.FeatureAutoencoder`; built only with
             ``loss.feature_metric > 0``).
         motion_field_scaling: ``"metric"`` (the paper: the head gives metres) or ``"depth"``
             (the head gives a translation relative to the target depth; see

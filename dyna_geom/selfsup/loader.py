@@ -86,18 +86,16 @@ def build_task(cfg: Any, depth_net: DepthNetFactory) -> SelfSupervisedDepthTask:
         cfg.data.frame_ids,
         cfg.data.test_frame_ids,
         evaluator=functools.partial(build_evaluator, cfg.eval),
-        feature_net=FeatureAutoencoder(cfg.model.feature_channels)
-        if cfg.loss.feature_metric
-        else None,
+        feature_net=_feature_net(cfg),
     )
 
 
 def _feature_net(cfg: Any) -> FeatureAutoencoder | None:
-    """The feature autoencoder of ``loss.feature_metric > 0``: ``model.feature_channels``
-    features and first-stage channels."""
+    """The feature autoencoder of ``loss.feature_metric > 0`` (``model.feature_channels``
+    features; ``None`` at weight 0)."""
     if not cfg.loss.feature_metric:
         return None
-    return FeatureAutoencoder(cfg.model.feature_channels, cfg.model.feature_channels)
+    return FeatureAutoencoder(cfg.model.feature_channels)
 
 
 def resolve_model_file(checkpoint: str) -> Path:
