@@ -45,6 +45,8 @@ GROUND_PLANE = ["task.gate.kind=ground", "task.gate.start_step=500"]
 #: the learned gate of the depth-gate study: the ground-plane gate (margin 0.3) from step 500,
 #: grown 16 px through uniform colour, and the ground-contact term
 SPREAD_GATE = [*GROUND_PLANE, *GROUND, "task.gate.spread_steps=16"]
+#: Dynamo-Depth's ground prior on every pixel (no gate): nothing behind the ground plane
+BELOW_GROUND = ["loss.below_ground=0.1"]
 #: the structure levers' larger renders: 4x the pixels of the 64x224 test frames, the same
 #: aspect ratio (96x336 has it too, but 336 is no multiple of the encoder's stride of 32)
 LARGER_RENDERS = ["data.train_height=128", "data.train_width=448"]
@@ -142,6 +144,7 @@ RUNS: dict[str, tuple[str, list[str], str]] = {
             ", the ground-plane gate (margin 0.3) grown 16 px through uniform colour from step 500"
             " + ground contact"),
            ("_order_ground", [*ORDER, *GROUND], ", the order gate + ground contact"),
+           ("_belowground", BELOW_GROUND, ", the below-ground term 0.1 (no gate)"),
            ("_gate", OUTLIERS, ", the outlier gate"),
            ("_gate_ground", [*OUTLIERS, *GROUND], ", the outlier gate + ground contact"),
        )},
@@ -151,6 +154,7 @@ RUNS: dict[str, tuple[str, list[str], str]] = {
        for tag, extra, what in (
            ("", [], ""),
            ("_gate", SPREAD_GATE, ", the ground-plane gate spread 16 px + ground contact"),
+           ("_belowground", BELOW_GROUND, ", the below-ground term 0.1 (no gate)"),
        )},
     **{f"dyna_truepose_long_gate_s{seed}": ("dyna_depthformer", [f"train.seed={seed}", *TRUEPOSE, *LONG,
                                                                   "task.gate.kind=field"],

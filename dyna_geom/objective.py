@@ -34,6 +34,7 @@ from torch import nn
 from dyna_geom._checks import check_bchw
 from dyna_geom.geometry import scale_intrinsics
 from dyna_geom.losses import (
+    below_ground_loss,
     edge_aware_smoothness,
     feature_error,
     gate_depth,
@@ -64,8 +65,9 @@ SMOOTHNESS_FORMS = ("monodepth2", "squared", "second_order")
 class LossWeights:
     """The weights of the four terms, defaults the paper's (section IV-B); beyond the paper, 0
     by default: the ground-contact term of gated pixels
-    (:func:`~dyna_geom.losses.ground_contact_loss`) and the feature-metric term (Shu et al.,
-    :func:`~dyna_geom.losses.feature_error`)."""
+    (:func:`~dyna_geom.losses.ground_contact_loss`), the feature-metric term (Shu et al.,
+    :func:`~dyna_geom.losses.feature_error`) and the below-ground term of every pixel
+    (Dynamo-Depth's ground prior, :func:`~dyna_geom.losses.below_ground_loss`)."""
 
     photometric: float = 1.0
     motion_smoothness: float = 0.01
@@ -73,6 +75,7 @@ class LossWeights:
     sparsity: float = 0.01
     ground_contact: float = 0.0
     feature_metric: float = 0.0
+    below_ground: float = 0.0
 
 
 @dataclass
@@ -321,6 +324,7 @@ def self_supervised_objective(
     pyramid_levels: int = 0,
     depth_gate: torch.Tensor | None = None,
     features: tuple[torch.Tensor, Sequence[torch.Tensor]] | None = None,
+    below_ground_margin: float = 0.3,
 ) -> ObjectiveOutput:
     """Multi-scale self-supervised loss of one training step.
 
@@ -355,10 +359,14 @@ def self_supervised_objective(
             source (e.g. :class:`~dyna_geom.nn.FeatureAutoencoder`'s, detached) for the
             feature-metric term of the finest (gated) depth, :func:`feature_metric_term`,
             weighted by ``weights.feature_metric``. ``None`` (default): no such term (the paper).
+        below_ground_margin: the relative tolerance of the ground plane in the below-ground
+            term (:func:`~dyna_geom.losses.below_ground_loss` of the finest depth, weighted by
+            ``weights.below_ground``; 0 by default, the paper has no such term).
 
     Returns:
         :class:`ObjectiveOutput`; with a gate, ``terms`` also holds ``gated`` (the mean of
-        ``1 - depth_gate``) and ``ground_contact``; with features, ``feature_metric``.
+        ``1 - depth_gate``) and ``ground_contact``; with features, ``feature_metric``; with
+        ``weights.below_ground > 0``, ``below_ground``.
     """
     motions = _check_inputs(image_tgt, images_src, depths, disps, src_T_tgt, motions)
     _check_smoothness(smoothness)
@@ -369,6 +377,10 @@ def self_supervised_objective(
             L_gc = ground_contact_loss(1.0 / depths[0], depth_gate)
         extra_terms = {"gated": (1.0 - depth_gate).mean().detach(), "ground_contact": L_gc.detach()}
         depths = [gate_depth(d, depth_gate) for d in depths]
+    L_bg = image_tgt.new_zeros(())
+    if weights.below_ground:
+        L_bg = below_ground_loss(1.0 / depths[0], K, below_ground_margin)
+        extra_terms["below_ground"] = L_bg.detach()
     identity = None
     if use_automask:
         identity = _identity_errors(image_tgt, images_src, alpha)
@@ -410,6 +422,7 @@ def self_supervised_objective(
         + weights.sparsity * L_sp
         + weights.ground_contact * L_gc
         + weights.feature_metric * L_fm
+        + weights.below_ground * L_bg
     )
     terms = {
         "photometric": L_p.detach(),
@@ -428,7 +441,7 @@ class SelfSupervisedObjective(nn.Module):
     Example:
         >>> obj = SelfSupervisedObjective()
         >>> obj
-        SelfSupervisedObjective(weights=LossWeights(photometric=1.0, motion_smoothness=0.01, depth_smoothness=0.001, sparsity=0.01, ground_contact=0.0, feature_metric=0.0), use_automask=True, use_validity=True, alpha=0.85, smoothness='monodepth2', pyramid_levels=0)
+        SelfSupervisedObjective(weights=LossWeights(photometric=1.0, motion_smoothness=0.01, depth_smoothness=0.001, sparsity=0.01, ground_contact=0.0, feature_metric=0.0, below_ground=0.0), use_automask=True, use_validity=True, alpha=0.85, smoothness='monodepth2', pyramid_levels=0, below_ground_margin=0.3)
     """
 
     def __init__(
@@ -439,12 +452,16 @@ class SelfSupervisedObjective(nn.Module):
         alpha: float = 0.85,
         smoothness: str = "monodepth2",
         pyramid_levels: int = 0,
+        below_ground_margin: float = 0.3,
     ) -> None:
         super().__init__()
         _check_smoothness(smoothness)
         if pyramid_levels < 0:
             raise ValueError(f"pyramid_levels must be >= 0, got {pyramid_levels}")
+        if not below_ground_margin >= 0:
+            raise ValueError(f"below_ground_margin must be >= 0, got {below_ground_margin}")
         self.pyramid_levels = int(pyramid_levels)
+        self.below_ground_margin = float(below_ground_margin)
         self.weights = weights
         self.use_automask = use_automask
         self.use_validity = use_validity
@@ -479,6 +496,7 @@ class SelfSupervisedObjective(nn.Module):
             pyramid_levels=self.pyramid_levels,
             depth_gate=depth_gate,
             features=features,
+            below_ground_margin=self.below_ground_margin,
         )
 
     def reprojection_map(
@@ -505,5 +523,5 @@ class SelfSupervisedObjective(nn.Module):
         return (
             f"weights={self.weights}, use_automask={self.use_automask}, "
             f"use_validity={self.use_validity}, alpha={self.alpha}, smoothness={self.smoothness!r}, "
-            f"pyramid_levels={self.pyramid_levels}"
+            f"pyramid_levels={self.pyramid_levels}, below_ground_margin={self.below_ground_margin}"
         )

@@ -11,6 +11,7 @@ from hypothesis import strategies as st
 from dyna_geom.data import SyntheticScenes
 from dyna_geom.losses import (
     MAD_TO_STD,
+    below_ground_loss,
     field_gate,
     gate_depth,
     ground_contact_loss,
@@ -22,7 +23,7 @@ from dyna_geom.losses import (
     road_gate,
     spread_gate,
 )
-from dyna_geom.objective import LossWeights, self_supervised_objective
+from dyna_geom.objective import LossWeights, SelfSupervisedObjective, self_supervised_objective
 from dyna_geom.warping import reproject
 from tests.helpers import make_depth, make_K, make_pose
 
@@ -385,6 +386,89 @@ def test_ground_plane_bound_is_the_road_of_a_true_street(street) -> None:
     torch.testing.assert_close(ground_plane_bound(2.5 * depth, K)[0], 2.5 * bound)
     with pytest.raises(ValueError, match="height_rows must be in 1..64, got 0"):
         ground_plane_bound(depth, K, height_rows=0)
+
+
+# ---------------------------------------------------------------- below_ground_loss
+def test_below_ground_by_hand() -> None:
+    """One column under fy = 10, cy = -0.5 (rows 0..3 are 0.5 .. 3.5 px below it), the camera
+    1.5 m up: the road at row v is 15 / (v + 0.5) m; the bottom row gives the height. Row 1
+    (10 m of road) is pushed to 40 m, row 2 is nearer than the road (3 m against 6 m)."""
+    K = torch.tensor([[[10.0, 0, 0.5], [0, 10.0, -0.5], [0, 0, 1]]], dtype=torch.float64)
+    depth = (15.0 / (torch.arange(4.0, dtype=torch.float64) + 0.5)).view(1, 1, 4, 1)
+    depth[0, 0, 1] = 40.0
+    depth[0, 0, 2] = 3.0
+    disp = (1.0 / depth).requires_grad_(True)
+    loss = below_ground_loss(disp, K, margin=0.25, min_rows=1, height_rows=1)
+    bound1 = 10.0 * 1.5 / 1.5  # the road at row 1; row 0 is less than min_rows below cy
+    expected = (1.0 - (1 / 40.0) * 1.25 * bound1) / 4  # only row 1 is behind, over 4 pixels
+    assert float(loss.detach()) == pytest.approx(expected, rel=1e-12)
+    loss.backward()
+    grad = disp.grad.view(-1)
+    assert grad[1] == pytest.approx(-1.25 * bound1 / 4, rel=1e-12)  # only row 1 is pulled
+    assert (grad[[0, 2, 3]] == 0).all()
+    # the same pixel above min_rows is left alone
+    assert float(below_ground_loss(disp.detach(), K, 0.25, min_rows=2, height_rows=1)) == 0.0
+
+
+def test_below_ground_passes_a_true_street_and_pulls_sunken_cars(street) -> None:
+    """The truth obeys the bound (little of it lies behind the margin-0.3 bound, see
+    test_ground_plane_bound_is_the_road_of_a_true_street); cars pushed four times too far do
+    not, and the gradient pulls them nearer (a larger disparity) and no static pixel farther."""
+    depth, K, moving = street["depth"], street["K"], street["dynamic_mask"] > 0.5
+    truth = float(below_ground_loss(1.0 / depth, K))
+    holes = torch.where(moving, 4.0 * depth, depth)
+    disp = (1.0 / holes).requires_grad_(True)
+    sunk = below_ground_loss(disp, K)
+    assert truth < 2e-3 and float(sunk.detach()) > 5 * truth
+    sunk.backward()
+    assert (disp.grad <= 0).all()  # descent only raises disparities (pulls pixels nearer)
+    pulled = disp.grad < 0
+    assert pulled[moving].float().mean() > 0.2
+    assert (pulled & moving).sum() > 2 * (pulled & ~moving).sum()
+    # scale-free: the bound follows the depth's own camera height
+    torch.testing.assert_close(below_ground_loss(disp.detach() / 3.0, K), sunk.detach())
+
+
+def test_below_ground_gradcheck_and_errors(street) -> None:
+    depth, K = street["depth"][:1, :, ::4, ::8].clone(), street["K"][:1].clone()
+    K[:, :2] /= torch.tensor([[8.0], [4.0]], dtype=K.dtype)  # the intrinsics of the subsampling
+    depth[..., 10:, 5:9] *= 3.0  # some pixels behind the road
+    disp = (1.0 / depth).double().requires_grad_(True)
+    assert float(below_ground_loss(disp.detach(), K.double(), margin=0.1, min_rows=2)) > 0
+    # the bound is read (detached) from the bottom six rows: vary only the rows above them
+    upper = torch.zeros_like(disp, dtype=torch.bool)
+    upper[..., :-6, :] = True
+    fixed = disp.detach().clone()  # gradcheck perturbs disp in place
+    assert torch.autograd.gradcheck(
+        lambda x: below_ground_loss(torch.where(upper, x, fixed), K.double(), 0.1, 2), (disp,)
+    )
+    with pytest.raises(ValueError, match="disp"):
+        below_ground_loss(disp[:, 0], K)
+    with pytest.raises(ValueError, match="margin must be >= 0 and min_rows >= 1"):
+        below_ground_loss(disp, K, margin=-0.1)
+    with pytest.raises(ValueError, match="height_rows must be in 1..16, got 0"):
+        below_ground_loss(disp, K, height_rows=0)
+
+
+def test_the_below_ground_term_joins_the_loss_with_its_weight(item) -> None:
+    depth = torch.where(item["depth"] > 0, item["depth"], 80.0)
+    holes = torch.where(item["dynamic_mask"] > 0.5, 10.0 * depth, depth)
+    w = LossWeights(depth_smoothness=0.0, below_ground=0.5)
+    with_term = _objective(item, holes, item["pose"], None, w)
+    without = _objective(item, holes, item["pose"])
+    expected = below_ground_loss(1.0 / holes, item["K"])
+    assert float(expected) > 0
+    torch.testing.assert_close(with_term.terms["below_ground"], expected)
+    torch.testing.assert_close(with_term.loss - without.loss, 0.5 * expected)
+    assert "below_ground" not in without.terms
+    obj = SelfSupervisedObjective(w, below_ground_margin=0.0)
+    strict = obj(item["image"][:, 0], [item["image"][:, 1], item["image"][:, 2]], [holes],
+                 [1.0 / holes], [item["pose"][:, 0], item["pose"][:, 1]], item["K"])  # fmt: skip
+    torch.testing.assert_close(
+        strict.terms["below_ground"], below_ground_loss(1.0 / holes, item["K"], margin=0.0)
+    )
+    with pytest.raises(ValueError, match="below_ground_margin must be >= 0, got -1"):
+        SelfSupervisedObjective(w, below_ground_margin=-1.0)
 
 
 # ---------------------------------------------------------------- road_gate

@@ -26,6 +26,7 @@ from dyna_geom.losses.feature_metric import (
 )
 from dyna_geom.losses.gates import (
     MAD_TO_STD,
+    below_ground_loss,
     field_gate,
     gate_depth,
     ground_contact_loss,
@@ -78,6 +79,7 @@ __all__ = [
     "road_gate",
     "spread_gate",
     "ground_contact_loss",
+    "below_ground_loss",
     "feature_error",
     "feature_autoencoder_loss",
     "discriminative_loss",

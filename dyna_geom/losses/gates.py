@@ -32,7 +32,9 @@ foot for the ground-contact term is the road below it, not its own lower half).
 
 :func:`ground_contact_loss` gives the gated pixels a depth of their own: an object stands on the
 ground, so its disparity is no smaller than that of the first ungated pixel below it in its
-column (its foot).
+column (its foot). :func:`below_ground_loss` holds every pixel in front of the ground plane
+(Dynamo-Depth's ground prior): no pixel is farther than the ground seen at its image row, which
+is true of the road and of everything that stands on it, so the term needs no gate.
 
 Convention:
     - gates are ``(B, 1, H, W)`` floats in [0, 1] (1: the pixel teaches the depth), computed
@@ -64,6 +66,7 @@ __all__ = [
     "road_gate",
     "spread_gate",
     "ground_contact_loss",
+    "below_ground_loss",
     "MAD_TO_STD",
 ]
 
@@ -499,3 +502,48 @@ def ground_contact_loss(
     disp_foot = disp.detach().gather(-2, foot_row.clamp(max=H - 1))
     shortfall = torch.relu(disp_foot - disp) / disp_foot.clamp(min=torch.finfo(disp.dtype).tiny)
     return torch.where(has_foot, shortfall, torch.zeros_like(shortfall)).mean()
+
+
+def below_ground_loss(
+    disp: torch.Tensor,
+    K: torch.Tensor,
+    margin: float = 0.3,
+    min_rows: int = 6,
+    height_rows: int = 6,
+) -> torch.Tensor:
+    """No pixel is behind the ground plane at its row: ``relu(1 - disp / disp_min)``, averaged.
+
+    ``disp_min = 1 / ((1 + margin) * bound)``, with ``bound`` the ground's depth at the pixel's
+    row (:func:`ground_plane_bound` of ``1 / disp``, detached, so the camera height comes from
+    the depth's own bottom rows and the term is scale-free). The bound holds for the road and
+    for everything standing on it, so unlike :func:`ground_contact_loss` the term applies to
+    every pixel ``min_rows`` or more rows below the principal point; it is 0 for a pixel in
+    front of the bound and pulls a pixel behind it (a car sunk into the background) towards it,
+    never beyond. Averaged over **all** pixels.
+
+    Args:
+        disp: ``(B, 1, H, W)`` disparity (``1 / depth``), positive.
+        K: ``(B, 3, 3)`` pixel intrinsics.
+        margin: the relative tolerance (>= 0) of the bound, as in :func:`ground_plane_gate`.
+        min_rows: rows below the principal point from which the bound applies (>= 1).
+        height_rows: the bottom rows that estimate the camera height (>= 1).
+
+    Returns:
+        A 0-d tensor, differentiable in ``disp``.
+
+    Example:
+        >>> K = torch.tensor([[[10.0, 0, 1.5], [0, 10.0, -0.5], [0, 0, 1]]])  # cy above row 0
+        >>> depth = 10.0 * 1.5 / (torch.arange(4.0) + 0.5).view(1, 1, 4, 1).repeat(1, 1, 1, 4)
+        >>> float(below_ground_loss(1 / depth, K, margin=0.01, min_rows=1, height_rows=2))  # the road
+        0.0
+        >>> depth[0, 0, 1, 2] = 40.0  # behind the road at its row (10 m): 1 - 1.01 * 10 / 40
+        >>> round(float(below_ground_loss(1 / depth, K, margin=0.01, min_rows=1, height_rows=2)) * 16, 4)
+        0.7475
+    """
+    check_bchw(disp, "disp", channels=1)
+    if not (margin >= 0 and min_rows >= 1):
+        raise ValueError(f"margin must be >= 0 and min_rows >= 1, got {margin} and {min_rows}")
+    bound, below = ground_plane_bound(1.0 / disp.detach(), K, height_rows)
+    disp_min = 1.0 / ((1.0 + margin) * bound)
+    shortfall = torch.relu(1.0 - disp / disp_min)
+    return torch.where(below >= min_rows, shortfall, torch.zeros_like(shortfall)).mean()

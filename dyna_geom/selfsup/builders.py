@@ -104,6 +104,7 @@ def build_objective(loss: LossConfig, use_motion: bool) -> SelfSupervisedObjecti
         alpha=loss.alpha,
         smoothness=loss.smoothness,
         pyramid_levels=loss.pyramid_levels,
+        below_ground_margin=loss.below_ground_margin,
     )
 
 

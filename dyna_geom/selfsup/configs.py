@@ -138,6 +138,8 @@ class LossConfig(LossWeights):
             term of gated pixels and the feature-metric term (Shu et al.; with a weight above
             0 the task trains a :class:`~dyna_geom.nn.FeatureAutoencoder` of
             ``model.feature_channels`` for it).
+        below_ground: beyond the paper, 0 by default: the below-ground term of every pixel
+            (:func:`~dyna_geom.losses.below_ground_loss`).
         automask: Monodepth2's auto-mask (the "Mask" ablation of Table IV; ``use_automask``).
         validity: mask samples outside the source image / behind the camera
             (``use_validity``).
@@ -146,10 +148,12 @@ class LossConfig(LossWeights):
             ``"second_order"`` (:func:`~dyna_geom.losses.second_order_smoothness`).
         pyramid_levels: coarser image levels the photometric term is also evaluated on
             (``pyramid_levels`` of :func:`~dyna_geom.objective.self_supervised_objective`).
+        below_ground_margin: the ground plane's relative tolerance in the below-ground term
+            (``below_ground`` weight, beyond the paper: Dynamo-Depth's ground prior).
 
     Example:
         >>> LossConfig(photometric=2.0).weights()
-        LossWeights(photometric=2.0, motion_smoothness=0.01, depth_smoothness=0.001, sparsity=0.01, ground_contact=0.0, feature_metric=0.0)
+        LossWeights(photometric=2.0, motion_smoothness=0.01, depth_smoothness=0.001, sparsity=0.01, ground_contact=0.0, feature_metric=0.0, below_ground=0.0)
     """
 
     automask: bool = _objective_default("use_automask")
@@ -157,6 +161,7 @@ class LossConfig(LossWeights):
     alpha: float = _objective_default("alpha")
     smoothness: Literal["monodepth2", "squared", "second_order"] = _objective_default("smoothness")
     pyramid_levels: int = _objective_default("pyramid_levels")
+    below_ground_margin: float = _objective_default("below_ground_margin")
 
     def weights(self) -> LossWeights:
         """The four weights as a plain :class:`~dyna_geom.objective.LossWeights`."""
