@@ -145,6 +145,8 @@ RUNS: dict[str, tuple[str, list[str], str]] = {
             " + ground contact"),
            ("_order_ground", [*ORDER, *GROUND], ", the order gate + ground contact"),
            ("_belowground", BELOW_GROUND, ", the below-ground term 0.1 (no gate)"),
+           ("_ground_gate_spread_belowground", [*SPREAD_GATE, *BELOW_GROUND],
+            ", the spread gate + ground contact + the below-ground term 0.1"),
            ("_gate", OUTLIERS, ", the outlier gate"),
            ("_gate_ground", [*OUTLIERS, *GROUND], ", the outlier gate + ground contact"),
        )},
