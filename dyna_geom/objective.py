@@ -372,15 +372,15 @@ def self_supervised_objective(
     _check_smoothness(smoothness)
     extra_terms: dict[str, torch.Tensor] = {}
     L_gc = image_tgt.new_zeros(())
+    L_bg = image_tgt.new_zeros(())
+    if weights.below_ground:  # on the depth before any gate: the bound holds for every pixel
+        L_bg = below_ground_loss(1.0 / depths[0], K, below_ground_margin)
+        extra_terms["below_ground"] = L_bg.detach()
     if depth_gate is not None:
         if weights.ground_contact:
             L_gc = ground_contact_loss(1.0 / depths[0], depth_gate)
-        extra_terms = {"gated": (1.0 - depth_gate).mean().detach(), "ground_contact": L_gc.detach()}
+        extra_terms.update(gated=(1.0 - depth_gate).mean().detach(), ground_contact=L_gc.detach())
         depths = [gate_depth(d, depth_gate) for d in depths]
-    L_bg = image_tgt.new_zeros(())
-    if weights.below_ground:
-        L_bg = below_ground_loss(1.0 / depths[0], K, below_ground_margin)
-        extra_terms["below_ground"] = L_bg.detach()
     identity = None
     if use_automask:
         identity = _identity_errors(image_tgt, images_src, alpha)

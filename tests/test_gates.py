@@ -467,6 +467,14 @@ def test_the_below_ground_term_joins_the_loss_with_its_weight(item) -> None:
     torch.testing.assert_close(
         strict.terms["below_ground"], below_ground_loss(1.0 / holes, item["K"], margin=0.0)
     )
+    # the term reaches the gated pixels too (it acts on the depth before the gate): with every
+    # pixel gated, the depth's whole gradient is the term's
+    sunk = (item["dynamic_mask"] > 0.5) & (holes > 2 * depth)
+    d = holes.clone().requires_grad_(True)
+    _objective(item, d, item["pose"], torch.zeros_like(depth), w).loss.backward()
+    assert d.grad[sunk].abs().sum() > 0
+    expected_grad = torch.autograd.grad(below_ground_loss(1.0 / d, item["K"]), d)[0]
+    torch.testing.assert_close(d.grad, 0.5 * expected_grad)
     with pytest.raises(ValueError, match="below_ground_margin must be >= 0, got -1"):
         SelfSupervisedObjective(w, below_ground_margin=-1.0)
 
