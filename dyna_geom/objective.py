@@ -308,6 +308,32 @@ def _pyramid_terms(
     return terms
 
 
+def _ground_terms(
+    depths: Sequence[torch.Tensor],
+    K: torch.Tensor,
+    weights: LossWeights,
+    depth_gate: torch.Tensor | None,
+    below_ground_margin: float,
+) -> tuple[list[torch.Tensor], torch.Tensor, dict[str, torch.Tensor]]:
+    """The depth gate and the ground terms of :func:`self_supervised_objective`: the depths
+    the warps see (gated), the weighted sum of the ground-contact and below-ground terms, and
+    their logged values (``gated``, ``ground_contact``, ``below_ground``)."""
+    terms: dict[str, torch.Tensor] = {}
+    loss = depths[0].new_zeros(())
+    if weights.below_ground:  # on the depth before any gate: the bound holds for every pixel
+        L_bg = below_ground_loss(1.0 / depths[0], K, below_ground_margin)
+        loss = loss + weights.below_ground * L_bg
+        terms["below_ground"] = L_bg.detach()
+    if depth_gate is None:
+        return list(depths), loss, terms
+    L_gc = depths[0].new_zeros(())
+    if weights.ground_contact:
+        L_gc = ground_contact_loss(1.0 / depths[0], depth_gate)
+        loss = loss + weights.ground_contact * L_gc
+    terms.update(gated=(1.0 - depth_gate).mean().detach(), ground_contact=L_gc.detach())
+    return [gate_depth(d, depth_gate) for d in depths], loss, terms
+
+
 def self_supervised_objective(
     image_tgt: torch.Tensor,
     images_src: Sequence[torch.Tensor],
@@ -370,17 +396,9 @@ def self_supervised_objective(
     """
     motions = _check_inputs(image_tgt, images_src, depths, disps, src_T_tgt, motions)
     _check_smoothness(smoothness)
-    extra_terms: dict[str, torch.Tensor] = {}
-    L_gc = image_tgt.new_zeros(())
-    L_bg = image_tgt.new_zeros(())
-    if weights.below_ground:  # on the depth before any gate: the bound holds for every pixel
-        L_bg = below_ground_loss(1.0 / depths[0], K, below_ground_margin)
-        extra_terms["below_ground"] = L_bg.detach()
-    if depth_gate is not None:
-        if weights.ground_contact:
-            L_gc = ground_contact_loss(1.0 / depths[0], depth_gate)
-        extra_terms.update(gated=(1.0 - depth_gate).mean().detach(), ground_contact=L_gc.detach())
-        depths = [gate_depth(d, depth_gate) for d in depths]
+    depths, L_ground, extra_terms = _ground_terms(
+        depths, K, weights, depth_gate, below_ground_margin
+    )
     identity = None
     if use_automask:
         identity = _identity_errors(image_tgt, images_src, alpha)
@@ -420,9 +438,8 @@ def self_supervised_objective(
         + weights.depth_smoothness * L_sd
         + weights.motion_smoothness * L_st
         + weights.sparsity * L_sp
-        + weights.ground_contact * L_gc
         + weights.feature_metric * L_fm
-        + weights.below_ground * L_bg
+        + L_ground
     )
     terms = {
         "photometric": L_p.detach(),
