@@ -318,11 +318,22 @@ def ground_plane_gate(
                 [1., 1., 1., 1.]])
     """
     check_bchw(depth, "depth", channels=1)
+    limit, applies = _ground_limit(depth, K, margin, min_rows, height_rows)
+    behind = applies & (depth.detach() > limit)
+    return (~behind).to(depth.dtype)
+
+
+def _ground_limit(
+    depth: torch.Tensor, K: torch.Tensor, margin: float, min_rows: int, height_rows: int
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """``((1 + margin) * bound, rows)`` of :func:`ground_plane_bound` (``(B, 1, H, 1)`` each):
+    the farthest a pixel may lie at its row, and the rows ``min_rows`` or more below the
+    principal point, where that limit applies; shared by :func:`ground_plane_gate` and
+    :func:`below_ground_loss`."""
     if not (margin >= 0 and min_rows >= 1):
         raise ValueError(f"margin must be >= 0 and min_rows >= 1, got {margin} and {min_rows}")
     bound, below = ground_plane_bound(depth, K, height_rows)
-    behind = (below >= min_rows) & (depth.detach() > (1 + margin) * bound)
-    return (~behind).to(depth.dtype)
+    return (1 + margin) * bound, below >= min_rows
 
 
 def ground_plane_bound(
@@ -541,9 +552,6 @@ def below_ground_loss(
         0.7475
     """
     check_bchw(disp, "disp", channels=1)
-    if not (margin >= 0 and min_rows >= 1):
-        raise ValueError(f"margin must be >= 0 and min_rows >= 1, got {margin} and {min_rows}")
-    bound, below = ground_plane_bound(1.0 / disp.detach(), K, height_rows)
-    disp_min = 1.0 / ((1.0 + margin) * bound)
-    shortfall = torch.relu(1.0 - disp / disp_min)
-    return torch.where(below >= min_rows, shortfall, torch.zeros_like(shortfall)).mean()
+    limit, applies = _ground_limit(1.0 / disp.detach(), K, margin, min_rows, height_rows)
+    shortfall = torch.relu(1.0 - disp * limit)  # 1 - disp / disp_min, disp_min = 1 / limit
+    return torch.where(applies, shortfall, torch.zeros_like(shortfall)).mean()
