@@ -14,6 +14,7 @@ from __future__ import annotations
 import argparse
 import json
 import os
+import signal
 import subprocess
 import sys
 import time
@@ -177,6 +178,17 @@ def _command(name: str, runs_dir: Path) -> list[str]:
             "--run-dir", str(runs_dir / name), "--overwrite", "train.progress=false", *overrides]  # fmt: skip
 
 
+def _failure(name: str, code: int, runs_dir: Path) -> str:
+    """The driver's line for a run that exited with ``code``: a run stopped by SIGTERM or
+    Ctrl-C (exit 143 or 130) wrote a checkpoint and its resume command to its log."""
+    log = runs_dir / f"{name}.log"
+    if code in (128 + signal.SIGTERM, 128 + signal.SIGINT):
+        return (
+            f"run {name} was stopped (exit {code}); it resumes with the command at the end of {log}"
+        )
+    return f"run {name} failed (exit {code}), see {log}"
+
+
 def run_all(names: list[str], runs_dir: Path, parallel: int = 1) -> dict[str, dict[str, Any]]:
     """Run what is missing, ``parallel`` at a time (each with ``OMP_NUM_THREADS`` threads)."""
     todo = [n for n in names if not (runs_dir / n / "results.json").is_file()]
@@ -197,9 +209,10 @@ def run_all(names: list[str], runs_dir: Path, parallel: int = 1) -> dict[str, di
                 )
             )
         for name, proc, log, t0 in procs:
-            if proc.wait() != 0:
-                raise RuntimeError(f"run {name} failed, see {runs_dir / (name + '.log')}")
+            code = proc.wait()
             log.close()
+            if code != 0:
+                raise RuntimeError(_failure(name, code, runs_dir))
             print(f"  {name}: {(time.perf_counter() - t0) / 60:.1f} min", flush=True)
     return {n: json.loads((runs_dir / n / "results.json").read_text()) for n in names}
 
