@@ -50,6 +50,8 @@ SPREAD_GATE = [*GROUND_PLANE, *GROUND, "task.gate.spread_steps=16"]
 BELOW_GROUND = ["loss.below_ground=0.1"]
 #: the same term at weight 1, the weight of the rung-3 branch from step 2000
 BELOW_GROUND_1 = ["loss.below_ground=1"]
+#: ... with the camera height most pixels below the horizon share (robust to a car in front)
+BELOW_GROUND_MODE = [*BELOW_GROUND_1, "loss.below_ground_height=mode"]
 #: the structure levers' larger renders: 4x the pixels of the 64x224 test frames, the same
 #: aspect ratio (96x336 has it too, but 336 is no multiple of the encoder's stride of 32)
 LARGER_RENDERS = ["data.train_height=128", "data.train_width=448"]
@@ -149,6 +151,8 @@ RUNS: dict[str, tuple[str, list[str], str]] = {
            ("_order_ground", [*ORDER, *GROUND], ", the order gate + ground contact"),
            ("_belowground", BELOW_GROUND, ", the below-ground term 0.1 (no gate)"),
            ("_belowground1", BELOW_GROUND_1, ", the below-ground term 1 (no gate)"),
+           ("_belowground1_mode", BELOW_GROUND_MODE,
+            ", the below-ground term 1 with the mode's camera height (no gate)"),
            ("_ground_gate_spread_belowground", [*SPREAD_GATE, *BELOW_GROUND],
             ", the spread gate + ground contact + the below-ground term 0.1"),
            ("_gate", OUTLIERS, ", the outlier gate"),
@@ -162,6 +166,8 @@ RUNS: dict[str, tuple[str, list[str], str]] = {
            ("_gate", SPREAD_GATE, ", the ground-plane gate spread 16 px + ground contact"),
            ("_belowground", BELOW_GROUND, ", the below-ground term 0.1 (no gate)"),
            ("_belowground1", BELOW_GROUND_1, ", the below-ground term 1 (no gate)"),
+           ("_belowground1_mode", BELOW_GROUND_MODE,
+            ", the below-ground term 1 with the mode's camera height (no gate)"),
        )},
     **{f"dyna_truepose_long_gate_s{seed}": ("dyna_depthformer", [f"train.seed={seed}", *TRUEPOSE, *LONG,
                                                                   "task.gate.kind=field"],

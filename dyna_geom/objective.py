@@ -314,6 +314,7 @@ def _ground_terms(
     weights: LossWeights,
     depth_gate: torch.Tensor | None,
     below_ground_margin: float,
+    below_ground_height: str = "bottom",
 ) -> tuple[list[torch.Tensor], torch.Tensor, dict[str, torch.Tensor]]:
     """The depth gate and the ground terms of :func:`self_supervised_objective`: the depths
     the warps see (gated), the weighted sum of the ground-contact and below-ground terms, and
@@ -321,7 +322,9 @@ def _ground_terms(
     terms: dict[str, torch.Tensor] = {}
     loss = depths[0].new_zeros(())
     if weights.below_ground:  # on the depth before any gate: the bound holds for every pixel
-        L_bg = below_ground_loss(1.0 / depths[0], K, below_ground_margin)
+        L_bg = below_ground_loss(
+            1.0 / depths[0], K, below_ground_margin, height=below_ground_height
+        )
         loss = loss + weights.below_ground * L_bg
         terms["below_ground"] = L_bg.detach()
     if depth_gate is None:
@@ -351,6 +354,7 @@ def self_supervised_objective(
     depth_gate: torch.Tensor | None = None,
     features: tuple[torch.Tensor, Sequence[torch.Tensor]] | None = None,
     below_ground_margin: float = 0.3,
+    below_ground_height: str = "bottom",
 ) -> ObjectiveOutput:
     """Multi-scale self-supervised loss of one training step.
 
@@ -388,6 +392,9 @@ def self_supervised_objective(
         below_ground_margin: the relative tolerance of the ground plane in the below-ground
             term (:func:`~dyna_geom.losses.below_ground_loss` of the finest depth, weighted by
             ``weights.below_ground``; 0 by default, the paper has no such term).
+        below_ground_height: how that term's ground plane finds the camera height:
+            ``"bottom"`` (the bottom rows) or ``"mode"`` (the height most pixels below the
+            horizon share; :func:`~dyna_geom.losses.ground_plane_bound`).
 
     Returns:
         :class:`ObjectiveOutput`; with a gate, ``terms`` also holds ``gated`` (the mean of
@@ -397,7 +404,7 @@ def self_supervised_objective(
     motions = _check_inputs(image_tgt, images_src, depths, disps, src_T_tgt, motions)
     _check_smoothness(smoothness)
     depths, L_ground, extra_terms = _ground_terms(
-        depths, K, weights, depth_gate, below_ground_margin
+        depths, K, weights, depth_gate, below_ground_margin, below_ground_height
     )
     identity = None
     if use_automask:
@@ -458,7 +465,7 @@ class SelfSupervisedObjective(nn.Module):
     Example:
         >>> obj = SelfSupervisedObjective()
         >>> obj
-        SelfSupervisedObjective(weights=LossWeights(photometric=1.0, motion_smoothness=0.01, depth_smoothness=0.001, sparsity=0.01, ground_contact=0.0, feature_metric=0.0, below_ground=0.0), use_automask=True, use_validity=True, alpha=0.85, smoothness='monodepth2', pyramid_levels=0, below_ground_margin=0.3)
+        SelfSupervisedObjective(weights=LossWeights(photometric=1.0, motion_smoothness=0.01, depth_smoothness=0.001, sparsity=0.01, ground_contact=0.0, feature_metric=0.0, below_ground=0.0), use_automask=True, use_validity=True, alpha=0.85, smoothness='monodepth2', pyramid_levels=0, below_ground_margin=0.3, below_ground_height='bottom')
     """
 
     def __init__(
@@ -470,6 +477,7 @@ class SelfSupervisedObjective(nn.Module):
         smoothness: str = "monodepth2",
         pyramid_levels: int = 0,
         below_ground_margin: float = 0.3,
+        below_ground_height: str = "bottom",
     ) -> None:
         super().__init__()
         _check_smoothness(smoothness)
@@ -477,6 +485,11 @@ class SelfSupervisedObjective(nn.Module):
             raise ValueError(f"pyramid_levels must be >= 0, got {pyramid_levels}")
         if not below_ground_margin >= 0:
             raise ValueError(f"below_ground_margin must be >= 0, got {below_ground_margin}")
+        if below_ground_height not in ("bottom", "mode"):
+            raise ValueError(
+                f"below_ground_height must be 'bottom' or 'mode', got {below_ground_height!r}"
+            )
+        self.below_ground_height = below_ground_height
         self.pyramid_levels = int(pyramid_levels)
         self.below_ground_margin = float(below_ground_margin)
         self.weights = weights
@@ -514,6 +527,7 @@ class SelfSupervisedObjective(nn.Module):
             depth_gate=depth_gate,
             features=features,
             below_ground_margin=self.below_ground_margin,
+            below_ground_height=self.below_ground_height,
         )
 
     def reprojection_map(
@@ -540,5 +554,6 @@ class SelfSupervisedObjective(nn.Module):
         return (
             f"weights={self.weights}, use_automask={self.use_automask}, "
             f"use_validity={self.use_validity}, alpha={self.alpha}, smoothness={self.smoothness!r}, "
-            f"pyramid_levels={self.pyramid_levels}, below_ground_margin={self.below_ground_margin}"
+            f"pyramid_levels={self.pyramid_levels}, below_ground_margin={self.below_ground_margin}, "
+            f"below_ground_height={self.below_ground_height!r}"
         )

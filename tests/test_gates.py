@@ -388,6 +388,86 @@ def test_ground_plane_bound_is_the_road_of_a_true_street(street) -> None:
         ground_plane_bound(depth, K, height_rows=0)
 
 
+def _with_a_car_in_front(depth: torch.Tensor) -> torch.Tensor:
+    """The street with a car 3 m ahead filling the middle of the bottom 12 rows (it stands on
+    the road, so it is nearer than the road at its rows: a valid depth)."""
+    car = depth.clone()
+    car[..., -12:, 70:160] = car[..., -12:, 70:160].clamp(max=3.0)
+    return car
+
+
+def test_the_mode_height_keeps_the_road_where_a_car_fills_the_bottom_rows(street) -> None:
+    """``height="mode"``: on the true streets it lies behind the road less often than the
+    bottom rows' median does; with a car close in front the bottom rows' bound collapses onto
+    the car and the mode's stays on the road (within 2 %); it scales with the depth."""
+    depth, K = street["depth"], street["K"]
+    bottom, below = ground_plane_bound(depth, K)
+    mode, _ = ground_plane_bound(depth, K, height="mode")
+    rows = (below >= 6).expand_as(depth)
+    assert (depth / mode)[rows].gt(1.1).float().mean() < 0.01
+    assert (depth / mode)[rows].gt(1.1).float().mean() < 0.5 * (depth / bottom)[rows].gt(
+        1.1
+    ).float().mean()
+    car = _with_a_car_in_front(depth)
+    torch.testing.assert_close(
+        ground_plane_bound(car, K, height="mode")[0], mode, rtol=0.02, atol=0
+    )
+    assert (ground_plane_bound(car, K)[0] / mode)[..., 40, 0].min() < 0.7
+    torch.testing.assert_close(ground_plane_bound(2.5 * car, K, height="mode")[0],
+                               2.5 * ground_plane_bound(car, K, height="mode")[0])  # fmt: skip
+
+
+@settings(max_examples=40, deadline=None)
+@given(
+    height=st.floats(0.5, 3.0),
+    fy=st.floats(40.0, 300.0),
+    cy=st.floats(2.0, 30.0),
+    share=st.floats(0.0, 0.45),
+    seed=st.integers(0, 2**16),
+)
+def test_the_mode_height_is_exact_while_the_road_holds_most_pixels(
+    height: float, fy: float, cy: float, share: float, seed: int
+) -> None:
+    """A road seen from ``height`` under ``fy``, ``cy``; any ``share`` (< 1/2) of the pixels
+    below the horizon replaced by objects nearer than the road at their row or by holes behind
+    it: the mode's bound is the road's, to float rounding."""
+    H, W = 48, 40
+    K = torch.tensor([[[fy, 0, W / 2], [0, fy, cy], [0, 0, 1]]], dtype=torch.float64)
+    below = (torch.arange(H, dtype=torch.float64) - cy).view(1, 1, H, 1)
+    road = (fy * height / below.clamp(min=1.0)).expand(1, 1, H, W)
+    g = torch.Generator().manual_seed(seed)
+    factor = torch.where(torch.rand(1, 1, H, W, generator=g) < 0.5,
+                         0.1 + 0.7 * torch.rand(1, 1, H, W, generator=g),   # nearer: on the road
+                         1.3 + 8.7 * torch.rand(1, 1, H, W, generator=g))  # holes  # fmt: skip
+    hit = torch.rand(1, 1, H, W, generator=g) < share
+    votes = (below >= 1).expand(1, 1, H, W)
+    if (hit & votes).sum() >= 0.5 * votes.sum():
+        return  # the road no longer holds most pixels
+    bound, _ = ground_plane_bound(
+        torch.where(hit, factor * road, road), K, height="mode", min_rows=1
+    )
+    torch.testing.assert_close(bound.expand(1, 1, H, W), road, rtol=1e-9, atol=0)
+
+
+def test_the_mode_height_falls_back_and_checks_its_arguments(street) -> None:
+    depth, K = street["depth"][:2], street["K"][:2].clone()
+    K[1, 1, 2] = 70.0  # the second image's horizon below its bottom row: no pixel votes
+    mode, _ = ground_plane_bound(depth, K, height="mode")
+    bottom, _ = ground_plane_bound(depth, K)
+    torch.testing.assert_close(mode[1], bottom[1])
+    assert not torch.allclose(mode[0], bottom[0])
+    with pytest.raises(ValueError, match="height must be 'bottom' or 'mode', got 'median'"):
+        ground_plane_bound(depth, K, height="median")
+    with pytest.raises(ValueError, match="min_rows must be >= 1 and tolerance > 0, got 6 and 0"):
+        ground_plane_bound(depth, K, height="mode", tolerance=0.0)
+    with pytest.raises(ValueError, match="height must be 'bottom' or 'mode'"):
+        below_ground_loss(1.0 / depth, K, height="rows")
+    # the gate takes the same choice
+    car = _with_a_car_in_front(street["depth"])
+    assert (ground_plane_gate(car, street["K"], height="mode") == 0).float().mean() < 0.005
+    assert (ground_plane_gate(car, street["K"]) == 0).float().mean() > 0.01
+
+
 # ---------------------------------------------------------------- below_ground_loss
 def test_below_ground_by_hand() -> None:
     """One column under fy = 10, cy = -0.5 (rows 0..3 are 0.5 .. 3.5 px below it), the camera
@@ -427,6 +507,16 @@ def test_below_ground_passes_a_true_street_and_pulls_sunken_cars(street) -> None
     assert (pulled & moving).sum() > 2 * (pulled & ~moving).sum()
     # scale-free: the bound follows the depth's own camera height
     torch.testing.assert_close(below_ground_loss(disp.detach() / 3.0, K), sunk.detach())
+
+
+def test_below_ground_with_the_mode_height_passes_a_car_in_front(street) -> None:
+    """A car close in front shrinks the bottom rows' camera height, so the road behind it lies
+    behind that bound and the term pulls the true road nearer; with ``height="mode"`` the
+    truth with the car in front costs as little as the truth without it."""
+    car, K = _with_a_car_in_front(street["depth"]), street["K"]
+    clean = float(below_ground_loss(1.0 / street["depth"], K, height="mode"))
+    assert float(below_ground_loss(1.0 / car, K, height="mode")) < max(2 * clean, 1e-4)
+    assert float(below_ground_loss(1.0 / car, K)) > 100 * max(clean, 1e-6)
 
 
 def test_below_ground_gradcheck_and_errors(street) -> None:
@@ -477,6 +567,15 @@ def test_the_below_ground_term_joins_the_loss_with_its_weight(item) -> None:
     torch.testing.assert_close(d.grad, 0.5 * expected_grad)
     with pytest.raises(ValueError, match="below_ground_margin must be >= 0, got -1"):
         SelfSupervisedObjective(w, below_ground_margin=-1.0)
+    mode = SelfSupervisedObjective(w, below_ground_height="mode")
+    out = mode(item["image"][:, 0], [item["image"][:, 1], item["image"][:, 2]], [holes],
+               [1.0 / holes], [item["pose"][:, 0], item["pose"][:, 1]], item["K"])  # fmt: skip
+    torch.testing.assert_close(
+        out.terms["below_ground"], below_ground_loss(1.0 / holes, item["K"], height="mode")
+    )
+    assert "below_ground_height='mode'" in repr(mode)
+    with pytest.raises(ValueError, match="below_ground_height must be 'bottom' or 'mode'"):
+        SelfSupervisedObjective(w, below_ground_height="median")
 
 
 # ---------------------------------------------------------------- road_gate

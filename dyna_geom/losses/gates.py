@@ -47,6 +47,7 @@ Convention:
 
 from __future__ import annotations
 
+import math
 from collections.abc import Sequence
 
 import torch
@@ -282,6 +283,7 @@ def ground_plane_gate(
     margin: float = 0.3,
     min_rows: int = 6,
     height_rows: int = 6,
+    height: str = "bottom",
 ) -> torch.Tensor:
     """0 where a pixel is farther than the ground plane at its image row, by more than the margin.
 
@@ -290,7 +292,8 @@ def ground_plane_gate(
     height; an object standing on the ground is at the depth of its foot, its lowest row, so no
     pixel is farther than the ground at its own row. ``h`` is each image's own: the median of
     ``depth * (v - cy) / fy`` over its bottom ``height_rows`` rows (the road in front of the
-    car). Pixels fewer than ``min_rows`` rows below the principal point (the horizon, where a
+    car), or with ``height="mode"`` the height most pixels below the horizon share
+    (:func:`ground_plane_bound`). Pixels fewer than ``min_rows`` rows below the principal point (the horizon, where a
     small pitch moves the bound most) and above it are never gated.
 
     Args:
@@ -299,6 +302,7 @@ def ground_plane_gate(
         margin: the relative tolerance (>= 0): gated where ``depth > (1 + margin) * bound``.
         min_rows: rows below the principal point from which the bound applies (>= 1).
         height_rows: the bottom rows that estimate the camera height (>= 1).
+        height: ``"bottom"`` (those rows) or ``"mode"`` (:func:`ground_plane_bound`).
 
     Returns:
         ``(B, 1, H, W)`` gate of 0s and 1s in ``depth``'s dtype.
@@ -318,13 +322,18 @@ def ground_plane_gate(
                 [1., 1., 1., 1.]])
     """
     check_bchw(depth, "depth", channels=1)
-    limit, applies = _ground_limit(depth, K, margin, min_rows, height_rows)
+    limit, applies = _ground_limit(depth, K, margin, min_rows, height_rows, height)
     behind = applies & (depth.detach() > limit)
     return (~behind).to(depth.dtype)
 
 
 def _ground_limit(
-    depth: torch.Tensor, K: torch.Tensor, margin: float, min_rows: int, height_rows: int
+    depth: torch.Tensor,
+    K: torch.Tensor,
+    margin: float,
+    min_rows: int,
+    height_rows: int,
+    height: str,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """``((1 + margin) * bound, rows)`` of :func:`ground_plane_bound` (``(B, 1, H, 1)`` each):
     the farthest a pixel may lie at its row, and the rows ``min_rows`` or more below the
@@ -332,22 +341,41 @@ def _ground_limit(
     :func:`below_ground_loss`."""
     if not (margin >= 0 and min_rows >= 1):
         raise ValueError(f"margin must be >= 0 and min_rows >= 1, got {margin} and {min_rows}")
-    bound, below = ground_plane_bound(depth, K, height_rows)
+    bound, below = ground_plane_bound(depth, K, height_rows, height, min_rows)
     return (1 + margin) * bound, below >= min_rows
 
 
 def ground_plane_bound(
-    depth: torch.Tensor, K: torch.Tensor, height_rows: int = 6
+    depth: torch.Tensor,
+    K: torch.Tensor,
+    height_rows: int = 6,
+    height: str = "bottom",
+    min_rows: int = 6,
+    tolerance: float = 0.05,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The depth of the ground plane at each image row, the bound of :func:`ground_plane_gate`.
 
-    The camera height ``h`` is each image's median of ``depth * (v - cy) / fy`` over its bottom
-    ``height_rows`` rows; the ground at row ``v`` is at ``fy * h / max(v - cy, 1)``.
+    Each pixel ``min_rows`` or more rows below the principal point implies a camera height
+    ``depth * (v - cy) / fy`` if it is ground. ``height`` picks each image's estimate ``h``:
+
+    - ``"bottom"``: the median over the bottom ``height_rows`` rows (the road in front of the
+      car; a vehicle close in front makes it too small);
+    - ``"mode"``: the height most of those pixels share, an exhaustive one-point RANSAC: every
+      pixel's height is a hypothesis, the window ``[h, (1 + tolerance)^2 h]`` that holds the most
+      pixels wins and ``h`` is the median of the heights in it. Objects on the ground imply
+      smaller heights and holes larger ones, so neither moves it while the road is the
+      largest surface below the horizon. Where no pixel is ``min_rows`` below the principal
+      point the bottom rows decide.
+
+    The ground at row ``v`` is then at ``fy * h / max(v - cy, 1)``.
 
     Args:
-        depth: ``(B, 1, H, W)`` depth in the poses' scale (read detached).
+        depth: ``(B, 1, H, W)`` depth in the poses' scale, positive (read detached).
         K: ``(B, 3, 3)`` pixel intrinsics.
-        height_rows: the bottom rows that estimate the camera height (``1 .. H``).
+        height_rows: the bottom rows of ``"bottom"`` (``1 .. H``).
+        height: ``"bottom"`` or ``"mode"``.
+        min_rows: rows below the principal point whose pixels vote in ``"mode"`` (>= 1).
+        tolerance: the relative half-width of the ``"mode"`` window (> 0).
 
     Returns:
         ``(bound, below)``: ``bound`` ``(B, 1, H, 1)``, the ground's depth per row (rows less
@@ -362,16 +390,46 @@ def ground_plane_bound(
         [0.5, 1.5, 2.5, 3.5]
         >>> torch.allclose(bound[..., 1:, :], depth[..., 1:, :1])  # the road itself
         True
+        >>> depth[0, 0, 3, :3] = 2.0  # a car close in front fills most of the bottom row
+        >>> ground_plane_bound(depth, K, height_rows=1)[0][0, 0, 1:, 0] < depth[0, 0, 1:, 3]
+        tensor([True, True, True])
+        >>> mode = ground_plane_bound(depth, K, height_rows=1, height="mode", min_rows=1)[0]
+        >>> torch.allclose(mode[..., 1:, :], depth[..., 1:, 3:])  # the road still
+        True
     """
     check_bchw(depth, "depth", channels=1)
     if not 1 <= height_rows <= depth.shape[-2]:
         raise ValueError(f"height_rows must be in 1..{depth.shape[-2]}, got {height_rows}")
+    if height not in ("bottom", "mode"):
+        raise ValueError(f"height must be 'bottom' or 'mode', got {height!r}")
     depth = depth.detach()
     B, _, H, _ = depth.shape
     fy, cy = K[:, 1, 1].view(B, 1, 1, 1), K[:, 1, 2].view(B, 1, 1, 1)
     below = torch.arange(H, dtype=depth.dtype, device=depth.device).view(1, 1, H, 1) - cy
-    height = (depth * below / fy)[..., -height_rows:, :].flatten(1).median(1).values
-    return fy * height.view(B, 1, 1, 1) / below.clamp(min=1.0), below
+    heights = depth * below / fy
+    h = heights[..., -height_rows:, :].flatten(1).median(1).values
+    if height == "mode":
+        if not (min_rows >= 1 and tolerance > 0):
+            raise ValueError(
+                f"min_rows must be >= 1 and tolerance > 0, got {min_rows} and {tolerance}"
+            )
+        votes = (below >= min_rows).expand_as(heights)
+        h = torch.where(votes.flatten(1).any(1), _densest_height(heights, votes, tolerance), h)
+    return fy * h.view(B, 1, 1, 1) / below.clamp(min=1.0), below
+
+
+def _densest_height(heights: torch.Tensor, votes: torch.Tensor, tolerance: float) -> torch.Tensor:
+    """``(B,)`` per image: the median of the positive ``heights`` (where ``votes``) in the window
+    ``[x, x + 2 log(1 + tolerance)]`` of log-heights that holds the most of them (NaN where
+    none votes)."""
+    logs = torch.where(votes, heights.clamp(min=1e-12).log(), torch.inf).flatten(1)
+    logs = logs.sort(dim=1).values
+    n = votes.flatten(1).sum(1, keepdim=True)
+    ends = torch.searchsorted(logs, logs + 2 * math.log1p(tolerance), right=True).clamp(max=n)
+    index = torch.arange(logs.shape[1], device=logs.device).expand_as(logs)
+    start = torch.where(index < n, ends - index, 0).argmax(1, keepdim=True)
+    window = (index >= start) & (index < ends.gather(1, start))
+    return torch.where(window, logs, torch.nan).nanmedian(1).values.exp()
 
 
 def road_gate(
@@ -521,6 +579,7 @@ def below_ground_loss(
     margin: float = 0.3,
     min_rows: int = 6,
     height_rows: int = 6,
+    height: str = "bottom",
 ) -> torch.Tensor:
     """No pixel is behind the ground plane at its row: ``relu(1 - disp / disp_min)``, averaged.
 
@@ -538,6 +597,7 @@ def below_ground_loss(
         margin: the relative tolerance (>= 0) of the bound, as in :func:`ground_plane_gate`.
         min_rows: rows below the principal point from which the bound applies (>= 1).
         height_rows: the bottom rows that estimate the camera height (>= 1).
+        height: ``"bottom"`` (those rows) or ``"mode"`` (:func:`ground_plane_bound`).
 
     Returns:
         A 0-d tensor, differentiable in ``disp``.
@@ -552,6 +612,6 @@ def below_ground_loss(
         0.7475
     """
     check_bchw(disp, "disp", channels=1)
-    limit, applies = _ground_limit(1.0 / disp.detach(), K, margin, min_rows, height_rows)
+    limit, applies = _ground_limit(1.0 / disp.detach(), K, margin, min_rows, height_rows, height)
     shortfall = torch.relu(1.0 - disp * limit)  # 1 - disp / disp_min, disp_min = 1 / limit
     return torch.where(applies, shortfall, torch.zeros_like(shortfall)).mean()

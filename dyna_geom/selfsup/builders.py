@@ -105,6 +105,7 @@ def build_objective(loss: LossConfig, use_motion: bool) -> SelfSupervisedObjecti
         smoothness=loss.smoothness,
         pyramid_levels=loss.pyramid_levels,
         below_ground_margin=loss.below_ground_margin,
+        below_ground_height=loss.below_ground_height,
     )
 
 

@@ -150,6 +150,8 @@ class LossConfig(LossWeights):
             (``pyramid_levels`` of :func:`~dyna_geom.objective.self_supervised_objective`).
         below_ground_margin: the ground plane's relative tolerance in the below-ground term
             (``below_ground`` weight, beyond the paper: Dynamo-Depth's ground prior).
+        below_ground_height: how the below-ground term finds the camera height, ``"bottom"``
+            (the bottom rows) or ``"mode"`` (the height most pixels below the horizon share).
 
     Example:
         >>> LossConfig(photometric=2.0).weights()
@@ -162,6 +164,7 @@ class LossConfig(LossWeights):
     smoothness: Literal["monodepth2", "squared", "second_order"] = _objective_default("smoothness")
     pyramid_levels: int = _objective_default("pyramid_levels")
     below_ground_margin: float = _objective_default("below_ground_margin")
+    below_ground_height: Literal["bottom", "mode"] = _objective_default("below_ground_height")
 
     def weights(self) -> LossWeights:
         """The four weights as a plain :class:`~dyna_geom.objective.LossWeights`."""

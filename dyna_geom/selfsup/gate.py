@@ -85,11 +85,11 @@ def _route(
     if cfg.kind == "field":
         return field_gate(depth, src_T_tgt, K, motions, cfg.field_px)
     if cfg.kind == "ground":
-        return ground_plane_gate(depth, K, cfg.ground_margin)
+        return ground_plane_gate(depth, K, cfg.ground_margin, height=cfg.ground_height)
     if cfg.kind in ("road", "ground+road"):
         gate = _road(cfg, objective, image_tgt, images_src, depth, src_T_tgt, K)
         if cfg.kind == "ground+road":
-            gate = gate * ground_plane_gate(depth, K, cfg.ground_margin)
+            gate = gate * ground_plane_gate(depth, K, cfg.ground_margin, height=cfg.ground_height)
         return gate
     if cfg.kind == "order":
         return order_gate(1.0 / depth.detach(), cfg.order_margin, cfg.order_rows)
@@ -114,7 +114,7 @@ def _road(
     K: torch.Tensor,
 ) -> torch.Tensor:
     """:func:`~dyna_geom.losses.road_gate` of the road at the depth's own camera height."""
-    bound, below = ground_plane_bound(depth, K)
+    bound, below = ground_plane_bound(depth, K, height=cfg.ground_height)
     road, far = bound.expand_as(depth), torch.full_like(depth.detach(), INFINITE_DEPTH)
     error_road = _rigid_errors(objective, image_tgt, images_src, road, src_T_tgt, K)
     at_infinity = _rigid_errors(objective, image_tgt, images_src, far, src_T_tgt, K)

@@ -12,6 +12,7 @@ from helpers import load_recipe
 
 from dyna_geom.engine.config import ConfigError, apply_overrides
 from dyna_geom.losses import (
+    below_ground_loss,
     ground_plane_bound,
     ground_plane_gate,
     infinity_gate,
@@ -218,3 +219,28 @@ def test_the_road_route_reaches_the_objective() -> None:
     e_inf, _ = task.objective.reprojection_map(*args, far, poses, batch["K"], rigid)
     torch.testing.assert_close(gates["road"], road_gate(e_road, e_inf, below, 0.0))
     torch.testing.assert_close(gates["ground+road"], gates["road"] * gates["ground"])
+
+
+def test_the_mode_height_reaches_the_gate_and_the_below_ground_term() -> None:
+    """``task.gate.ground_height=mode`` and ``loss.below_ground_height=mode`` give the ground
+    gate and the below-ground term their ``height="mode"`` forms; a bad choice is refused."""
+    torch.manual_seed(0)
+    cfg = apply_overrides(
+        MONO.smoke(),
+        [*TRUEPOSE, "model.init_depth=8", "task.gate.kind=ground", "task.gate.ground_height=mode",
+         "loss.below_ground=0.5", "loss.below_ground_height=mode"],
+    )  # fmt: skip
+    task = MONO.build_task(cfg)
+    batch = _batch(cfg)
+    out, extra = task.compute(batch)
+    depth = extra["depth"].detach()
+    margin = cfg.task.gate.ground_margin
+    torch.testing.assert_close(
+        extra["gate"], ground_plane_gate(depth, batch["K"], margin, height="mode")
+    )
+    torch.testing.assert_close(
+        out.terms["below_ground"], below_ground_loss(1.0 / depth, batch["K"], height="mode")
+    )
+    for bad in ("loss.below_ground_height=median", "task.gate.ground_height=rows"):
+        with pytest.raises(ConfigError, match="mode"):
+            apply_overrides(MONO.smoke(), [bad])
