@@ -153,6 +153,8 @@ RUNS: dict[str, tuple[str, list[str], str]] = {
            ("_belowground1", BELOW_GROUND_1, ", the below-ground term 1 (no gate)"),
            ("_belowground1_mode", BELOW_GROUND_MODE,
             ", the below-ground term 1 with the mode's camera height (no gate)"),
+           ("_belowground1_mode_m01", [*BELOW_GROUND_MODE, "loss.below_ground_margin=0.1"],
+            ", the below-ground term 1 with the mode's camera height, margin 0.1 (no gate)"),
            ("_ground_gate_spread_belowground", [*SPREAD_GATE, *BELOW_GROUND],
             ", the spread gate + ground contact + the below-ground term 0.1"),
            ("_gate", OUTLIERS, ", the outlier gate"),
