@@ -9,10 +9,11 @@ moving object of the synthetic scenes (oncoming, crossing, co-moving), its pixel
 of them that are holes. ``--hole-rows`` also prints where the
 holes lie against the ground plane (:func:`~dyna_geom.losses.ground_plane_bound`): per band
 of rows below the principal point, their count and the quartiles of depth / bound (1: on the
-road; the ground-plane gate holds back those above ``1 + ground_margin``).
+road; the ground-plane gate holds back those above ``1 + ground_margin``); ``--height mode``
+takes the camera height most pixels below the horizon share instead of the bottom rows'.
 
     python benchmarks/gate_quality.py --checkpoint runs/study/mono_truepose_long_s0 \\
-        [--recipe monodepth2] [--kinds outliers,order,outliers+order] [--items 16] [--hole-rows]
+        [--recipe monodepth2] [--kinds outliers,order,outliers+order] [--items 16] [--hole-rows [--height mode]]
 """
 
 from __future__ import annotations
@@ -121,12 +122,15 @@ def predicted_holes(
 BANDS = ((-math.inf, 0), (0, 6), (6, 12), (12, 20), (20, math.inf))
 
 
-def holes_against_the_ground(recipe: str, checkpoint: str, items: int) -> list[dict[str, Any]]:
+def holes_against_the_ground(
+    recipe: str, checkpoint: str, items: int, height: str = "bottom"
+) -> list[dict[str, Any]]:
     """Per band of :data:`BANDS`: the holes there and the quartiles of their depth over the
-    ground plane's (:func:`~dyna_geom.losses.ground_plane_bound` of the model's depth)."""
+    ground plane's (:func:`~dyna_geom.losses.ground_plane_bound` of the model's depth, the
+    camera height found by ``height``)."""
     ratios, rows = [], []
     for batch, depth, holes in predicted_holes(recipe, checkpoint, items)[1]:
-        bound, below = ground_plane_bound(depth, batch["K"])
+        bound, below = ground_plane_bound(depth, batch["K"], height=height)
         ratios.append((depth / bound)[holes])
         rows.append(below.expand_as(depth)[holes])
     ratio, row = torch.cat(ratios), torch.cat(rows)
@@ -174,11 +178,14 @@ def main() -> None:
     p.add_argument(
         "--hole-rows", action="store_true", help="where the holes lie against the ground"
     )
+    p.add_argument(
+        "--height", default="bottom", choices=["bottom", "mode"], help="the --hole-rows plane's"
+    )
     a = p.parse_args()
     if a.hole_rows:
         print("| rows below cy | holes | depth / ground bound: 25 % / 50 % / 75 % |")
         print("|---|---|---|")
-        for band in holes_against_the_ground(a.recipe, a.checkpoint, a.items):
+        for band in holes_against_the_ground(a.recipe, a.checkpoint, a.items, a.height):
             q = " / ".join(f"{v:.2f}" for v in band["quartiles"])
             lo, hi = band["rows"]
             where = (

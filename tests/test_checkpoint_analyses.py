@@ -79,6 +79,8 @@ def test_the_holes_by_rows_count_every_hole_once(run: Path) -> None:
     """The bands of ``--hole-rows`` partition the holes ``gate_quality`` counts."""
     bands = GATES.holes_against_the_ground("monodepth2", str(run), items=2)
     assert [b["rows"] for b in bands] == list(GATES.BANDS)
+    mode = GATES.holes_against_the_ground("monodepth2", str(run), items=2, height="mode")
+    assert [b["holes"] for b in mode] == [b["holes"] for b in bands]  # the same holes
     row = GATES.gate_quality("monodepth2", str(run), ["ground"], items=2)["ground"]
     pixels = 2 * 64 * 96  # the smoke preset's 2 validation clips at 64x96
     total = sum(b["holes"] for b in bands)

@@ -293,8 +293,8 @@ def ground_plane_gate(
     pixel is farther than the ground at its own row. ``h`` is each image's own: the median of
     ``depth * (v - cy) / fy`` over its bottom ``height_rows`` rows (the road in front of the
     car), or with ``height="mode"`` the height most pixels below the horizon share
-    (:func:`ground_plane_bound`). Pixels fewer than ``min_rows`` rows below the principal point (the horizon, where a
-    small pitch moves the bound most) and above it are never gated.
+    (:func:`ground_plane_bound`). Pixels fewer than ``min_rows`` rows below the principal
+    point (the horizon, where a small pitch moves the bound most) and above it are never gated.
 
     Args:
         depth: ``(B, 1, H, W)`` depth in the poses' scale.
