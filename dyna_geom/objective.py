@@ -46,6 +46,7 @@ from dyna_geom.losses import (
     photometric_error,
     second_order_smoothness,
 )
+from dyna_geom.losses.gates import GroundHeight, check_ground_height
 from dyna_geom.warping import warp
 
 __all__ = [
@@ -314,7 +315,7 @@ def _ground_terms(
     weights: LossWeights,
     depth_gate: torch.Tensor | None,
     below_ground_margin: float,
-    below_ground_height: str = "bottom",
+    below_ground_height: GroundHeight,
 ) -> tuple[list[torch.Tensor], torch.Tensor, dict[str, torch.Tensor]]:
     """The depth gate and the ground terms of :func:`self_supervised_objective`: the depths
     the warps see (gated), the weighted sum of the ground-contact and below-ground terms, and
@@ -354,7 +355,7 @@ def self_supervised_objective(
     depth_gate: torch.Tensor | None = None,
     features: tuple[torch.Tensor, Sequence[torch.Tensor]] | None = None,
     below_ground_margin: float = 0.3,
-    below_ground_height: str = "bottom",
+    below_ground_height: GroundHeight = "bottom",
 ) -> ObjectiveOutput:
     """Multi-scale self-supervised loss of one training step.
 
@@ -477,7 +478,7 @@ class SelfSupervisedObjective(nn.Module):
         smoothness: str = "monodepth2",
         pyramid_levels: int = 0,
         below_ground_margin: float = 0.3,
-        below_ground_height: str = "bottom",
+        below_ground_height: GroundHeight = "bottom",
     ) -> None:
         super().__init__()
         _check_smoothness(smoothness)
@@ -485,10 +486,7 @@ class SelfSupervisedObjective(nn.Module):
             raise ValueError(f"pyramid_levels must be >= 0, got {pyramid_levels}")
         if not below_ground_margin >= 0:
             raise ValueError(f"below_ground_margin must be >= 0, got {below_ground_margin}")
-        if below_ground_height not in ("bottom", "mode"):
-            raise ValueError(
-                f"below_ground_height must be 'bottom' or 'mode', got {below_ground_height!r}"
-            )
+        check_ground_height(below_ground_height, "below_ground_height")
         self.below_ground_height = below_ground_height
         self.pyramid_levels = int(pyramid_levels)
         self.below_ground_margin = float(below_ground_margin)

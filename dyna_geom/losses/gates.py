@@ -49,6 +49,7 @@ from __future__ import annotations
 
 import math
 from collections.abc import Sequence
+from typing import Literal, get_args
 
 import torch
 import torch.nn.functional as F
@@ -68,11 +69,21 @@ __all__ = [
     "spread_gate",
     "ground_contact_loss",
     "below_ground_loss",
+    "GroundHeight",
     "MAD_TO_STD",
 ]
 
 #: The median absolute deviation of a normal distribution times this is its standard deviation.
 MAD_TO_STD = 1.4826
+
+#: How :func:`ground_plane_bound` finds the camera height: the bottom rows' median or the mode.
+GroundHeight = Literal["bottom", "mode"]
+
+
+def check_ground_height(height: str, name: str = "height") -> None:
+    """Raise ``ValueError`` naming ``name`` unless ``height`` is a :data:`GroundHeight`."""
+    if height not in get_args(GroundHeight):
+        raise ValueError(f"{name} must be 'bottom' or 'mode', got {height!r}")
 
 
 def _check_gate(gate: torch.Tensor, like: torch.Tensor, name: str) -> None:
@@ -283,7 +294,7 @@ def ground_plane_gate(
     margin: float = 0.3,
     min_rows: int = 6,
     height_rows: int = 6,
-    height: str = "bottom",
+    height: GroundHeight = "bottom",
 ) -> torch.Tensor:
     """0 where a pixel is farther than the ground plane at its image row, by more than the margin.
 
@@ -333,7 +344,7 @@ def _ground_limit(
     margin: float,
     min_rows: int,
     height_rows: int,
-    height: str,
+    height: GroundHeight,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """``((1 + margin) * bound, rows)`` of :func:`ground_plane_bound` (``(B, 1, H, 1)`` each):
     the farthest a pixel may lie at its row, and the rows ``min_rows`` or more below the
@@ -349,7 +360,7 @@ def ground_plane_bound(
     depth: torch.Tensor,
     K: torch.Tensor,
     height_rows: int = 6,
-    height: str = "bottom",
+    height: GroundHeight = "bottom",
     min_rows: int = 6,
     tolerance: float = 0.05,
 ) -> tuple[torch.Tensor, torch.Tensor]:
@@ -400,8 +411,7 @@ def ground_plane_bound(
     check_bchw(depth, "depth", channels=1)
     if not 1 <= height_rows <= depth.shape[-2]:
         raise ValueError(f"height_rows must be in 1..{depth.shape[-2]}, got {height_rows}")
-    if height not in ("bottom", "mode"):
-        raise ValueError(f"height must be 'bottom' or 'mode', got {height!r}")
+    check_ground_height(height)
     depth = depth.detach()
     B, _, H, _ = depth.shape
     fy, cy = K[:, 1, 1].view(B, 1, 1, 1), K[:, 1, 2].view(B, 1, 1, 1)
@@ -579,7 +589,7 @@ def below_ground_loss(
     margin: float = 0.3,
     min_rows: int = 6,
     height_rows: int = 6,
-    height: str = "bottom",
+    height: GroundHeight = "bottom",
 ) -> torch.Tensor:
     """No pixel is behind the ground plane at its row: ``relu(1 - disp / disp_min)``, averaged.
 

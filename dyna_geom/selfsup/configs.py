@@ -14,6 +14,7 @@ from pathlib import Path
 from typing import Any, ClassVar, Literal
 
 from dyna_geom.engine.trainer import TrainerConfig
+from dyna_geom.losses.gates import GroundHeight
 from dyna_geom.models.config import DepthModelConfig
 from dyna_geom.objective import LossWeights, SelfSupervisedObjective
 from dyna_geom.selfsup.task_config import AlignmentConfig, OptimConfig, ScheduleConfig
@@ -164,7 +165,7 @@ class LossConfig(LossWeights):
     smoothness: Literal["monodepth2", "squared", "second_order"] = _objective_default("smoothness")
     pyramid_levels: int = _objective_default("pyramid_levels")
     below_ground_margin: float = _objective_default("below_ground_margin")
-    below_ground_height: Literal["bottom", "mode"] = _objective_default("below_ground_height")
+    below_ground_height: GroundHeight = _objective_default("below_ground_height")
 
     def weights(self) -> LossWeights:
         """The four weights as a plain :class:`~dyna_geom.objective.LossWeights`."""

@@ -21,6 +21,8 @@ from __future__ import annotations
 from dataclasses import dataclass, field
 from typing import Any, ClassVar, Literal
 
+from dyna_geom.losses.gates import GroundHeight
+
 __all__ = ["OptimConfig", "ScheduleConfig", "AlignmentConfig", "GateConfig", "TaskConfig"]
 
 
@@ -200,7 +202,7 @@ class GateConfig:
     order_margin: float = 0.25
     order_rows: int = 8
     ground_margin: float = 0.3
-    ground_height: Literal["bottom", "mode"] = "bottom"
+    ground_height: GroundHeight = "bottom"
     road_margin: float = 0.01
     field_px: float = 1.0
     spread_steps: int = 0
