@@ -13,7 +13,8 @@ road; the ground-plane gate holds back those above ``1 + ground_margin``); ``--h
 takes the camera height most pixels below the horizon share instead of the bottom rows'.
 
     python benchmarks/gate_quality.py --checkpoint runs/study/mono_truepose_long_s0 \\
-        [--recipe monodepth2] [--kinds outliers,order,outliers+order] [--items 16] [--hole-rows [--height mode]]
+        [--recipe monodepth2] [--kinds outliers,order,outliers+order] [--items 16] \\
+        [--hole-rows [--height mode]]
 """
 
 from __future__ import annotations
@@ -24,7 +25,7 @@ import math
 import sys
 from collections.abc import Sequence
 from pathlib import Path
-from typing import Any
+from typing import Any, get_args
 
 import torch
 
@@ -35,6 +36,7 @@ from helpers import load_recipe  # noqa: E402
 
 from dyna_geom.data.synthetic import KIND_NAMES, SyntheticScenes  # noqa: E402
 from dyna_geom.losses import ground_plane_bound  # noqa: E402
+from dyna_geom.losses.gates import GroundHeight  # noqa: E402
 from dyna_geom.selfsup.builders import build_dataset  # noqa: E402
 from dyna_geom.selfsup.loader import load_task  # noqa: E402
 
@@ -123,7 +125,7 @@ BANDS = ((-math.inf, 0), (0, 6), (6, 12), (12, 20), (20, math.inf))
 
 
 def holes_against_the_ground(
-    recipe: str, checkpoint: str, items: int, height: str = "bottom"
+    recipe: str, checkpoint: str, items: int, height: GroundHeight = "bottom"
 ) -> list[dict[str, Any]]:
     """Per band of :data:`BANDS`: the holes there and the quartiles of their depth over the
     ground plane's (:func:`~dyna_geom.losses.ground_plane_bound` of the model's depth, the
@@ -179,7 +181,7 @@ def main() -> None:
         "--hole-rows", action="store_true", help="where the holes lie against the ground"
     )
     p.add_argument(
-        "--height", default="bottom", choices=["bottom", "mode"], help="the --hole-rows plane's"
+        "--height", default="bottom", choices=get_args(GroundHeight), help="the --hole-rows plane's"
     )
     a = p.parse_args()
     if a.hole_rows:

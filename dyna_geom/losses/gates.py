@@ -82,8 +82,9 @@ GroundHeight = Literal["bottom", "mode"]
 
 def check_ground_height(height: str, name: str = "height") -> None:
     """Raise ``ValueError`` naming ``name`` unless ``height`` is a :data:`GroundHeight`."""
-    if height not in get_args(GroundHeight):
-        raise ValueError(f"{name} must be 'bottom' or 'mode', got {height!r}")
+    choices = get_args(GroundHeight)
+    if height not in choices:
+        raise ValueError(f"{name} must be {' or '.join(map(repr, choices))}, got {height!r}")
 
 
 def _check_gate(gate: torch.Tensor, like: torch.Tensor, name: str) -> None:
@@ -595,7 +596,8 @@ def below_ground_loss(
 
     ``disp_min = 1 / ((1 + margin) * bound)``, with ``bound`` the ground's depth at the pixel's
     row (:func:`ground_plane_bound` of ``1 / disp``, detached, so the camera height comes from
-    the depth's own bottom rows and the term is scale-free). The bound holds for the road and
+    the depth itself, its bottom rows or with ``height="mode"`` the height most pixels below
+    the horizon share, and the term is scale-free). The bound holds for the road and
     for everything standing on it, so unlike :func:`ground_contact_loss` the term applies to
     every pixel ``min_rows`` or more rows below the principal point; it is 0 for a pixel in
     front of the bound and pulls a pixel behind it (a car sunk into the background) towards it,

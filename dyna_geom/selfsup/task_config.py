@@ -174,9 +174,9 @@ class GateConfig:
         order_margin, order_rows: the order gate's relative tolerance and how many rows up
             it looks.
         ground_margin: the ground-plane gate's relative tolerance.
-        ground_height: how the ground-plane and road gates find the camera height: ``"bottom"`` (the
-            bottom rows) or ``"mode"`` (the height most pixels below the horizon share;
-            :func:`~dyna_geom.losses.ground_plane_bound`).
+        ground_height: how the ground-plane and road gates find the camera height:
+            ``"bottom"`` (the bottom rows) or ``"mode"`` (the height most pixels below the
+            horizon share; :func:`~dyna_geom.losses.ground_plane_bound`).
         road_margin: how much worse than infinity the road must fit for the road gate (in
             the photometric error's units).
         field_px: the field gate's threshold in pixels.
