@@ -101,6 +101,7 @@ RUNS: dict[str, tuple[str, list[str], str]] = {
            ("init8", ["model.init_depth=8"], "the depth decoder started at 8 m"),
            ("init8_cosine", ["model.init_depth=8", *COSINE],
             "started at 8 m, Adam 1e-3 with a 150-step warm-up and a cosine decay"),
+           ("belowground1", BELOW_GROUND_1, "the below-ground term 1 (no gate; the gate's rung 4)"),
        )},
     "mono_s0": ("monodepth2", ["train.seed=0"], "Monodepth2 baseline (fully self-supervised)"),
     "mono_noalign_s0": ("monodepth2", ["train.seed=0", "task.alignment.train=false",
