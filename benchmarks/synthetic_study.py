@@ -52,6 +52,8 @@ BELOW_GROUND = ["loss.below_ground=0.1"]
 BELOW_GROUND_1 = ["loss.below_ground=1"]
 #: ... with the camera height most pixels below the horizon share (robust to a car in front)
 BELOW_GROUND_MODE = [*BELOW_GROUND_1, "loss.below_ground_height=mode"]
+#: the motion field kept in check: the group-sparsity weight at 5x the paper's 0.01
+SPARSE_5 = ["loss.sparsity=0.05"]
 #: the structure levers' larger renders: 4x the pixels of the 64x224 test frames, the same
 #: aspect ratio (96x336 has it too, but 336 is no multiple of the encoder's stride of 32)
 LARGER_RENDERS = ["data.train_height=128", "data.train_width=448"]
@@ -163,10 +165,13 @@ RUNS: dict[str, tuple[str, list[str], str]] = {
        )},
     **{f"dyna_long{tag}_s{seed}": ("dyna_depthformer", [f"train.seed={seed}", *LONG, *extra],
                                    f"Dyna-DepthFormer, fully self-supervised, 4500 steps{what}, seed {seed}")
-       for seed in (0, 1)
+       for seed in (0, 1, 2)
        for tag, extra, what in (
            ("", [], ""),
            ("_gate", SPREAD_GATE, ", the ground-plane gate spread 16 px + ground contact"),
+           ("_sparse5", SPARSE_5, ", the group-sparsity weight 0.05 (no gate)"),
+           ("_belowground1_sparse5", [*BELOW_GROUND_1, *SPARSE_5],
+            ", the below-ground term 1 and the group-sparsity weight 0.05 (no gate)"),
            ("_belowground", BELOW_GROUND, ", the below-ground term 0.1 (no gate)"),
            ("_belowground1", BELOW_GROUND_1, ", the below-ground term 1 (no gate)"),
            ("_belowground1_mode", BELOW_GROUND_MODE,
