@@ -169,6 +169,8 @@ RUNS: dict[str, tuple[str, list[str], str]] = {
        for tag, extra, what in (
            ("", [], ""),
            ("_gate", SPREAD_GATE, ", the ground-plane gate spread 16 px + ground contact"),
+           ("_oracle", ["task.gate.kind=oracle"],
+            ", moving pixels held back (true-mask oracle, a diagnostic)"),
            ("_sparse5", SPARSE_5, ", the group-sparsity weight 0.05 (no gate)"),
            ("_belowground1_sparse5", [*BELOW_GROUND_1, *SPARSE_5],
             ", the below-ground term 1 and the group-sparsity weight 0.05 (no gate)"),
