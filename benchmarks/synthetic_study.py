@@ -29,6 +29,9 @@ FIELD = ["model.motion_field_scaling=depth", "model.motion_scale=0.1", "loss.pyr
 
 #: the long runs of the depth-gate study: 4500 steps, the learning-rate drop at epoch 15 of 18
 LONG = ["train.max_steps=4500", "task.optim.lr_drop_epoch=15"]
+#: rung 3 trains in float32 on every CPU, so that rows from bf16-native and AVX2-only machines
+#: compare (its first rows ran on AVX2-only CPUs, where the preset's "auto" is float32)
+FLOAT32 = ["train.precision=32"]
 #: the true-pose rung: the true poses and a start at their scale (8 m; docs/results.md)
 TRUEPOSE = ["task.pose_source=ground_truth", "model.init_depth=8"]
 #: the outlier gate and the ground-contact term of the gated pixels
@@ -163,7 +166,8 @@ RUNS: dict[str, tuple[str, list[str], str]] = {
            ("_gate", OUTLIERS, ", the outlier gate"),
            ("_gate_ground", [*OUTLIERS, *GROUND], ", the outlier gate + ground contact"),
        )},
-    **{f"dyna_long{tag}_s{seed}": ("dyna_depthformer", [f"train.seed={seed}", *LONG, *extra],
+    **{f"dyna_long{tag}_s{seed}": ("dyna_depthformer", [f"train.seed={seed}", *LONG, *FLOAT32,
+                                                        *extra],
                                    f"Dyna-DepthFormer, fully self-supervised, 4500 steps{what}, seed {seed}")
        for seed in (0, 1, 2)
        for tag, extra, what in (
