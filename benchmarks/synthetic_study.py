@@ -32,6 +32,8 @@ LONG = ["train.max_steps=4500", "task.optim.lr_drop_epoch=15"]
 #: rung 3 trains in float32 on every CPU, so that rows from bf16-native and AVX2-only machines
 #: compare (its first rows ran on AVX2-only CPUs, where the preset's "auto" is float32)
 FLOAT32 = ["train.precision=32"]
+#: ... and keeps a checkpoint at every validation, to split its curve by region
+KEEP_500 = ["train.keep_every_steps=500"]
 #: the true-pose rung: the true poses and a start at their scale (8 m; docs/results.md)
 TRUEPOSE = ["task.pose_source=ground_truth", "model.init_depth=8"]
 #: the outlier gate and the ground-contact term of the gated pixels
@@ -167,7 +169,7 @@ RUNS: dict[str, tuple[str, list[str], str]] = {
            ("_gate_ground", [*OUTLIERS, *GROUND], ", the outlier gate + ground contact"),
        )},
     **{f"dyna_long{tag}_s{seed}": ("dyna_depthformer", [f"train.seed={seed}", *LONG, *FLOAT32,
-                                                        *extra],
+                                                        *KEEP_500, *extra],
                                    f"Dyna-DepthFormer, fully self-supervised, 4500 steps{what}, seed {seed}")
        for seed in (0, 1, 2)
        for tag, extra, what in (

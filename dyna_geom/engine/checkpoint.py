@@ -58,6 +58,7 @@ __all__ = [
     "LATEST",
     "PREVIOUS",
     "save_checkpoint",
+    "keep_copy",
     "load_checkpoint",
     "resolve_checkpoint",
     "capture_rng_state",
@@ -164,7 +165,7 @@ def save_checkpoint(
             fh.flush()
             os.fsync(fh.fileno())
         if keep_previous and path.exists():
-            _keep_copy(path, path.with_name(PREVIOUS))
+            keep_copy(path, path.with_name(PREVIOUS))
         os.replace(tmp, path)
         _fsync_dir(path.parent)
     except OSError as err:
@@ -219,8 +220,25 @@ def _remove_stale_temps(path: pathlib.Path) -> None:
             pass
 
 
-def _keep_copy(src: pathlib.Path, dst: pathlib.Path) -> None:
-    """Atomically make ``dst`` a complete copy of ``src`` (hard link, else copy), src untouched."""
+def keep_copy(src: pathlib.Path, dst: pathlib.Path) -> None:
+    """Atomically make ``dst`` a complete copy of ``src``: a hard link where the file system
+    allows one (no extra disk space), else a byte copy; ``src`` is left untouched.
+
+    Args:
+        src: an existing file, e.g. ``run_dir/checkpoints/latest.pt``.
+        dst: the copy, e.g. ``run_dir/checkpoints/step_0000500.pt`` (replaced if it exists).
+
+    Raises:
+        WriteError: the copy could not be made: one line naming ``dst`` and the reason.
+
+    Example:
+        >>> import pathlib, tempfile
+        >>> d = pathlib.Path(tempfile.mkdtemp())
+        >>> _ = (d / "latest.pt").write_bytes(b"x")
+        >>> keep_copy(d / "latest.pt", d / "step_0000001.pt")
+        >>> (d / "step_0000001.pt").read_bytes()
+        b'x'
+    """
     tmp = dst.with_name(f".{dst.name}.tmp.{os.getpid()}")
     try:
         tmp.unlink(missing_ok=True)

@@ -48,9 +48,10 @@ Convention:
     - The scheduler steps once per epoch (``scheduler_interval="epoch"``) or per optimiser step.
     - Checkpoints (``run_dir/checkpoints/latest.pt``, previous kept as ``previous.pt``) are
       written every ``ckpt_every_steps`` steps and every ``ckpt_every_epochs`` epochs and at the
-      end; they hold model, optimiser, scheduler, epoch, step, position inside the epoch, the
-      sampler state, the RNG states of every rank, counters and the config. ``fit(resume=...)``
-      continues exactly: the resumed run's parameters equal those of an uninterrupted run
+      end, and every ``keep_every_steps`` steps, each of those also kept as
+      ``step_NNNNNNN.pt``. They hold model, optimiser, scheduler, epoch, step, position inside
+      the epoch, the sampler state, the RNG states of every rank, counters and the config.
+      ``fit(resume=...)`` continues exactly: the resumed run's parameters equal those of an uninterrupted run
       (bit-exact on CPU with a deterministic task). For bit-exact resume with random data
       augmentation, derive the item's randomness from its index (worker RNGs are seeded per
       epoch, not per item).
@@ -117,6 +118,7 @@ from .checkpoint import (
     LATEST,
     CheckpointError,
     capture_rng_state,
+    keep_copy,
     load_checkpoint,
     resolve_checkpoint,
     restore_rng_state,
@@ -184,6 +186,10 @@ class TrainerConfig:
         ckpt_every_steps: checkpoint every this many steps (``None``: not by steps).
         ckpt_every_epochs: checkpoint every this many epochs (0: never by epochs).
         keep_previous: keep the replaced checkpoint as ``previous.pt``.
+        keep_every_steps: also checkpoint every this many steps and keep each of those as
+            ``checkpoints/step_NNNNNNN.pt`` (a hard link of ``latest.pt`` where the file system
+            allows, else a copy), for evaluating a run along its curve (``None``: keep only
+            ``latest.pt`` and ``previous.pt``). Not part of the resume check.
         picture: write a PNG picture at every validation (needs ``task.make_picture``).
         picture_items: number of validation items passed to ``make_picture``.
         device: ``"auto"`` (CUDA of the local rank if available), ``"cpu"``, ``"cuda"``.
@@ -222,6 +228,7 @@ class TrainerConfig:
     ckpt_every_steps: int | None = None
     ckpt_every_epochs: int = 1
     keep_previous: bool = True
+    keep_every_steps: int | None = None
     picture: bool = True
     picture_items: int = 2
     device: str = "auto"
@@ -246,7 +253,13 @@ class TrainerConfig:
         for name in positive:
             if getattr(self, name) < 1:
                 raise ValueError(f"train.{name} must be >= 1, got {getattr(self, name)}")
-        for name in ("max_steps", "val_every_steps", "ckpt_every_steps", "val_batch_size"):
+        for name in (
+            "max_steps",
+            "val_every_steps",
+            "ckpt_every_steps",
+            "keep_every_steps",
+            "val_batch_size",
+        ):
             value = getattr(self, name)
             if value is not None and value < 1:
                 raise ValueError(f"train.{name} must be >= 1 or None, got {value}")
@@ -538,7 +551,7 @@ class Trainer:
     :class:`CheckpointError` listing the differing keys, unless ``allow_config_change``), except
     for keys that do not change the computation, named in :attr:`resume_ignored_keys` (matched
     on the last dotted component: ``run_dir``, ``progress``, ``num_workers``, ``tensorboard``,
-    ``device``, ``keep_host_memory``).
+    ``device``, ``keep_host_memory``, ``keep_every_steps``).
 
     Args:
         task: an ``nn.Module`` implementing :class:`TrainingTask` (+ optional hooks).
@@ -557,7 +570,15 @@ class Trainer:
     """
 
     resume_ignored_keys: frozenset[str] = frozenset(
-        {"run_dir", "progress", "num_workers", "tensorboard", "device", "keep_host_memory"}
+        {
+            "run_dir",
+            "progress",
+            "num_workers",
+            "tensorboard",
+            "device",
+            "keep_host_memory",
+            "keep_every_steps",
+        }
     )
 
     def __init__(
@@ -789,7 +810,14 @@ class Trainer:
             if self._scaler is not None:
                 checkpoint["grad_scaler"] = self._scaler.state_dict()
             save_checkpoint(path, checkpoint, keep_previous=self.cfg.keep_previous)
+            if self._keeps_this_step():
+                keep_copy(path, path.with_name(f"step_{state.step:07d}.pt"))
         state.last_ckpt_step = state.step
+
+    def _keeps_this_step(self) -> bool:
+        """Whether this step's checkpoint is also kept as ``step_NNNNNNN.pt``."""
+        every = self.cfg.keep_every_steps
+        return every is not None and self._state.step % every == 0
 
     def _check_same_config(self, path: pathlib.Path, state: Mapping[str, Any]) -> None:
         if state.get("meta", {}).get("config_fingerprint") == self.fingerprint:
@@ -1220,14 +1248,16 @@ class Trainer:
     def _after_step(self, scalars: Mapping[str, Any], bar: Any) -> None:
         """The hooks due after a batch, in order: the log row every ``log_every`` steps, the
         non-finite stop, validation every ``val_every_steps`` and a checkpoint every
-        ``ckpt_every_steps``."""
+        ``ckpt_every_steps`` and every ``keep_every_steps``."""
         cfg, state = self.cfg, self._state
         if state.step % cfg.log_every == 0:
             state.train_metrics = self._log_train(state.epoch, bar)
         self._check_nonfinite_stop(scalars)
         if cfg.val_every_steps and state.step % cfg.val_every_steps == 0:
             state.val_metrics = self.validate(state.step, state.epoch) or state.val_metrics
-        if cfg.ckpt_every_steps and state.step % cfg.ckpt_every_steps == 0:
+        if (cfg.ckpt_every_steps and state.step % cfg.ckpt_every_steps == 0) or (
+            self._keeps_this_step()
+        ):
             self._save(self.checkpoint_path)
 
     def _after_epoch(self) -> None:

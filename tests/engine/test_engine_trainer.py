@@ -139,6 +139,40 @@ def test_on_train_start_gets_the_steps_done_before_the_first_step(
     assert again.started == [(4, 0)] and len(again.seen) == 4
 
 
+def test_keep_every_steps_keeps_the_checkpoints_along_the_run(tmp_path: pathlib.Path) -> None:
+    # 16 items, batch 4: 4 steps an epoch, 8 in all; kept at 3 and 6, not at the epochs' ends
+    cfg = ToyConfig(train=_cfg(keep_every_steps=3, ckpt_every_epochs=0))
+    task = _task()
+    Trainer(task, ToyDataset(16), None, cfg.train, tmp_path, config=cfg, preset="toy").fit()
+    ckpts = tmp_path / "checkpoints"
+    kept = sorted(p.name for p in ckpts.glob("step_*.pt"))
+    assert kept == ["step_0000003.pt", "step_0000006.pt"]
+    at3 = load_checkpoint(ckpts / "step_0000003.pt", expected={"preset": "toy"})
+    at6 = load_checkpoint(ckpts / "step_0000006.pt", expected={"preset": "toy"})
+    assert (at3["step"], at3["epoch"], at3["batch_in_epoch"]) == (3, 0, 3)
+    assert (at6["step"], at6["epoch"], at6["batch_in_epoch"]) == (6, 1, 2)
+    assert any(not torch.equal(at3["model"][k], at6["model"][k]) for k in at3["model"])
+    assert load_checkpoint(ckpts / "latest.pt")["step"] == 8  # the end's own checkpoint
+    # another keep_every_steps on resume is not a config change, and keeps on from there
+    other = dataclasses.replace(cfg, train=dataclasses.replace(cfg.train, keep_every_steps=5))
+    resumed = Trainer(
+        _task(), ToyDataset(16), None, other.train, tmp_path, config=other, preset="toy"
+    )
+    assert resumed.fit(resume="latest").step == 8  # not refused (and nothing left to do)
+    longer = dataclasses.replace(
+        cfg, train=dataclasses.replace(cfg.train, epochs=3, keep_every_steps=5)
+    )
+    Trainer(_task(), ToyDataset(16), None, longer.train, tmp_path, config=longer, preset="toy").fit(
+        resume="latest", allow_config_change=True
+    )
+    assert sorted(p.name for p in ckpts.glob("step_*.pt"))[-1] == "step_0000010.pt"
+
+
+def test_keep_every_steps_is_checked() -> None:
+    with pytest.raises(ValueError, match=r"train.keep_every_steps must be >= 1 or None, got 0"):
+        _cfg(keep_every_steps=0)
+
+
 def test_resume_refuses_other_preset_and_changed_config(tmp_path: pathlib.Path) -> None:
     cfg = ToyConfig(train=_cfg(epochs=1))
     Trainer(_task(), ToyDataset(16), None, cfg.train, tmp_path, config=cfg, preset="toy").fit()
