@@ -51,10 +51,10 @@ Convention:
       end, and every ``keep_every_steps`` steps, each of those also kept as
       ``step_NNNNNNN.pt``. They hold model, optimiser, scheduler, epoch, step, position inside
       the epoch, the sampler state, the RNG states of every rank, counters and the config.
-      ``fit(resume=...)`` continues exactly: the resumed run's parameters equal those of an uninterrupted run
-      (bit-exact on CPU with a deterministic task). For bit-exact resume with random data
-      augmentation, derive the item's randomness from its index (worker RNGs are seeded per
-      epoch, not per item).
+      ``fit(resume=...)`` continues exactly: the resumed run's parameters equal those of an
+      uninterrupted run (bit-exact on CPU with a deterministic task). For bit-exact resume with
+      random data augmentation, derive the item's randomness from its index (worker RNGs are
+      seeded per epoch, not per item).
     - Validation and pictures run under ``torch.no_grad`` in eval mode and restore every RNG
       state afterwards, so validation frequency never changes training. They run on the
       training device with the training precision and memory format (the hooks below).
