@@ -12,14 +12,20 @@ Usage (``<recipe>`` = ``dyna_depthformer`` or ``monodepth2``)::
     python recipes/<recipe>.py predict --checkpoint ... --input IMG|DIR|VIDEO --output DIR
     python recipes/<recipe>.py export --checkpoint ... --output model.onnx
 
-Overrides are dotted config keys (``train.batch_size=4``, ``model.num_points=2``); an unknown
-preset or key, a missing path or a resolution that is not a multiple of 32 is a one-line error
-before any work starts.
+Without a command (nothing, or an option or override first) the command is ``train``.
+Overrides are dotted config keys (``train.batch_size=4``, ``model.num_points=2``), before,
+between or after the options. ``--print-config`` prints the config a command would run with as
+YAML (the format of ``--config``) and exits: for ``train`` the preset or ``--config`` file with
+the overrides, for the others the checkpoint's config with the overrides. An unknown command,
+option, preset or key, a missing path, a resolution that is not a multiple of 32 or a missing
+optional dependency (``export`` needs ``pip install -e ".[onnx]"``) is a one-line error before
+any work starts.
 """
 
 from __future__ import annotations
 
 import argparse
+import importlib
 import json
 import os
 import platform
@@ -33,8 +39,15 @@ from typing import Any
 
 import torch
 
-from dyna_geom.engine.checkpoint import CheckpointError
-from dyna_geom.engine.config import ConfigError, apply_overrides, from_yaml, to_dict
+from dyna_geom.engine.checkpoint import CheckpointError, load_checkpoint
+from dyna_geom.engine.config import (
+    ConfigError,
+    apply_overrides,
+    dump_yaml,
+    from_dict,
+    from_yaml,
+    to_dict,
+)
 from dyna_geom.engine.distributed import barrier
 from dyna_geom.engine.runlock import RunLockedError, check_run_lock, run_lock
 from dyna_geom.engine.safeio import WriteError, atomic_write_text, ensure_writable_dir
@@ -47,6 +60,7 @@ from dyna_geom.engine.signals import (
 )
 from dyna_geom.engine.trainer import Trainer, seed_everything
 from dyna_geom.selfsup.builders import build_dataset
+from dyna_geom.selfsup.cli_args import UsageError, parse_command_line
 from dyna_geom.selfsup.evaluation import (
     RowPrior,
     evaluate_depth,
@@ -63,7 +77,11 @@ from dyna_geom.selfsup.task import SelfSupervisedDepthTask
 
 # RecipeSpec, load_task and resolve_model_file live in dyna_geom.selfsup.loader and stay
 # importable from here (the recipes import RecipeSpec from this module).
-__all__ = ["RecipeSpec", "main", "load_task", "resolve_model_file"]
+__all__ = ["MissingExtraError", "RecipeSpec", "main", "load_task", "resolve_model_file"]
+
+
+class MissingExtraError(RuntimeError):
+    """An optional dependency of a command is not installed (the message names the extra)."""
 
 
 def _versions() -> dict[str, str]:
@@ -90,6 +108,50 @@ def _make_config(
         cfg = spec.presets.get(preset)
     cfg = apply_overrides(cfg, list(overrides))
     return cfg
+
+
+def _train_config(spec: RecipeSpec, args: argparse.Namespace) -> Any:
+    """The config ``train`` runs with: the preset or ``--config`` file, the overrides and
+    ``--run-dir``."""
+    cfg = _make_config(spec, args.preset, args.config, args.overrides)
+    return cfg if args.run_dir is None else replace(cfg, run_dir=args.run_dir)
+
+
+def _checkpoint_config(spec: RecipeSpec, checkpoint: str, overrides: Sequence[str]) -> Any:
+    """The config ``evaluate``, ``predict`` and ``export`` run with, resolved as
+    :func:`load_task` resolves it: the checkpoint's stored config (older keys upgraded) with the
+    overrides. The model is neither built nor given the weights."""
+    path = resolve_model_file(checkpoint)
+    state = load_checkpoint(path, weights_only=False)
+    if "config" not in state:
+        raise ValueError(f"checkpoint {path} is not a {spec.name} model file (no 'config')")
+    stored: Any = from_dict(spec.config_cls, state["config"], upgrade=True)
+    return apply_overrides(stored, list(overrides))
+
+
+def _print_config(spec: RecipeSpec, args: argparse.Namespace) -> int:
+    """``--print-config``: the config of the command as YAML on stdout, the format of
+    ``--config`` (:func:`~dyna_geom.engine.config.dump_yaml`); nothing is trained, evaluated,
+    loaded into a model or written."""
+    if args.command == "train":
+        cfg = _train_config(spec, args)
+    else:
+        cfg = _checkpoint_config(spec, args.checkpoint, args.overrides)
+    sys.stdout.write(dump_yaml(cfg))
+    return 0
+
+
+def _require(command: str, extra: str, *modules: str) -> None:
+    """Refuse ``command`` with a :class:`MissingExtraError` naming the first of ``modules``
+    that cannot be imported and the ``pip install`` of the ``extra`` that provides them."""
+    for name in modules:
+        try:
+            importlib.import_module(name)
+        except ImportError as err:
+            broken = "" if err.name == name else f" ({err})"  # installed, but its import fails
+            raise MissingExtraError(
+                f'{command} needs {name}{broken}: pip install -e ".[{extra}]"'
+            ) from None
 
 
 def _table_rows(label: str, summary: dict[str, Any]) -> dict[str, dict[str, dict[str, float]]]:
@@ -179,9 +241,7 @@ def cmd_train(spec: RecipeSpec, args: argparse.Namespace) -> int:
     next safe point (a checkpoint is written) up to the end of training, and stop at once
     during the final evaluation, where ``final.pt`` is complete.
     """
-    cfg = _make_config(spec, args.preset, args.config, args.overrides)
-    if args.run_dir is not None:
-        cfg = replace(cfg, run_dir=args.run_dir)
+    cfg = _train_config(spec, args)
     run_dir = Path(cfg.run_dir)
     _check_run_dir_free(run_dir, args)
     train_set = build_dataset(cfg.data, "train")
@@ -362,122 +422,6 @@ def cmd_evaluate(spec: RecipeSpec, args: argparse.Namespace) -> int:
     return 0
 
 
-def _parser(spec: RecipeSpec) -> argparse.ArgumentParser:
-    p = argparse.ArgumentParser(
-        prog=f"recipes/{spec.name}.py",
-        description=__doc__,
-        formatter_class=argparse.RawDescriptionHelpFormatter,
-    )
-    sub = p.add_subparsers(dest="command")
-    t = sub.add_parser("train", help="train (then evaluate on the test split)")
-    t.add_argument(
-        "--preset", default=spec.default_preset, help=f"one of {', '.join(spec.presets.names())}"
-    )
-    t.add_argument("--config", default=None, help="a YAML config (instead of a preset)")
-    t.add_argument("--run-dir", default=None)
-    t.add_argument("--resume", default=None, help="'latest' or a checkpoint path")
-    t.add_argument("--no-eval", action="store_true", help="skip the test-split evaluation")
-    t.add_argument(
-        "--overwrite",
-        action="store_true",
-        help="start again in a run folder that holds a checkpoint",
-    )
-    t.add_argument(
-        "--allow-config-change",
-        action="store_true",
-        help="resume although the config differs (e.g. more epochs)",
-    )
-    t.add_argument("overrides", nargs="*", help="config overrides key=value")
-    e = sub.add_parser("evaluate", help="evaluate a trained model")
-    e.add_argument("--checkpoint", required=True, help="a run folder or a model/checkpoint file")
-    e.add_argument("--split", default="test", choices=("val", "test"))
-    e.add_argument("--output", default=None, help="results JSON path")
-    e.add_argument("overrides", nargs="*")
-    _add_use_commands(sub)
-    return p
-
-
-_PREDICT_HELP = """Depth for an image, a folder of images (a sequence, sorted by name) or a video.
-
-Writes <name>.npy (float32 depth at the input's original resolution) and <name>.png (colour
-map) per frame, <stem>_depth.mp4 (input | depth) for a video, and predict.json. Frames are
-resized to the model's training size; the intrinsics are scaled exactly with them. A
-multi-frame model gets the previous frame as its source; the first frame is its own previous
-frame (--first-frame repeat) or has no output (skip). Without --intrinsics or
---normalized-intrinsics the camera is fx = 0.58 W, fy = 1.92 H, centred (synthetic / KITTI-like).
-"""
-
-_EXPORT_HELP = """ONNX of the inference graph (pose network inside), checked with onnxruntime.
-
-Inputs image_tgt, image_prev (1, 3, H, W) RGB in [0, 1] at the training size and K (1, 3, 3)
-pixel intrinsics at H x W (a single-frame model: image_tgt only); output depth (1, 1, H, W).
-<output>.json documents the graph, the expected intrinsics and the measured errors.
-"""
-
-
-def _add_use_commands(subparsers: Any) -> None:
-    """Add ``predict`` and ``export`` to the recipe's sub-command parser."""
-    raw = argparse.RawDescriptionHelpFormatter
-    p = subparsers.add_parser(
-        "predict",
-        help="depth for an image, a folder or a video",
-        description=_PREDICT_HELP,
-        formatter_class=raw,
-    )
-    p.add_argument("--checkpoint", required=True, help="a run folder or a model/checkpoint file")
-    p.add_argument("--input", required=True, help="an image, a folder of images or a video")
-    p.add_argument("--output", required=True, help="output folder")
-    cam = p.add_mutually_exclusive_group()
-    cam.add_argument(
-        "--intrinsics",
-        default=None,
-        help="pixel K at the input's size: 'fx,fy,cx,cy' or a .txt/.npy 3x3 file",
-    )
-    cam.add_argument(
-        "--normalized-intrinsics",
-        default=None,
-        help="KITTI-style normalised 'fx,fy,cx,cy' (default 0.58,1.92,0.5,0.5)",
-    )
-    p.add_argument("--batch-size", type=int, default=4, help="frames per forward pass (4)")
-    p.add_argument(
-        "--first-frame",
-        choices=("repeat", "skip"),
-        default="repeat",
-        help="frame 0 of a sequence: its own previous frame (default), or no output",
-    )
-    p.add_argument(
-        "--on-bad-frame",
-        choices=("stop", "skip"),
-        default="stop",
-        help="an unreadable image of a folder: stop with an error (default), or skip it "
-        "(listed in predict.json; the next frame takes the last good one as its source)",
-    )
-    p.add_argument("--device", default="auto", help="auto (CUDA if available), cpu or cuda")
-    p.add_argument("--no-progress", action="store_true", help="no progress bar")
-    p.add_argument("overrides", nargs="*", help="config overrides key=value")
-    e = subparsers.add_parser(
-        "export",
-        help="ONNX of the inference graph, checked with onnxruntime",
-        description=_EXPORT_HELP,
-        formatter_class=raw,
-    )
-    e.add_argument("--checkpoint", required=True, help="a run folder or a model/checkpoint file")
-    e.add_argument("--output", required=True, help="the .onnx file")
-    e.add_argument(
-        "--opset",
-        type=int,
-        default=18,
-        help="ONNX opset, >= 16 (18: the dynamo exporter's own; others: legacy exporter)",
-    )
-    e.add_argument(
-        "--exporter",
-        choices=("dynamo", "legacy"),
-        default="dynamo",
-        help="torch.onnx.export(dynamo=True) (default) or the TorchScript exporter",
-    )
-    e.add_argument("overrides", nargs="*", help="config overrides key=value")
-
-
 def _camera(args: argparse.Namespace) -> CameraModel:
     if args.intrinsics is not None:
         return CameraModel(
@@ -526,7 +470,9 @@ def cmd_predict(spec: RecipeSpec, args: argparse.Namespace) -> int:
 
 
 def cmd_export(spec: RecipeSpec, args: argparse.Namespace) -> int:
-    """``export``: the ONNX graph, checked with onnxruntime; exit code 1 if the check fails."""
+    """``export``: the ONNX graph, checked with onnxruntime; exit code 1 if the check fails.
+    Without the ``onnx`` extra it is refused before the model loads."""
+    _require("export", "onnx", "onnx", "onnxruntime")
     task, cfg = load_task(spec, args.checkpoint, args.overrides)
     doc = export_onnx(task, cfg, args.output, args.opset, args.exporter)
     for label in ("random", "real (synthetic scene)"):
@@ -544,25 +490,34 @@ def cmd_export(spec: RecipeSpec, args: argparse.Namespace) -> int:
 
 
 def main(spec: RecipeSpec, argv: Sequence[str] | None = None) -> int:
-    """Run the recipe's command line; returns the exit code.
+    """Run the recipe's command line; returns the exit code (0 after ``--help``).
 
-    Every failure is one line on stderr: a refused argument, config or checkpoint
-    (``error: ...``, exit code 2); a file that cannot be written or a run folder in use by
-    another training (``error: ...``, exit code 1); a stop by SIGINT or SIGTERM
-    (``stopped by ...``, exit code 130 or 143).
+    Every failure is one line on stderr: a refused command line, config or checkpoint
+    (``error: ...``, exit code 2); a file that cannot be written, a run folder in use by
+    another training or a missing optional dependency (``error: ...``, exit code 1); a stop by
+    SIGINT or SIGTERM (``stopped by ...``, exit code 130 or 143).
     """
-    argv = list(sys.argv[1:] if argv is None else argv)
-    if not argv or argv[0] not in {"train", "evaluate", "predict", "export", "-h", "--help"}:
-        argv = ["train", *argv]
-    args = _parser(spec).parse_args(argv)
-    commands = {"train": cmd_train, "evaluate": cmd_evaluate, "predict": cmd_predict}
+    commands = {
+        "train": cmd_train,
+        "evaluate": cmd_evaluate,
+        "predict": cmd_predict,
+        "export": cmd_export,
+    }
+    try:
+        args = parse_command_line(spec, sys.argv[1:] if argv is None else argv, __doc__ or "")
+    except SystemExit as done:  # --help, printed
+        return int(done.code or 0)
+    except UsageError as err:
+        _print_error_line(f"error: {err}")
+        return 2
+    run = _print_config if args.print_config else commands[args.command]
     try:
         with stop_signals(defer=False):
-            return commands.get(args.command, cmd_export)(spec, args)
+            return run(spec, args)
     except (ConfigError, CheckpointError, ValueError, FileNotFoundError) as err:
         _print_error_line(f"error: {err}")
         return 2
-    except (WriteError, RunLockedError) as err:
+    except (WriteError, RunLockedError, MissingExtraError) as err:
         _print_error_line(f"error: {err}")
         return 1
     except StopRequested as stop:
