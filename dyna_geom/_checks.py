@@ -164,6 +164,18 @@ def check_bchw(x: object, name: str, channels: int | None = None) -> torch.Tenso
     return t
 
 
+def check_mask(x: object, name: str, like: torch.Tensor) -> torch.Tensor:
+    """Raise unless ``x`` is a bool tensor ``(B, 1, H, W)`` with ``like``'s B, H and W."""
+    if not isinstance(x, torch.Tensor):
+        raise TypeError(f"{name} must be a torch.Tensor, got {type(x).__name__}")
+    want = (like.shape[0], 1, *like.shape[-2:])
+    if x.dtype != torch.bool or tuple(x.shape) != want:
+        raise ValueError(
+            f"{name} must be a bool tensor of shape {want}, got {x.dtype} {tuple(x.shape)}"
+        )
+    return x
+
+
 def check_same_batch(tensors: Sequence[tuple[str, torch.Tensor]]) -> None:
     """Raise unless all tensors share the leading (batch) size."""
     (n0, t0), *rest = tensors

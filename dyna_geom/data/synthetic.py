@@ -26,6 +26,8 @@ Ground truth of an item (the item format of ``docs/conventions.md``, "Datasets";
   frame: ``X_s = R X_t + t + T_res(p)`` exactly, where ``X_t`` is pixel ``p``'s target-frame point;
   objects translate, so ``T_res = s_R_world (c_i(s) - c_i(0))`` per instance, 0 on static pixels,
 - ``"pose"`` ``(S - 1, 4, 4)`` float32 true ``src_T_tgt``,
+- ``"camera_height"`` (float32 scalar) the camera's height above the road in metres (1.5-1.8,
+  what a rig's calibration gives),
 - ``"frame_valid"`` ``(S,)`` bool, all True (as the real-data loaders), ``"index"`` (int64
   scalar) the item index; and with ``return_source_depth=True``
   ``"depth_src"`` ``(S - 1, 1, H, W)`` (for occlusion reasoning, see :func:`source_visibility`).
@@ -848,6 +850,7 @@ class SyntheticScenes(Dataset):
             "dynamic": dyn,
             "motion_vec": np.array(motion_vec).reshape(-1, len(dyn), 3),
             "pose": np.array([scene.src_T_tgt(s) for s in self.frame_ids[1:]]).reshape(-1, 4, 4),
+            "camera_height": float(-scene.cam_pos0[1]),
             "depth_src": (
                 np.array([f.depth for f in frames[1:]]).reshape(-1, self.height, self.width)
                 if self.return_source_depth
@@ -878,6 +881,7 @@ class SyntheticScenes(Dataset):
             "pose": torch.from_numpy(raw["pose"]).float(),
             "frame_valid": torch.ones(len(self.frame_ids), dtype=torch.bool),
             "index": torch.tensor(index, dtype=torch.int64),
+            "camera_height": torch.tensor(raw["camera_height"], dtype=torch.float32),
         }
         if raw["depth_src"] is not None:
             item["depth_src"] = torch.from_numpy(raw["depth_src"])[:, None].clone()
