@@ -34,6 +34,7 @@ from dyna_geom.selfsup.configs import (
     cpu_budget,
     cpu_optim,
     cpu_schedule,
+    cpu_two_view,
     cpu_widths,
     smoke_budget,
 )
@@ -160,6 +161,17 @@ def cpu() -> DynaDepthFormerConfig:
         train=train,
         eval=ev,
     )
+
+
+@PRESETS.register("cpu_two_view")
+def cpu_two_view_preset() -> DynaDepthFormerConfig:
+    """The ``cpu`` preset with the pose from geometry instead of the pose network
+    (:func:`~dyna_geom.selfsup.configs.cpu_two_view`: two-view rotation and direction from
+    128x448 renders, the length from the camera height)."""
+    cfg = cpu()
+    cfg.preset, cfg.run_dir = "cpu_two_view", "runs/dyna_depthformer_cpu_two_view"
+    cfg.data, cfg.task = cpu_two_view(cfg.data, cfg.task)
+    return cfg
 
 
 @PRESETS.register("smoke")

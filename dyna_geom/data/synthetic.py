@@ -51,6 +51,7 @@ import torch
 from torch.utils.data import Dataset
 
 from dyna_geom.data.textures import TextureBank, texture_bank
+from dyna_geom.epipolar import metric_two_view_pose
 
 __all__ = [
     "SyntheticScenes",
@@ -746,6 +747,11 @@ class SyntheticScenes(Dataset):
             DataLoader workers each worker keeps its own cache; use ``persistent_workers=True``
             so that it survives the epoch.
         return_source_depth: also return ``"depth_src"`` ``(S-1, 1, H, W)``.
+        pose_size: ``(height, width)`` of a render of its own from which each item's
+            two-view pose is computed (:func:`~dyna_geom.epipolar.metric_two_view_pose`, the
+            length from the item's ``"camera_height"``), cached with the item; adds
+            ``"two_view_pose"`` ``(S-1, 4, 4)`` ``src_T_tgt`` in metres (identity where not
+            usable) and ``"two_view_usable"`` ``(S-1,)`` bool. ``None``: no two-view pose.
 
     Returns (``__getitem__``):
         The item dict described in the module docstring.
@@ -773,6 +779,7 @@ class SyntheticScenes(Dataset):
         augment: bool = False,
         cache: bool = False,
         return_source_depth: bool = False,
+        pose_size: tuple[int, int] | None = None,
     ) -> None:
         if split not in SPLIT_OFFSETS:
             raise ValueError(f"split must be one of {tuple(SPLIT_OFFSETS)}, got {split!r}")
@@ -792,6 +799,9 @@ class SyntheticScenes(Dataset):
         self.augment = bool(augment)
         self.cache = bool(cache)
         self.return_source_depth = bool(return_source_depth)
+        if pose_size is not None and (len(pose_size) != 2 or min(pose_size) <= 0):
+            raise ValueError(f"pose_size must be a positive (height, width), got {pose_size}")
+        self.pose_size = None if pose_size is None else (int(pose_size[0]), int(pose_size[1]))
         self.K = synthetic_intrinsics(self.height, self.width)
         self._rays = _camera_rays(self.K, self.height, self.width)
         self._cache: dict[int, dict[str, Any]] = {}
@@ -851,12 +861,34 @@ class SyntheticScenes(Dataset):
             "motion_vec": np.array(motion_vec).reshape(-1, len(dyn), 3),
             "pose": np.array([scene.src_T_tgt(s) for s in self.frame_ids[1:]]).reshape(-1, 4, 4),
             "camera_height": float(-scene.cam_pos0[1]),
+            **self._two_view(scene),
             "depth_src": (
                 np.array([f.depth for f in frames[1:]]).reshape(-1, self.height, self.width)
                 if self.return_source_depth
                 else None
             ),
         }
+
+    def _two_view(self, scene: Scene) -> dict[str, np.ndarray | None]:
+        """The item's two-view poses from frames rendered at :attr:`pose_size`."""
+        if self.pose_size is None or len(self.frame_ids) < 2:
+            return {"two_view_pose": None, "two_view_usable": None}
+        h, w = self.pose_size
+        K = synthetic_intrinsics(h, w)
+        rays = _camera_rays(K, h, w)
+        frames = [
+            np.round(render_frame(scene, k, K, h, w, rays=rays).image * 255.0) / 255.0
+            for k in self.frame_ids
+        ]
+        images = torch.from_numpy(np.stack(frames)).float()
+        n = len(frames) - 1
+        est = metric_two_view_pose(
+            images[:1].expand(n, -1, -1, -1),
+            images[1:],
+            torch.from_numpy(K).float().expand(n, 3, 3),
+            float(-scene.cam_pos0[1]),
+        )
+        return {"two_view_pose": est.src_T_tgt.numpy(), "two_view_usable": est.usable.numpy()}
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         if not -self.length <= index < self.length:
@@ -883,6 +915,9 @@ class SyntheticScenes(Dataset):
             "index": torch.tensor(index, dtype=torch.int64),
             "camera_height": torch.tensor(raw["camera_height"], dtype=torch.float32),
         }
+        if raw["two_view_pose"] is not None:
+            item["two_view_pose"] = torch.from_numpy(raw["two_view_pose"]).float()
+            item["two_view_usable"] = torch.from_numpy(raw["two_view_usable"])
         if raw["depth_src"] is not None:
             item["depth_src"] = torch.from_numpy(raw["depth_src"])[:, None].clone()
         if self._augmenter is not None:

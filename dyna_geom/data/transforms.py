@@ -121,9 +121,10 @@ def hflip_item(item: dict[str, Any]) -> dict[str, Any]:
         motion = item["motion"].flip(-1).clone()
         motion[:, 0] = -motion[:, 0]
         out["motion"] = motion
-    if "pose" in item:
-        flip = torch.diag(torch.tensor([-1.0, 1.0, 1.0, 1.0], dtype=item["pose"].dtype))
-        out["pose"] = flip @ item["pose"] @ flip
+    for key in ("pose", "two_view_pose"):
+        if key in item:
+            flip = torch.diag(torch.tensor([-1.0, 1.0, 1.0, 1.0], dtype=item[key].dtype))
+            out[key] = flip @ item[key] @ flip
     return out
 
 

@@ -57,6 +57,7 @@ def build_dataset(data: DataConfig, split: Literal["train", "val", "test"]) -> D
             length=length,
             augment=augment,
             cache=data.cache,
+            pose_size=data.pose_size(),
         )
     split_spec = {"train": data.train_split, "val": data.val_split, "test": data.test_split}[split]
     if split_spec is None:

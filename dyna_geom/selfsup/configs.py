@@ -9,7 +9,7 @@ loop's ``cfg.train`` (:class:`~dyna_geom.engine.TrainerConfig`).
 from __future__ import annotations
 
 import inspect
-from dataclasses import dataclass, fields
+from dataclasses import dataclass, fields, replace
 from pathlib import Path
 from typing import Any, ClassVar, Literal
 
@@ -17,7 +17,12 @@ from dyna_geom.engine.trainer import TrainerConfig
 from dyna_geom.losses.gates import GroundHeight
 from dyna_geom.models.config import DepthModelConfig
 from dyna_geom.objective import LossWeights, SelfSupervisedObjective
-from dyna_geom.selfsup.task_config import AlignmentConfig, OptimConfig, ScheduleConfig
+from dyna_geom.selfsup.task_config import (
+    AlignmentConfig,
+    OptimConfig,
+    ScheduleConfig,
+    TaskConfig,
+)
 
 __all__ = [
     "DataConfig",
@@ -29,6 +34,7 @@ __all__ = [
     "cpu_optim",
     "cpu_schedule",
     "cpu_alignment",
+    "cpu_two_view",
     "smoke_budget",
 ]
 
@@ -54,6 +60,13 @@ class DataConfig:
         cache: keep rendered synthetic items in memory.
         gt: KITTI ground truth for evaluation: ``"velodyne"`` (eigen) or ``"improved"``
             (eigen_benchmark).
+        pose_height, pose_width: the size of the frames each item's two-view pose
+            (``task.pose_source="two_view"``, :func:`~dyna_geom.epipolar.metric_two_view_pose`)
+            is computed from, in the dataset (synthetic: a render of its own); ``None``: no
+            two-view pose. Not multiples of 32: no network sees them.
+        camera_height: the camera's height above the road in metres (KITTI: 1.65), the
+            two-view pose's length where the items carry no height of their own (the
+            synthetic items carry theirs) and the scale of metric depth at test time.
     """
 
     #: Options removed after their study measured them worse (docs/results.md keeps the rows).
@@ -83,8 +96,17 @@ class DataConfig:
     augment: bool = True
     cache: bool = True
     gt: Literal["velodyne", "improved"] = "velodyne"
+    pose_height: int | None = None
+    pose_width: int | None = None
+    camera_height: float = 1.65
 
     def __post_init__(self) -> None:
+        for name in ("pose_height", "pose_width"):
+            value = getattr(self, name)
+            if value is not None and value <= 0:
+                raise ValueError(f"data.{name} must be positive, got {value}")
+        if not self.camera_height > 0:
+            raise ValueError(f"data.camera_height must be > 0, got {self.camera_height}")
         if self.height % 32 or self.width % 32 or self.height <= 0 or self.width <= 0:
             raise ValueError(
                 f"data.height and data.width must be positive multiples of 32, got "
@@ -108,6 +130,17 @@ class DataConfig:
         if split == "train":
             return (self.train_height or self.height, self.train_width or self.width)
         return (self.height, self.width)
+
+    def pose_size(self) -> tuple[int, int] | None:
+        """``(pose_height, pose_width)``, or ``None`` without a two-view pose (neither set)."""
+        if (self.pose_height is None) != (self.pose_width is None):
+            raise ValueError(
+                "data.pose_height and data.pose_width must be set together, got "
+                f"{self.pose_height} and {self.pose_width}"
+            )
+        if self.pose_height is None or self.pose_width is None:
+            return None
+        return (self.pose_height, self.pose_width)
 
     def check_paths(self) -> None:
         """Raise (one line) unless the dataset's files can be found: run before any work."""
@@ -262,6 +295,17 @@ def cpu_alignment() -> AlignmentConfig:
     during :func:`cpu_schedule`'s first phase); test time refines it too. See
     docs/alignment.md."""
     return AlignmentConfig(train=True, test=True, translation="speed")
+
+
+def cpu_two_view(data: DataConfig, task: TaskConfig) -> tuple[DataConfig, TaskConfig]:
+    """Both recipes' ``cpu_two_view`` presets from their ``cpu`` ones: the pose from geometry
+    (``task.pose_source="two_view"``, :mod:`dyna_geom.epipolar`) computed in the dataset from
+    128x448 renders of the same clips, the length from the camera height; no training-time
+    alignment (the pose is given), the test-time alignment kept for the pairs the geometry
+    flags (where the pose network stands in). See docs/alignment.md, "Which pose"."""
+    data = replace(data, pose_height=128, pose_width=448)
+    task = replace(task, pose_source="two_view", alignment=replace(task.alignment, train=False))
+    return data, task
 
 
 def smoke_budget() -> tuple[DataConfig, TrainerConfig, EvalConfig]:

@@ -158,15 +158,17 @@ def evaluate_pose(
 
     Returns:
         The figures; ``None`` without a dataset, without true poses (``batch["pose"]``) or
-        where the task does not use its pose network (``task.pose_source="ground_truth"``).
+        with ``task.pose_source="ground_truth"``. With ``"two_view"``, ``"test"`` is the
+        batch's two-view pose (:meth:`~SelfSupervisedDepthTask.two_view_test_poses`).
 
     Convention:
         Everything runs under ``torch.no_grad``, ``test_pose`` included (an alignment with
         analytic Jacobians needs no autograd; one that does turns it on itself). ``test_pose``
         returns ``src_T_tgt`` ``(B, 4, 4)`` on the frames' device.
     """
-    if dataset is None or task.cfg.pose_source != "network":
+    if dataset is None or task.cfg.pose_source == "ground_truth":
         return None
+    two_view = task.cfg.pose_source == "two_view" and pose == "test"
     ids = list(getattr(dataset, "frame_ids", (0, -1)))
     if -1 not in ids:
         return None
@@ -179,7 +181,14 @@ def evaluate_pose(
             return None
         images = batch["image"].to(device)
         image_tgt, image_src = images[:, 0], images[:, 1 + source]
-        if test_pose is not None:
+        if two_view:
+            pair = {
+                "K": batch["K"].to(device),
+                "two_view_pose": batch["two_view_pose"][:, source : source + 1].to(device),
+                "two_view_usable": batch["two_view_usable"][:, source : source + 1].to(device),
+            }
+            pred = task.two_view_test_poses(pair, image_tgt, [image_src], [-1])[0]
+        elif test_pose is not None:
             pred = test_pose(image_tgt, image_src, batch["K"].to(device), -1)
         else:
             pred = task.motion_net.pose(image_tgt, image_src, source_before_target=True)

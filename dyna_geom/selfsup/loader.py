@@ -78,7 +78,12 @@ def build_task(cfg: Any, depth_net: DepthNetFactory) -> SelfSupervisedDepthTask:
     """
     if hasattr(cfg, "train"):
         check_lr_schedule(cfg.task.optim, cfg.train)
-    return SelfSupervisedDepthTask(
+    if cfg.task.pose_source == "two_view" and cfg.data.pose_size() is None:
+        raise ValueError(
+            "task.pose_source='two_view' needs data.pose_height and data.pose_width (the "
+            "frames the dataset computes each clip's pose from)"
+        )
+    task = SelfSupervisedDepthTask(
         depth_net(cfg.model, cfg.task.min_depth, cfg.task.max_depth),
         build_motion_net(cfg.model),
         build_objective(cfg.loss, cfg.task.use_motion),
@@ -88,6 +93,8 @@ def build_task(cfg: Any, depth_net: DepthNetFactory) -> SelfSupervisedDepthTask:
         evaluator=functools.partial(build_evaluator, cfg.eval),
         feature_net=_feature_net(cfg),
     )
+    task.camera_height = cfg.data.camera_height
+    return task
 
 
 def _feature_net(cfg: Any) -> FeatureAutoencoder | None:

@@ -8,7 +8,8 @@ functions are its parts, usable on their own.
 
 from __future__ import annotations
 
-from collections.abc import Sequence
+from collections.abc import Mapping, Sequence
+from typing import Any
 
 import torch
 
@@ -16,7 +17,7 @@ from dyna_geom.alignment import align_pose
 from dyna_geom.selfsup.task_config import AlignmentConfig
 from dyna_geom.warping import reproject
 
-__all__ = ["align_sources", "keep_scale", "pose_distillation", "training_poses"]
+__all__ = ["align_sources", "keep_scale", "pose_distillation", "training_poses", "two_view_poses"]
 
 
 def align_sources(
@@ -77,6 +78,39 @@ def keep_scale(
         torch.cat((torch.cat((T[:, :3, :3], T[:, :3, 3:] * ratio), 2), T[:, 3:]), 1)
         for T in refined
     ]
+
+
+def two_view_poses(
+    batch: Mapping[str, Any], network_poses: Sequence[torch.Tensor]
+) -> tuple[list[torch.Tensor], torch.Tensor]:
+    """The batch's two-view poses (``task.pose_source="two_view"``), with the network's pose
+    where a pair is flagged unusable.
+
+    Args:
+        batch: with ``"two_view_pose"`` ``(B, S-1, 4, 4)`` and ``"two_view_usable"``
+            ``(B, S-1)`` bool (datasets built with ``data.pose_height`` / ``pose_width``).
+        network_poses: per source, the pose network's ``(B, 4, 4)``.
+
+    Returns:
+        ``(poses, fallback)``: per source the ``(B, 4, 4)`` pose (detached where it is the
+        geometry's), and the share of pairs that took the network's (a 0-d tensor).
+    """
+    if "two_view_pose" not in batch or "two_view_usable" not in batch:
+        raise ValueError(
+            "task.pose_source='two_view' needs batch['two_view_pose'] and "
+            "batch['two_view_usable']: set data.pose_height and data.pose_width"
+        )
+    geometry, usable = batch["two_view_pose"], batch["two_view_usable"].bool()
+    if geometry.shape[1] != len(network_poses):
+        raise ValueError(
+            f"batch['two_view_pose'] holds {geometry.shape[1]} sources, the batch "
+            f"{len(network_poses)}"
+        )
+    poses = [
+        torch.where(usable[:, i, None, None], geometry[:, i].to(T), T)
+        for i, T in enumerate(network_poses)
+    ]
+    return poses, 1.0 - usable.float().mean()
 
 
 def pose_distillation(

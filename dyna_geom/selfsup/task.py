@@ -43,6 +43,7 @@ from torch import nn
 
 from dyna_geom._checks import deferred_checks
 from dyna_geom.engine.optim import adam, warmup_cosine
+from dyna_geom.epipolar import metric_two_view_pose
 from dyna_geom.engine.trainer import StepInfo, TrainerConfig
 from dyna_geom.engine.visualize import (
     colorize_depth,
@@ -141,6 +142,9 @@ class SelfSupervisedDepthTask(nn.Module):
         self.feature_net = feature_net
         self.pose_frozen = False
         self.step = 0
+        #: the camera's height above the road (metres): the length of the two-view pose that
+        #: :meth:`forward` computes for frames without one (``data.camera_height``)
+        self.camera_height = 1.65
 
     @property
     def schedule(self) -> Schedule:
@@ -205,6 +209,8 @@ class SelfSupervisedDepthTask(nn.Module):
         ``src_T_tgt``: known poses of the sources (e.g. the true ones of the ladder's true-pose
         rung), used as they are instead of the pose network's (no test-time alignment)."""
         given = src_T_tgt is not None
+        if src_T_tgt is None and self.cfg.pose_source == "two_view" and len(images_src):
+            src_T_tgt, given = self.frame_two_view_poses(image_tgt, images_src, K, offsets), True
         if src_T_tgt is None:
             src_T_tgt = self.poses(image_tgt, images_src, offsets) if len(images_src) else []
         size = tuple(image_tgt.shape[-2:])
@@ -219,6 +225,25 @@ class SelfSupervisedDepthTask(nn.Module):
             refined = self.align(image_tgt, images_src, depth, K, src_T_tgt, mode)
             depth = self._to_depth(self.disparities(image_tgt, images_src, refined, K)[0], size)
         return depth
+
+    def frame_two_view_poses(
+        self,
+        image_tgt: torch.Tensor,
+        images_src: Sequence[torch.Tensor],
+        K: torch.Tensor,
+        offsets: Sequence[int] | None = None,
+    ) -> list[torch.Tensor]:
+        """The two-view poses of frames that come without one (prediction): computed here, at
+        the frames' size, with :attr:`camera_height` (the pose network's pose, test-aligned if
+        that is on, where a pair is not usable; :meth:`two_view_test_poses`)."""
+        ests = [metric_two_view_pose(image_tgt, s, K, self.camera_height) for s in images_src]
+        batch = {
+            "K": K,
+            "two_view_pose": torch.stack([e.src_T_tgt for e in ests], 1).to(K.dtype),
+            "two_view_usable": torch.stack([e.usable for e in ests], 1),
+        }
+        offsets = [-1] * len(images_src) if offsets is None else list(offsets)
+        return self.two_view_test_poses(batch, image_tgt, images_src, offsets)
 
     def align(
         self,
@@ -276,6 +301,9 @@ class SelfSupervisedDepthTask(nn.Module):
             src_T_tgt = [batch["pose"][:, i] for i in range(len(images_src))]
         else:
             src_T_tgt = self.poses(image_tgt, images_src, self.frame_ids[1:])
+        network_poses, fallback = src_T_tgt, None
+        if self.cfg.pose_source == "two_view":
+            src_T_tgt, fallback = pose.two_view_poses(batch, network_poses)
         disps = self.disparities(image_tgt, images_src, src_T_tgt, K)
         size = tuple(image_tgt.shape[-2:])
         depths = [self._to_depth(d, size) for d in disps]
@@ -289,7 +317,10 @@ class SelfSupervisedDepthTask(nn.Module):
                 loss=loss, terms={"silog": loss.detach(), "counted": mask.float().mean()}, mask=mask
             )
             return sup, {"depth": depths[0], "motions": none, "src_T_tgt": src_T_tgt}
-        network_poses, distill = src_T_tgt, None
+        distill = None
+        if fallback is not None:  # the network learns toward the usable two-view poses
+            targets = [T.detach() for T in src_T_tgt]
+            distill = pose.pose_distillation(depths[0], K, network_poses, targets)
         if self.cfg.alignment.train and self.cfg.pose_source == "network":
             mode = sched.alignment_translation
             src_T_tgt, distill = pose.training_poses(
@@ -321,6 +352,8 @@ class SelfSupervisedDepthTask(nn.Module):
         if distill is not None:
             out.loss = out.loss + self.cfg.alignment.distillation * distill
             out.terms["pose_distillation"] = distill.detach()
+        if fallback is not None:
+            out.terms["pose_fallback"] = fallback
         extra = {"depth": depths[0], "motions": motions, "src_T_tgt": src_T_tgt, "gate": gate}
         return out, {**extra, "network_src_T_tgt": network_poses}
 
@@ -402,7 +435,8 @@ class SelfSupervisedDepthTask(nn.Module):
     @torch.no_grad()
     def predict_batch(self, batch: Mapping[str, Any]) -> torch.Tensor:
         """Depth of the target frames of a batch, using its source frames (test-time frames);
-        with ``pose_source="ground_truth"`` the batch's true ``"pose"`` is the sources' pose."""
+        with ``pose_source="ground_truth"`` the batch's true ``"pose"`` is the sources' pose,
+        with ``"two_view"`` the batch's two-view pose (:meth:`two_view_test_poses`)."""
         image_tgt, images_src = split_frames(batch["image"])
         ids = (
             self.test_frame_ids
@@ -420,7 +454,27 @@ class SelfSupervisedDepthTask(nn.Module):
                     "task.pose_source='ground_truth' needs batch['pose'] at test time too"
                 )
             known = [batch["pose"][:, i] for i in range(len(images_src))]
+        elif self.cfg.pose_source == "two_view":
+            known = self.two_view_test_poses(batch, image_tgt, images_src, ids[1:])
         return self(image_tgt, images_src, batch["K"], ids[1:], known)
+
+    def two_view_test_poses(
+        self,
+        batch: Mapping[str, Any],
+        image_tgt: torch.Tensor,
+        images_src: Sequence[torch.Tensor],
+        offsets: Sequence[int],
+    ) -> list[torch.Tensor]:
+        """The test-time poses of ``task.pose_source="two_view"``: the batch's two-view poses,
+        the pose network's (refined by the test-time alignment if it is on) where a pair is
+        flagged unusable."""
+        network = self.poses(image_tgt, images_src, offsets)
+        if self.cfg.alignment.test and not bool(batch["two_view_usable"].all()):
+            disp = self.disparities(image_tgt, images_src, network, batch["K"])[0]
+            depth = self._to_depth(disp, tuple(image_tgt.shape[-2:]))
+            mode = self.schedule.alignment_translation
+            network = self.align(image_tgt, images_src, depth, batch["K"], network, mode)
+        return pose.two_view_poses(batch, network)[0]
 
     @torch.no_grad()
     def make_picture(self, batch: Mapping[str, Any]) -> np.ndarray:

@@ -244,9 +244,14 @@ class TaskConfig:
         refine_iterations: the paper's iterative refinement ``n`` (6); ``1`` = a single
             motion-head pass (Table IV's "Motion" without "Refine"); ``0`` = no motion-head
             pass at all (rigid warps, the same as ``use_motion=False``).
-        pose_source: a diagnostic switch of the sanity ladder: ``"network"``
-            (self-supervised), or ``"ground_truth"``: the batch's true ``"pose"`` replaces the
-            pose network, in training and at test time.
+        pose_source: ``"network"`` (the pose network, self-supervised); ``"two_view"``: the
+            batch's ``"two_view_pose"`` from geometry (:mod:`dyna_geom.epipolar`, computed in
+            the dataset: ``data.pose_height`` / ``data.pose_width``), in training and at test
+            time, with no gradient into it; where ``"two_view_usable"`` is False the pose
+            network's pose stands in, and the pose network learns toward the usable ones
+            (``alignment.distillation``); or, a diagnostic switch of the sanity ladder,
+            ``"ground_truth"``: the batch's true ``"pose"`` replaces the pose network, in
+            training and at test time.
         supervision: a diagnostic switch of the sanity ladder: ``"self"`` (the photometric
             objective) or ``"depth"``: the same network trained on the true depth with
             :func:`~dyna_geom.losses.silog_loss` over its scales (the ladder's ceiling).
@@ -287,7 +292,7 @@ class TaskConfig:
     max_depth: float = 100.0
     use_motion: bool = True
     refine_iterations: int = 6
-    pose_source: Literal["network", "ground_truth"] = "network"
+    pose_source: Literal["network", "ground_truth", "two_view"] = "network"
     supervision: Literal["self", "depth"] = "self"
     optim: OptimConfig = field(default_factory=OptimConfig)
     schedule: ScheduleConfig = field(default_factory=ScheduleConfig)
