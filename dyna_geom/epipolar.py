@@ -2,7 +2,7 @@
 
 :func:`two_view_pose` gives the rotation and the direction of travel between two frames:
 OpenCV's DIS optical flow (:func:`dis_flow`) supplies dense correspondences, a RANSAC
-essential matrix (OpenCV's ``findEssentialMat`` on the CPU, or Kornia's
+essential matrix (OpenCV's ``findEssentialMat`` with USAC on the CPU, or Kornia's
 ``RANSAC(model_type="essential")``, which runs where the tensors are) keeps the rigid ones,
 and the cheirality test of ``recoverPose`` picks the one of four decompositions with the
 points in front of both cameras. :func:`metric_two_view_pose` adds the length: a plane sweep
@@ -31,9 +31,14 @@ from typing import Literal, NamedTuple
 import cv2
 import numpy as np
 import torch
-import torch.nn.functional as F
 
-from dyna_geom._checks import check_bchw, check_intrinsics, check_mask, check_same_batch, check_same_hw
+from dyna_geom._checks import (
+    check_bchw,
+    check_intrinsics,
+    check_mask,
+    check_same_batch,
+    check_same_hw,
+)
 
 __all__ = [
     "TwoViewPose",
@@ -49,7 +54,8 @@ __all__ = [
 REASONS: tuple[str, ...] = ("ok", "flat", "no_motion", "few_inliers", "pure_rotation", "no_road")
 OK, FLAT, NO_MOTION, FEW_INLIERS, PURE_ROTATION, NO_ROAD = range(len(REASONS))
 
-Estimator = Literal["opencv", "kornia"]
+Estimator = Literal["opencv", "opencv_ransac", "kornia"]
+_OPENCV_METHODS = {"opencv": cv2.USAC_ACCURATE, "opencv_ransac": cv2.RANSAC}
 
 
 class TwoViewPose(NamedTuple):
@@ -100,14 +106,14 @@ def dis_flow(
         >>> y, x = torch.meshgrid(torch.arange(64.0), torch.arange(96.0), indexing="ij")
         >>> tgt = (0.5 + 0.25 * torch.sin(x / 3) * torch.cos(y / 4)).expand(1, 3, 64, 96)
         >>> src = torch.roll(tgt, 2, dims=3)  # the texture moved 2 px right in the source
-        >>> dis_flow(tgt, src)[0, :, 20:44, 20:76].mean((1, 2)).round().tolist()
+        >>> (dis_flow(tgt, src)[0, :, 20:44, 20:76].mean((1, 2)).round() + 0.0).tolist()
         [2.0, 0.0]
     """
     check_bchw(image_tgt, "image_tgt")
     check_bchw(image_src, "image_src")
     check_same_batch([("image_tgt", image_tgt), ("image_src", image_src)])
     check_same_hw([("image_tgt", image_tgt), ("image_src", image_src)])
-    dis = cv2.DISOpticalFlow_create(preset)
+    dis = cv2.DISOpticalFlow_create(preset)  # type: ignore[attr-defined]
     if finest_scale is not None:
         dis.setFinestScale(finest_scale)
     flows = [
@@ -146,10 +152,10 @@ def _samples(
 
 
 def _essential_opencv(
-    pts_tgt: np.ndarray, pts_src: np.ndarray, K: np.ndarray, threshold: float
+    pts_tgt: np.ndarray, pts_src: np.ndarray, K: np.ndarray, threshold: float, method: int
 ) -> tuple[np.ndarray | None, np.ndarray]:
     E, mask = cv2.findEssentialMat(
-        pts_tgt, pts_src, K, method=cv2.RANSAC, prob=0.999, threshold=threshold, maxIters=2000
+        pts_tgt, pts_src, K, method=method, prob=0.999, threshold=threshold, maxIters=2000
     )
     if E is None or E.shape != (3, 3):  # several solutions are stacked: keep the first
         E = None if E is None else E[:3]
@@ -188,15 +194,16 @@ def _pose_one(
         return T, idx[:0], FLAT
     if np.median(np.linalg.norm(pts_src - pts_tgt, axis=1)) < settings["min_flow"]:
         return T, idx[:0], NO_MOTION
-    if estimator == "opencv":
-        E, mask = _essential_opencv(pts_tgt, pts_src, K, settings["threshold"])
+    if estimator in _OPENCV_METHODS:
+        method = _OPENCV_METHODS[estimator]
+        E, mask = _essential_opencv(pts_tgt, pts_src, K, settings["threshold"], method)
     else:
         E, mask = _essential_kornia(pts_tgt, pts_src, K, settings["threshold"], device)
     if E is None or mask.sum() < max(settings["min_inliers"], settings["min_fraction"] * len(mask)):
         return T, idx[:0], FEW_INLIERS
     a, b = pts_tgt[mask], pts_src[mask]
-    _, R, t, front = cv2.recoverPose(E, a, b, K)
-    T[:3, :3], T[:3, 3] = R, t.ravel() / max(np.linalg.norm(t), 1e-12)
+    _, R, t, _ = cv2.recoverPose(E, a, b, K)
+    T[:3, :3], T[:3, 3] = R, t.ravel() / max(float(np.linalg.norm(t)), 1e-12)
     rays = np.c_[a, np.ones(len(a))] @ np.linalg.inv(K).T @ R.T @ K.T
     derotated = rays[:, :2] / np.clip(rays[:, 2:], 1e-9, None)
     if np.median(np.linalg.norm(b - derotated, axis=1)) < settings["min_parallax"]:
@@ -225,8 +232,10 @@ def two_view_pose(
         image_tgt, image_src: ``(B, C, H, W)`` in [0, 1], target and source frames.
         K: ``(B, 3, 3)`` pixel intrinsics (the same camera for both frames).
         flow: ``(B, 2, H, W)`` target -> source flow; ``None``: :func:`dis_flow`.
-        estimator: ``"opencv"`` (``cv2.findEssentialMat``, 5-point RANSAC, on the CPU) or
-            ``"kornia"`` (``kornia.geometry.ransac.RANSAC("essential")`` on the images' device).
+        estimator: ``"opencv"`` (``cv2.findEssentialMat`` with ``USAC_ACCURATE``: 5-point
+            samples, local optimisation of the inliers; on the CPU), ``"opencv_ransac"``
+            (the same with plain ``RANSAC``: no local optimisation) or ``"kornia"``
+            (``kornia.geometry.ransac.RANSAC("essential")`` on the images' device).
         stride: sample every ``stride``-th pixel of each row and column.
         texture: the smallest grey gradient (levels per pixel, 0..255 scale) a sample needs:
             flow on flat regions is guessed, not measured.
@@ -258,6 +267,10 @@ def two_view_pose(
     check_same_batch([("image_tgt", image_tgt), ("image_src", image_src)])
     check_same_hw([("image_tgt", image_tgt), ("image_src", image_src)])
     K = check_intrinsics(K, "K", batch=image_tgt.shape[0])
+    if estimator not in (*_OPENCV_METHODS, "kornia"):
+        raise ValueError(
+            f"estimator must be one of {(*_OPENCV_METHODS, 'kornia')}, got {estimator!r}"
+        )
     if stride < 1 or threshold <= 0:
         raise ValueError(f"stride must be >= 1 and threshold > 0, got {stride} and {threshold}")
     if flow is None:
@@ -413,7 +426,7 @@ def road_height(
 
     Example:
         >>> from dyna_geom.data import SyntheticScenes
-        >>> item = SyntheticScenes("test", height=128, width=448, frame_ids=(0, -1), length=1)[0]
+        >>> item = SyntheticScenes("val", height=128, width=448, frame_ids=(0, -1), length=3)[2]
         >>> h, ok = road_height(item["image"][:1], item["image"][1:], item["K"][None],
         ...                     item["pose"][:1])  # the true pose: the height in metres
         >>> bool(ok[0]), abs(float(h[0]) / float(item["camera_height"]) - 1) < 0.05

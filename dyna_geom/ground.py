@@ -45,7 +45,7 @@ def fit_ground_plane(
     points: torch.Tensor,
     valid: torch.Tensor,
     hypotheses: int = 256,
-    tolerance: float = 0.15,
+    tolerance: float = 0.05,
     max_tilt_deg: float = 15.0,
     min_points: int = 50,
     min_fraction: float = 0.3,
@@ -55,10 +55,10 @@ def fit_ground_plane(
 
     Each hypothesis is the plane through three random valid points; planes tilted more than
     ``max_tilt_deg`` from level (normal against the camera's down axis ``(0, 1, 0)``) or not
-    below the camera are discarded. A point is on a plane when its distance is at most
-    ``tolerance`` times the median ``|y|`` of the valid points: one band for every
-    hypothesis (a band relative to each plane's own distance would favour the lower planes),
-    and scale-free (at unit baseline and in metres the test is the same). The plane with the most points wins; its normal is refitted to them by least squares
+    below the camera are discarded. A point is on a plane when its height above it is within a
+    factor ``exp(±tolerance)`` of the plane's distance ``d``: a band in log height, so the test
+    is scale-free (at unit baseline and in metres it is the same) and no plane's band is
+    wider for being lower. The plane with the most points wins; its normal is refitted to them by least squares
     and its distance is their median height.
     A car close in front is a vertical face and a sidewalk a small patch: neither outvotes the
     road while the road holds most of the points given.
@@ -71,7 +71,8 @@ def fit_ground_plane(
         valid: ``(B, 1, H, W)`` bool, the points that may be road (e.g. the image's bottom
             rows, textured and triangulated).
         hypotheses: three-point samples per item.
-        tolerance: the inlier band's half-width over the valid points' median ``|y|``.
+        tolerance: the inlier band's half-width in log height: a point is on the plane when
+            its height above it lies within a factor exp(±tolerance) of the plane's.
         max_tilt_deg: the largest angle between a hypothesis' normal and ``(0, 1, 0)``.
         min_points, min_fraction: the winning plane needs this many inliers and this share of
             the valid points, else the item is not ``usable``.

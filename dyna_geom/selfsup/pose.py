@@ -17,7 +17,14 @@ from dyna_geom.alignment import align_pose
 from dyna_geom.selfsup.task_config import AlignmentConfig
 from dyna_geom.warping import reproject
 
-__all__ = ["align_sources", "keep_scale", "pose_distillation", "training_poses", "two_view_poses"]
+__all__ = [
+    "align_sources",
+    "keep_scale",
+    "pose_distillation",
+    "pose_regression",
+    "training_poses",
+    "two_view_poses",
+]
 
 
 def align_sources(
@@ -111,6 +118,31 @@ def two_view_poses(
         for i, T in enumerate(network_poses)
     ]
     return poses, 1.0 - usable.float().mean()
+
+
+def pose_regression(
+    batch: Mapping[str, Any], network_poses: Sequence[torch.Tensor]
+) -> torch.Tensor:
+    """The pose network's loss toward the batch's usable two-view poses: the mean L1 distance
+    of the ``[R | t]`` blocks (``t`` in metres) over the usable pairs, 0 without any.
+
+    Bounded by the poses themselves, unlike :func:`pose_distillation`'s reprojection distance,
+    which a wild untrained pose (points behind the camera) makes thousands of pixels.
+
+    Example:
+        >>> batch = {"two_view_pose": torch.eye(4).repeat(1, 2, 1, 1),
+        ...          "two_view_usable": torch.tensor([[True, False]])}
+        >>> net = [torch.eye(4)[None].clone(), torch.eye(4)[None] * 5]
+        >>> net[0][0, 2, 3] = -1.2
+        >>> round(float(pose_regression(batch, net)), 6)  # only the usable pair: |-1.2| / 12
+        0.1
+    """
+    geometry, usable = batch["two_view_pose"], batch["two_view_usable"].bool()
+    terms = [
+        ((T[:, :3] - geometry[:, i, :3].to(T)).abs().mean((1, 2)) * usable[:, i])
+        for i, T in enumerate(network_poses)
+    ]
+    return torch.stack(terms).sum() / usable.sum().clamp(min=1)
 
 
 def pose_distillation(

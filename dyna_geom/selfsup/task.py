@@ -43,7 +43,6 @@ from torch import nn
 
 from dyna_geom._checks import deferred_checks
 from dyna_geom.engine.optim import adam, warmup_cosine
-from dyna_geom.epipolar import metric_two_view_pose
 from dyna_geom.engine.trainer import StepInfo, TrainerConfig
 from dyna_geom.engine.visualize import (
     colorize_depth,
@@ -53,6 +52,7 @@ from dyna_geom.engine.visualize import (
     image_to_rgb,
     tile,
 )
+from dyna_geom.epipolar import metric_two_view_pose
 from dyna_geom.losses import feature_autoencoder_loss, silog_loss
 from dyna_geom.metrics import DepthEvaluator
 from dyna_geom.models import DepthNet
@@ -319,8 +319,7 @@ class SelfSupervisedDepthTask(nn.Module):
             return sup, {"depth": depths[0], "motions": none, "src_T_tgt": src_T_tgt}
         distill = None
         if fallback is not None:  # the network learns toward the usable two-view poses
-            targets = [T.detach() for T in src_T_tgt]
-            distill = pose.pose_distillation(depths[0], K, network_poses, targets)
+            distill = pose.pose_regression(batch, network_poses)
         if self.cfg.alignment.train and self.cfg.pose_source == "network":
             mode = sched.alignment_translation
             src_T_tgt, distill = pose.training_poses(

@@ -249,7 +249,8 @@ class TaskConfig:
             the dataset: ``data.pose_height`` / ``data.pose_width``), in training and at test
             time, with no gradient into it; where ``"two_view_usable"`` is False the pose
             network's pose stands in, and the pose network learns toward the usable ones
-            (``alignment.distillation``); or, a diagnostic switch of the sanity ladder,
+            (:func:`~dyna_geom.selfsup.pose.pose_regression`, weight
+            ``alignment.distillation``); or, a diagnostic switch of the sanity ladder,
             ``"ground_truth"``: the batch's true ``"pose"`` replaces the pose network, in
             training and at test time.
         supervision: a diagnostic switch of the sanity ladder: ``"self"`` (the photometric
