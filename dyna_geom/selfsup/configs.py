@@ -35,6 +35,7 @@ __all__ = [
     "cpu_schedule",
     "cpu_alignment",
     "cpu_two_view",
+    "CPU_TWO_VIEW_INIT_DEPTH",
     "smoke_budget",
 ]
 
@@ -295,6 +296,12 @@ def cpu_alignment() -> AlignmentConfig:
     during :func:`cpu_schedule`'s first phase); test time refines it too. See
     docs/alignment.md."""
     return AlignmentConfig(train=True, test=True, translation="speed")
+
+
+#: The depth the ``cpu_two_view`` presets' decoders start at (``model.init_depth``, metres).
+#: With a given metric pose the untrained decoder's 0.2 m sends the first warps off the image
+#: and the auto-mask keeps few pixels (docs/alignment.md, "Which pose").
+CPU_TWO_VIEW_INIT_DEPTH = 8.0
 
 
 def cpu_two_view(data: DataConfig, task: TaskConfig) -> tuple[DataConfig, TaskConfig]:
