@@ -206,7 +206,9 @@ def _pose_one(
     T[:3, :3], T[:3, 3] = R, t.ravel() / max(float(np.linalg.norm(t)), 1e-12)
     rays = np.c_[a, np.ones(len(a))] @ np.linalg.inv(K).T @ R.T @ K.T
     derotated = rays[:, :2] / np.clip(rays[:, 2:], 1e-9, None)
-    if np.median(np.linalg.norm(b - derotated, axis=1)) < settings["min_parallax"]:
+    # the 90th percentile: a car driving with the camera has no parallax, and it can fill half
+    # the inliers of a forward motion
+    if np.percentile(np.linalg.norm(b - derotated, axis=1), 90) < settings["min_parallax"]:
         return np.block([[R, np.zeros((3, 1))], [np.zeros((1, 3)), 1.0]]), idx[mask], PURE_ROTATION
     return T, idx[mask], OK
 
@@ -242,8 +244,9 @@ def two_view_pose(
         threshold: the RANSAC inlier threshold in pixels.
         min_points: fewer textured samples: ``"flat"``.
         min_flow: a smaller median flow (pixels): ``"no_motion"``.
-        min_parallax: a smaller median flow of the inliers once the rotation is taken out
-            (pixels): ``"pure_rotation"`` (the rotation is returned, the translation is zero).
+        min_parallax: a smaller 90th percentile of the inliers' flow once the rotation is
+            taken out (pixels): ``"pure_rotation"`` (the rotation is returned, the translation
+            is zero).
         min_inliers, min_fraction: fewer inliers, or a smaller share: ``"few_inliers"``.
 
     Returns:

@@ -59,6 +59,11 @@ def build_dataset(data: DataConfig, split: Literal["train", "val", "test"]) -> D
             cache=data.cache,
             pose_size=data.pose_size(),
         )
+    if data.pose_size() is not None:
+        raise ValueError(
+            f"data.pose_height/data.pose_width: the two-view pose is computed in the synthetic "
+            f"scenes' dataset only, not yet in {data.dataset!r}'s (docs/alignment.md)"
+        )
     split_spec = {"train": data.train_split, "val": data.val_split, "test": data.test_split}[split]
     if split_spec is None:
         raise ValueError(f"data.{split}_split is required for data.dataset={data.dataset!r}")

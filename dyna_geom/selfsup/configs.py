@@ -307,11 +307,12 @@ CPU_TWO_VIEW_INIT_DEPTH = 8.0
 def cpu_two_view(data: DataConfig, task: TaskConfig) -> tuple[DataConfig, TaskConfig]:
     """Both recipes' ``cpu_two_view`` presets from their ``cpu`` ones: the pose from geometry
     (``task.pose_source="two_view"``, :mod:`dyna_geom.epipolar`) computed in the dataset from
-    128x448 renders of the same clips, the length from the camera height; no training-time
-    alignment (the pose is given), the test-time alignment kept for the pairs the geometry
-    flags (where the pose network stands in). See docs/alignment.md, "Which pose"."""
+    128x448 renders of the same clips, the length from the camera height; no alignment (the
+    pose is given; where the geometry flags a pair, the pose network, which learned toward the
+    geometry's poses, stands in as it is). See docs/alignment.md, "Which pose"."""
     data = replace(data, pose_height=128, pose_width=448)
-    task = replace(task, pose_source="two_view", alignment=replace(task.alignment, train=False))
+    alignment = replace(task.alignment, train=False, test=False)
+    task = replace(task, pose_source="two_view", alignment=alignment)
     return data, task
 
 

@@ -97,3 +97,9 @@ def test_test_time_pose_is_the_geometry():
         own = task(batch["image"][:, 0], [batch["image"][:, 1]], batch["K"])  # computed here
     assert depth.shape == own.shape == (1, 1, 64, 96)
     assert bool(torch.isfinite(depth).all() & torch.isfinite(own).all())
+
+
+def test_real_data_loaders_refuse_the_two_view_pose_plainly(tmp_path: Path):
+    data = DataConfig(dataset="kitti", root=str(tmp_path), pose_height=128, pose_width=448)
+    with pytest.raises(ValueError, match="synthetic scenes' dataset only"):
+        build_dataset(data, "train")
