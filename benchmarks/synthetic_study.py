@@ -63,6 +63,11 @@ SPARSE_5 = ["loss.sparsity=0.05"]
 #: aspect ratio (96x336 has it too, but 336 is no multiple of the encoder's stride of 32)
 LARGER_RENDERS = ["data.train_height=128", "data.train_width=448"]
 
+#: the ``cpu_two_view`` presets as overrides of ``cpu``: the pose from geometry, computed in the
+#: dataset from 128x448 renders, no alignment, the decoder started at 8 m
+TWO_VIEW = ["data.pose_height=128", "data.pose_width=448", "task.pose_source=two_view",
+            "task.alignment.train=false", "task.alignment.test=false", "model.init_depth=8"]  # fmt: skip
+
 #: name -> (recipe, overrides, description)
 RUNS: dict[str, tuple[str, list[str], str]] = {
     "dyna_s0": ("dyna_depthformer", ["train.seed=0"], "Dyna-DepthFormer, seed 0"),
@@ -189,6 +194,18 @@ RUNS: dict[str, tuple[str, list[str], str]] = {
                                                                   "task.gate.kind=field"],
                                              f"Dyna-DepthFormer, true poses, 4500 steps, the field gate, seed {seed}")
        for seed in (0, 1)},
+    **{f"dyna_tv{tag}_s{seed}": ("dyna_depthformer", [f"train.seed={seed}", *TWO_VIEW, *extra],
+                                 f"Dyna-DepthFormer, the two-view pose{text}, seed {seed}")
+       for seed in (0, 1, 2)
+       for tag, extra, text in (
+           ("", [], ""),
+           ("_nomotion", ["task.use_motion=false"], ", no motion field"),
+           ("_belowground1", BELOW_GROUND_1, ", the below-ground term 1"),
+           ("_oracle", ["task.gate.kind=oracle"], ", the true-mask oracle (a diagnostic)"),
+       )},
+    **{f"mono_tv_s{seed}": ("monodepth2", [f"train.seed={seed}", *TWO_VIEW],
+                            f"Monodepth2 baseline, the two-view pose, seed {seed}")
+       for seed in (0, 1, 2)},
 }  # fmt: skip
 
 _KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
