@@ -26,6 +26,7 @@ Convention:
 
 from __future__ import annotations
 
+import functools
 from typing import Literal, NamedTuple
 
 import cv2
@@ -387,6 +388,26 @@ def _sweep(
     return np.stack(costs).argmin(0)[keep]
 
 
+def _road_flow(
+    K: np.ndarray,
+    src_T_tgt: np.ndarray,
+    normal: np.ndarray,
+    d: float,
+    rows: slice,
+    keep: np.ndarray,
+) -> float:
+    """The median displacement (pixels) between the kept pixels' positions in the source under
+    the road plane at height ``d`` and under the rotation alone (the plane at infinity)."""
+    v, u = np.nonzero(keep)
+    pix = np.stack([u, v + rows.start, np.ones_like(u)]).astype(np.float64)
+    Kinv, R, t = np.linalg.inv(K), src_T_tgt[:3, :3], src_T_tgt[:3, 3]
+    on_plane = K @ (R + np.outer(t, normal) / d) @ Kinv @ pix
+    at_infinity = K @ R @ Kinv @ pix
+    a = on_plane[:2] / np.clip(on_plane[2:], 1e-9, None)
+    b = at_infinity[:2] / np.clip(at_infinity[2:], 1e-9, None)
+    return float(np.median(np.linalg.norm(a - b, axis=0)))
+
+
 def road_height(
     image_tgt: torch.Tensor,
     image_src: torch.Tensor,
@@ -397,6 +418,7 @@ def road_height(
     search: tuple[float, float] = (0.3, 30.0),
     steps: int = 48,
     min_share: float = 0.05,
+    min_road_flow: float = 3.0,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The camera's height above the road, in the units of ``src_T_tgt``'s translation, by a
     plane sweep over the image's bottom rows.
@@ -423,6 +445,9 @@ def road_height(
         search: the smallest and largest height tried, in the translation's units.
         steps: heights per sweep.
         min_share: the winning height needs this share of the votes, else not ``usable``.
+        min_road_flow: the median displacement (pixels) the translation gives the voting
+            pixels on the winning plane (its warp against the rotation's alone); a smaller
+            one cannot tell heights apart (a slow pair): not ``usable``.
 
     Returns:
         ``(height, usable)``, each ``(B,)``; ``height`` is ``nan`` where not usable.
@@ -452,17 +477,15 @@ def road_height(
         keep = _texture(grey_tgt, 2.0)[rows]
         if keep.sum() < 50 or np.linalg.norm(T_np[b, :3, 3]) < 1e-9:
             continue
-        votes = np.bincount(
-            _sweep(grey_tgt, grey_src, K_np[b], T_np[b], n, coarse, rows, keep), minlength=steps
-        )
+        sweep = functools.partial(_sweep, grey_tgt, grey_src, K_np[b], T_np[b], n)
+        votes = np.bincount(sweep(coarse, rows, keep), minlength=steps)
         k = 1 + int(votes[1:-1].argmax())  # the ends: beyond the search (a co-moving car)
         fine = coarse[k] * np.exp(np.linspace(-2 * step, 2 * step, 11))
-        fine_votes = np.bincount(
-            _sweep(grey_tgt, grey_src, K_np[b], T_np[b], n, fine, rows, keep), minlength=11
-        )
-        usable[b] = votes[k] >= min_share * keep.sum()
         # the end bins also hold the pixels whose best height lies beyond them
-        out[b] = fine[1 + int(fine_votes[1:-1].argmax())] if usable[b] else np.nan
+        d = fine[1 + int(np.bincount(sweep(fine, rows, keep), minlength=11)[1:-1].argmax())]
+        flow = _road_flow(K_np[b], T_np[b], n, d, rows, keep)
+        usable[b] = votes[k] >= min_share * keep.sum() and flow >= min_road_flow
+        out[b] = d if usable[b] else np.nan
     dev = image_tgt.device
     return torch.from_numpy(out).to(dev, src_T_tgt.dtype), torch.from_numpy(usable).to(dev)
 
