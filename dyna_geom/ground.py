@@ -20,8 +20,9 @@ from typing import NamedTuple
 import torch
 
 from dyna_geom._checks import check_bchw, check_mask
+from dyna_geom.geometry import backproject
 
-__all__ = ["GroundPlane", "fit_ground_plane", "ground_scale"]
+__all__ = ["GroundPlane", "fit_ground_plane", "ground_scale", "depth_scale"]
 
 
 class GroundPlane(NamedTuple):
@@ -193,3 +194,43 @@ def ground_scale(
     if not bool((h > 0).all()) or not bool(torch.isfinite(h).all()):
         raise ValueError(f"camera_height must be finite and > 0, got {camera_height}")
     return h / plane.height, plane.usable
+
+
+def depth_scale(
+    depth: torch.Tensor,
+    K: torch.Tensor,
+    camera_height: torch.Tensor | float,
+    road_rows: float = 0.25,
+    **fit_kwargs: float | int,
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The factor that puts a depth map in metres: the road in its bottom rows, backprojected
+    (:func:`~dyna_geom.geometry.backproject`), must lie ``camera_height`` below the camera
+    (:func:`ground_scale`).
+
+    Args:
+        depth: ``(B, 1, H, W)`` depth in any scale (0 or less: no measurement).
+        K: ``(B, 3, 3)`` pixel intrinsics.
+        camera_height: the camera's height above the road in metres, a float or ``(B,)``.
+        road_rows: the share of the rows, from the bottom, that may be road.
+        **fit_kwargs: settings of :func:`fit_ground_plane`.
+
+    Returns:
+        ``(scale, usable)``, each ``(B,)``: ``depth * scale`` is in metres; ``nan`` and False
+        where no road was found.
+
+    Example:
+        >>> K = torch.tensor([[[50.0, 0, 31.5], [0, 50.0, 15.5], [0, 0, 1]]])
+        >>> rows = (torch.arange(32.0) - 15.5).clamp(min=0.5).view(1, 1, 32, 1)
+        >>> depth = (50.0 * 0.8 / rows).expand(1, 1, 32, 64)  # a road 0.8 below, half scale
+        >>> scale, usable = depth_scale(depth, K, camera_height=1.6)
+        >>> round(scale.item(), 4), usable.item()
+        (2.0, True)
+    """
+    check_bchw(depth, "depth", channels=1)
+    if not 0 < road_rows <= 1:
+        raise ValueError(f"road_rows must be in (0, 1], got {road_rows}")
+    H = depth.shape[-2]
+    valid = depth > 0
+    valid[..., : H - max(int(round(road_rows * H)), 1), :] = False
+    points = backproject(depth.detach().double().clamp(min=1e-12), K.double())
+    return ground_scale(points, valid, camera_height, **fit_kwargs)

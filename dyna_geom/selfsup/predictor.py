@@ -43,6 +43,7 @@ import torch.nn.functional as F
 from dyna_geom.engine.checkpoint import CheckpointError, load_checkpoint
 from dyna_geom.engine.config import from_dict
 from dyna_geom.engine.trainer import seed_everything
+from dyna_geom.ground import depth_scale
 from dyna_geom.models import DepthModelConfig, DynaDepthNet, DynaDepthNetConfig, SingleFrameDepthNet
 from dyna_geom.selfsup.camera import CameraModel, _check_pixel_K, _to_network
 from dyna_geom.selfsup.configs import DataConfig, EvalConfig, LossConfig
@@ -63,11 +64,15 @@ class Prediction:
         pose: ``(4, 4)`` ``src_T_tgt`` from the current frame into the previous one, or ``None``
             (one frame).
         K: ``(3, 3)`` the pixel intrinsics the network saw (at its size).
+        metric: with a ``camera_height``: whether ``depth`` is in metres (the road was found
+            and the depth scaled to put it at that height); False: the model's own units,
+            unscaled. ``None`` without a ``camera_height``.
     """
 
     depth: np.ndarray | torch.Tensor
     pose: np.ndarray | torch.Tensor | None
     K: np.ndarray | torch.Tensor
+    metric: bool | None = None
 
 
 def _model_config(model: Mapping[str, Any]) -> tuple[Any, Any]:
@@ -148,6 +153,10 @@ class DepthPredictor:
         task: the trained task (:class:`~dyna_geom.selfsup.SelfSupervisedDepthTask`).
         network_hw: the model's input size ``(H, W)`` (its ``data.height, data.width``).
         device: where to run (default: CUDA if available, else CPU).
+        camera_height: the camera's height above the road in metres (1.65 on KITTI): each
+            frame's depth is scaled so that the road in its bottom rows lies at that height
+            (:func:`~dyna_geom.ground.depth_scale`); a frame without a usable road keeps the
+            model's units and says so (:attr:`Prediction.metric`). ``None``: no scaling.
 
     Example:
         >>> from skimage.data import astronaut
@@ -162,7 +171,13 @@ class DepthPredictor:
         task: SelfSupervisedDepthTask,
         network_hw: tuple[int, int],
         device: str | torch.device | None = None,
+        camera_height: float | None = None,
     ) -> None:
+        if camera_height is not None and not camera_height > 0:
+            raise ValueError(f"camera_height must be > 0 metres, got {camera_height}")
+        self.camera_height = camera_height
+        #: per frame of the last :meth:`depth_batch`: in metres (``None`` without a height)
+        self.last_metric: list[bool] | None = None
         if device is None:
             device = "cuda" if torch.cuda.is_available() else "cpu"
         self.device = torch.device(device)
@@ -177,6 +192,7 @@ class DepthPredictor:
         device: str | torch.device | None = None,
         *,
         untrained: bool = False,
+        camera_height: float | None = None,
     ) -> DepthPredictor:
         """The model of a run folder (its ``final.pt``, else ``checkpoints/latest.pt``) or of a
         model file, either recipe's, at the step it was saved at.
@@ -195,7 +211,7 @@ class DepthPredictor:
         except CheckpointError as err:
             raise ValueError(str(err)) from None
         task, cfg = _task_of(state, str(file), untrained)
-        return cls(task, (cfg.data.height, cfg.data.width), device)
+        return cls(task, (cfg.data.height, cfg.data.width), device, camera_height)
 
     @property
     def multi_frame(self) -> bool:
@@ -232,12 +248,19 @@ class DepthPredictor:
         sizes: Sequence[tuple[int, int]],
     ) -> list[torch.Tensor]:
         """The model on ``(B, 3, H, W)`` network-size targets (with their previous frames for a
-        multi-frame model): the ``(h, w)`` float32 CPU depth of each at its size in ``sizes``."""
+        multi-frame model): the ``(h, w)`` float32 CPU depth of each at its size in ``sizes``,
+        in metres where :attr:`camera_height` is set and the road was found
+        (:attr:`last_metric` says per frame)."""
         tgt, K = image_tgt.to(self.device), K.to(self.device)
         if self.multi_frame and image_src is not None:
             depth = self.task(tgt, [image_src.to(self.device)], K, offsets=[-1])
         else:
             depth = self.task(tgt, [], K)
+        self.last_metric = None
+        if self.camera_height is not None:
+            scale, usable = depth_scale(depth.float(), K, self.camera_height)
+            depth = depth * torch.where(usable, scale, torch.ones_like(scale)).view(-1, 1, 1, 1)
+            self.last_metric = [bool(u) for u in usable]
         return [
             F.interpolate(d[None].float(), size=tuple(s), mode="bilinear", align_corners=False)[
                 0, 0
@@ -266,12 +289,13 @@ class DepthPredictor:
         src = self.network_input(frames[-2])[None] if len(frames) == 2 else tgt
         K_net = self.network_K(hw, K)
         depth = self.depth_batch(tgt, src, K_net, [hw])[0]
+        metric = None if self.last_metric is None else self.last_metric[0]
         pose = None
         if len(frames) == 2:
             with torch.no_grad():
                 dev = self.device
                 pose = self.task.test_pose(tgt.to(dev), src.to(dev), K_net.to(dev), -1)[0].cpu()
-        return _as_input_kind(frames[-1], depth, pose, K_net[0])
+        return _as_input_kind(frames[-1], depth, pose, K_net[0], metric)
 
     def stream(self, K: Frame | None = None, on_bad_frame: str = "stop") -> DepthStream:
         """A :class:`DepthStream` for a video: each pushed frame with the previous one
@@ -280,16 +304,21 @@ class DepthPredictor:
 
 
 def _as_input_kind(
-    frame: Frame, depth: torch.Tensor, pose: torch.Tensor | None, K: torch.Tensor
+    frame: Frame,
+    depth: torch.Tensor,
+    pose: torch.Tensor | None,
+    K: torch.Tensor,
+    metric: bool | None = None,
 ) -> Prediction:
     if isinstance(frame, np.ndarray):
         return Prediction(
             depth.numpy().astype(np.float32),
             None if pose is None else pose.double().numpy(),
             K.double().numpy(),
+            metric,
         )
     dev = frame.device
-    return Prediction(depth.to(dev), None if pose is None else pose.to(dev), K.to(dev))
+    return Prediction(depth.to(dev), None if pose is None else pose.to(dev), K.to(dev), metric)
 
 
 class DepthStream:

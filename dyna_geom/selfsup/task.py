@@ -269,7 +269,10 @@ class SelfSupervisedDepthTask(nn.Module):
     ) -> torch.Tensor:
         """The ``src_T_tgt`` ``(B, 4, 4)`` the model uses at test time for one source: the pose
         network's, refined by alignment on the predicted depth if ``test_alignment`` is on (in
-        the translation mode of :attr:`schedule`)."""
+        the translation mode of :attr:`schedule`); with ``pose_source="two_view"`` the
+        geometry's (:meth:`frame_two_view_poses`)."""
+        if self.cfg.pose_source == "two_view":
+            return self.frame_two_view_poses(image_tgt, [image_src], K, [offset])[0]
         src_T_tgt = self.poses(image_tgt, [image_src], [offset])
         if not self.cfg.alignment.test:
             return src_T_tgt[0]
