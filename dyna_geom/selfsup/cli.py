@@ -455,8 +455,12 @@ def cmd_predict(spec: RecipeSpec, args: argparse.Namespace) -> int:
         args.device,
         progress=not args.no_progress,
         on_bad_frame=args.on_bad_frame,
+        camera_height=args.camera_height,
     )
     extra = f", video {summary.video}" if summary.video else ""
+    if args.camera_height is not None:
+        lost = f"; {len(summary.not_metric)} without a usable road left in model units"
+        extra += f", in metres{lost if summary.not_metric else ''}"
     skipped = f" ({len(summary.skipped)} skipped: first frame)" if summary.skipped else ""
     if summary.bad_frames:
         shown = ", ".join(b["frame"] for b in summary.bad_frames[:3])

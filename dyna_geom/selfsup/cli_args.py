@@ -247,6 +247,14 @@ def _add_predict(subparsers: Any) -> None:
     )
     p.add_argument("--device", default="auto", help="auto (CUDA if available), cpu or cuda")
     p.add_argument("--no-progress", action="store_true", help="no progress bar")
+    p.add_argument(
+        "--camera-height",
+        type=float,
+        default=None,
+        metavar="METRES",
+        help="metric depth: scale each frame so the road lies this far below the camera "
+        "(1.65 on KITTI); frames without a usable road are listed in predict.json",
+    )
     _add_overrides(p, "the checkpoint's config with the overrides")
 
 

@@ -236,6 +236,8 @@ class PredictSummary:
     multi_frame: bool
     seconds: float
     bad_frames: list[dict[str, str]] = field(default_factory=list)
+    #: with a camera height: the frames whose road was not found (left in the model's units)
+    not_metric: list[str] = field(default_factory=list)
 
 
 @dataclass
@@ -397,6 +399,7 @@ def predict(
     device: str = "auto",
     progress: bool = True,
     on_bad_frame: OnBadFrame = "stop",
+    camera_height: float | None = None,
 ) -> PredictSummary:
     """Depth of an image, a folder of images (a sequence, sorted by name) or a video.
 
@@ -418,6 +421,10 @@ def predict(
         progress: show a tqdm bar.
         on_bad_frame: an unreadable image of a folder stops the run (``"stop"``, a one-line
             ``ValueError``) or is listed in ``predict.json`` and passed over (``"skip"``).
+        camera_height: the camera's height above the road in metres: each depth map is
+            scaled to put the road at that height (metric depth, ``DepthPredictor``'s
+            ``camera_height``); the frames without a usable road keep the model's units and
+            are listed in ``predict.json``'s ``not_metric``. ``None``: the model's units.
 
     Returns:
         A :class:`PredictSummary`.
@@ -425,7 +432,7 @@ def predict(
     _check_predict_args(batch_size, first_frame, on_bad_frame)
     ensure_writable_dir(output, "--output", create=False)
     camera = camera or CameraModel()
-    predictor = DepthPredictor(task, network_hw, _device(device))
+    predictor = DepthPredictor(task, network_hw, _device(device), camera_height)
     predictor.camera = camera
     source = _open_input(input_path, on_bad_frame)
     multi = predictor.multi_frame
@@ -443,30 +450,49 @@ def predict(
     bar = tqdm(
         total=source.total, desc=f"predict ({source.kind})", unit="frame", disable=not progress
     )
+    not_metric: list[str] = []
     try:
         names = _run_sinks(
             predictor,
             _pairs(_counted(source.frames, bar), predictor, first_frame, log),
             batch_size,
             sinks,
+            not_metric,
         )
     finally:
         bar.close()
         if source.close is not None:
             source.close()
     summary = PredictSummary(
-        names, log.skipped, out_dir, video_path, multi, time.perf_counter() - t0, log.bad_frames
+        names,
+        log.skipped,
+        out_dir,
+        video_path,
+        multi,
+        time.perf_counter() - t0,
+        log.bad_frames,
+        not_metric,
     )
-    policies: dict[str, str] = {"first_frame": first_frame, "on_bad_frame": on_bad_frame}
+    unit = "model units" if camera_height is None else f"metres (camera height {camera_height} m)"
+    policies: dict[str, str] = {
+        "first_frame": first_frame,
+        "on_bad_frame": on_bad_frame,
+        "unit": unit,
+    }
     _write_record(summary, input_path, source, network_hw, policies, camera, log)
     return summary
 
 
 def _run_sinks(
-    predictor: DepthPredictor, pairs: Iterator[_Pair], batch_size: int, sinks: list[Any]
+    predictor: DepthPredictor,
+    pairs: Iterator[_Pair],
+    batch_size: int,
+    sinks: list[Any],
+    not_metric: list[str],
 ) -> list[str]:
     """The model on ``pairs`` in batches, every result to every sink; the sinks are closed
-    (completed) after the last frame, or aborted on any failure.
+    (completed) after the last frame, or aborted on any failure. The frames the predictor
+    could not put in metres go to ``not_metric``.
 
     Returns:
         The names of the frames written, in order.
@@ -474,7 +500,10 @@ def _run_sinks(
     names: list[str] = []
     try:
         for batch in _batches(pairs, batch_size):
-            for pair, depth in zip(batch, _depth_of(predictor, batch)):
+            depths = _depth_of(predictor, batch)
+            metric = predictor.last_metric or [True] * len(batch)
+            not_metric += [p.frame.name for p, ok in zip(batch, metric) if not ok]
+            for pair, depth in zip(batch, depths):
                 colour = colorize_depth(depth)
                 for sink in sinks:
                     sink.write(pair.frame, depth, colour)
@@ -522,6 +551,8 @@ def _write_record(
         "bad_frames": summary.bad_frames,
         "video": None if summary.video is None else summary.video.name,
         "depth": "float32 .npy at the input's original resolution (bilinear from the network size)",
+        "unit": policies["unit"],
+        "not_metric": summary.not_metric,
         "seconds": summary.seconds,
     }
     atomic_write_text(summary.output / "predict.json", json.dumps(record, indent=2))

@@ -53,3 +53,28 @@ def test_predictor_scales_to_the_camera_height_and_reports_failures():
     assert unscaled.metric is False and np.allclose(unscaled.depth, 7.0)
     with pytest.raises(ValueError, match="camera_height"):
         DepthPredictor(_FlatRoadTask(0.5), (64, 224), "cpu", camera_height=0.0)
+
+
+def test_predict_cli_writes_the_unit(tmp_path):
+    import json
+
+    from helpers import load_recipe
+    from skimage.data import astronaut
+
+    dyna = load_recipe("dyna_depthformer")
+    run = tmp_path / "run"
+    argv = ["train", "--preset", "smoke", "--no-eval", "--run-dir", str(run), "train.max_steps=1"]
+    assert dyna.main(dyna.SPEC, argv) == 0
+    frames = tmp_path / "frames"
+    frames.mkdir()
+    import cv2
+
+    for i in range(2):
+        cv2.imwrite(str(frames / f"{i:03d}.png"), astronaut()[::4, ::4, ::-1])
+    out = tmp_path / "out"
+    cmd = ["predict", "--checkpoint", str(run), "--input", str(frames), "--output", str(out)]
+    assert dyna.main(dyna.SPEC, [*cmd, "--camera-height", "1.65", "--no-progress"]) == 0
+    record = json.loads((out / "predict.json").read_text())
+    assert record["unit"] == "metres (camera height 1.65 m)"
+    assert set(record["not_metric"]) <= set(record["frames"])
+    assert dyna.main(dyna.SPEC, [*cmd, "--camera-height", "-1", "--no-progress"]) == 2
