@@ -21,14 +21,13 @@ import torch
 from dyna_geom.data import SyntheticScenes
 from dyna_geom.epipolar import road_height, triangulate_flow, two_view_pose
 from dyna_geom.ground import fit_ground_plane
+from dyna_geom.metrics.pose import pose_errors
 
 
 def _angles(est: torch.Tensor, true: torch.Tensor) -> tuple[float, float]:
-    dR = est[:3, :3].double().T @ true[:3, :3].double()
-    rot = math.degrees(math.acos(max(-1.0, min(1.0, (float(dR.trace()) - 1) / 2))))
-    t, tt = est[:3, 3].double(), true[:3, 3].double()
-    cos = float(t @ tt / (t.norm() * tt.norm()).clamp(min=1e-12))
-    return rot, math.degrees(math.acos(max(-1.0, min(1.0, cos))))
+    """Rotation and direction errors in degrees (``dyna_geom.metrics.pose_errors``)."""
+    errors = pose_errors(est[None].double(), true[None].double())
+    return float(errors["rot_deg"][0]), float(errors["dir_deg"][0])
 
 
 def _triangulated_height(est, K: torch.Tensor, height: int) -> float:
@@ -63,6 +62,8 @@ def measure(height: int, width: int, pairs: int, estimator: str) -> dict[str, fl
     def q(x: list[float]) -> tuple[float, float, float]:
         a = np.asarray(x, dtype=np.float64)
         a = a[np.isfinite(a)]
+        if not len(a):
+            return (math.nan, math.nan, math.nan)
         return tuple(float(v) for v in np.percentile(a, [25, 50, 75]))  # type: ignore[return-value]
 
     return {

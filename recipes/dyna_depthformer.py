@@ -27,7 +27,6 @@ from dyna_geom.engine.trainer import TrainerConfig
 from dyna_geom.models import DynaDepthNet, DynaDepthNetConfig
 from dyna_geom.selfsup.cli import RecipeSpec, main
 from dyna_geom.selfsup.configs import (
-    CPU_TWO_VIEW_INIT_DEPTH,
     DataConfig,
     EvalConfig,
     LossConfig,
@@ -167,13 +166,8 @@ def cpu() -> DynaDepthFormerConfig:
 @PRESETS.register("cpu_two_view")
 def cpu_two_view_preset() -> DynaDepthFormerConfig:
     """The ``cpu`` preset with the pose from geometry instead of the pose network
-    (:func:`~dyna_geom.selfsup.configs.cpu_two_view`: two-view rotation and direction from
-    128x448 renders, the length from the camera height), the depth decoder started at
-    :data:`~dyna_geom.selfsup.configs.CPU_TWO_VIEW_INIT_DEPTH` metres."""
-    cfg = cpu()
-    cfg.preset, cfg.run_dir = "cpu_two_view", "runs/dyna_depthformer_cpu_two_view"
-    cfg.data, cfg.task = cpu_two_view(cfg.data, cfg.task)
-    cfg.model.init_depth = CPU_TWO_VIEW_INIT_DEPTH
+    (:func:`~dyna_geom.selfsup.configs.cpu_two_view`)."""
+    cfg: DynaDepthFormerConfig = cpu_two_view(cpu(), "runs/dyna_depthformer_cpu_two_view")
     return cfg
 
 

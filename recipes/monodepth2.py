@@ -25,7 +25,6 @@ from dyna_geom.engine.trainer import TrainerConfig
 from dyna_geom.models import SingleFrameDepthNet
 from dyna_geom.selfsup.cli import RecipeSpec, main
 from dyna_geom.selfsup.configs import (
-    CPU_TWO_VIEW_INIT_DEPTH,
     DataConfig,
     DepthModelConfig,
     EvalConfig,
@@ -125,13 +124,8 @@ def cpu() -> Monodepth2Config:
 @PRESETS.register("cpu_two_view")
 def cpu_two_view_preset() -> Monodepth2Config:
     """The ``cpu`` preset with the pose from geometry instead of the pose network
-    (:func:`~dyna_geom.selfsup.configs.cpu_two_view`: two-view rotation and direction from
-    128x448 renders, the length from the camera height), the depth decoder started at
-    :data:`~dyna_geom.selfsup.configs.CPU_TWO_VIEW_INIT_DEPTH` metres."""
-    cfg = cpu()
-    cfg.preset, cfg.run_dir = "cpu_two_view", "runs/monodepth2_cpu_two_view"
-    cfg.data, cfg.task = cpu_two_view(cfg.data, cfg.task)
-    cfg.model.init_depth = CPU_TWO_VIEW_INIT_DEPTH
+    (:func:`~dyna_geom.selfsup.configs.cpu_two_view`)."""
+    cfg: Monodepth2Config = cpu_two_view(cpu(), "runs/monodepth2_cpu_two_view")
     return cfg
 
 

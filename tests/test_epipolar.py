@@ -7,8 +7,6 @@ flow noise-free; the synthetic and real pairs check it with DIS flow.
 
 from __future__ import annotations
 
-import math
-
 import numpy as np
 import pytest
 import torch
@@ -24,6 +22,7 @@ from dyna_geom.epipolar import (
     two_view_pose,
 )
 from dyna_geom.geometry import pose_from_axis_angle
+from dyna_geom.metrics.pose import pose_errors
 from dyna_geom.warping import reproject
 
 H, W = 96, 160
@@ -52,11 +51,9 @@ def _scene_depth(seed: int) -> torch.Tensor:
 
 
 def _angles(est: torch.Tensor, true: torch.Tensor) -> tuple[float, float]:
-    dR = est[:3, :3].double().T @ true[:3, :3].double()
-    rot = math.degrees(math.acos(max(-1.0, min(1.0, (float(dR.trace()) - 1) / 2))))
-    t, tt = est[:3, 3].double(), true[:3, 3].double()
-    cos = float(t @ tt / (t.norm() * tt.norm()).clamp(min=1e-12))
-    return rot, math.degrees(math.acos(max(-1.0, min(1.0, cos))))
+    """Rotation and direction errors in degrees (``dyna_geom.metrics.pose_errors``)."""
+    errors = pose_errors(est[None].double(), true[None].double())
+    return float(errors["rot_deg"][0]), float(errors["dir_deg"][0])
 
 
 @settings(max_examples=15, deadline=None)

@@ -21,7 +21,6 @@ from dyna_geom.selfsup.task_config import (
     AlignmentConfig,
     OptimConfig,
     ScheduleConfig,
-    TaskConfig,
 )
 
 __all__ = [
@@ -304,16 +303,27 @@ def cpu_alignment() -> AlignmentConfig:
 CPU_TWO_VIEW_INIT_DEPTH = 8.0
 
 
-def cpu_two_view(data: DataConfig, task: TaskConfig) -> tuple[DataConfig, TaskConfig]:
-    """Both recipes' ``cpu_two_view`` presets from their ``cpu`` ones: the pose from geometry
-    (``task.pose_source="two_view"``, :mod:`dyna_geom.epipolar`) computed in the dataset from
-    128x448 renders of the same clips, the length from the camera height; no alignment (the
-    pose is given; where the geometry flags a pair, the pose network, which learned toward the
-    geometry's poses, stands in as it is). See docs/alignment.md, "Which pose"."""
-    data = replace(data, pose_height=128, pose_width=448)
-    alignment = replace(task.alignment, train=False, test=False)
-    task = replace(task, pose_source="two_view", alignment=alignment)
-    return data, task
+def cpu_two_view(cfg: Any, run_dir: str) -> Any:
+    """A recipe's ``cpu`` config made its ``cpu_two_view`` preset (both recipes): the pose from
+    geometry (``task.pose_source="two_view"``, :mod:`dyna_geom.epipolar`) computed in the
+    dataset from 128x448 renders of the same clips, the length from the camera height; no
+    alignment (the pose is given; where the geometry flags a pair, the pose network, which
+    learned toward the geometry's poses, stands in as it is); the depth decoder started at
+    :data:`CPU_TWO_VIEW_INIT_DEPTH`. See docs/alignment.md, "Which pose".
+
+    Args:
+        cfg: the recipe's ``cpu`` config (changed in place).
+        run_dir: the preset's run folder.
+
+    Returns:
+        ``cfg``.
+    """
+    cfg.preset, cfg.run_dir = "cpu_two_view", run_dir
+    cfg.data = replace(cfg.data, pose_height=128, pose_width=448)
+    alignment = replace(cfg.task.alignment, train=False, test=False)
+    cfg.task = replace(cfg.task, pose_source="two_view", alignment=alignment)
+    cfg.model.init_depth = CPU_TWO_VIEW_INIT_DEPTH
+    return cfg
 
 
 def smoke_budget() -> tuple[DataConfig, TrainerConfig, EvalConfig]:
