@@ -4,7 +4,8 @@ For each size, every (target, previous frame) pair of the test split: the rotati
 direction errors of :func:`~dyna_geom.epipolar.two_view_pose` and the ratio of the metric
 length to the true one, for the plane sweep (:func:`~dyna_geom.epipolar.road_height`, the
 layer's) and for the alternative of triangulating the road's flow and fitting its plane
-(:func:`~dyna_geom.epipolar.triangulate_flow` + :func:`~dyna_geom.ground.fit_ground_plane`).
+(:func:`~dyna_geom.epipolar.triangulate_flow` + :func:`~dyna_geom.ground.fit_ground_plane` with
+a band of ±0.15 in log height and no share required: the noisy triangulation needs both).
 
     python benchmarks/two_view_accuracy.py [--pairs 200] [--sizes 128x448 64x224]
 """
@@ -34,7 +35,7 @@ def _triangulated_height(est, K: torch.Tensor, height: int) -> float:
     rows = torch.zeros_like(est.inliers)
     rows[..., height - height // 4 :, :] = True
     points, valid = triangulate_flow(est.flow, est.src_T_tgt, K, est.inliers & rows)
-    plane = fit_ground_plane(points.double(), valid)
+    plane = fit_ground_plane(points.double(), valid, tolerance=0.15, min_fraction=0.0)
     return float(plane.height[0])
 
 
