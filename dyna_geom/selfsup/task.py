@@ -456,7 +456,7 @@ class SelfSupervisedDepthTask(nn.Module):
                     "task.pose_source='ground_truth' needs batch['pose'] at test time too"
                 )
             known = [batch["pose"][:, i] for i in range(len(images_src))]
-        elif self.cfg.pose_source == "two_view":
+        elif self.cfg.pose_source == "two_view" and images_src:  # a single-frame test has none
             known = self.two_view_test_poses(batch, image_tgt, images_src, ids[1:])
         return self(image_tgt, images_src, batch["K"], ids[1:], known)
 

@@ -103,3 +103,12 @@ def test_real_data_loaders_refuse_the_two_view_pose_plainly(tmp_path: Path):
     data = DataConfig(dataset="kitti", root=str(tmp_path), pose_height=128, pose_width=448)
     with pytest.raises(ValueError, match="synthetic scenes' dataset only"):
         build_dataset(data, "train")
+
+
+def test_single_frame_baseline_evaluates(tmp_path: Path):
+    """The baseline tests on frames ``(0,)``: no source, no two-view pose needed."""
+    mono = load_recipe("monodepth2")
+    run = tmp_path / "mono"
+    argv = ["train", "--preset", "smoke", *TWO_VIEW, "--run-dir", str(run), "train.max_steps=1"]
+    assert mono.main(mono.SPEC, argv) == 0
+    assert (run / "results.json").is_file()
