@@ -77,8 +77,8 @@ def fit_ground_plane(
         max_tilt_deg: the largest angle between a hypothesis' normal and ``(0, 1, 0)``.
         min_points, min_fraction: the winning plane needs this many inliers and this share of
             the valid points, else the item is not ``usable``.
-        generator: random generator of the samples (default: a fixed seed, so the fit is a
-            pure function of its input).
+        generator: random generator of the samples (default: one seeded alike for each item,
+            so each item's fit is a pure function of its own points, whatever the batch).
 
     Returns:
         :class:`GroundPlane`.
@@ -98,7 +98,6 @@ def fit_ground_plane(
             "hypotheses must be >= 1, tolerance > 0 and max_tilt_deg in (0, 90), got "
             f"{hypotheses}, {tolerance} and {max_tilt_deg}"
         )
-    gen = generator or torch.Generator(device=points.device).manual_seed(0)
     B = points.shape[0]
     pts = points.detach().flatten(2).transpose(1, 2).double()  # (B, N, 3)
     ok = valid.flatten(1) & torch.isfinite(pts).all(-1)
@@ -110,6 +109,7 @@ def fit_ground_plane(
         idx = ok[b].nonzero()[:, 0]
         if len(idx) < 3:
             continue
+        gen = generator or torch.Generator(device=points.device).manual_seed(0)  # per item
         fit = _fit_one(pts[b, idx], hypotheses, tolerance, max_tilt_deg, gen)
         if fit is not None:
             normal[b], height[b] = fit[0], fit[1]

@@ -71,13 +71,15 @@ def test_no_road_is_flagged_not_guessed():
 
 
 def test_batch_equals_items_and_inputs_untouched():
+    g = torch.Generator().manual_seed(1)
     roads = torch.cat([_road(1.5), _road(2.0, pitch=0.05)])
+    roads = roads * (1 + 0.03 * torch.randn(roads.shape, generator=g, dtype=torch.float64))
     before = roads.clone()
     batch = fit_ground_plane(roads, _all(roads))
     assert torch.equal(roads, before)
     for i in range(2):
         one = fit_ground_plane(roads[i : i + 1], _all(roads[i : i + 1]))
-        assert torch.allclose(batch.height[i], one.height[0])
+        assert torch.equal(batch.height[i], one.height[0])  # noisy: a shared RNG would differ
 
 
 def test_bad_input():
