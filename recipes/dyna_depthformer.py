@@ -192,7 +192,7 @@ SPEC = RecipeSpec(
     name="dyna_depthformer",
     config_cls=DynaDepthFormerConfig,
     presets=PRESETS,
-    default_preset="cpu",
+    default_preset="cpu_two_view",
     build_task=build_task,
 )
 

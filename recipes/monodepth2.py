@@ -148,7 +148,7 @@ SPEC = RecipeSpec(
     name="monodepth2",
     config_cls=Monodepth2Config,
     presets=PRESETS,
-    default_preset="cpu",
+    default_preset="cpu_two_view",
     build_task=build_task,
 )
 

@@ -6,7 +6,7 @@ the test split, print the results table and save ``results.json`` in the run fol
 
 Usage (``<recipe>`` = ``dyna_depthformer`` or ``monodepth2``)::
 
-    python recipes/<recipe>.py train [--preset cpu] [--config cfg.yaml] [--run-dir D]
+    python recipes/<recipe>.py train [--preset cpu_two_view] [--config cfg.yaml] [--run-dir D]
                                      [--resume latest|PATH] [--no-eval] [key=value ...]
     python recipes/<recipe>.py evaluate --checkpoint RUN_DIR|final.pt [--split test] [key=value ...]
     python recipes/<recipe>.py predict --checkpoint ... --input IMG|DIR|VIDEO --output DIR

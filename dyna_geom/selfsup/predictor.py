@@ -2,7 +2,7 @@
 
 ::
 
-    predictor = DepthPredictor.from_checkpoint("runs/dyna_depthformer_cpu")
+    predictor = DepthPredictor.from_checkpoint("runs/dyna_depthformer_cpu_two_view")
     out = predictor.predict([previous_rgb, current_rgb])      # numpy (H, W, 3) uint8, current last
     out.depth        # (H, W) float32 at the input's size;  out.pose: (4, 4) prev_T_cur or None
     stream = predictor.stream()                                # video: keeps the previous frame

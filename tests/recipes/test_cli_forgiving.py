@@ -112,7 +112,7 @@ def test_mistyped_command_is_one_line(capsys: pytest.CaptureFixture[str]) -> Non
 def test_no_command_is_train(argv: list[str]) -> None:
     args = parse_command_line(DYNA.SPEC, argv)
     assert args.command == "train" and args.preset == (
-        "smoke" if argv[:1] == ["--preset"] else "cpu"
+        "smoke" if argv[:1] == ["--preset"] else DYNA.SPEC.default_preset
     )
 
 
@@ -152,7 +152,7 @@ def test_top_level_help_is_plain_text(mod: ModuleType, capsys: pytest.CaptureFix
 @pytest.mark.parametrize(
     ("command", "shown"),
     [
-        ("train", ["(default: cpu)", "--run-dir RUN_DIR the run folder"]),
+        ("train", ["(default: cpu_two_view)", "--run-dir RUN_DIR the run folder"]),
         ("evaluate", ["--split {val,test} the split to evaluate on (default: test)"]),
         ("predict", ["(default: 4)", "(default: repeat)", "(default: stop)", "(default: auto)"]),
         ("export", ["(default: 18)", "(default: dynamo)"]),
