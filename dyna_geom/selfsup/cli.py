@@ -26,6 +26,7 @@ from __future__ import annotations
 
 import argparse
 import importlib
+import importlib.util
 import json
 import os
 import platform
@@ -144,14 +145,13 @@ def _print_config(spec: RecipeSpec, args: argparse.Namespace) -> int:
 def _require(command: str, extra: str, *modules: str) -> None:
     """Refuse ``command`` with a :class:`MissingExtraError` naming the first of ``modules``
     that cannot be imported and the ``pip install`` of the ``extra`` that provides them."""
-    for name in modules:
-        try:
-            importlib.import_module(name)
-        except ImportError as err:
-            broken = "" if err.name == name else f" ({err})"  # installed, but its import fails
-            raise MissingExtraError(
-                f'{command} needs {name}{broken}: pip install -e ".[{extra}]"'
-            ) from None
+    for name in modules:  # found, not imported: no import-error guard in the command line
+        if (
+            name in sys.modules
+            and sys.modules[name] is None
+            or (name not in sys.modules and importlib.util.find_spec(name) is None)
+        ):
+            raise MissingExtraError(f'{command} needs {name}: pip install -e ".[{extra}]"')
 
 
 def _table_rows(label: str, summary: dict[str, Any]) -> dict[str, dict[str, dict[str, float]]]:
