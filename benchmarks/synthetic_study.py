@@ -63,8 +63,9 @@ SPARSE_5 = ["loss.sparsity=0.05"]
 #: aspect ratio (96x336 has it too, but 336 is no multiple of the encoder's stride of 32)
 LARGER_RENDERS = ["data.train_height=128", "data.train_width=448"]
 
-#: the ``cpu_two_view`` presets as overrides of ``cpu``: the pose from geometry, computed in the
-#: dataset from 128x448 renders, no alignment, the decoder started at 8 m
+#: the pose of the ``cpu_two_view`` presets as overrides of ``cpu``: from geometry, computed in
+#: the dataset from 128x448 renders, no alignment, the decoder started at 8 m; with
+#: BELOW_GROUND_1 it is the whole preset (``dyna_tv_belowground1_s*``: the main job)
 TWO_VIEW = ["data.pose_height=128", "data.pose_width=448", "task.pose_source=two_view",
             "task.alignment.train=false", "task.alignment.test=false", "model.init_depth=8"]  # fmt: skip
 

@@ -309,7 +309,10 @@ def cpu_two_view(cfg: Any, run_dir: str) -> Any:
     dataset from 128x448 renders of the same clips, the length from the camera height; no
     alignment (the pose is given; where the geometry flags a pair, the pose network, which
     learned toward the geometry's poses, stands in as it is); the depth decoder started at
-    :data:`CPU_TWO_VIEW_INIT_DEPTH`. See docs/alignment.md, "Which pose".
+    :data:`CPU_TWO_VIEW_INIT_DEPTH`; the below-ground term at weight 1 (``loss.below_ground``,
+    :func:`~dyna_geom.losses.below_ground_loss`: with a pose that does not bend to them, cars
+    that drive with the camera would teach the depth holes). See docs/alignment.md, "Which
+    pose", and docs/results.md, "The pose from geometry".
 
     Args:
         cfg: the recipe's ``cpu`` config (changed in place).
@@ -323,6 +326,7 @@ def cpu_two_view(cfg: Any, run_dir: str) -> Any:
     alignment = replace(cfg.task.alignment, train=False, test=False)
     cfg.task = replace(cfg.task, pose_source="two_view", alignment=alignment)
     cfg.model.init_depth = CPU_TWO_VIEW_INIT_DEPTH
+    cfg.loss = replace(cfg.loss, below_ground=1.0)
     return cfg
 
 
