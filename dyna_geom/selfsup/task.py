@@ -470,8 +470,10 @@ class SelfSupervisedDepthTask(nn.Module):
         """The test-time poses of ``task.pose_source="two_view"``: the batch's two-view poses,
         the pose network's (refined by the test-time alignment if it is on) where a pair is
         flagged unusable."""
+        if bool(batch["two_view_usable"].all()):  # no pair needs the network
+            return [batch["two_view_pose"][:, i] for i in range(len(images_src))]
         network = self.poses(image_tgt, images_src, offsets)
-        if self.cfg.alignment.test and not bool(batch["two_view_usable"].all()):
+        if self.cfg.alignment.test:
             disp = self.disparities(image_tgt, images_src, network, batch["K"])[0]
             depth = self._to_depth(disp, tuple(image_tgt.shape[-2:]))
             mode = self.schedule.alignment_translation
