@@ -203,10 +203,24 @@ RUNS: dict[str, tuple[str, list[str], str]] = {
            ("_nomotion", ["task.use_motion=false"], ", no motion field"),
            ("_belowground1", BELOW_GROUND_1, ", the below-ground term 1"),
            ("_oracle", ["task.gate.kind=oracle"], ", the true-mask oracle (a diagnostic)"),
+           ("_belowground1_nomotion", [*BELOW_GROUND_1, "task.use_motion=false"],
+            ", the below-ground term 1, no motion field"),
+           ("_belowground1_spread", [*BELOW_GROUND_1, *SPREAD_GATE],
+            ", the below-ground term 1, the spread ground-plane gate + ground contact"),
+           ("_belowground1_oracle", [*BELOW_GROUND_1, "task.gate.kind=oracle"],
+            ", the below-ground term 1, the true-mask oracle (a diagnostic)"),
+           ("_belowground1_long", [*BELOW_GROUND_1, *LONG, *KEEP_500],
+            ", the below-ground term 1, 4500 steps (rung 3's control)"),
+           ("_belowground1_long_oracle", [*BELOW_GROUND_1, *LONG, *KEEP_500, "task.gate.kind=oracle"],
+            ", the below-ground term 1, 4500 steps, the true-mask oracle (rung 3's oracle)"),
        )},
-    **{f"mono_tv_s{seed}": ("monodepth2", [f"train.seed={seed}", *TWO_VIEW],
-                            f"Monodepth2 baseline, the two-view pose, seed {seed}")
-       for seed in (0, 1, 2)},
+    **{f"mono_tv{tag}_s{seed}": ("monodepth2", [f"train.seed={seed}", *TWO_VIEW, *extra],
+                                 f"Monodepth2 baseline, the two-view pose{text}, seed {seed}")
+       for seed in (0, 1, 2)
+       for tag, extra, text in (
+           ("", [], ""),
+           ("_belowground1", BELOW_GROUND_1, ", the below-ground term 1 (its cpu_two_view preset)"),
+       )},
 }  # fmt: skip
 
 _KEYS = ("abs_rel", "sq_rel", "rmse", "rmse_log", "a1", "a2", "a3")
