@@ -3,6 +3,9 @@ site_description: Geometry-vision layers for self-supervised depth in dynamic sc
 repo_name: dyna_geom
 docs_dir: docs
 strict: true
+# a link to a missing heading fails the strict build too
+validation:
+  anchors: warn
 
 theme:
   name: material
@@ -37,6 +40,12 @@ nav:
   - API reference: api.md
   - Benchmarks: benchmarks.md
   - Results: results.md
+  - "Study: the pose from geometry": studies/pose-from-geometry.md
+  - "Study: depth gates": studies/depth-gates.md
+  - "Study: structure per step": studies/structure-levers.md
+  - "Study: the motion field, rung by rung": studies/motion-field.md
+  - "Study: precision and speed": studies/precision-and-speed.md
+  - "Study: earlier presets": studies/earlier-presets.md
   - Changelog: changelog.md
 
 markdown_extensions:

@@ -16,7 +16,7 @@ writes
   ``eval.max_depth``); every depth panel shares one colour map (viridis on inverse depth, near =
   bright) and one range, keyed by the scale bar in metres below.
 - with ``--compare LABEL=RUN,...`` instead: ``comparison.png``, the same rows with one column
-  per run (e.g. the depth-gate runs of docs/results.md beside their control);
+  per run (e.g. the depth-gate runs of docs/studies/depth-gates.md beside their control);
 - ``learning_curves.png``: the Dyna-DepthFormer run's loss terms (``train.csv``, log scale)
   and its validation AbsRel (``val.csv``'s ``val_abs_rel``) against the step;
 - with ``--curves LABEL=RUN,...`` instead (repeatable): ``validation_curves.png``, the

@@ -1,6 +1,6 @@
 """The motion rung of the learning ladder: MotionNet's residual field trained alone, on the true
-depth and the true pose, then compared with the true object motion (docs/results.md, "The
-motion rung").
+depth and the true pose, then compared with the true object motion (docs/studies/motion-field.md,
+"Rung 1").
 
 The depth and the ego-motion come from the synthetic scenes' ground truth, so the only thing
 learned is the motion field ``T_res``; the objective is the paper's (min-reprojection

@@ -1,7 +1,7 @@
-"""The synthetic-scene study behind docs/results.md: Dyna-DepthFormer on several seeds, the
-Monodepth2 baseline and the motion-field ablation with the same budget, and the sanity ladder
-(the same network supervised with the true depth; self-supervised with the true poses, with
-aligned poses, with the pose network's alone).
+"""The synthetic-scene study behind docs/results.md and docs/studies/: Dyna-DepthFormer on
+several seeds, the Monodepth2 baseline and the motion-field ablation with the same budget, and
+the sanity ladder (the same network supervised with the true depth; self-supervised with the
+true poses, with aligned poses, with the pose network's alone).
 
 Each run is the recipe's own CLI (``train --preset cpu`` plus overrides), so every number in the
 page can be reproduced with one command. Runs whose ``results.json`` exists are not rerun.
@@ -23,8 +23,9 @@ from typing import Any
 
 ROOT = Path(__file__).resolve().parents[1]
 
-#: the rung-1 field of docs/results.md (benchmarks/motion_rung.py): the head's output relative
-#: to the depth, at 10x the paper's scale, the photometric term also on 3 coarser levels
+#: the rung-1 field of docs/studies/motion-field.md (benchmarks/motion_rung.py): the head's
+#: output relative to the depth, at 10x the paper's scale, the photometric term also on 3
+#: coarser levels
 FIELD = ["model.motion_field_scaling=depth", "model.motion_scale=0.1", "loss.pyramid_levels=3"]
 
 #: the long runs of the depth-gate study: 4500 steps, the learning-rate drop at epoch 15 of 18
@@ -34,7 +35,7 @@ LONG = ["train.max_steps=4500", "task.optim.lr_drop_epoch=15"]
 FLOAT32 = ["train.precision=32"]
 #: ... and keeps a checkpoint at every validation, to split its curve by region
 KEEP_500 = ["train.keep_every_steps=500"]
-#: the true-pose rung: the true poses and a start at their scale (8 m; docs/results.md)
+#: the true-pose rung: the true poses and a start at their scale (8 m; docs/studies/depth-gates.md)
 TRUEPOSE = ["task.pose_source=ground_truth", "model.init_depth=8"]
 #: the outlier gate and the ground-contact term of the gated pixels
 OUTLIERS = ["task.gate.kind=outliers"]

@@ -137,7 +137,7 @@ def cpu() -> DynaDepthFormerConfig:
     (:func:`~dyna_geom.selfsup.configs.cpu_budget`); this recipe trains with
     ``train.precision="auto"`` (bf16 where the CPU or GPU computes it natively, else float32)
     and ``train.channels_last=true``, the fastest settings measured, at the float32 runs'
-    accuracy (``docs/results.md``)."""
+    accuracy (``docs/studies/precision-and-speed.md``)."""
     data, train, ev = cpu_budget()
     assert train.max_steps is not None
     train = replace(train, precision="auto", channels_last=True)

@@ -220,3 +220,97 @@ def test_run_all_cuda_section(tmp_path: Path) -> None:
     assert "No CUDA path" in cuda_part and "`bench_cpuonly.py`" in cuda_part
     slow = page.split("## Slower than the reference", 1)[1]
     assert "`on cuda` vs r (cuda): 0.50x" in slow and ra.TODO_MARK in slow
+
+
+# ---------------------------------------------------------------- one source for each fact
+#: the one page that gives the main job's time (its table "How long the main job takes")
+TIME_PAGE = DOCS / "training.md"
+_MINUTES = re.compile(r"\d+(?:\.\d+)?(?:\s*[-–]\s*\d+(?:\.\d+)?)?\s*(?:min\b|minutes?\b)")
+_MAIN_JOB = re.compile(r"main[ -]job", re.IGNORECASE)
+_SENTENCE_END = re.compile(r"(?<=[.!?])\s+(?=[A-Z*\[`(\"])")
+
+
+def _chunks(text: str) -> list[str]:
+    """The sentences of a markdown page, code blocks left out: each table row, heading and
+    list item on its own, wrapped lines joined, paragraphs cut at sentence ends."""
+    text = re.sub(r"^```.*?^```[ \t]*$", "", text, flags=re.MULTILINE | re.DOTALL)
+    blocks: list[str] = []
+    current: list[str] = []
+    for line in text.splitlines():
+        stripped = line.strip()
+        starts = stripped.startswith(("|", "#", "- ", "* ", "!!!")) or bool(
+            re.match(r"\d+\. ", stripped)
+        )
+        if not stripped or starts:
+            if current:
+                blocks.append(" ".join(current))
+            current = [stripped] if stripped else []
+            continue
+        current.append(stripped)
+    if current:
+        blocks.append(" ".join(current))
+    return [s for block in blocks for s in _SENTENCE_END.split(block)]
+
+
+def main_job_times(text: str) -> list[str]:
+    """The sentences of ``text`` that name the main job and give a time in minutes."""
+    return [s for s in _chunks(text) if _MAIN_JOB.search(s) and _MINUTES.search(s)]
+
+
+def test_main_job_times_detects_a_time() -> None:
+    text = (
+        "The main job took 18.5 minutes\non one thread. It learns 1500 steps.\n\n"
+        "| the main job | 0.319 | 8.5-12.0 min |\n\n"
+        "The main job's budget is 1500 steps. A study run took 13.1 min.\n\n"
+        "```bash\npython recipes/dyna_depthformer.py  # the main job, 20 minutes\n```\n"
+    )
+    found = main_job_times(text)
+    assert found == [
+        "The main job took 18.5 minutes on one thread.",
+        "| the main job | 0.319 | 8.5-12.0 min |",
+    ]
+
+
+def _pages_other_than_the_time_page() -> list[Path]:
+    pages = [p for p in sorted(DOCS.rglob("*.md")) if p != TIME_PAGE]
+    return [*pages, ROOT / "README.md"]
+
+
+@pytest.mark.parametrize(
+    "page", _pages_other_than_the_time_page(), ids=lambda p: str(p.relative_to(ROOT))
+)
+def test_only_training_md_gives_the_main_jobs_time(page: Path) -> None:
+    """The main job's time per CPU kind is one table in docs/training.md ("How long the main
+    job takes"); every other page links to it. The rule: no sentence, table row, heading or
+    list item outside training.md names the main job and gives minutes. The study pages give
+    the minutes of their own runs, in rows and sentences that name the run, not the main job."""
+    found = main_job_times(page.read_text(encoding="utf-8"))
+    assert not found, f"{page.name} gives a main-job time; link to training.md instead: {found}"
+
+
+def test_training_md_has_the_main_jobs_time_table() -> None:
+    text = TIME_PAGE.read_text(encoding="utf-8")
+    section = text.split("## How long the main job takes", 1)[1].split("\n## ", 1)[0]
+    header = next(line for line in section.splitlines() if line.startswith("| preset"))
+    assert "float32" in header and "bf16" in header
+    assert "`cpu_two_view` (the main job)" in section
+
+
+_RESULTS_PAGES = [DOCS / "results.md", *sorted((DOCS / "studies").glob("*.md"))]
+_HASH = re.compile(r"\b(?=[0-9a-f]*[a-f])(?=[0-9a-f]*[0-9])[0-9a-f]{7,40}\b")
+_NOT_ON_RESULTS = re.compile(r"\bissues?\b|\bbars?\b|\bsessions?\b|\bby hand\b", re.IGNORECASE)
+
+
+def test_results_page_is_short() -> None:
+    assert len((DOCS / "results.md").read_text(encoding="utf-8").splitlines()) <= 150
+
+
+@pytest.mark.parametrize("page", _RESULTS_PAGES, ids=lambda p: p.name)
+def test_results_pages_speak_of_results(page: Path) -> None:
+    """The results and study pages report what was measured: no talk of issues, bars or who
+    ran what, and a commit hash only in the page's "Measured on" paragraph."""
+    paragraphs = re.split(r"\n\s*\n", page.read_text(encoding="utf-8"))
+    words = [w for p in paragraphs for w in _NOT_ON_RESULTS.findall(p)]
+    assert not words, f"{page.name}: {words}"
+    hashes = [h for p in paragraphs if not p.startswith("Measured on") for h in _HASH.findall(p)]
+    assert not hashes, f"{page.name}: commit hashes outside 'Measured on': {hashes}"

@@ -1,5 +1,5 @@
-"""Figures of a predicted residual motion field against the true one (the motion rung of
-``docs/results.md``): end-point error on moving pixels, leakage on static pixels.
+"""Figures of a predicted residual motion field against the true one (rung 1 of
+``docs/studies/motion-field.md``): end-point error on moving pixels, leakage on static pixels.
 
 :class:`MotionFieldEvaluator` accumulates the per-pixel values of many batches and reduces them
 once (medians and percentiles over all pixels of the split, not means of per-image figures).

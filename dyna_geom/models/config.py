@@ -45,7 +45,7 @@ class DepthModelConfig:
             sets the bias of its disparity heads, and of the coarse head where there is one);
             ``None``: PyTorch's default bias, a sigmoid of about 0.5 (0.2 m with Monodepth2's
             range). Fixed poses (``task.pose_source=ground_truth``) need a start that fits
-            their scale, see docs/results.md.
+            their scale, see docs/studies/depth-gates.md.
         feature_channels: feature channels of the autoencoder of the feature-metric loss
             (:class:`~dyna_geom.nn.FeatureAutoencoder`; built only with
             ``loss.feature_metric > 0``).
@@ -54,7 +54,8 @@ class DepthModelConfig:
             :class:`~dyna_geom.nn.MotionNet` ``field_scaling``).
     """
 
-    #: Options removed after their study measured them worse (docs/results.md keeps the rows).
+    #: Options removed after their study measured them worse (docs/studies/earlier-presets.md
+    #: keeps the rows).
     REMOVED_KEYS: ClassVar[dict[str, tuple[Any, str]]] = {
         "pose_translation_scale": (
             None,

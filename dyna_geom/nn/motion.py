@@ -138,8 +138,8 @@ class MotionNet(nn.Module):
         field_scaling: what the motion head's output is: ``"metric"`` (the paper: a translation
             in metres, ``Delta T = head``) or ``"depth"`` (a translation relative to the target
             depth, ``Delta T = D_t * head`` with ``D_t`` detached; an image-space displacement
-            then maps to the same output at every distance). See ``docs/results.md``, "The
-            motion rung".
+            then maps to the same output at every distance). See
+            ``docs/studies/motion-field.md``, "Rung 1".
         field_stride: the motion head predicts one translation per ``field_stride`` pixels
             square (1: per pixel, the paper; see :class:`MotionFieldHead`).
         checkpoint_refinement: gradient-checkpoint every refinement pass of :meth:`refine`

@@ -69,7 +69,8 @@ class DataConfig:
             synthetic items carry theirs) and the scale of metric depth at test time.
     """
 
-    #: Options removed after their study measured them worse (docs/results.md keeps the rows).
+    #: Options removed after their study measured them worse (docs/studies/earlier-presets.md
+    #: keeps the rows).
     REMOVED_KEYS: ClassVar[dict[str, tuple[Any, str]]] = {
         "train_crop_width": (
             None,
@@ -256,7 +257,7 @@ def cpu_widths() -> dict[str, Any]:
     :class:`~dyna_geom.models.DepthModelConfig`): depth and pose encoders at half width (32),
     a half-width HR-Depth decoder, and the pose head's forward-motion prior (translation
     ``(0, 0, -0.02)``), without which a pose network trained from scratch settled on a sideways
-    motion (docs/results.md).
+    motion (docs/studies/earlier-presets.md).
 
     Example:
         >>> DepthModelConfig(**cpu_widths()).decoder_channels
@@ -312,7 +313,7 @@ def cpu_two_view(cfg: Any, run_dir: str) -> Any:
     :data:`CPU_TWO_VIEW_INIT_DEPTH`; the below-ground term at weight 1 (``loss.below_ground``,
     :func:`~dyna_geom.losses.below_ground_loss`: with a pose that does not bend to them, cars
     that drive with the camera would teach the depth holes). See docs/alignment.md, "Which
-    pose", and docs/results.md, "The pose from geometry".
+    pose", and docs/studies/pose-from-geometry.md.
 
     Args:
         cfg: the recipe's ``cpu`` config (changed in place).

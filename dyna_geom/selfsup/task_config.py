@@ -151,7 +151,7 @@ class AlignmentConfig:
 @dataclass
 class GateConfig:
     """Which pixels may teach the depth (``cfg.task.gate``, beyond the paper; see
-    :mod:`dyna_geom.losses.gates` and docs/results.md): the per-pixel weight that
+    :mod:`dyna_geom.losses.gates` and docs/studies/depth-gates.md): the per-pixel weight that
     :func:`~dyna_geom.objective.self_supervised_objective` puts on the depth's share of the
     photometric term (``depth_gate``). The ground-contact term of the gated pixels is the
     loss weight ``loss.ground_contact``.
@@ -281,7 +281,8 @@ class TaskConfig:
         "alignment_hypotheses": "alignment.hypotheses",
         "pose_distillation": "alignment.distillation",
     }
-    #: Options removed after their study measured them worse (docs/results.md keeps the rows).
+    #: Options removed after their study measured them worse (docs/studies/earlier-presets.md
+    #: keeps the rows).
     REMOVED_KEYS: ClassVar[dict[str, tuple[Any, str]]] = {
         "alignment_direction_grad": (
             False,
