@@ -41,6 +41,8 @@ from dyna_geom.selfsup.builders import build_dataset  # noqa: E402
 from dyna_geom.selfsup.loader import load_task  # noqa: E402
 
 KEYS = ("image", "K", "depth", "pose", "dynamic_mask", "instance")
+#: the keys a run with the pose from geometry also needs (``data.pose_height``)
+TWO_VIEW_KEYS = ("two_view_pose", "two_view_usable", "camera_height")
 
 
 def validation_batches(cfg: Any, items: int, batch_size: int = 8) -> list[dict[str, torch.Tensor]]:
@@ -53,7 +55,8 @@ def validation_batches(cfg: Any, items: int, batch_size: int = 8) -> list[dict[s
     out = []
     for start in range(0, items, batch_size):
         its = [ds[i] for i in range(start, min(start + batch_size, items))]
-        out.append({k: torch.stack([it[k] for it in its]) for k in KEYS})
+        keys = [k for k in (*KEYS, *TWO_VIEW_KEYS) if k in its[0]]
+        out.append({k: torch.stack([torch.as_tensor(it[k]) for it in its]) for k in keys})
     return out
 
 

@@ -57,6 +57,7 @@ BATCH = 4
 #: ``--threads``), extra preset overrides)
 SETTINGS: dict[str, tuple[str, str, bool, int | None, tuple[str, ...]]] = {
     "old fp32": ("old", "32", False, None, ()),
+    "old bf16+channels_last": ("old", "bf16", True, None, ()),
     "fp32": ("new", "32", False, None, ()),
     "bf16+channels_last": ("new", "bf16", True, None, ()),
     "fp32+channels_last": ("new", "32", True, None, ()),
@@ -64,7 +65,11 @@ SETTINGS: dict[str, tuple[str, str, bool, int | None, tuple[str, ...]]] = {
     "fp32 motion off": ("new", "32", False, None, ("task.motion_start_step=1000000000",)),
     "fp32 alignment off": ("new", "32", False, None, ("task.pose_alignment=false",)),
     "fp32 malloc default": ("new", "32", False, None, ("train.keep_host_memory=false",)),
+    "fp32 cpu_two_view": ("new", "32", False, None, ("preset=cpu_two_view",)),
+    "bf16+channels_last cpu_two_view": ("new", "bf16", True, None, ("preset=cpu_two_view",)),
 }
+#: an override ``preset=NAME`` picks the worker's preset (default ``cpu``)
+PRESET = "preset="
 DEFAULT_SETTINGS = "old fp32,fp32,bf16+channels_last"
 
 
@@ -151,7 +156,8 @@ def make_step(args: argparse.Namespace) -> Any:
 
     tree = Path(__import__("dyna_geom").__file__).resolve().parents[1]
     dd = _load_recipe(tree)
-    cfg = dd.PRESETS.get("cpu")
+    preset = [o[len(PRESET) :] for o in args.override if o.startswith(PRESET)]
+    cfg = dd.PRESETS.get(preset[-1] if preset else "cpu")
     over = [
         "task.motion_start_step=0",
         f"data.train_length={BATCH}",
@@ -160,13 +166,18 @@ def make_step(args: argparse.Namespace) -> Any:
     if not hasattr(cfg.train, "precision"):
         over = over[:-1]
     moved = getattr(type(cfg.task), "MOVED_KEYS", {})  # a tree with grouped task settings
-    cfg = apply_overrides(cfg, [_moved(o, moved) for o in [*over, *args.override]])
+    rest = [o for o in args.override if not o.startswith(PRESET)]
+    cfg = apply_overrides(cfg, [_moved(o, moved) for o in [*over, *rest]])
     if getattr(cfg.train, "keep_host_memory", False):  # what the tree's Trainer.fit does
         from dyna_geom.engine.memory import keep_freed_host_memory
 
         keep_freed_host_memory()
     ds = _build_dataset(cfg, tree)
-    batch = {k: torch.stack([ds[i][k] for i in range(BATCH)]) for k in ("image", "K")}
+    items = [ds[i] for i in range(BATCH)]
+    keys = ("image", "K", "two_view_pose", "two_view_usable", "camera_height")
+    batch = {
+        k: torch.stack([torch.as_tensor(it[k]) for it in items]) for k in keys if k in items[0]
+    }
     rotation = _moved("task.alignment_rotation_steps", moved).split(".")[1:]
     step = args.step if args.step is not None else _attr(cfg.task, rotation, 0)
     info = StepInfo(epoch=0, step=step, batch_in_epoch=0, steps_per_epoch=1, rank=0, world_size=1)
