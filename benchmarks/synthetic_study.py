@@ -58,6 +58,10 @@ BELOW_GROUND = ["loss.below_ground=0.1"]
 BELOW_GROUND_1 = ["loss.below_ground=1"]
 #: ... with the camera height most pixels below the horizon share (robust to a car in front)
 BELOW_GROUND_MODE = [*BELOW_GROUND_1, "loss.below_ground_height=mode"]
+#: the gate of the pixels the two-view flow places beyond the road (what drives with the
+#: camera; computed in the dataset, needs the two-view pose's renders) from step 500, and the
+#: ground-contact term that pulls them to their foot
+BEYOND_ROAD = ["task.gate.kind=beyond_road", "task.gate.start_step=500", *GROUND]
 #: the motion field kept in check: the group-sparsity weight at 5x the paper's 0.01
 SPARSE_5 = ["loss.sparsity=0.05"]
 #: the structure levers' larger renders: 4x the pixels of the 64x224 test frames, the same
@@ -213,6 +217,8 @@ RUNS: dict[str, tuple[str, list[str], str]] = {
            ("_belowground1_oracle_ground",
             [*BELOW_GROUND_1, "task.gate.kind=oracle", "task.gate.start_step=500", *GROUND],
             ", the below-ground term 1, the true-mask oracle from step 500 + ground contact"),
+           ("_belowground1_beyondroad", [*BELOW_GROUND_1, *BEYOND_ROAD],
+            ", the below-ground term 1, the beyond-road gate from step 500 + ground contact"),
            ("_belowground1_long", [*BELOW_GROUND_1, *LONG, *KEEP_500],
             ", the below-ground term 1, 4500 steps (rung 3's control)"),
            ("_belowground1_long_oracle", [*BELOW_GROUND_1, *LONG, *KEEP_500, "task.gate.kind=oracle"],

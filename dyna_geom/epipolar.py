@@ -8,7 +8,9 @@ and the cheirality test of ``recoverPose`` picks the one of four decompositions 
 points in front of both cameras. :func:`metric_two_view_pose` adds the length: a plane sweep
 over the image's bottom rows (:func:`road_height`) finds the road at unit baseline, whose
 distance is the camera's known height. :func:`triangulate_flow` gives the 3D points of any
-pixels from their flow (OpenCV's ``triangulatePoints``).
+pixels from their flow (OpenCV's ``triangulatePoints``). :func:`beyond_road` finds the pixels
+whose flow places them beyond the road plane, where nothing static can be: what moves with
+the camera.
 
 A pair whose motion the geometry cannot tell is flagged (``usable`` False), never returned
 as a confident pose: too few textured pixels (flat frames), no motion, no parallax once the
@@ -37,6 +39,7 @@ from dyna_geom._checks import (
     check_bchw,
     check_intrinsics,
     check_mask,
+    check_pose,
     check_same_batch,
     check_same_hw,
 )
@@ -49,6 +52,7 @@ __all__ = [
     "triangulate_flow",
     "road_height",
     "metric_two_view_pose",
+    "beyond_road",
 ]
 
 #: Codes of :attr:`TwoViewPose.reason`: why a pair is not usable (0: it is).
@@ -535,3 +539,79 @@ def metric_two_view_pose(
     T = torch.where(usable[:, None, None], T, eye)
     reason = torch.where(est.usable & ~road, torch.full_like(est.reason, NO_ROAD), est.reason)
     return TwoViewPose(T, est.inliers, usable, reason, est.flow)
+
+
+def _project(K: torch.Tensor, points: torch.Tensor) -> tuple[torch.Tensor, torch.Tensor]:
+    """``(B, 3, N)`` camera points -> ``(B, 2, N)`` pixels and ``(B, N)`` in front (z > 0)."""
+    q = K @ points
+    z = q[:, 2:]
+    return q[:, :2] / z.clamp(min=1e-9), z[:, 0] > 1e-9
+
+
+def beyond_road(
+    flow: torch.Tensor,
+    src_T_tgt: torch.Tensor,
+    K: torch.Tensor,
+    camera_height: torch.Tensor | float,
+    ratio: float = 0.2,
+    min_road_parallax: float = 1.0,
+    normal: tuple[float, float, float] = (0.0, 1.0, 0.0),
+) -> torch.Tensor:
+    """The pixels below the horizon whose flow places them beyond the road plane.
+
+    Every static point below the horizon lies on the road or in front of it, so its parallax
+    (its displacement from where the rotation alone takes it, the plane at infinity) is at
+    least the road's at that pixel. A pixel with less than ``ratio`` times the road's
+    parallax moves with the camera (a car driving ahead at the camera's speed has none).
+    Pixels where the road's parallax is under ``min_road_parallax`` pixels (near the horizon,
+    or a slow camera) cannot be told and are never returned.
+
+    Args:
+        flow: ``(B, 2, H, W)`` target -> source flow in pixels (e.g. :attr:`TwoViewPose.flow`).
+        src_T_tgt: ``(B, 4, 4)`` the pose, its translation in metres (e.g.
+            :func:`metric_two_view_pose`'s).
+        K: ``(B, 3, 3)`` pixel intrinsics.
+        camera_height: the camera's height above the road in metres, a float or ``(B,)``.
+        ratio: in (0, 1): the share of the road's parallax below which a pixel is returned.
+        min_road_parallax: the smallest road parallax (pixels) at which a pixel is judged.
+        normal: the road's unit normal in the target camera, pointing down (``(0, 1, 0)``:
+            a level camera, image rows growing downwards).
+
+    Returns:
+        ``(B, 1, H, W)`` bool on ``flow``'s device.
+
+    Example:
+        >>> K = torch.tensor([[[100.0, 0, 31.5], [0, 100.0, 15.5], [0, 0, 1]]])
+        >>> T = torch.eye(4)[None].clone(); T[0, 2, 3] = -1.0  # 1 m forward
+        >>> flow = torch.zeros(1, 2, 32, 64)  # nothing moves in the image: all drive along
+        >>> mask = beyond_road(flow, T, K, 1.5)
+        >>> bool(mask[0, 0, 31, 32]), bool(mask[0, 0, 5, 32])  # on the road, above the horizon
+        (True, False)
+    """
+    check_bchw(flow, "flow", channels=2)
+    B, (H, W) = flow.shape[0], flow.shape[-2:]
+    K = check_intrinsics(K, "K", batch=B)
+    T = check_pose(src_T_tgt, "src_T_tgt", batch=B)
+    if not 0.0 < ratio < 1.0 or not min_road_parallax >= 0.0:
+        raise ValueError(
+            f"ratio must be in (0, 1) and min_road_parallax >= 0, got {ratio}, {min_road_parallax}"
+        )
+    dt, dev = torch.float64, flow.device
+    h = torch.as_tensor(camera_height, dtype=dt, device=dev).reshape(-1).expand(B)
+    if not bool((h > 0).all() & torch.isfinite(h).all()):
+        raise ValueError(f"camera_height must be finite and > 0, got {camera_height}")
+    K, T = K.detach().to(dt), T.detach().to(dt)
+    v, u = torch.meshgrid(
+        torch.arange(H, dtype=dt, device=dev), torch.arange(W, dtype=dt, device=dev), indexing="ij"
+    )
+    pix = torch.stack([u.reshape(-1), v.reshape(-1), torch.ones(H * W, dtype=dt, device=dev)])
+    rays = torch.linalg.inv(K) @ pix  # (B, 3, N)
+    down = torch.tensor(normal, dtype=dt, device=dev) @ rays  # (B, N): > 0 below the horizon
+    R, t = T[:, :3, :3], T[:, :3, 3:]
+    at_infinity, front_inf = _project(K, R @ rays)
+    on_road, front_road = _project(K, R @ rays + t * (down / h[:, None])[:, None])
+    measured = pix[:2] + flow.detach().to(dt).reshape(B, 2, -1)
+    parallax = (measured - at_infinity).norm(dim=1)
+    road = (on_road - at_infinity).norm(dim=1)
+    judged = (down > 0) & front_inf & front_road & (road >= min_road_parallax)
+    return (judged & (parallax < ratio * road)).view(B, 1, H, W)

@@ -15,6 +15,7 @@ from hypothesis import strategies as st
 
 from dyna_geom.epipolar import (
     REASONS,
+    beyond_road,
     dis_flow,
     metric_two_view_pose,
     road_height,
@@ -227,3 +228,77 @@ def test_dis_flow_shape_and_device():
     flow = dis_flow(image, image)
     assert flow.shape == (1, 2, H, W) and flow.dtype == torch.float32
     assert flow.abs().max() < 0.5
+
+
+def _road_and_car(height: float, speed: float, yaw: float) -> tuple[torch.Tensor, ...]:
+    """A level camera ``height`` above a road, moving ``speed`` m forward and turning ``yaw``
+    rad; below the horizon the depth is the road's, except a car driving along (columns
+    60-99, rows 60-79: no parallax, its flow the rotation's) and a static box in front of the
+    road (columns 110-139, rows 55-74 at 4 m). Returns ``(flow, src_T_tgt, car, box, below)``."""
+    src_T_tgt = pose_from_axis_angle(
+        torch.tensor([[0.0, yaw, 0.0]], dtype=torch.float64),
+        torch.tensor([[0.0, 0.0, -speed]], dtype=torch.float64),
+    )
+    v = torch.arange(H, dtype=torch.float64).view(1, 1, H, 1).expand(1, 1, H, W)
+    below = v > K[0, 1, 2] + 0.5
+    road = torch.where(below, height * K[0, 1, 1] / (v - K[0, 1, 2]).clamp(min=1e-3), 1e9)
+    car, box = torch.zeros_like(below), torch.zeros_like(below)
+    car[..., 60:80, 60:100], box[..., 55:75, 110:140] = True, True
+    depth = torch.where(box, torch.full_like(road, 4.0), road)
+    flow = _flow(depth, src_T_tgt)
+    rotation_only = _flow(torch.full_like(road, 1e9), src_T_tgt)
+    flow = torch.where(car, rotation_only, flow)
+    return flow.double(), src_T_tgt, car, box, below
+
+
+@settings(max_examples=15, deadline=None)
+@given(
+    height=st.floats(1.2, 2.0),
+    speed=st.floats(0.5, 2.0),
+    yaw=st.floats(-0.03, 0.03),
+)
+def test_beyond_road_finds_what_drives_along(height, speed, yaw):
+    """Exact flow of a road, a car driving with the camera and a static box: the car is found
+    wherever the road's parallax is measurable, the road and the box never."""
+    flow, src_T_tgt, car, box, below = _road_and_car(height, speed, yaw)
+    mask = beyond_road(flow, src_T_tgt, K, height)
+    assert not bool((mask & ~car).any())  # the road, the box and the sky are never returned
+    assert not bool(mask[~below].any())
+    # the car's lower half lies 22-31 px below the horizon: the road's parallax there is at
+    # least 1.5 px at 0.5 m of travel and 2 m of height
+    lower = car.clone()
+    lower[..., :70, :] = False
+    assert float(mask[lower].float().mean()) > 0.95
+
+
+def test_beyond_road_at_the_wrong_height_and_bad_input():
+    """Told a camera 3x too high, the road looks beyond its plane (the check is metric); each
+    bad argument is one clear error."""
+    flow, src_T_tgt, car, _, below = _road_and_car(1.6, 1.0, 0.0)
+    assert float(beyond_road(flow, src_T_tgt, K, 1.6)[below & ~car].float().mean()) == 0.0
+    assert float(beyond_road(flow, src_T_tgt, K, 0.5, ratio=0.5)[below & ~car].float().mean()) > 0.5
+    with pytest.raises(ValueError, match="camera_height"):
+        beyond_road(flow, src_T_tgt, K, -1.0)
+    with pytest.raises(ValueError, match="ratio"):
+        beyond_road(flow, src_T_tgt, K, 1.6, ratio=1.5)
+    with pytest.raises(ValueError, match="src_T_tgt"):
+        beyond_road(flow, src_T_tgt[:, :3], K, 1.6)
+    with pytest.raises(ValueError, match="flow"):
+        beyond_road(flow[:, :1], src_T_tgt, K, 1.6)
+
+
+def test_beyond_road_on_synthetic_clips_finds_moving_objects():
+    """The dataset's ``beyond_road`` (DIS flow of 128x448 renders, the two-view pose, at
+    64x224): most of what it returns moves, and it finds a third of the moving pixels
+    (measured on 16 validation clips: precision 0.72, recall 0.55)."""
+    from dyna_geom.data import SyntheticScenes
+
+    ds = SyntheticScenes("val", height=64, width=224, length=8, pose_size=(128, 448))
+    found = moving = both = 0.0
+    for i in range(len(ds)):
+        item = ds[i]
+        mask, truth = item["beyond_road"], (item["dynamic_mask"] > 0.5) & (item["depth"] > 0)
+        assert mask.shape == (1, 64, 224) and mask.dtype == torch.bool
+        found, moving = found + float(mask.sum()), moving + float(truth.sum())
+        both += float((mask & truth).sum())
+    assert both / found > 0.6 and both / moving > 0.35

@@ -48,10 +48,11 @@ from typing import Any
 
 import numpy as np
 import torch
+import torch.nn.functional as F
 from torch.utils.data import Dataset
 
 from dyna_geom.data.textures import TextureBank, texture_bank
-from dyna_geom.epipolar import metric_two_view_pose
+from dyna_geom.epipolar import beyond_road, metric_two_view_pose
 
 __all__ = [
     "SyntheticScenes",
@@ -751,7 +752,10 @@ class SyntheticScenes(Dataset):
             two-view pose is computed (:func:`~dyna_geom.epipolar.metric_two_view_pose`, the
             length from the item's ``"camera_height"``), cached with the item; adds
             ``"two_view_pose"`` ``(S-1, 4, 4)`` ``src_T_tgt`` in metres (identity where not
-            usable) and ``"two_view_usable"`` ``(S-1,)`` bool. ``None``: no two-view pose.
+            usable), ``"two_view_usable"`` ``(S-1,)`` bool and ``"beyond_road"`` ``(1, H, W)``
+            bool, the target pixels the usable pairs' flow places beyond the road
+            (:func:`~dyna_geom.epipolar.beyond_road`: what moves with the camera).
+            ``None``: no two-view pose.
 
     Returns (``__getitem__``):
         The item dict described in the module docstring.
@@ -870,25 +874,34 @@ class SyntheticScenes(Dataset):
         }
 
     def _two_view(self, scene: Scene) -> dict[str, np.ndarray | None]:
-        """The item's two-view poses from frames rendered at :attr:`pose_size`."""
+        """The item's two-view poses from frames rendered at :attr:`pose_size`, and the
+        target pixels their flow places beyond the road (:func:`~dyna_geom.epipolar.beyond_road`
+        of the usable pairs, at the dataset's size)."""
         if self.pose_size is None or len(self.frame_ids) < 2:
-            return {"two_view_pose": None, "two_view_usable": None}
+            return {"two_view_pose": None, "two_view_usable": None, "beyond_road": None}
         h, w = self.pose_size
-        K = synthetic_intrinsics(h, w)
-        rays = _camera_rays(K, h, w)
+        K_np = synthetic_intrinsics(h, w)
+        rays = _camera_rays(K_np, h, w)
         frames = [
-            np.round(render_frame(scene, k, K, h, w, rays=rays).image * 255.0) / 255.0
+            np.round(render_frame(scene, k, K_np, h, w, rays=rays).image * 255.0) / 255.0
             for k in self.frame_ids
         ]
         images = torch.from_numpy(np.stack(frames)).float()
-        n = len(frames) - 1
-        est = metric_two_view_pose(
-            images[:1].expand(n, -1, -1, -1),
-            images[1:],
-            torch.from_numpy(K).float().expand(n, 3, 3),
-            float(-scene.cam_pos0[1]),
-        )
-        return {"two_view_pose": est.src_T_tgt.numpy(), "two_view_usable": est.usable.numpy()}
+        n, height = len(frames) - 1, float(-scene.cam_pos0[1])
+        K = torch.from_numpy(K_np).float().expand(n, 3, 3)
+        est = metric_two_view_pose(images[:1].expand(n, -1, -1, -1), images[1:], K, height)
+        beyond = beyond_road(est.flow, est.src_T_tgt, K, height)
+        return {
+            "two_view_pose": est.src_T_tgt.numpy(),
+            "two_view_usable": est.usable.numpy(),
+            "beyond_road": self._at_network_size(beyond[est.usable].any(0, keepdim=True)),
+        }
+
+    def _at_network_size(self, mask: torch.Tensor) -> np.ndarray:
+        """A ``(1, 1, h, w)`` bool mask at :attr:`pose_size` -> ``(1, H, W)`` bool at the
+        dataset's size (a pixel is set where most of its area is)."""
+        area = F.interpolate(mask.float(), size=(self.height, self.width), mode="area")
+        return (area[0] > 0.5).numpy()
 
     def __getitem__(self, index: int) -> dict[str, torch.Tensor]:
         if not -self.length <= index < self.length:
@@ -918,6 +931,7 @@ class SyntheticScenes(Dataset):
         if raw["two_view_pose"] is not None:
             item["two_view_pose"] = torch.from_numpy(raw["two_view_pose"]).float()
             item["two_view_usable"] = torch.from_numpy(raw["two_view_usable"])
+            item["beyond_road"] = torch.from_numpy(raw["beyond_road"])
         if raw["depth_src"] is not None:
             item["depth_src"] = torch.from_numpy(raw["depth_src"])[:, None].clone()
         if self._augmenter is not None:

@@ -114,7 +114,7 @@ def hflip_item(item: dict[str, Any]) -> dict[str, Any]:
     K[0, 2] = (w - 1) - K[0, 2]
     K[0, 1] = -K[0, 1]
     out["K"] = K
-    for key in ("depth", "depth_src", "dynamic_mask", "instance"):
+    for key in ("depth", "depth_src", "dynamic_mask", "instance", "beyond_road"):
         if key in item:
             out[key] = item[key].flip(-1)
     if "motion" in item:

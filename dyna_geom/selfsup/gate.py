@@ -2,8 +2,9 @@
 
 :func:`depth_gate` turns the task's :class:`~dyna_geom.selfsup.task_config.GateConfig` into the
 ``depth_gate`` argument of :func:`~dyna_geom.objective.self_supervised_objective`, from the
-layers of :mod:`dyna_geom.losses.gates` (or, for the ``"oracle"`` diagnostic, from the batch's
-true ``"dynamic_mask"``).
+layers of :mod:`dyna_geom.losses.gates`, from the batch's ``"beyond_road"`` (the pixels the
+two-view flow places beyond the road, :func:`~dyna_geom.epipolar.beyond_road`) or, for the
+``"oracle"`` diagnostic, from the batch's true ``"dynamic_mask"``.
 """
 
 from __future__ import annotations
@@ -50,7 +51,8 @@ def depth_gate(
         cfg: the gate's settings.
         objective: the step's objective (its auto-mask, validity and ``alpha`` define the
             reprojection errors the outlier gate reads).
-        batch: the training batch (the oracle reads ``"dynamic_mask"``).
+        batch: the training batch (the oracle reads ``"dynamic_mask"``, ``"beyond_road"`` its
+            key of that name).
         image_tgt, images_src, depth, src_T_tgt, K, motions: the finest scale's inputs of the
             objective (``depth`` at full resolution).
 
@@ -82,6 +84,13 @@ def _route(
         if "dynamic_mask" not in batch:
             raise ValueError("task.gate.kind='oracle' needs batch['dynamic_mask']")
         return (batch["dynamic_mask"] <= 0.5).to(depth.dtype)
+    if cfg.kind == "beyond_road":
+        if "beyond_road" not in batch:
+            raise ValueError(
+                "task.gate.kind='beyond_road' needs batch['beyond_road']: set data.pose_height "
+                "and data.pose_width"
+            )
+        return (~batch["beyond_road"]).to(depth.dtype)
     if cfg.kind == "field":
         return field_gate(depth, src_T_tgt, K, motions, cfg.field_px)
     if cfg.kind == "ground":

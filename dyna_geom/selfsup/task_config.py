@@ -168,7 +168,9 @@ class GateConfig:
             (:func:`~dyna_geom.losses.road_gate`: the pixels below the horizon that the road
             at their row explains worse than infinite depth, as it does a car that drives with
             the camera); ``"ground+road"`` (both); ``"field"`` (:func:`~dyna_geom.losses.field_gate`: the pixels the motion
-            field moves, for a recipe with the field); or ``"oracle"``, a diagnostic switch
+            field moves, for a recipe with the field); ``"beyond_road"`` (the pixels the two-view
+            flow places beyond the road plane, :func:`~dyna_geom.epipolar.beyond_road`,
+            computed in the dataset: needs ``data.pose_height``); or ``"oracle"``, a diagnostic switch
             like ``pose_source``: the batch's true ``"dynamic_mask"`` is held back.
         outlier_k: the outlier gate's threshold in robust standard deviations.
         order_margin, order_rows: the order gate's relative tolerance and how many rows up
@@ -196,6 +198,7 @@ class GateConfig:
         "road",
         "ground+road",
         "field",
+        "beyond_road",
         "oracle",
     ] = "none"
     outlier_k: float = 3.0

@@ -42,6 +42,25 @@ def test_dataset_computes_and_caches_the_pose():
     flip = torch.diag(torch.tensor([-1.0, 1.0, 1.0, 1.0]))
     assert torch.allclose(flipped["two_view_pose"], flip @ item["two_view_pose"] @ flip)
     assert "two_view_pose" not in SyntheticScenes("val", height=64, width=96, length=1)[0]
+    assert item["beyond_road"].shape == (1, 64, 96)
+    assert torch.equal(flipped["beyond_road"], item["beyond_road"].flip(-1))
+
+
+def test_the_beyond_road_gate_holds_back_what_the_flow_puts_beyond_the_road():
+    """``task.gate.kind=beyond_road``: the gate is 0 exactly on the batch's ``beyond_road``
+    pixels, and the ground-contact term pulls them to their foot; without the key, one line."""
+    cfg = _cfg("task.gate.kind=beyond_road", "loss.ground_contact=0.1")
+    ds = build_dataset(cfg.data, "train")
+    items = [ds[i] for i in range(2)]
+    batch = {k: torch.stack([it[k] for it in items]) for k in items[0]}
+    batch["beyond_road"][:, :, -8:, :16] = True  # some pixels on every item
+    task = DYNA.build_task(cfg)
+    out, extra = task.compute(batch)
+    assert torch.equal(extra["gate"] == 0, batch["beyond_road"])
+    assert float(out.terms["ground_contact"]) >= 0.0 and "gated" in out.terms
+    del batch["beyond_road"]
+    with pytest.raises(ValueError, match=r"task.gate.kind='beyond_road' needs batch\['beyond_road'\]"):
+        task.compute(batch)
 
 
 def test_unusable_pairs_take_the_network_pose():
