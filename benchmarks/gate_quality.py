@@ -42,7 +42,7 @@ from dyna_geom.selfsup.loader import load_task  # noqa: E402
 
 KEYS = ("image", "K", "depth", "pose", "dynamic_mask", "instance")
 #: the keys a run with the pose from geometry also needs (``data.pose_height``)
-TWO_VIEW_KEYS = ("two_view_pose", "two_view_usable", "camera_height")
+TWO_VIEW_KEYS = ("two_view_pose", "two_view_usable", "camera_height", "beyond_road")
 
 
 def validation_batches(cfg: Any, items: int, batch_size: int = 8) -> list[dict[str, torch.Tensor]]:
