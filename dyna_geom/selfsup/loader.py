@@ -134,16 +134,25 @@ def load_task(
     stored: Any = from_dict(spec.config_cls, state["config"], upgrade=True)  # older keys too
     cfg: Any = apply_overrides(stored, list(overrides))
     task = spec.build_task(cfg)
-    load_weights(task, state, str(path), spec.name)
+    load_weights(task, state, str(path), spec.name, overrides)
     return task, cfg
 
 
 def load_weights(
-    task: SelfSupervisedDepthTask, state: Mapping[str, Any], path: str, name: str
+    task: SelfSupervisedDepthTask,
+    state: Mapping[str, Any],
+    path: str,
+    name: str,
+    overrides: Sequence[str] = (),
 ) -> None:
     """Load a model file's weights (every key, or a one-line ``ValueError`` naming ``path`` and
     the ``name`` of the model) and its step (so the task runs at the schedule it was saved at,
-    :func:`~dyna_geom.selfsup.schedule.schedule_at`); the task is left in eval mode."""
+    :func:`~dyna_geom.selfsup.schedule.schedule_at`); the task is left in eval mode.
+
+    A weight whose shape differs from the model's (an override such as ``model.num_heads=4``
+    that changes the network) is a ``ValueError`` naming the key, both shapes and the
+    ``overrides`` the model was built with, before any weight is copied."""
+    _check_shapes(task, state["model"], path, name, overrides)
     missing, unexpected = task.load_state_dict(state["model"], strict=False)
     if missing or unexpected:
         raise ValueError(
@@ -152,3 +161,32 @@ def load_weights(
         )
     task.step = int(state.get("step", 0))
     task.eval()
+
+
+def _check_shapes(
+    task: SelfSupervisedDepthTask,
+    weights: Mapping[str, Any],
+    path: str,
+    name: str,
+    overrides: Sequence[str],
+) -> None:
+    """Refuse, in one line, a model file whose weights do not fit ``task``'s shapes
+    (``load_state_dict`` would raise a multi-line ``RuntimeError``)."""
+    own = task.state_dict()
+    wrong = [
+        (key, tuple(value.shape), tuple(own[key].shape))
+        for key, value in weights.items()
+        if key in own and hasattr(value, "shape") and tuple(value.shape) != tuple(own[key].shape)
+    ]
+    if not wrong:
+        return
+    key, stored, built = wrong[0]
+    more = f", and {len(wrong) - 1} more weights" if len(wrong) > 1 else ""
+    shapes = f"{key} is {list(stored)} in the checkpoint, {list(built)} in the model{more}"
+    if not overrides:
+        raise ValueError(f"checkpoint {path} does not fit the {name} model of its config: {shapes}")
+    named = [o for o in overrides if o.split("=", 1)[0].startswith("model.")] or list(overrides)
+    raise ValueError(
+        f"checkpoint {path} does not fit the {name} model: the override {' '.join(named)} "
+        f"changes the network's shape ({shapes}); leave it out, or train a run with it"
+    )

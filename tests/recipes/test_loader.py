@@ -46,3 +46,35 @@ def test_old_cli_names_are_the_loader_names() -> None:
     assert cli.RecipeSpec is loader.RecipeSpec
     assert cli.load_task is loader.load_task
     assert cli.resolve_model_file is loader.resolve_model_file
+
+
+def test_an_override_that_changes_the_network_is_one_line(tmp_path, capsys) -> None:
+    """``evaluate --checkpoint RUN model.num_heads=4`` on a 2-head run: one ``error:`` line
+    naming the override, a mismatched weight and both shapes (not load_state_dict's traceback)."""
+    import pytest
+    import torch
+    from helpers import load_recipe
+
+    from dyna_geom.engine.checkpoint import save_checkpoint
+    from dyna_geom.engine.config import apply_overrides, to_dict
+
+    dyna = load_recipe("dyna_depthformer")
+    cfg = apply_overrides(dyna.smoke(), [f"run_dir={tmp_path}"])
+    task = dyna.build_task(cfg)
+    save_checkpoint(tmp_path / "final.pt", {"model": task.state_dict(), "config": to_dict(cfg)})
+    argv = ["evaluate", "--checkpoint", str(tmp_path), "data.seed=1", "model.num_heads=4"]
+    assert dyna.main(dyna.SPEC, argv) == 2
+    err = capsys.readouterr().err
+    lines = err.strip().splitlines()
+    assert len(lines) == 1 and "Traceback" not in err, err
+    assert "the override model.num_heads=4 changes the network's shape" in lines[0]
+    assert "data.seed" not in lines[0] and "in the checkpoint" in lines[0]
+    key = lines[0].split("(", 1)[1].split(" is ", 1)[0]
+    shape = list(task.state_dict()[key].shape)
+    assert f"{key} is {shape} in the checkpoint" in lines[0]
+
+    weights = dict(task.state_dict())
+    weights[key] = torch.zeros(1)
+    state = {"model": weights, "step": 0}
+    with pytest.raises(ValueError, match=rf"of its config: {key} is \[1\] in the checkpoint"):
+        loader.load_weights(task, state, "x.pt", "dyna_depthformer")
