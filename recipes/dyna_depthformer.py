@@ -14,7 +14,8 @@ The paper's figure, wired from dyna_geom layers (no geometry, loss maths or loop
 Run ``python recipes/dyna_depthformer.py`` (the main job: CPU preset, synthetic scenes, results
 table) or ``python recipes/dyna_depthformer.py --help``; presets: ``cpu`` (default), ``paper``
 (the paper's settings at 192x640 on the synthetic scenes), ``paper_kitti``,
-``paper_cityscapes`` (need ``data.root``), ``smoke`` (tests, < 1 minute).
+``paper_cityscapes`` (need ``data.root``, and ``model.encoder_weights`` /
+``model.pose_weights`` for the paper's ImageNet start), ``smoke`` (tests, < 1 minute).
 """
 
 from __future__ import annotations
@@ -96,7 +97,13 @@ def paper() -> DynaDepthFormerConfig:
 
 @PRESETS.register("paper_kitti")
 def paper_kitti() -> DynaDepthFormerConfig:
-    """The paper's KITTI Eigen setting: ``data.root`` and the split files are required."""
+    """The paper's KITTI Eigen setting: ``data.root`` and the split files are required.
+
+    The paper starts both encoders from ImageNet: pass torchvision's checkpoints as
+    ``model.encoder_weights=resnet50.pth`` (the depth encoder, ResNet-50) and
+    ``model.pose_weights=resnet18.pth`` (the pose network's, ResNet-18); local files, nothing
+    is downloaded. Without them the run trains from scratch, unlike the paper, and says so.
+    """
     cfg = paper()
     cfg.preset, cfg.run_dir = "paper_kitti", "runs/dyna_depthformer_kitti"
     cfg.data = DataConfig(dataset="kitti", height=192, width=640)
@@ -106,7 +113,11 @@ def paper_kitti() -> DynaDepthFormerConfig:
 
 @PRESETS.register("paper_cityscapes")
 def paper_cityscapes() -> DynaDepthFormerConfig:
-    """The paper's Cityscapes setting (``data.root`` required), test frames ``(0, -2)``."""
+    """The paper's Cityscapes setting (``data.root`` required), test frames ``(0, -2)``.
+
+    ImageNet weights as for ``paper_kitti``: ``model.encoder_weights=resnet50.pth`` and
+    ``model.pose_weights=resnet18.pth``; without them the run trains from scratch and says so.
+    """
     cfg = paper()
     cfg.preset, cfg.run_dir = "paper_cityscapes", "runs/dyna_depthformer_cityscapes"
     cfg.data = DataConfig(
@@ -139,8 +150,8 @@ def cpu() -> DynaDepthFormerConfig:
     and ``train.channels_last=true``, the fastest settings measured, at the float32 runs'
     accuracy (``docs/studies/precision-and-speed.md``)."""
     data, train, ev = cpu_budget()
-    assert train.max_steps is not None
     train = replace(train, precision="auto", channels_last=True)
+    assert train.max_steps is not None
     return DynaDepthFormerConfig(
         preset="cpu",
         run_dir="runs/dyna_depthformer_cpu",

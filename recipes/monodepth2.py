@@ -11,7 +11,9 @@ comparison isolates the attention and the motion field), a pose network (the pos
 Training frames ``(0, -1, 1)``; at test time the network sees ``I_t`` only. Same commands as
 ``recipes/dyna_depthformer.py``; presets ``cpu`` (default; the same data and step budget as
 Dyna-DepthFormer's), ``paper`` (Monodepth2's KITTI settings at 192x640 on the synthetic
-scenes), ``smoke``.
+scenes), ``paper_kitti``, ``paper_cityscapes`` (the same settings on the data and protocol of
+Dyna-DepthFormer's presets; need ``data.root``, and ``model.encoder_weights`` /
+``model.pose_weights`` for Monodepth2's ImageNet start), ``smoke``.
 """
 
 from __future__ import annotations
@@ -97,6 +99,47 @@ def paper() -> Monodepth2Config:
             epochs=20, batch_size=12, ckpt_every_steps=2000, val_every_steps=2000, num_workers=4
         ),
     )
+
+
+@PRESETS.register("paper_kitti")
+def paper_kitti() -> Monodepth2Config:
+    """Monodepth2's KITTI Eigen setting (``paper`` on KITTI; ``data.root`` and the split files
+    are required), evaluated on the Eigen protocol from the single frame.
+
+    Monodepth2 starts both encoders from ImageNet: pass torchvision's ResNet-18 checkpoint as
+    ``model.encoder_weights=resnet18.pth`` and ``model.pose_weights=resnet18.pth`` (local
+    files, nothing is downloaded). Without them the run trains from scratch, unlike the paper,
+    and says so.
+    """
+    cfg = paper()
+    cfg.preset, cfg.run_dir = "paper_kitti", "runs/monodepth2_kitti"
+    cfg.data = DataConfig(dataset="kitti", height=192, width=640, test_frame_ids=(0,))
+    cfg.eval = EvalConfig(protocol="eigen")
+    return cfg
+
+
+@PRESETS.register("paper_cityscapes")
+def paper_cityscapes() -> Monodepth2Config:
+    """``paper`` on Cityscapes (``data.root`` required) at 192x512, the single frame at test
+    time, Dyna-DepthFormer's Cityscapes protocol.
+
+    ImageNet weights as for ``paper_kitti``: ``model.encoder_weights=resnet18.pth`` and
+    ``model.pose_weights=resnet18.pth``; without them the run trains from scratch and says so.
+    """
+    cfg = paper()
+    cfg.preset, cfg.run_dir = "paper_cityscapes", "runs/monodepth2_cityscapes"
+    cfg.data = DataConfig(
+        dataset="cityscapes",
+        height=192,
+        width=512,
+        frame_ids=(0, -1, 1),
+        test_frame_ids=(0,),
+        train_split="train",
+        val_split="val",
+        test_split="test",
+    )
+    cfg.eval = EvalConfig(protocol="cityscapes")
+    return cfg
 
 
 @PRESETS.register("cpu")
