@@ -201,18 +201,25 @@ def depth_scale(
     K: torch.Tensor,
     camera_height: torch.Tensor | float,
     road_rows: float = 0.25,
+    max_tilt_deg: float = 2.0,
     **fit_kwargs: float | int,
 ) -> tuple[torch.Tensor, torch.Tensor]:
     """The factor that puts a depth map in metres: the road in its bottom rows, backprojected
     (:func:`~dyna_geom.geometry.backproject`), must lie ``camera_height`` below the camera
-    (:func:`ground_scale`).
+    (:func:`ground_scale`), on a plane level within ``max_tilt_deg``.
 
     Args:
         depth: ``(B, 1, H, W)`` depth in any scale (0 or less: no measurement).
         K: ``(B, 3, 3)`` pixel intrinsics.
         camera_height: the camera's height above the road in metres, a float or ``(B,)``.
         road_rows: the share of the rows, from the bottom, that may be road.
-        **fit_kwargs: settings of :func:`fit_ground_plane`.
+        max_tilt_deg: the largest tilt of the road plane from the camera's level
+            (:func:`fit_ground_plane`'s, 15 there). A car's camera is level within a degree or
+            two; the camera height is the plane's distance from the camera, so a tilt of
+            ``a`` fitted to road points ``z`` ahead moves it by about ``z sin(a)`` (0.26 m at
+            15 m and 1 degree), and the slope is the least reliable part of a predicted road.
+            A camera pitched more than this finds no road (``usable`` False): raise it.
+        **fit_kwargs: other settings of :func:`fit_ground_plane`.
 
     Returns:
         ``(scale, usable)``, each ``(B,)``: ``depth * scale`` is in metres; ``nan`` and False
@@ -233,4 +240,4 @@ def depth_scale(
     valid = depth > 0
     valid[..., : H - max(int(round(road_rows * H)), 1), :] = False
     points = backproject(depth.detach().double().clamp(min=1e-12), K.double())
-    return ground_scale(points, valid, camera_height, **fit_kwargs)
+    return ground_scale(points, valid, camera_height, max_tilt_deg=max_tilt_deg, **fit_kwargs)

@@ -28,6 +28,7 @@ import argparse
 import importlib
 import importlib.util
 import json
+import logging
 import os
 import platform
 import shlex
@@ -63,6 +64,7 @@ from dyna_geom.engine.trainer import Trainer, seed_everything
 from dyna_geom.selfsup.builders import build_dataset
 from dyna_geom.selfsup.cli_args import UsageError, parse_command_line
 from dyna_geom.selfsup.evaluation import (
+    MetricDepthEvaluator,
     RowPrior,
     evaluate_depth,
     evaluate_pose,
@@ -78,7 +80,16 @@ from dyna_geom.selfsup.task import SelfSupervisedDepthTask
 
 # RecipeSpec, load_task and resolve_model_file live in dyna_geom.selfsup.loader and stay
 # importable from here (the recipes import RecipeSpec from this module).
-__all__ = ["MissingExtraError", "RecipeSpec", "main", "load_task", "resolve_model_file"]
+__all__ = [
+    "MissingExtraError",
+    "RecipeSpec",
+    "main",
+    "load_task",
+    "resolve_model_file",
+    "from_scratch_note",
+]
+
+log = logging.getLogger("dyna_geom.selfsup")
 
 
 class MissingExtraError(RuntimeError):
@@ -157,7 +168,8 @@ def _require(command: str, extra: str, *modules: str) -> None:
 def _table_rows(label: str, summary: dict[str, Any]) -> dict[str, dict[str, dict[str, float]]]:
     """The rows of one model: ``overall``; where the data has a region mask, ``static`` (the
     pixels outside it) and ``dynamic`` (inside it), both averaged per image like ``overall``, and
-    ``dyn (px)``, the dynamic pixels weighted equally."""
+    ``dyn (px)``, the dynamic pixels weighted equally; where metric depth was scored, ``metric``
+    (every frame with a usable road, scaled by the camera height instead of the median)."""
     rows = {"overall": summary["metrics"]}
     static = summary.get("static")
     if static and static.get("num_images", 0):
@@ -166,7 +178,23 @@ def _table_rows(label: str, summary: dict[str, Any]) -> dict[str, dict[str, dict
     if region and region.get("num_images", 0):
         rows["dynamic"] = region["per_image"]
         rows["dyn (px)"] = region["pixel_weighted"]
+    metric = summary.get("metric")
+    if metric and metric.get("num_images", 0):
+        rows["metric"] = metric["metrics"]
     return {label: rows}
+
+
+def metric_line(label: str, metric: dict[str, Any] | None) -> str | None:
+    """One line on the ``metric`` row: the frames it scores and its scale against the median
+    scale (:class:`~dyna_geom.selfsup.evaluation.MetricDepthEvaluator`)."""
+    if not metric:
+        return None
+    ratio = metric["scale_ratio"]
+    return (
+        f"{label}: camera-height scale on {metric['num_images']} of {metric['frames']} frames "
+        f"({metric['no_road']} without a usable road, not scored); over the median scale: "
+        f"median {ratio['median']:.3f}, std/median {ratio['std_over_median']:.3f}"
+    )
 
 
 def _evaluate_task(
@@ -177,9 +205,16 @@ def _evaluate_task(
     pose results are one; with ``network=False`` the third is ``None``."""
     task.eval()
     device = parameter_device(task)
+    metric = MetricDepthEvaluator(cfg.eval, cfg.data.camera_height)
     depth = evaluate_depth(
-        task.predict_batch, test_set, cfg.eval, device=device, progress=cfg.train.progress
+        task.predict_batch,
+        test_set,
+        cfg.eval,
+        device=device,
+        progress=cfg.train.progress,
+        metric=metric,
     ).summary()
+    depth["metric"] = metric.summary()
     pose = evaluate_pose(task, pose_set, cfg.eval, device=device)
     if not network:
         return depth, pose, None
@@ -213,6 +248,31 @@ def _train_command(spec: RecipeSpec, args: argparse.Namespace, run_dir: Path) ->
     return _command(spec, args, *words, *args.overrides)
 
 
+def from_scratch_note(cfg: Any) -> str | None:
+    """The one line a training on KITTI or Cityscapes prints when an encoder starts from
+    scratch (``model.encoder_weights`` or ``model.pose_weights`` not set): the paper starts
+    both from ImageNet; ``None`` on the synthetic scenes or with both weights given.
+
+    Example:
+        >>> from types import SimpleNamespace as NS
+        >>> cfg = NS(data=NS(dataset="synthetic"), model=NS(encoder_weights=None))
+        >>> from_scratch_note(cfg) is None
+        True
+    """
+    if cfg.data.dataset not in ("kitti", "cityscapes"):
+        return None
+    unset = [k for k in ("encoder_weights", "pose_weights") if getattr(cfg.model, k) is None]
+    if not unset:
+        return None
+    m = cfg.model
+    return (
+        f"note: training on {cfg.data.dataset} from scratch ({' and '.join(f'model.{k}' for k in unset)} "
+        "not set), unlike the paper, which starts both encoders from ImageNet: pass torchvision's "
+        f"checkpoints as model.encoder_weights=resnet{m.encoder_layers}.pth "
+        f"model.pose_weights=resnet{m.pose_layers}.pth (local files, nothing is downloaded)"
+    )
+
+
 def _check_run_dir_free(run_dir: Path, args: argparse.Namespace) -> None:
     """Before any work: refuse a run folder that another live training holds (rank 0; the
     other ranks wait for its lock), or that holds a run and neither ``--resume`` nor
@@ -244,6 +304,9 @@ def cmd_train(spec: RecipeSpec, args: argparse.Namespace) -> int:
     cfg = _train_config(spec, args)
     run_dir = Path(cfg.run_dir)
     _check_run_dir_free(run_dir, args)
+    note = from_scratch_note(cfg)
+    if note is not None and int(os.environ.get("RANK", "0")) == 0:
+        log.warning(note)
     train_set = build_dataset(cfg.data, "train")
     val_set = build_dataset(cfg.data, "val")
     test_set = None if args.no_eval else build_dataset(cfg.data, "test")
@@ -371,6 +434,9 @@ def _report_train(
         print(
             f"median scaling ratio (trained): median {ratio['median']:.3f}, std/median {ratio['std_over_median']:.3f}"
         )
+    line = metric_line("metric depth (trained)", results["trained"].get("metric"))
+    if line:
+        print(line)
     _print_pose("ego-motion (trained)", results["pose"], results["pose_network"])
     run_dir = Path(cfg.run_dir)
     atomic_write_text(run_dir / "results.json", json.dumps(results, indent=2, default=float))
@@ -395,6 +461,9 @@ def cmd_evaluate(spec: RecipeSpec, args: argparse.Namespace) -> int:
     pose_set = pose_test_dataset(cfg.data) if args.split == "test" else None
     summary, pose, pose_network = _evaluate_task(task, dataset, pose_set, cfg)
     print(format_results_table(_table_rows(spec.name, summary)))
+    line = metric_line("metric depth", summary.get("metric"))
+    if line:
+        print(line)
     _print_pose("ego-motion", pose, pose_network)
     out = (
         Path(args.output)

@@ -1,5 +1,5 @@
-"""Evaluation of a trained task: depth and ego-motion on the test split, the row-prior
-reference and the results table.
+"""Evaluation of a trained task: depth and ego-motion on the test split, metric depth from the
+camera height, the row-prior reference and the results table.
 
 Example:
     >>> print(format_results_table({"model": {"overall": {"abs_rel": 0.1}}}).splitlines()[0][:48])
@@ -12,10 +12,12 @@ from collections.abc import Callable, Mapping
 from dataclasses import replace
 from typing import TYPE_CHECKING, Any, Literal
 
+import numpy as np
 import torch
 import torch.nn.functional as F
 from torch.utils.data import DataLoader, Dataset, default_collate
 
+from dyna_geom.ground import depth_scale
 from dyna_geom.metrics import DepthEvaluator, PoseEvaluator
 from dyna_geom.selfsup.builders import build_dataset, build_evaluator
 from dyna_geom.selfsup.configs import DataConfig, EvalConfig
@@ -27,6 +29,8 @@ __all__ = [
     "parameter_device",
     "evaluate_depth",
     "evaluate_pose",
+    "camera_height_scale",
+    "MetricDepthEvaluator",
     "pose_test_dataset",
     "RowPrior",
     "format_results_table",
@@ -77,6 +81,7 @@ def evaluate_depth(
     device: torch.device | str | None = None,
     region_key: str | None = "dynamic_mask",
     progress: bool = False,
+    metric: MetricDepthEvaluator | None = None,
 ) -> DepthEvaluator:
     """Run ``predict(batch) -> depth (B, 1, H, W)`` over ``dataset`` and accumulate the metrics.
 
@@ -92,6 +97,8 @@ def evaluate_depth(
             other callable (e.g. :class:`RowPrior`).
         region_key: the items' region mask, ``None`` for none.
         progress: a progress bar.
+        metric: also fed every batch: metric depth from the camera height
+            (:class:`MetricDepthEvaluator`), scored beside the median-scaled metrics.
 
     Returns:
         The :class:`~dyna_geom.metrics.DepthEvaluator` (metrics accumulated on the CPU).
@@ -114,7 +121,112 @@ def evaluate_depth(
         if region is not None:
             region = [r > 0.5 for r in region] if isinstance(region, list) else region > 0.5
         ev.update(pred.float().cpu(), gt, region=region)
+        if metric is not None:
+            metric.update(pred.float().cpu(), gt, batch)
     return ev
+
+
+def camera_height_scale(
+    depth: torch.Tensor, batch: Mapping[str, Any], camera_height: float
+) -> tuple[torch.Tensor, torch.Tensor]:
+    """The factor that puts each of a batch's predicted depth maps in metres: the road in its
+    bottom rows must lie the camera's height below it (:func:`~dyna_geom.ground.depth_scale`
+    with its defaults), the height the item carries (``batch["camera_height"]``, the synthetic
+    scenes) or else ``camera_height`` (``data.camera_height``: 1.65 m on KITTI).
+
+    Args:
+        depth: ``(B, 1, H, W)`` predicted depth, at the size of ``batch["K"]``.
+        batch: the collated items (``"K"`` ``(B, 3, 3)``, optional ``"camera_height"`` ``(B,)``).
+        camera_height: metres, for items without a height of their own.
+
+    Returns:
+        ``(scale, usable)``, each ``(B,)`` on the CPU: ``nan`` and False where no usable road
+        was found.
+
+    Example:
+        >>> K = torch.tensor([[[50.0, 0, 31.5], [0, 50.0, 15.5], [0, 0, 1]]])
+        >>> rows = (torch.arange(32.0) - 15.5).clamp(min=0.5).view(1, 1, 32, 1)
+        >>> depth = (50.0 * 0.8 / rows).expand(1, 1, 32, 64)  # a road 0.8 below, half scale
+        >>> scale, usable = camera_height_scale(depth, {"K": K}, 1.6)
+        >>> round(scale.item(), 4), usable.item()
+        (2.0, True)
+    """
+    K = batch["K"].to(depth.device)
+    height = batch.get("camera_height")
+    height = camera_height if height is None else height.to(depth.device)
+    scale, usable = depth_scale(depth.float(), K.float(), height)
+    return scale.cpu(), usable.cpu()
+
+
+class MetricDepthEvaluator:
+    """Metric depth from the camera height: the depth metrics of each frame scaled by
+    :func:`camera_height_scale` instead of the median ratio to the ground truth.
+
+    A frame without a usable road is counted (``no_road``) and left out of the metrics, never
+    scored at a wrong scale. The camera-height scale over the median scale (the evaluator's
+    median ratio, over the same evaluated pixels) is reported like the median ratios:
+    ``scale_ratio`` median and ``std_over_median``, the consistency of the predicted road with
+    the rest of the predicted scene.
+
+    Args:
+        cfg: the protocol (range, crops), as :func:`evaluate_depth` scores it.
+        camera_height: metres, for items without a ``"camera_height"`` of their own.
+
+    Example:
+        >>> K = torch.tensor([[[50.0, 0, 31.5], [0, 50.0, 15.5], [0, 0, 1]]])
+        >>> rows = (torch.arange(32.0) - 15.5).clamp(min=0.5).view(1, 1, 32, 1)
+        >>> gt = (50.0 * 1.6 / rows).expand(1, 1, 32, 64)  # a road 1.6 m below the camera
+        >>> ev = MetricDepthEvaluator(EvalConfig())
+        >>> ev.update(0.5 * gt, gt, {"K": K, "camera_height": torch.tensor([1.6])})
+        >>> s = ev.summary()
+        >>> s["num_images"], s["no_road"], round(s["metrics"]["abs_rel"], 6)
+        (1, 0, 0.0)
+    """
+
+    def __init__(self, cfg: EvalConfig, camera_height: float = 1.65) -> None:
+        self.camera_height = float(camera_height)
+        self.scaled = replace(cfg, median_scaling=False)
+        self.reset()
+
+    def reset(self) -> None:
+        """Forget everything accumulated."""
+        self._metric = build_evaluator(self.scaled)
+        self._median = build_evaluator(replace(self.scaled, median_scaling=True))
+        self.frames = 0
+        self.no_road = 0
+
+    def update(
+        self, pred: torch.Tensor, gt: torch.Tensor | list[torch.Tensor], batch: Mapping[str, Any]
+    ) -> None:
+        """Add a batch: ``pred`` ``(B, 1, H, W)`` at the items' size, ``gt`` as
+        :meth:`~dyna_geom.metrics.DepthEvaluator.update` takes it, ``batch`` the items."""
+        scale, usable = camera_height_scale(pred, batch, self.camera_height)
+        gts = list(gt)
+        self.frames += len(gts)
+        for i in range(len(gts)):
+            if not bool(usable[i]):
+                self.no_road += 1
+                continue
+            scaled = pred[i : i + 1] * float(scale[i])
+            self._metric.update(scaled, gts[i])
+            self._median.update(scaled, gts[i])  # its ratio: median scale / camera-height scale
+
+    def summary(self) -> dict[str, Any]:
+        """``{"scaling", "num_images" (scored), "frames", "no_road", "metrics",
+        "scale_ratio": {"median", "std_over_median"}}``, JSON-ready (NaN without a road)."""
+        ratio = 1.0 / np.asarray(self._median.ratios, dtype=np.float64)
+        mid = float(np.median(ratio)) if ratio.size else float("nan")
+        return {
+            "scaling": "camera height (dyna_geom.ground.depth_scale), not the median",
+            "num_images": self._metric.num_images,
+            "frames": self.frames,
+            "no_road": self.no_road,
+            "metrics": self._metric.metrics(),
+            "scale_ratio": {
+                "median": mid,
+                "std_over_median": float(ratio.std() / mid) if ratio.size else float("nan"),
+            },
+        }
 
 
 def pose_test_dataset(
