@@ -219,6 +219,15 @@ RUNS: dict[str, tuple[str, list[str], str]] = {
             ", the below-ground term 1, the true-mask oracle from step 500 + ground contact"),
            ("_belowground1_beyondroad", [*BELOW_GROUND_1, *BEYOND_ROAD],
             ", the below-ground term 1, the beyond-road gate from step 500 + ground contact"),
+           ("_belowground1_beyondroad_nomotion",
+            [*BELOW_GROUND_1, *BEYOND_ROAD, "task.use_motion=false"],
+            ", the below-ground term 1, the beyond-road gate + ground contact, no motion field"),
+           ("_belowground1_beyondroad_long", [*BELOW_GROUND_1, *BEYOND_ROAD, *LONG, *KEEP_500],
+            ", the below-ground term 1, the beyond-road gate + ground contact, 4500 steps"),
+           ("_belowground1_beyondroad_long_oracle",
+            [*BELOW_GROUND_1, *LONG, *KEEP_500, "task.gate.kind=oracle", "task.gate.start_step=500",
+             *GROUND],
+            ", the below-ground term 1, the true-mask oracle + ground contact, 4500 steps"),
            ("_belowground1_long", [*BELOW_GROUND_1, *LONG, *KEEP_500],
             ", the below-ground term 1, 4500 steps (rung 3's control)"),
            ("_belowground1_long_oracle", [*BELOW_GROUND_1, *LONG, *KEEP_500, "task.gate.kind=oracle"],
@@ -229,7 +238,9 @@ RUNS: dict[str, tuple[str, list[str], str]] = {
        for seed in (0, 1, 2)
        for tag, extra, text in (
            ("", [], ""),
-           ("_belowground1", BELOW_GROUND_1, ", the below-ground term 1 (its cpu_two_view preset)"),
+           ("_belowground1", BELOW_GROUND_1, ", the below-ground term 1"),
+           ("_belowground1_beyondroad", [*BELOW_GROUND_1, *BEYOND_ROAD],
+            ", the below-ground term 1, the beyond-road gate + ground contact"),
        )},
 }  # fmt: skip
 
