@@ -1,5 +1,6 @@
 """Every run of ``benchmarks/synthetic_study.py`` is a valid config of its recipe's ``cpu``
-preset (its overrides name today's keys)."""
+preset (its overrides name today's keys), and the runs the results page gives as the main job
+are the ``cpu_two_view`` preset."""
 
 from __future__ import annotations
 
@@ -29,3 +30,20 @@ def test_the_driver_tells_a_stopped_run_from_a_failed_one(
 ) -> None:
     line = STUDY._failure("dyna_s0", code, tmp_path)
     assert f"run dyna_s0 {word}" in line and str(tmp_path / "dyna_s0.log") in line
+
+
+#: the study's runs of the main job (``cpu_two_view``) of each recipe, by seed
+MAIN_JOB = {
+    "dyna_depthformer": "dyna_tv_belowground1_beyondroad_s{}",
+    "monodepth2": "mono_tv_belowground1_beyondroad_s{}",
+}
+
+
+@pytest.mark.parametrize(("recipe", "seed"), [(r, s) for r in MAIN_JOB for s in (0, 1, 2)])
+def test_the_main_job_runs_are_the_cpu_two_view_preset(recipe: str, seed: int) -> None:
+    module = load_recipe(recipe)
+    run_recipe, overrides, _ = STUDY.RUNS[MAIN_JOB[recipe].format(seed)]
+    cfg = apply_overrides(module.cpu(), overrides)
+    preset = apply_overrides(module.PRESETS.get("cpu_two_view"), [f"train.seed={seed}"])
+    cfg.preset, cfg.run_dir = preset.preset, preset.run_dir
+    assert run_recipe == recipe and cfg == preset

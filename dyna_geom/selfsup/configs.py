@@ -312,8 +312,11 @@ def cpu_two_view(cfg: Any, run_dir: str) -> Any:
     learned toward the geometry's poses, stands in as it is); the depth decoder started at
     :data:`CPU_TWO_VIEW_INIT_DEPTH`; the below-ground term at weight 1 (``loss.below_ground``,
     :func:`~dyna_geom.losses.below_ground_loss`: with a pose that does not bend to them, cars
-    that drive with the camera would teach the depth holes). See docs/alignment.md, "Which
-    pose", and docs/studies/pose-from-geometry.md.
+    that drive with the camera would teach the depth holes); from step 500 the beyond-road
+    gate (``task.gate.kind="beyond_road"``, :func:`~dyna_geom.epipolar.beyond_road`: the
+    pixels the two-view flow places beyond the road, what drives with the camera) with the
+    ground-contact term at 0.1 (``loss.ground_contact``), which pulls them to their foot. See
+    docs/alignment.md, "Which pose", and docs/studies/pose-from-geometry.md.
 
     Args:
         cfg: the recipe's ``cpu`` config (changed in place).
@@ -325,9 +328,10 @@ def cpu_two_view(cfg: Any, run_dir: str) -> Any:
     cfg.preset, cfg.run_dir = "cpu_two_view", run_dir
     cfg.data = replace(cfg.data, pose_height=128, pose_width=448)
     alignment = replace(cfg.task.alignment, train=False, test=False)
-    cfg.task = replace(cfg.task, pose_source="two_view", alignment=alignment)
+    gate = replace(cfg.task.gate, kind="beyond_road", start_step=500)
+    cfg.task = replace(cfg.task, pose_source="two_view", alignment=alignment, gate=gate)
     cfg.model.init_depth = CPU_TWO_VIEW_INIT_DEPTH
-    cfg.loss = replace(cfg.loss, below_ground=1.0)
+    cfg.loss = replace(cfg.loss, below_ground=1.0, ground_contact=0.1)
     return cfg
 
 
