@@ -59,7 +59,9 @@ def test_the_beyond_road_gate_holds_back_what_the_flow_puts_beyond_the_road():
     assert torch.equal(extra["gate"] == 0, batch["beyond_road"])
     assert float(out.terms["ground_contact"]) >= 0.0 and "gated" in out.terms
     del batch["beyond_road"]
-    with pytest.raises(ValueError, match=r"task.gate.kind='beyond_road' needs batch\['beyond_road'\]"):
+    with pytest.raises(
+        ValueError, match=r"task.gate.kind='beyond_road' needs batch\['beyond_road'\]"
+    ):
         task.compute(batch)
 
 
