@@ -126,8 +126,9 @@ def test_every_preset_reads_back_from_its_flat_form() -> None:
             flat = to_dict(cfg)
             task = flat.pop("task")
             inverse = {new: old for old, new in TaskConfig.MOVED_KEYS.items()}
-            old_task = {k: v for k, v in task.items() if not isinstance(v, dict)}
-            for group in ("optim", "schedule", "alignment"):
+            flat_groups = ("optim", "schedule", "alignment")  # groups made of flat keys
+            old_task = {k: v for k, v in task.items() if k not in flat_groups}  # gate: none
+            for group in flat_groups:
                 for key, value in task[group].items():
                     if f"{group}.{key}" in inverse:  # keys added since have no flat form
                         old_task[inverse[f"{group}.{key}"]] = value
