@@ -494,6 +494,16 @@ def road_height(
     return torch.from_numpy(out).to(dev, src_T_tgt.dtype), torch.from_numpy(usable).to(dev)
 
 
+def _camera_height(
+    camera_height: torch.Tensor | float, dtype: torch.dtype, device: torch.device
+) -> torch.Tensor:
+    """``camera_height`` (a float or ``(B,)``) as a tensor; raise unless finite and > 0."""
+    h = torch.as_tensor(camera_height, dtype=dtype, device=device)
+    if not bool((h > 0).all() & torch.isfinite(h).all()):
+        raise ValueError(f"camera_height must be finite and > 0, got {camera_height}")
+    return h
+
+
 def metric_two_view_pose(
     image_tgt: torch.Tensor,
     image_src: torch.Tensor,
@@ -527,9 +537,7 @@ def metric_two_view_pose(
         (True, True)
     """
     est = two_view_pose(image_tgt, image_src, K, **pose_kwargs)  # type: ignore[arg-type]
-    h = torch.as_tensor(camera_height, dtype=est.src_T_tgt.dtype, device=image_tgt.device)
-    if not bool((h > 0).all() & torch.isfinite(h).all()):
-        raise ValueError(f"camera_height must be finite and > 0, got {camera_height}")
+    h = _camera_height(camera_height, est.src_T_tgt.dtype, image_tgt.device)
     height, road = road_height(image_tgt, image_src, K, est.src_T_tgt, road_rows)
     usable = est.usable & road
     scale = torch.where(usable, h / height, torch.zeros_like(height))
@@ -597,9 +605,7 @@ def beyond_road(
             f"ratio must be in (0, 1) and min_road_parallax >= 0, got {ratio}, {min_road_parallax}"
         )
     dt, dev = torch.float64, flow.device
-    h = torch.as_tensor(camera_height, dtype=dt, device=dev).reshape(-1).expand(B)
-    if not bool((h > 0).all() & torch.isfinite(h).all()):
-        raise ValueError(f"camera_height must be finite and > 0, got {camera_height}")
+    h = _camera_height(camera_height, dt, dev).reshape(-1).expand(B)
     K, T = K.detach().to(dt), T.detach().to(dt)
     v, u = torch.meshgrid(
         torch.arange(H, dtype=dt, device=dev), torch.arange(W, dtype=dt, device=dev), indexing="ij"
