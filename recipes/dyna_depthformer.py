@@ -31,6 +31,7 @@ from dyna_geom.selfsup.configs import (
     DataConfig,
     EvalConfig,
     LossConfig,
+    cityscapes_data,
     cpu_alignment,
     cpu_budget,
     cpu_optim,
@@ -120,16 +121,7 @@ def paper_cityscapes() -> DynaDepthFormerConfig:
     """
     cfg = paper()
     cfg.preset, cfg.run_dir = "paper_cityscapes", "runs/dyna_depthformer_cityscapes"
-    cfg.data = DataConfig(
-        dataset="cityscapes",
-        height=192,
-        width=512,
-        frame_ids=(0, -1, 1),
-        test_frame_ids=(0, -2),
-        train_split="train",
-        val_split="val",
-        test_split="test",
-    )
+    cfg.data = cityscapes_data(test_frame_ids=(0, -2))
     cfg.eval = EvalConfig(protocol="cityscapes")
     return cfg
 

@@ -31,6 +31,7 @@ from dyna_geom.selfsup.configs import (
     DepthModelConfig,
     EvalConfig,
     LossConfig,
+    cityscapes_data,
     cpu_alignment,
     cpu_budget,
     cpu_optim,
@@ -128,16 +129,7 @@ def paper_cityscapes() -> Monodepth2Config:
     """
     cfg = paper()
     cfg.preset, cfg.run_dir = "paper_cityscapes", "runs/monodepth2_cityscapes"
-    cfg.data = DataConfig(
-        dataset="cityscapes",
-        height=192,
-        width=512,
-        frame_ids=(0, -1, 1),
-        test_frame_ids=(0,),
-        train_split="train",
-        val_split="val",
-        test_split="test",
-    )
+    cfg.data = cityscapes_data(test_frame_ids=(0,))
     cfg.eval = EvalConfig(protocol="cityscapes")
     return cfg
 

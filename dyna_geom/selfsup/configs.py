@@ -35,6 +35,7 @@ __all__ = [
     "cpu_alignment",
     "cpu_two_view",
     "CPU_TWO_VIEW_INIT_DEPTH",
+    "cityscapes_data",
     "smoke_budget",
 ]
 
@@ -333,6 +334,22 @@ def cpu_two_view(cfg: Any, run_dir: str) -> Any:
     cfg.model.init_depth = CPU_TWO_VIEW_INIT_DEPTH
     cfg.loss = replace(cfg.loss, below_ground=1.0, ground_contact=0.1)
     return cfg
+
+
+def cityscapes_data(test_frame_ids: tuple[int, ...]) -> DataConfig:
+    """The data of both recipes' ``paper_cityscapes`` presets: Cityscapes at 192x512, frames
+    ``(0, -1, 1)`` in training, the recipe's own ``test_frame_ids``, the standard splits
+    (``data.root`` still required)."""
+    return DataConfig(
+        dataset="cityscapes",
+        height=192,
+        width=512,
+        frame_ids=(0, -1, 1),
+        test_frame_ids=test_frame_ids,
+        train_split="train",
+        val_split="val",
+        test_split="test",
+    )
 
 
 def smoke_budget() -> tuple[DataConfig, TrainerConfig, EvalConfig]:
