@@ -60,6 +60,9 @@ REASONS: tuple[str, ...] = ("ok", "flat", "no_motion", "few_inliers", "pure_rota
 OK, FLAT, NO_MOTION, FEW_INLIERS, PURE_ROTATION, NO_ROAD = range(len(REASONS))
 
 Estimator = Literal["opencv", "opencv_ransac", "kornia"]
+#: the inliers that vote in ``recoverPose``'s cheirality test (every k-th): the vote only picks
+#: one of the essential matrix's four decompositions, so more points change nothing but time
+_CHEIRALITY_VOTES = 2000
 _OPENCV_METHODS = {"opencv": cv2.USAC_ACCURATE, "opencv_ransac": cv2.RANSAC}
 
 
@@ -207,7 +210,8 @@ def _pose_one(
     if E is None or mask.sum() < max(settings["min_inliers"], settings["min_fraction"] * len(mask)):
         return T, idx[:0], FEW_INLIERS
     a, b = pts_tgt[mask], pts_src[mask]
-    _, R, t, _ = cv2.recoverPose(E, a, b, K)
+    vote = slice(None, None, max(len(a) // _CHEIRALITY_VOTES, 1))
+    _, R, t, _ = cv2.recoverPose(E, a[vote], b[vote], K)
     T[:3, :3], T[:3, 3] = R, t.ravel() / max(float(np.linalg.norm(t)), 1e-12)
     rays = np.c_[a, np.ones(len(a))] @ np.linalg.inv(K).T @ R.T @ K.T
     derotated = rays[:, :2] / np.clip(rays[:, 2:], 1e-9, None)
@@ -380,15 +384,18 @@ def _sweep(
     keep: np.ndarray,
 ) -> np.ndarray:
     """Each kept road pixel's winning height: the index into ``heights`` whose plane-induced
-    homography warps the source onto the target best (5x5 box of absolute differences)."""
+    homography warps the source onto the target best (5x5 box of absolute differences).
+    Only ``rows`` and the 2 rows above them (the box's reach) are warped."""
     H, W = grey_tgt.shape
-    Kinv, tgt = np.linalg.inv(K), grey_tgt.astype(np.float32)
+    top = max(rows.start - 2, 0)
+    shift = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, top], [0.0, 0.0, 1.0]])  # output row -> row
+    Kinv, tgt = np.linalg.inv(K), grey_tgt[top:].astype(np.float32)
     costs = []
     for d in heights:
-        hom = K @ (src_T_tgt[:3, :3] + np.outer(src_T_tgt[:3, 3], normal) / d) @ Kinv
+        hom = K @ (src_T_tgt[:3, :3] + np.outer(src_T_tgt[:3, 3], normal) / d) @ Kinv @ shift
         flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
-        warped = cv2.warpPerspective(grey_src, hom, (W, H), flags=flags).astype(np.float32)
-        costs.append(cv2.blur(np.abs(tgt - warped), (5, 5))[rows])
+        warped = cv2.warpPerspective(grey_src, hom, (W, H - top), flags=flags)
+        costs.append(cv2.blur(np.abs(tgt - warped.astype(np.float32)), (5, 5))[rows.start - top :])
     return np.stack(costs).argmin(0)[keep]
 
 
@@ -556,6 +563,12 @@ def _project(K: torch.Tensor, points: torch.Tensor) -> tuple[torch.Tensor, torch
     return q[:, :2] / z.clamp(min=1e-9), z[:, 0] > 1e-9
 
 
+def _length(xy: torch.Tensor) -> torch.Tensor:
+    """``(B, 2, N)`` -> ``(B, N)`` Euclidean lengths (``hypot``: a reduction over a dimension
+    of 2 is many times slower)."""
+    return torch.hypot(xy[:, 0], xy[:, 1])
+
+
 def beyond_road(
     flow: torch.Tensor,
     src_T_tgt: torch.Tensor,
@@ -617,7 +630,7 @@ def beyond_road(
     at_infinity, front_inf = _project(K, R @ rays)
     on_road, front_road = _project(K, R @ rays + t * (down / h[:, None])[:, None])
     measured = pix[:2] + flow.detach().to(dt).reshape(B, 2, -1)
-    parallax = (measured - at_infinity).norm(dim=1)
-    road = (on_road - at_infinity).norm(dim=1)
+    parallax = _length(measured - at_infinity)
+    road = _length(on_road - at_infinity)
     judged = (down > 0) & front_inf & front_road & (road >= min_road_parallax)
     return (judged & (parallax < ratio * road)).view(B, 1, H, W)
