@@ -60,9 +60,9 @@ REASONS: tuple[str, ...] = ("ok", "flat", "no_motion", "few_inliers", "pure_rota
 OK, FLAT, NO_MOTION, FEW_INLIERS, PURE_ROTATION, NO_ROAD = range(len(REASONS))
 
 Estimator = Literal["opencv", "opencv_ransac", "kornia"]
-#: the inliers that vote in ``recoverPose``'s cheirality test (every k-th): the vote only picks
-#: one of the essential matrix's four decompositions, so more points change nothing but time
-_CHEIRALITY_VOTES = 2000
+#: the inliers (evenly spread over their list) that vote in ``recoverPose``'s cheirality test:
+#: the vote only picks one of the essential matrix's four decompositions
+_CHEIRALITY_VOTES = 1000
 _OPENCV_METHODS = {"opencv": cv2.USAC_ACCURATE, "opencv_ransac": cv2.RANSAC}
 
 
@@ -210,7 +210,7 @@ def _pose_one(
     if E is None or mask.sum() < max(settings["min_inliers"], settings["min_fraction"] * len(mask)):
         return T, idx[:0], FEW_INLIERS
     a, b = pts_tgt[mask], pts_src[mask]
-    vote = slice(None, None, max(len(a) // _CHEIRALITY_VOTES, 1))
+    vote = np.linspace(0, len(a) - 1, min(len(a), _CHEIRALITY_VOTES)).astype(np.int64)
     _, R, t, _ = cv2.recoverPose(E, a[vote], b[vote], K)
     T[:3, :3], T[:3, 3] = R, t.ravel() / max(float(np.linalg.norm(t)), 1e-12)
     rays = np.c_[a, np.ones(len(a))] @ np.linalg.inv(K).T @ R.T @ K.T
@@ -390,13 +390,16 @@ def _sweep(
     top = max(rows.start - 2, 0)
     shift = np.array([[1.0, 0.0, 0.0], [0.0, 1.0, top], [0.0, 0.0, 1.0]])  # output row -> row
     Kinv, tgt = np.linalg.inv(K), grey_tgt[top:].astype(np.float32)
-    costs = []
-    for d in heights:
+    best = np.full(keep.shape, np.inf, np.float32)
+    winner = np.zeros(keep.shape, np.int64)
+    for i, d in enumerate(heights):
         hom = K @ (src_T_tgt[:3, :3] + np.outer(src_T_tgt[:3, 3], normal) / d) @ Kinv @ shift
         flags = cv2.INTER_LINEAR | cv2.WARP_INVERSE_MAP
         warped = cv2.warpPerspective(grey_src, hom, (W, H - top), flags=flags)
-        costs.append(cv2.blur(np.abs(tgt - warped.astype(np.float32)), (5, 5))[rows.start - top :])
-    return np.stack(costs).argmin(0)[keep]
+        cost = cv2.blur(np.abs(tgt - warped.astype(np.float32)), (5, 5))[rows.start - top :]
+        lower = cost < best  # strict: a tie keeps the first height, as an argmin does
+        best[lower], winner[lower] = cost[lower], i
+    return winner[keep]
 
 
 def _road_flow(

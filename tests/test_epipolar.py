@@ -177,6 +177,38 @@ def test_road_height_finds_a_synthetic_road():
     assert abs(float(h[0]) / float(item["camera_height"]) - 1.0) < 0.05
 
 
+def test_road_sweep_on_the_road_rows_equals_the_whole_image():
+    """The sweep warps only the road rows (and the 2 above, the 5x5 box's reach): each road
+    pixel's winning height is the one a sweep of the whole image gives it."""
+    from dyna_geom.data import SyntheticScenes
+    from dyna_geom.epipolar import _grey_u8, _sweep
+
+    item = SyntheticScenes("val", height=128, width=448, frame_ids=(0, -1), length=3)[2]
+    tgt, src = _grey_u8(item["image"][0]), _grey_u8(item["image"][1])
+    K_np, T = item["K"].double().numpy(), item["pose"][0].double().numpy()
+    heights, n = np.exp(np.linspace(np.log(0.3), np.log(30.0), 48)), np.array([0.0, 1.0, 0.0])
+    keep = np.ones((32, 448), bool)
+    on_rows = _sweep(tgt, src, K_np, T, n, heights, slice(96, 128), keep)
+    whole = _sweep(tgt, src, K_np, T, n, heights, slice(0, 128), np.ones((128, 448), bool))
+    np.testing.assert_array_equal(on_rows, whole.reshape(128, 448)[96:].ravel())
+
+
+def test_cheirality_vote_on_a_subset_gives_the_same_pose(monkeypatch):
+    """recoverPose votes with every k-th inlier (2000 of them): on synthetic test pairs the
+    pose equals the one all inliers vote for."""
+    import dyna_geom.epipolar as epi
+    from dyna_geom.data import SyntheticScenes
+
+    ds = SyntheticScenes("test", height=128, width=448, frame_ids=(0, -1, 1), length=4)
+    items = [ds[i] for i in range(4)]
+    args = [(it["image"][:1].expand(2, -1, -1, -1), it["image"][1:], it["K"].expand(2, 3, 3))
+            for it in items]  # fmt: skip
+    subset = [two_view_pose(*a).src_T_tgt for a in args]
+    monkeypatch.setattr(epi, "_CHEIRALITY_VOTES", 10**9)
+    for a, T in zip(args, subset, strict=True):
+        torch.testing.assert_close(two_view_pose(*a).src_T_tgt, T, rtol=0, atol=1e-6)
+
+
 def test_real_rectified_stereo_pair():
     """scikit-image's motorcycle pair (Middlebury 2014) is rectified: the right camera sits
     to the right of the left one, with no rotation, whatever the focal length."""
