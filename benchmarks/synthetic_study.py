@@ -72,7 +72,8 @@ LARGER_RENDERS = ["data.train_height=128", "data.train_width=448"]
 #: the dataset from 128x448 renders, no alignment, the decoder started at 8 m; with
 #: BELOW_GROUND_1 it is the whole preset (``dyna_tv_belowground1_s*``: the main job)
 TWO_VIEW = ["data.pose_height=128", "data.pose_width=448", "task.pose_source=two_view",
-            "task.alignment.train=false", "task.alignment.test=false", "model.init_depth=8"]  # fmt: skip
+            "task.alignment.train=false", "task.alignment.test=false", "model.init_depth=8",
+            "train.collapse_key=counted"]  # fmt: skip
 
 #: name -> (recipe, overrides, description)
 RUNS: dict[str, tuple[str, list[str], str]] = {
@@ -222,12 +223,20 @@ RUNS: dict[str, tuple[str, list[str], str]] = {
            ("_belowground1_beyondroad_nomotion",
             [*BELOW_GROUND_1, *BEYOND_ROAD, "task.use_motion=false"],
             ", the below-ground term 1, the beyond-road gate + ground contact, no motion field"),
+           ("_belowground1_beyondroad_sparse5", [*BELOW_GROUND_1, *BEYOND_ROAD, *SPARSE_5],
+            ", the below-ground term 1, the beyond-road gate + ground contact, sparsity 0.05"),
+           ("_belowground1_beyondroad_motion750",
+            [*BELOW_GROUND_1, *BEYOND_ROAD, "task.schedule.motion_start_step=750"],
+            ", the below-ground term 1, the beyond-road gate + ground contact, the field from step 750"),
            ("_belowground1_beyondroad_long", [*BELOW_GROUND_1, *BEYOND_ROAD, *LONG, *KEEP_500],
             ", the below-ground term 1, the beyond-road gate + ground contact, 4500 steps"),
            ("_belowground1_beyondroad_long_oracle",
             [*BELOW_GROUND_1, *LONG, *KEEP_500, "task.gate.kind=oracle", "task.gate.start_step=500",
              *GROUND],
             ", the below-ground term 1, the true-mask oracle + ground contact, 4500 steps"),
+           ("_belowground1_long_oracle500",
+            [*BELOW_GROUND_1, *LONG, *KEEP_500, "task.gate.kind=oracle", "task.gate.start_step=500"],
+            ", the below-ground term 1, the true-mask oracle from step 500 (no contact), 4500 steps"),
            ("_belowground1_long", [*BELOW_GROUND_1, *LONG, *KEEP_500],
             ", the below-ground term 1, 4500 steps (rung 3's control)"),
            ("_belowground1_long_oracle", [*BELOW_GROUND_1, *LONG, *KEEP_500, "task.gate.kind=oracle"],

@@ -44,6 +44,10 @@ Convention:
       gradient norm) is non-finite on any rank is skipped on all ranks: no optimiser step,
       counted in ``nonfinite_skipped``; ``max_consecutive_nonfinite`` in a row stop the run with
       :class:`NonFiniteLossError`.
+    - With ``collapse_key`` set, a run whose logged scalar of that name falls and stays below
+      ``collapse_ratio`` times its median of the :data:`COLLAPSE_HISTORY` log rows before (for
+      ``collapse_rows`` rows) stops with :class:`TrainingCollapsedError` instead of training
+      on in a state it does not leave (e.g. the self-supervised task's ``counted`` share).
     - Training stops after ``epochs`` epochs or ``max_steps`` steps, whichever comes first.
     - The scheduler steps once per epoch (``scheduler_interval="epoch"``) or per optimiser step.
     - Checkpoints (``run_dir/checkpoints/latest.pt``, previous kept as ``previous.pt``) are
@@ -101,6 +105,7 @@ import os
 import pathlib
 import random
 import signal
+import statistics
 import sys
 import time
 import warnings
@@ -158,6 +163,8 @@ __all__ = [
     "FitResult",
     "TrainState",
     "NonFiniteLossError",
+    "TrainingCollapsedError",
+    "COLLAPSE_HISTORY",
     "Trainer",
     "seed_everything",
     "move_to_device",
@@ -179,6 +186,14 @@ class TrainerConfig:
         drop_last: drop the tail that does not fill a global batch (else pad by wrapping).
         grad_clip_norm: clip the global gradient norm to this value (``None``: no clipping).
         max_consecutive_nonfinite: stop after this many non-finite losses in a row.
+        collapse_key: a logged training scalar that a healthy run holds up, such as the
+            self-supervised task's ``counted`` (the share of pixels its photometric loss
+            keeps); the run stops with :class:`TrainingCollapsedError` once ``collapse_rows``
+            log rows in a row are below ``collapse_ratio`` times the median of the
+            :data:`COLLAPSE_HISTORY` rows before them (``None``: no such check). Not part of
+            the resume check.
+        collapse_ratio: in (0, 1), see ``collapse_key``.
+        collapse_rows: >= 1, see ``collapse_key``.
         scheduler_interval: step the LR scheduler each ``"epoch"`` or each ``"step"``.
         log_every: log training scalars every this many steps.
         val_every_steps: validate every this many steps (``None``: not by steps).
@@ -221,6 +236,9 @@ class TrainerConfig:
     drop_last: bool = True
     grad_clip_norm: float | None = None
     max_consecutive_nonfinite: int = 5
+    collapse_key: str | None = None
+    collapse_ratio: float = 0.6
+    collapse_rows: int = 3
     scheduler_interval: Literal["epoch", "step"] = "epoch"
     log_every: int = 10
     val_every_steps: int | None = None
@@ -249,6 +267,7 @@ class TrainerConfig:
             "log_every",
             "max_consecutive_nonfinite",
             "picture_items",
+            "collapse_rows",
         ]
         for name in positive:
             if getattr(self, name) < 1:
@@ -266,6 +285,8 @@ class TrainerConfig:
         for name in ("val_every_epochs", "ckpt_every_epochs", "num_workers"):
             if getattr(self, name) < 0:
                 raise ValueError(f"train.{name} must be >= 0, got {getattr(self, name)}")
+        if not 0.0 < self.collapse_ratio < 1.0:
+            raise ValueError(f"train.collapse_ratio must be in (0, 1), got {self.collapse_ratio}")
         if self.grad_clip_norm is not None and not self.grad_clip_norm > 0:
             raise ValueError(f"train.grad_clip_norm must be > 0 or None, got {self.grad_clip_norm}")
         if self.scheduler_interval not in ("epoch", "step"):
@@ -318,6 +339,14 @@ class FitResult:
 
 class NonFiniteLossError(RuntimeError):
     """Raised when too many consecutive steps had a non-finite loss or gradient."""
+
+
+class TrainingCollapsedError(RuntimeError):
+    """Raised when the ``collapse_key`` scalar fell and stayed down (:class:`TrainerConfig`)."""
+
+
+#: the log rows before the latest ``collapse_rows`` whose median is the collapse check's level
+COLLAPSE_HISTORY = 20
 
 
 def seed_everything(seed: int) -> None:
@@ -462,6 +491,8 @@ class TrainState:
         batch_in_epoch: batches of ``epoch`` consumed.
         nonfinite_total: batches skipped because their loss or gradient norm was non-finite.
         nonfinite_consecutive: how many of the latest batches in a row were skipped.
+        collapse_history: the latest logged values of ``collapse_key`` (at most
+            ``COLLAPSE_HISTORY + collapse_rows``).
         window: this rank's running sums of the logged scalars since the last log row.
         last_ckpt_step: ``step`` at the last checkpoint written or resumed from (-1: none).
         last_val_step: ``step`` at the last validation (-1: none).
@@ -474,6 +505,7 @@ class TrainState:
     batch_in_epoch: int = 0
     nonfinite_total: int = 0
     nonfinite_consecutive: int = 0
+    collapse_history: list[float] = field(default_factory=list)
     window: _Window = field(default_factory=_Window)
     last_ckpt_step: int = -1
     last_val_step: int = -1
@@ -498,7 +530,8 @@ class TrainState:
 
         Returns:
             ``{"epoch", "step", "batch_in_epoch", "sampler", "counters", "rank_states"}``;
-            ``counters`` holds ``nonfinite_total`` and ``nonfinite_consecutive``.
+            ``counters`` holds ``nonfinite_total``, ``nonfinite_consecutive`` and
+            ``collapse_history``.
         """
         sampler_state = sampler.state_dict()
         sampler_state.update(epoch=self.epoch, start=self.batch_in_epoch * per_rank_batch)
@@ -510,6 +543,7 @@ class TrainState:
             "counters": {
                 "nonfinite_total": self.nonfinite_total,
                 "nonfinite_consecutive": self.nonfinite_consecutive,
+                "collapse_history": list(self.collapse_history),
             },
             "rank_states": rank_states,
         }
@@ -537,6 +571,7 @@ class TrainState:
             batch_in_epoch=int(state["batch_in_epoch"]),
             nonfinite_total=int(counters.get("nonfinite_total", 0)),
             nonfinite_consecutive=int(counters.get("nonfinite_consecutive", 0)),
+            collapse_history=[float(v) for v in counters.get("collapse_history", [])],
             last_ckpt_step=step,
         )
         if rank_state is not None:
@@ -551,7 +586,7 @@ class Trainer:
     :class:`CheckpointError` listing the differing keys, unless ``allow_config_change``), except
     for keys that do not change the computation, named in :attr:`resume_ignored_keys` (matched
     on the last dotted component: ``run_dir``, ``progress``, ``num_workers``, ``tensorboard``,
-    ``device``, ``keep_host_memory``, ``keep_every_steps``).
+    ``device``, ``keep_host_memory``, ``keep_every_steps`` and the ``collapse_*`` check's).
 
     Args:
         task: an ``nn.Module`` implementing :class:`TrainingTask` (+ optional hooks).
@@ -578,6 +613,9 @@ class Trainer:
             "device",
             "keep_host_memory",
             "keep_every_steps",
+            "collapse_key",
+            "collapse_ratio",
+            "collapse_rows",
         }
     )
 
@@ -789,6 +827,32 @@ class Trainer:
             f"(epoch {state.epoch}, step {state.step}; non-finite: "
             f"{', '.join(bad) or 'gradient norm'}; {state.nonfinite_total} skipped in all); "
             "lower the learning rate, set train.grad_clip_norm, or check the data"
+        )
+
+    def _check_collapse(self, row: Mapping[str, float]) -> None:
+        """Add the log row's ``collapse_key`` value to the history; raise
+        :class:`TrainingCollapsedError` once its latest ``collapse_rows`` values are all below
+        ``collapse_ratio`` times the median of the :data:`COLLAPSE_HISTORY` before them."""
+        cfg, state = self.cfg, self._state
+        if cfg.collapse_key is None or cfg.collapse_key not in row:
+            return
+        history = state.collapse_history
+        history.append(float(row[cfg.collapse_key]))
+        del history[: max(len(history) - COLLAPSE_HISTORY - cfg.collapse_rows, 0)]
+        if len(history) < COLLAPSE_HISTORY + cfg.collapse_rows:
+            return
+        level = statistics.median(history[:COLLAPSE_HISTORY])
+        if not all(v < cfg.collapse_ratio * level for v in history[COLLAPSE_HISTORY:]):
+            return
+        onset = state.step - (cfg.collapse_rows - 1) * cfg.log_every
+        before = "is from before it" if state.last_ckpt_step < onset else "is not"
+        raise TrainingCollapsedError(
+            f"stopping: the run has collapsed: {cfg.collapse_key} has been below "
+            f"{cfg.collapse_ratio} x its median of the {COLLAPSE_HISTORY} log rows before "
+            f"({level:.3g}) since step {onset} (now {history[-1]:.3g}; epoch {state.epoch}, "
+            f"step {state.step}); the last checkpoint (step {state.last_ckpt_step}) {before}; "
+            "resume from a checkpoint before the collapse with another learning rate or other "
+            "loss weights, or start again with another seed"
         )
 
     # ------------------------------------------------------------------ checkpoints
@@ -1252,6 +1316,7 @@ class Trainer:
         cfg, state = self.cfg, self._state
         if state.step % cfg.log_every == 0:
             state.train_metrics = self._log_train(state.epoch, bar)
+            self._check_collapse(state.train_metrics)
         self._check_nonfinite_stop(scalars)
         if cfg.val_every_steps and state.step % cfg.val_every_steps == 0:
             state.val_metrics = self.validate(state.step, state.epoch) or state.val_metrics

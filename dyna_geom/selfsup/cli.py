@@ -60,7 +60,12 @@ from dyna_geom.engine.signals import (
     signal_name,
     stop_signals,
 )
-from dyna_geom.engine.trainer import Trainer, seed_everything
+from dyna_geom.engine.trainer import (
+    NonFiniteLossError,
+    Trainer,
+    TrainingCollapsedError,
+    seed_everything,
+)
 from dyna_geom.selfsup.builders import build_dataset
 from dyna_geom.selfsup.cli_args import UsageError, parse_command_line
 from dyna_geom.selfsup.evaluation import (
@@ -567,7 +572,8 @@ def main(spec: RecipeSpec, argv: Sequence[str] | None = None) -> int:
 
     Every failure is one line on stderr: a refused command line, config or checkpoint
     (``error: ...``, exit code 2); a file that cannot be written, a run folder in use by
-    another training or a missing optional dependency (``error: ...``, exit code 1); a stop by
+    another training, a missing optional dependency, or a training that stopped on non-finite
+    losses or a collapse (``error: ...``, exit code 1); a stop by
     SIGINT or SIGTERM (``stopped by ...``, exit code 130 or 143).
     """
     commands = {
@@ -591,6 +597,9 @@ def main(spec: RecipeSpec, argv: Sequence[str] | None = None) -> int:
         _print_error_line(f"error: {err}")
         return 2
     except (WriteError, RunLockedError, MissingExtraError) as err:
+        _print_error_line(f"error: {err}")
+        return 1
+    except (NonFiniteLossError, TrainingCollapsedError) as err:
         _print_error_line(f"error: {err}")
         return 1
     except StopRequested as stop:

@@ -316,8 +316,10 @@ def cpu_two_view(cfg: Any, run_dir: str) -> Any:
     that drive with the camera would teach the depth holes); from step 500 the beyond-road
     gate (``task.gate.kind="beyond_road"``, :func:`~dyna_geom.epipolar.beyond_road`: the
     pixels the two-view flow places beyond the road, what drives with the camera) with the
-    ground-contact term at 0.1 (``loss.ground_contact``), which pulls them to their foot. See
-    docs/alignment.md, "Which pose", and docs/studies/pose-from-geometry.md.
+    ground-contact term at 0.1 (``loss.ground_contact``), which pulls them to their foot; a
+    run whose ``counted`` share collapses stops with a one-line error (``train.collapse_key``,
+    :class:`~dyna_geom.engine.TrainerConfig`). See docs/alignment.md, "Which pose", and
+    docs/studies/pose-from-geometry.md.
 
     Args:
         cfg: the recipe's ``cpu`` config (changed in place).
@@ -333,6 +335,7 @@ def cpu_two_view(cfg: Any, run_dir: str) -> Any:
     cfg.task = replace(cfg.task, pose_source="two_view", alignment=alignment, gate=gate)
     cfg.model.init_depth = CPU_TWO_VIEW_INIT_DEPTH
     cfg.loss = replace(cfg.loss, below_ground=1.0, ground_contact=0.1)
+    cfg.train = replace(cfg.train, collapse_key="counted")
     return cfg
 
 

@@ -15,10 +15,12 @@ from dyna_geom.engine import (
     NonFiniteLossError,
     Trainer,
     TrainerConfig,
+    TrainingCollapsedError,
     from_yaml,
     get_preset,
     load_checkpoint,
 )
+from dyna_geom.engine.trainer import COLLAPSE_HISTORY
 
 from .engine_toy import ToyConfig, ToyDataset, ToyTask
 
@@ -99,6 +101,66 @@ def test_consecutive_nonfinite_losses_stop_the_run(tmp_path: pathlib.Path) -> No
         Trainer(task, ToyDataset(16), None, cfg, tmp_path).fit()
     for k, v in task.state_dict().items():
         assert torch.equal(before[k], v)  # no optimiser step was taken
+
+
+class _ShareTask(ToyTask):
+    """The toy task with a logged ``share`` that holds near 0.7 (a small wobble) and drops to
+    ``low`` from the batch with ``step_info.step == drop_at`` (logged as step ``drop_at + 1``)."""
+
+    def __init__(self, drop_at: int, low: float = 0.1) -> None:
+        super().__init__()
+        self.drop_at, self.low = drop_at, low
+
+    def training_step(self, batch, step_info):  # type: ignore[no-untyped-def]
+        loss, scalars = super().training_step(batch, step_info)
+        held = 0.7 + 0.05 * (-1) ** step_info.step
+        return loss, {**scalars, "share": held if step_info.step < self.drop_at else self.low}
+
+
+def test_a_collapse_of_the_watched_scalar_stops_the_run(tmp_path: pathlib.Path) -> None:
+    torch.manual_seed(0)
+    cfg = _cfg(epochs=20, collapse_key="share", ckpt_every_steps=20)
+    with pytest.raises(
+        TrainingCollapsedError,
+        match=r"stopping: the run has collapsed: share has been below 0.6 x its median of the "
+        r"20 log rows before \(0.7\d*\) since step 30 \(now 0.1; epoch 7, step 32\); the last "
+        r"checkpoint \(step 28\) is from before it",
+    ):
+        Trainer(_ShareTask(drop_at=29), ToyDataset(16), None, cfg, tmp_path).fit()
+    assert [int(r["step"]) for r in _rows(tmp_path / "train.csv")][-1] == 32
+
+
+@pytest.mark.parametrize(
+    ("drop_at", "low"),
+    [(4, 0.1), (10**6, 0.1), (30, 0.45)],  # too early to judge, never, a dip above 0.6 x
+)
+def test_the_collapse_check_leaves_a_healthy_run_alone(tmp_path, drop_at, low) -> None:
+    torch.manual_seed(0)
+    cfg = _cfg(epochs=12, collapse_key="share")
+    result = Trainer(_ShareTask(drop_at, low), ToyDataset(16), None, cfg, tmp_path).fit()
+    assert result.step == 48
+    assert COLLAPSE_HISTORY == 20
+
+
+def test_the_collapse_history_survives_a_resume(tmp_path: pathlib.Path) -> None:
+    """Stopped at step 28 (2 rows into the drop) and resumed, the run stops at step 29, as an
+    uninterrupted one does."""
+    torch.manual_seed(0)
+    first = _cfg(epochs=7, collapse_key="share")  # 28 steps: 2 rows of the drop
+    Trainer(_ShareTask(drop_at=26), ToyDataset(16), None, first, tmp_path).fit()
+    torch.manual_seed(0)
+    more = dataclasses.replace(first, epochs=20)
+    with pytest.raises(TrainingCollapsedError, match=r"since step 27 .*step 29\)"):
+        Trainer(_ShareTask(drop_at=26), ToyDataset(16), None, more, tmp_path).fit(
+            resume="latest", allow_config_change=True
+        )
+
+
+def test_collapse_settings_are_checked() -> None:
+    with pytest.raises(ValueError, match=r"train.collapse_ratio must be in \(0, 1\), got 1.5"):
+        TrainerConfig(collapse_ratio=1.5)
+    with pytest.raises(ValueError, match="train.collapse_rows must be >= 1, got 0"):
+        TrainerConfig(collapse_rows=0)
 
 
 def test_nonfinite_gradient_is_skipped_with_clipping(tmp_path: pathlib.Path) -> None:

@@ -3,7 +3,8 @@
 - ``train``: SIGTERM sent from outside mid-training exits 143 with one line whose resume
   command, run as printed, finishes the run; SIGINT during the final evaluation exits 130
   and ``evaluate`` completes the folder; a folder held by a live training, an unwritable run
-  folder and a failed ``results.json`` are one ``error:`` line each (exit code 1).
+  folder, a failed ``results.json`` and a collapsed training are one ``error:`` line each
+  (exit code 1).
 - ``predict``: an unreadable frame (a truncated PNG) stops the run as before
   (``--on-bad-frame stop``) or is listed in ``predict.json`` and passed over (``skip``), the
   next frame taking the last good one as its source; ``DepthStream`` likewise; a failed
@@ -190,6 +191,25 @@ def test_failed_results_json_is_one_line(
     assert line == f"error: cannot write {run / 'results.json'}: {NO_SPACE}"
     assert not (run / "results.json").exists() and (run / "final.pt").is_file()
     assert [p.name for p in run.iterdir() if ".tmp" in p.name or p.name == LOCK_FILE] == []
+
+
+def test_a_collapsed_training_is_one_line(
+    tmp_path: Path, capsys: pytest.CaptureFixture[str], monkeypatch: pytest.MonkeyPatch
+) -> None:
+    """The trainer's collapse stop (``train.collapse_key``) reaches the user as one line."""
+    from dyna_geom.engine.trainer import Trainer, TrainingCollapsedError
+
+    message = "stopping: the run has collapsed: counted has been below 0.6 x ..."
+
+    def collapse(self: Trainer, row: Any) -> None:
+        raise TrainingCollapsedError(message)
+
+    monkeypatch.setattr(Trainer, "_check_collapse", collapse)
+    run = tmp_path / "run"
+    argv = ["train", "--preset", "smoke", "--run-dir", str(run), "train.collapse_key=counted",
+            "train.log_every=1"]  # fmt: skip
+    assert DYNA.main(DYNA.SPEC, argv) == 1
+    assert _error_line(capsys) == f"error: {message}"
 
 
 # ---------------------------------------------------------------------------- predict
