@@ -59,7 +59,7 @@ class DepthModelConfig:
     REMOVED_KEYS: ClassVar[dict[str, tuple[Any, str]]] = {
         "pose_translation_scale": (
             None,
-            "a knob for experiments that measured no better (docs/results.md); "
+            "a knob for experiments that measured no better (docs/studies/earlier-presets.md); "
             "dyna_geom.nn.PoseHead(translation_scale=...) remains",
         ),
     }

@@ -75,7 +75,7 @@ class DataConfig:
     REMOVED_KEYS: ClassVar[dict[str, tuple[Any, str]]] = {
         "train_crop_width": (
             None,
-            "training crops were not adopted (1.7-1.8x faster, not better, docs/results.md); "
+            "training crops were not adopted (1.7-1.8x faster, not better, docs/studies/earlier-presets.md); "
             "dyna_geom.data.transforms.RandomWidthCrop remains for your own loaders",
         ),
     }

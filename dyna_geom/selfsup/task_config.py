@@ -289,7 +289,7 @@ class TaskConfig:
     REMOVED_KEYS: ClassVar[dict[str, tuple[Any, str]]] = {
         "alignment_direction_grad": (
             False,
-            "the direction gradient measured worse (25 deg direction error, docs/results.md)",
+            "the direction gradient measured worse (25 deg direction error, docs/studies/earlier-presets.md)",
         ),
     }
 
