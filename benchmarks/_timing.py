@@ -10,12 +10,16 @@ import contextlib
 import os
 import platform
 import statistics
+import subprocess
+import tempfile
 import time
 from collections.abc import Callable, Iterator
 from pathlib import Path
 from typing import Any
 
 import torch
+
+ROOT = Path(__file__).resolve().parents[1]
 
 
 def time_fn(fn: Callable[[], Any], repeats: int = 10, warmup: int = 2) -> tuple[float, float]:
@@ -155,3 +159,20 @@ def format_rows(rows: list[dict[str, Any]]) -> str:
             f"| {r['ref_ms']:.2f} ± {r['ref_spread_ms']:.2f} | {r['speedup']:.2f}x |"
         )
     return "\n".join(out)
+
+
+@contextlib.contextmanager
+def git_worktree(rev: str) -> Iterator[Path]:
+    """A temporary git worktree of this repository at ``rev`` (detached), removed on exit:
+    benchmarks that compare today's tree with an older commit's run a worker in each."""
+    with tempfile.TemporaryDirectory() as tmp:
+        path = Path(tmp) / "old"
+        subprocess.run(
+            ["git", "-C", str(ROOT), "worktree", "add", "--detach", str(path), rev], check=True
+        )
+        try:
+            yield path
+        finally:
+            subprocess.run(
+                ["git", "-C", str(ROOT), "worktree", "remove", "--force", str(path)], check=False
+            )

@@ -19,19 +19,18 @@ Not part of the test suite, which only checks the argument parsing.
 from __future__ import annotations
 
 import argparse
+import contextlib
 import json
 import os
 import statistics
 import subprocess
 import sys
-import tempfile
 import time
 from pathlib import Path
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _timing import cpu_name  # noqa: E402
+from _timing import ROOT, cpu_name, git_worktree  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
 #: the clips of the preset's data: 1000 training, 16 validation, 200 test
 PRESET_CLIPS = 1216
 
@@ -75,22 +74,16 @@ def main(argv: list[str] | None = None) -> None:
     if a.worker:
         print(json.dumps(measure(a.clips, a.offset)))
         return
-    with tempfile.TemporaryDirectory() as tmp:
+    with contextlib.ExitStack() as stack:
         trees = {"today": ROOT}
         if a.old:
-            subprocess.run(["git", "worktree", "add", "--detach", f"{tmp}/old", a.old],
-                           cwd=ROOT, check=True, capture_output=True)  # fmt: skip
-            trees = {a.old: Path(tmp) / "old", **trees}
-        try:
-            costs: dict[str, list[float]] = {name: [] for name in trees}
-            for r in range(a.repeats):
-                order = list(trees) if r % 2 == 0 else list(trees)[::-1]
-                for name in order:
-                    got = _worker(trees[name], a.clips, a.offset + r * a.clips)
-                    costs[name].append(got["posed"] - got["plain"])
-        finally:
-            if a.old:
-                subprocess.run(["git", "worktree", "remove", "--force", f"{tmp}/old"], cwd=ROOT)
+            trees = {a.old: stack.enter_context(git_worktree(a.old)), **trees}
+        costs: dict[str, list[float]] = {name: [] for name in trees}
+        for r in range(a.repeats):
+            order = list(trees) if r % 2 == 0 else list(trees)[::-1]
+            for name in order:
+                got = _worker(trees[name], a.clips, a.offset + r * a.clips)
+                costs[name].append(got["posed"] - got["plain"])
     print(f"CPU: {cpu_name()}; {a.repeats} repeats of {a.clips} clips, one thread\n")
     print("| tree | pose cost per clip (ms CPU, median) | spread (min-max) | 1216 clips (s) |")
     print("|---|---|---|---|")

@@ -41,16 +41,14 @@ import os
 import statistics
 import subprocess
 import sys
-import tempfile
 import time
 from collections.abc import Iterator, Sequence
 from pathlib import Path
 from typing import Any
 
 sys.path.insert(0, str(Path(__file__).parent))
-from _timing import cpu_name  # noqa: E402
+from _timing import ROOT, cpu_name, git_worktree  # noqa: E402
 
-ROOT = Path(__file__).resolve().parents[1]
 BATCH = 4
 
 #: label -> (tree ("old" / "new"), train.precision, channels_last, torch threads (None:
@@ -235,19 +233,8 @@ def _old_tree(args: argparse.Namespace) -> Iterator[Path | None]:
     if args.old_tree:
         yield Path(args.old_tree).resolve()
     elif args.old:
-        with tempfile.TemporaryDirectory() as tmp:
-            path = Path(tmp) / "old"
-            subprocess.run(
-                ["git", "-C", str(ROOT), "worktree", "add", "--detach", str(path), args.old],
-                check=True,
-            )
-            try:
-                yield path
-            finally:
-                subprocess.run(
-                    ["git", "-C", str(ROOT), "worktree", "remove", "--force", str(path)],
-                    check=False,
-                )
+        with git_worktree(args.old) as path:
+            yield path
     else:
         yield None
 

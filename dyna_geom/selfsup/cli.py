@@ -596,10 +596,13 @@ def main(spec: RecipeSpec, argv: Sequence[str] | None = None) -> int:
     except (ConfigError, CheckpointError, ValueError, FileNotFoundError) as err:
         _print_error_line(f"error: {err}")
         return 2
-    except (WriteError, RunLockedError, MissingExtraError) as err:
-        _print_error_line(f"error: {err}")
-        return 1
-    except (NonFiniteLossError, TrainingCollapsedError) as err:
+    except (
+        WriteError,
+        RunLockedError,
+        MissingExtraError,
+        NonFiniteLossError,
+        TrainingCollapsedError,
+    ) as err:
         _print_error_line(f"error: {err}")
         return 1
     except StopRequested as stop:
